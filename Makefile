@@ -1,0 +1,29 @@
+# The two commands: `make demo` and `make test`. Each builds .venv when it is
+# missing or older than pyproject.toml, then runs.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.posekit-stamp
+
+.PHONY: demo test bench venv clean-venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -c "import posekit._open3d as o; o.open3d()"
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/posekit demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python -m pytest tests/benchmarks --benchmark-only --benchmark-columns=min,mean,median,rounds -q
+
+clean-venv:
+	rm -rf $(VENV)

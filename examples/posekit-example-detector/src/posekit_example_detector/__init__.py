@@ -1,0 +1,1 @@
+"""An example third-party posekit detector plugin."""

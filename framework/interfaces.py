@@ -1,0 +1,95 @@
+"""The three plugin interfaces: detector, pose estimator, symmetry resolver.
+
+A plugin is a class with a ``name`` and keyword parameters. It is built by
+:func:`posekit.get_plugin`, which fills in the defaults its registration
+record declares; :meth:`Plugin.setup` is called once with the dataset split
+before the first frame, so a plugin can load models, ground truth (the oracle)
+or trained weights.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from .types import Detection, Frame, ObjectModel, PoseHypothesis
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .datasets import BopSplit
+
+__all__ = ["Plugin", "Detector", "PoseEstimator", "SymmetryResolver", "KINDS"]
+
+
+class Plugin(ABC):
+    """Common base: a name, its parameters, an optional one-time setup."""
+
+    #: The name the plugin is registered under (set by each subclass).
+    name: ClassVar[str] = ""
+    #: The plugin kind: "detector", "pose" or "verifier".
+    kind: ClassVar[str] = ""
+
+    def __init__(self, **params: Any) -> None:
+        self.params: dict[str, Any] = dict(params)
+
+    def setup(self, split: BopSplit) -> None:  # noqa: B027 - optional hook
+        """Prepare for frames of ``split`` (called once, before the first frame)."""
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in sorted(self.params.items()))
+        return f"{type(self).__name__}({args})"
+
+
+class Detector(Plugin):
+    """Stage one: find object instances in a frame (usually from its RGB)."""
+
+    kind: ClassVar[str] = "detector"
+
+    @abstractmethod
+    def detect(self, frame: Frame) -> list[Detection]:
+        """Return the instances in ``frame``: masks of the frame's size, scores in [0, 1]."""
+
+
+class PoseEstimator(Plugin):
+    """Stage two: recover poses from depth."""
+
+    kind: ClassVar[str] = "pose"
+
+    @abstractmethod
+    def estimate(
+        self,
+        frame: Frame,
+        detections: Sequence[Detection] | None,
+        models: Mapping[int, ObjectModel],
+    ) -> list[PoseHypothesis]:
+        """Estimate poses.
+
+        Args:
+            frame: the RGB-D image.
+            detections: instances to estimate, one hypothesis list per detection of
+                that detection's object; None searches the whole scene for every
+                object in ``models``.
+            models: the object models to consider, by obj_id.
+        """
+
+
+class SymmetryResolver(Plugin):
+    """Optional stage three: pick among symmetric poses the one the image supports."""
+
+    kind: ClassVar[str] = "verifier"
+
+    @abstractmethod
+    def resolve(
+        self,
+        frame: Frame,
+        hypotheses: Sequence[PoseHypothesis],
+        models: Mapping[int, ObjectModel],
+    ) -> list[PoseHypothesis]:
+        """Return one hypothesis per input hypothesis, possibly with a different pose."""
+
+
+#: Plugin kind -> interface class.
+KINDS: dict[str, type[Plugin]] = {
+    "detector": Detector,
+    "pose": PoseEstimator,
+    "verifier": SymmetryResolver,
+}

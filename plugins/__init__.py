@@ -1,0 +1,1 @@
+"""posekit's built-in plugins (registered in :mod:`posekit.plugins.builtin`)."""
