@@ -1,0 +1,402 @@
+"""Reader of the BOP dataset format (https://bop.felk.cvut.cz/datasets/).
+
+Layout::
+
+    DATASET/
+      camera*.json                     optional: default intrinsics and image size
+      test_targets_bop19.json          the test targets of the BOP 19+ protocol
+      models/models_info.json          diameter, extents, symmetries per object
+      models/obj_000001.ply            meshes in mm (textures alongside)
+      models/models_symmetries_geometric.json   posekit: shape-only symmetries (optional)
+      models_eval/                     meshes used by the evaluation (optional)
+      SPLIT/000001/                    one folder per scene, for SPLIT in train_pbr, val, test, ...
+        rgb/000000.png|jpg  (gray/ for ITODD)
+        depth/000000.png    uint16, times depth_scale = mm
+        mask/000000_000000.png, mask_visib/000000_000000.png   (image_gt-index)
+        scene_camera.json, scene_gt.json, scene_gt_info.json
+
+Everything loads lazily: a frame reads its images when asked for, a scene its
+JSON files when first touched; models load once. Real datasets are read as a
+BOP user expects: rotations orthonormal only to ~1e-3 are accepted, jpg and png
+mix, nearly invisible objects are kept.
+"""
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import DatasetError
+from ..types import CameraIntrinsics, Frame, ObjectModel, Pose
+from .symmetry import BOP_EVAL_STEP, symmetry_transforms
+
+__all__ = ["BopDataset", "BopSplit", "GtInstance", "Target", "load_json", "GEOMETRIC_SYMMETRIES_FILE"]
+
+GEOMETRIC_SYMMETRIES_FILE = "models_symmetries_geometric.json"
+#: BOP-style step parameter for continuous geometric symmetries: ceil(pi / step)
+#: rotations 2 pi / n apart, i.e. 72 rotations 5 degrees apart (for the resolver).
+GEOMETRIC_STEP = np.radians(2.5)
+_IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+
+
+def load_json(path: Path) -> Any:
+    """Parse a JSON file; a missing or malformed file raises DatasetError naming it."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path}, line {exc.lineno}, column {exc.colno}: malformed JSON: {exc.msg}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: cannot read: {exc}") from None
+
+
+def _read_image(path: Path, flags: int) -> np.ndarray:
+    import cv2
+
+    if not path.is_file():
+        raise DatasetError(f"{path}: image not found")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise DatasetError(f"{path}: cannot decode image (corrupt or unsupported)")
+    return img
+
+
+@dataclass(frozen=True)
+class GtInstance:
+    """One ground-truth object instance of an image.
+
+    Attributes:
+        obj_id: object id.
+        pose: object-to-camera pose (mm).
+        gt_index: its index in scene_gt.json's list for the image (names its masks).
+        visib_fract: visible fraction from scene_gt_info.json (-1 when unknown).
+        bbox_visib: visible box (x, y, w, h) in pixels, or None.
+    """
+
+    obj_id: int
+    pose: Pose
+    gt_index: int
+    visib_fract: float = -1.0
+    bbox_visib: tuple[float, float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Target:
+    """A BOP 19 test target: ``inst_count`` instances of ``obj_id`` in one image."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    inst_count: int
+
+
+class _Scene:
+    """One scene folder; its JSON files are read on first use."""
+
+    def __init__(self, split: BopSplit, scene_id: int, path: Path) -> None:
+        self.split, self.scene_id, self.path = split, scene_id, path
+
+    @functools.cached_property
+    def camera_json(self) -> dict[int, dict[str, Any]]:
+        raw = load_json(self.path / "scene_camera.json")
+        return {int(k): v for k, v in raw.items()}
+
+    @functools.cached_property
+    def gt_json(self) -> dict[int, list[dict[str, Any]]]:
+        path = self.path / "scene_gt.json"
+        if not path.exists():
+            return {}
+        return {int(k): v for k, v in load_json(path).items()}
+
+    @functools.cached_property
+    def gt_info_json(self) -> dict[int, list[dict[str, Any]]]:
+        path = self.path / "scene_gt_info.json"
+        if not path.exists():
+            return {}
+        return {int(k): v for k, v in load_json(path).items()}
+
+    @functools.cached_property
+    def image_folder(self) -> str:
+        for name in ("rgb", "gray"):
+            if (self.path / name).is_dir():
+                return name
+        raise DatasetError(f"{self.path}: no rgb/ or gray/ image folder")
+
+    def image_path(self, folder: str, im_id: int) -> Path:
+        base = self.path / folder / f"{im_id:06d}"
+        for ext in _IMAGE_EXTS:
+            candidate = base.with_suffix(ext)
+            if candidate.exists():
+                return candidate
+        raise DatasetError(f"{base}.png: image not found (also tried {', '.join(_IMAGE_EXTS[1:])})")
+
+
+class BopSplit:
+    """One split (``test``, ``val``, ``train_pbr``, ...) of a BOP dataset."""
+
+    def __init__(self, dataset: BopDataset, name: str, path: Path) -> None:
+        self.dataset, self.name, self.path = dataset, name, path
+        scenes = {}
+        for child in sorted(path.iterdir()):
+            if child.is_dir() and child.name.isdigit():
+                scenes[int(child.name)] = _Scene(self, int(child.name), child)
+        if not scenes:
+            raise DatasetError(f"{path}: split has no scene folders (expected e.g. {path / '000001'})")
+        self._scenes = scenes
+        self._size_cache: dict[int, tuple[int, int]] = {}
+
+    def __repr__(self) -> str:
+        return f"BopSplit({self.dataset.name!r}, {self.name!r}, {len(self._scenes)} scenes)"
+
+    @property
+    def scene_ids(self) -> list[int]:
+        return list(self._scenes)
+
+    def _scene(self, scene_id: int) -> _Scene:
+        try:
+            return self._scenes[int(scene_id)]
+        except KeyError:
+            raise DatasetError(f"{self.path}: no scene {scene_id}") from None
+
+    # -- images --------------------------------------------------------------
+    def image_keys(self) -> list[tuple[int, int]]:
+        """All (scene_id, im_id) of the split in file order (scene, then image)."""
+        keys = []
+        for sid, scene in self._scenes.items():
+            keys += [(sid, im) for im in sorted(scene.camera_json)]
+        return keys
+
+    def targets(self) -> list[Target]:
+        """Targets: test_targets_bop19.json for test splits when present, else from the GT."""
+        path = self.dataset.root / "test_targets_bop19.json"
+        if self.name.startswith("test") and path.exists():
+            raw = load_json(path)
+            try:
+                return [Target(int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"]), int(t["inst_count"]))
+                        for t in raw]
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DatasetError(f"{path}: each target needs scene_id, im_id, obj_id, inst_count ({exc})") from None
+        out = []
+        for sid, im in self.image_keys():
+            counts: dict[int, int] = {}
+            for inst in self._scene(sid).gt_json.get(im, []):
+                counts[int(inst["obj_id"])] = counts.get(int(inst["obj_id"]), 0) + 1
+            out += [Target(sid, im, obj, n) for obj, n in sorted(counts.items())]
+        return out
+
+    def target_keys(self) -> list[tuple[int, int]]:
+        """The images that have targets, in file order."""
+        wanted = {(t.scene_id, t.im_id) for t in self.targets()}
+        return [k for k in self.image_keys() if k in wanted]
+
+    def _image_size(self, scene_id: int, im_id: int) -> tuple[int, int]:
+        cam = self.dataset.default_camera
+        if cam is not None:
+            return cam.width, cam.height
+        if scene_id not in self._size_cache:
+            import cv2
+
+            scene = self._scene(scene_id)
+            img = _read_image(scene.image_path("depth", im_id), cv2.IMREAD_UNCHANGED)
+            self._size_cache[scene_id] = (img.shape[1], img.shape[0])
+        return self._size_cache[scene_id]
+
+    def camera(self, scene_id: int, im_id: int) -> tuple[CameraIntrinsics, float]:
+        """Intrinsics and depth_scale (mm per depth unit) of one image."""
+        scene = self._scene(scene_id)
+        try:
+            entry = scene.camera_json[int(im_id)]
+            K = entry["cam_K"]
+        except KeyError:
+            raise DatasetError(f"{scene.path / 'scene_camera.json'}: no cam_K for image {im_id}") from None
+        width, height = self._image_size(scene_id, im_id)
+        try:
+            cam = CameraIntrinsics.from_K(K, width, height)
+        except ValueError as exc:
+            raise DatasetError(f"{scene.path / 'scene_camera.json'}: image {im_id}: {exc}") from None
+        return cam, float(entry.get("depth_scale", 1.0))
+
+    def frame(self, scene_id: int, im_id: int) -> Frame:
+        """Load one image pair (RGB and depth in mm) as a :class:`Frame`."""
+        import cv2
+
+        scene = self._scene(scene_id)
+        cam, depth_scale = self.camera(scene_id, im_id)
+        img = _read_image(scene.image_path(scene.image_folder, im_id), cv2.IMREAD_UNCHANGED)
+        if img.dtype == np.uint16:  # 16-bit gray (ITODD) -> 8 bit
+            img = (img >> 8).astype(np.uint8)
+        if img.ndim == 2:
+            img = np.repeat(img[:, :, None], 3, axis=2)
+        elif img.shape[2] == 4:
+            img = img[:, :, :3]
+        rgb = np.ascontiguousarray(img[:, :, ::-1])
+        depth_path = scene.image_path("depth", im_id)
+        raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
+        if raw.ndim != 2:
+            raise DatasetError(f"{depth_path}: depth must be a single-channel image, got shape {raw.shape}")
+        depth = raw.astype(np.float32) * depth_scale
+        for what, arr in (("rgb", rgb), ("depth", depth)):
+            if arr.shape[:2] != (cam.height, cam.width):
+                raise DatasetError(
+                    f"{scene.path}: image {im_id}: {what} is {arr.shape[1]}x{arr.shape[0]}, "
+                    f"camera says {cam.width}x{cam.height}"
+                )
+        return Frame(scene_id, im_id, cam, rgb, depth)
+
+    def frames(self, keys: Sequence[tuple[int, int]] | None = None) -> Iterator[Frame]:
+        """Frames one at a time (never all in memory), in file order by default."""
+        for sid, im in keys if keys is not None else self.image_keys():
+            yield self.frame(sid, im)
+
+    # -- ground truth ----------------------------------------------------------
+    def gt(self, scene_id: int, im_id: int) -> list[GtInstance]:
+        """Ground-truth instances of one image (empty when the split has no GT)."""
+        scene = self._scene(scene_id)
+        gts = scene.gt_json.get(int(im_id), [])
+        infos = scene.gt_info_json.get(int(im_id), [])
+        out = []
+        for i, inst in enumerate(gts):
+            try:
+                R = np.asarray(inst["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
+                t = np.asarray(inst["cam_t_m2c"], dtype=np.float64).reshape(3)
+                pose = Pose(R, t)
+                obj_id = int(inst["obj_id"])
+            except (KeyError, ValueError) as exc:
+                raise DatasetError(f"{scene.path / 'scene_gt.json'}: image {im_id}, instance {i}: {exc}") from None
+            info = infos[i] if i < len(infos) else {}
+            box = info.get("bbox_visib")
+            out.append(GtInstance(obj_id, pose, i, float(info.get("visib_fract", -1.0)),
+                                  tuple(map(float, box)) if box is not None else None))
+        return out
+
+    def mask(self, scene_id: int, im_id: int, gt_index: int, visible: bool = True) -> np.ndarray:
+        """(H, W) bool mask of one GT instance (``mask_visib`` or, if not visible, ``mask``)."""
+        import cv2
+
+        scene = self._scene(scene_id)
+        folder = "mask_visib" if visible else "mask"
+        path = scene.path / folder / f"{im_id:06d}_{gt_index:06d}.png"
+        return _read_image(path, cv2.IMREAD_GRAYSCALE) > 127
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return self.dataset.obj_ids
+
+    @property
+    def models(self) -> dict[int, ObjectModel]:
+        return self.dataset.models()
+
+
+class BopDataset:
+    """A BOP dataset folder: models plus splits of scenes."""
+
+    def __init__(self, root: str | Path) -> None:
+        root = Path(root)
+        if not root.is_dir():
+            raise DatasetError(f"{root}: dataset folder not found")
+        if not (root / "models").is_dir():
+            raise DatasetError(f"{root}: not a BOP dataset (no models/ folder); see the README on BOP datasets")
+        self.root = root
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    def __repr__(self) -> str:
+        return f"BopDataset({str(self.root)!r})"
+
+    @functools.cached_property
+    def models_info(self) -> dict[int, dict[str, Any]]:
+        path = self.root / "models" / "models_info.json"
+        raw = load_json(path)
+        try:
+            return {int(k): v for k, v in raw.items()}
+        except (AttributeError, ValueError):
+            raise DatasetError(f"{path}: must map object ids to entries") from None
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return sorted(self.models_info)
+
+    @functools.cached_property
+    def geometric_symmetry_info(self) -> dict[int, dict[str, Any]] | None:
+        path = self.root / "models" / GEOMETRIC_SYMMETRIES_FILE
+        if not path.exists():
+            return None
+        return {int(k): v for k, v in load_json(path).items()}
+
+    @functools.cached_property
+    def default_camera(self) -> CameraIntrinsics | None:
+        """Intrinsics of the root camera*.json (BOP ships one per dataset), if any."""
+        files = sorted(self.root.glob("camera*.json"))
+        if not files:
+            return None
+        raw = load_json(files[0])
+        try:
+            return CameraIntrinsics(raw["fx"], raw["fy"], raw["cx"], raw["cy"], raw["width"], raw["height"])
+        except (KeyError, ValueError) as exc:
+            raise DatasetError(f"{files[0]}: needs fx, fy, cx, cy, width, height ({exc})") from None
+
+    def _load_models(self, folder: str) -> dict[int, ObjectModel]:
+        from .ply import read_mesh
+
+        models = {}
+        geo = self.geometric_symmetry_info
+        for obj_id, info in self.models_info.items():
+            path = self.root / folder / f"obj_{obj_id:06d}.ply"
+            mesh = read_mesh(path)
+            if "diameter" not in info:
+                raise DatasetError(f"{self.root / 'models' / 'models_info.json'}: object {obj_id} has no diameter")
+            try:
+                syms = symmetry_transforms(info, BOP_EVAL_STEP)
+                geo_syms = symmetry_transforms(geo[obj_id], GEOMETRIC_STEP) if geo and obj_id in geo else None
+            except (KeyError, ValueError, TypeError) as exc:
+                raise DatasetError(f"{self.root / 'models'}: bad symmetries of object {obj_id}: {exc}") from None
+            models[obj_id] = ObjectModel(obj_id, mesh, float(info["diameter"]), syms, geo_syms)
+        return models
+
+    @functools.cache
+    def models(self) -> dict[int, ObjectModel]:
+        """All object models (meshes from models/), loaded once."""
+        return self._load_models("models")
+
+    @functools.cache
+    def models_eval(self) -> dict[int, ObjectModel]:
+        """The evaluation models (models_eval/ when present, else models/)."""
+        if (self.root / "models_eval").is_dir():
+            return self._load_models("models_eval")
+        return self.models()
+
+    @property
+    def splits(self) -> list[str]:
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name not in ("models", "models_eval")
+                      and any(c.is_dir() and c.name.isdigit() for c in p.iterdir()))
+
+    def has_split(self, name: str) -> bool:
+        try:
+            self._split_path(name)
+            return True
+        except DatasetError:
+            return False
+
+    def _split_path(self, name: str) -> Path:
+        path = self.root / name
+        if path.is_dir():
+            return path
+        typed = sorted(p for p in self.root.glob(f"{name}_*") if p.is_dir())  # test_primesense, ...
+        if len(typed) == 1:
+            return typed[0]
+        have = ", ".join(self.splits) or "none"
+        raise DatasetError(f"{self.root}: no split {name!r} (splits here: {have})")
+
+    @functools.cache
+    def split(self, name: str) -> BopSplit:
+        """The split folder ``name`` (or its single typed variant, e.g. ``test_primesense``)."""
+        return BopSplit(self, name, self._split_path(name))

@@ -1,0 +1,186 @@
+"""Headless CPU rendering with open3d's RaycastingScene.
+
+One ray cast per frame gives depth, per-pixel instance index, normals and the
+barycentric coordinates from which colour is interpolated (vertex colours or
+a texture through per-vertex uvs), shaded by simple directional lights. No
+GPU, display or OpenGL context is needed.
+"""
+from __future__ import annotations
+
+from collections.abc import Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._open3d import open3d
+from .types import CameraIntrinsics, Mesh, Pose
+
+__all__ = ["Light", "RenderOutput", "Renderer", "render_depth", "pixel_rays"]
+
+_INVALID = np.uint32(0xFFFFFFFF)
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light: ``direction`` it shines along (camera frame), intensity."""
+
+    direction: tuple[float, float, float] = (0.3, 0.5, 1.0)
+    intensity: float = 0.7
+
+
+@dataclass(frozen=True)
+class RenderOutput:
+    """What one cast gives, all (H, W, ...) in the camera's image.
+
+    Attributes:
+        depth: float32 z in mm, 0 where no object is hit.
+        instance: int32 index into the rendered object list, -1 where nothing is hit.
+        normals: float32 unit normals in the camera frame, facing the camera; 0 where empty.
+        rgb: uint8 shaded colour (background where empty), or None if colour was not asked for.
+    """
+
+    depth: np.ndarray
+    instance: np.ndarray
+    normals: np.ndarray
+    rgb: np.ndarray | None = None
+
+    def mask(self, index: int) -> np.ndarray:
+        """(H, W) bool visible mask of object ``index``."""
+        return self.instance == index
+
+
+def pixel_rays(camera: CameraIntrinsics, roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """(h, w, 6) float32 rays through pixel centres: origin 0, direction with z = 1.
+
+    With z = 1, a hit's ray parameter equals its depth. ``roi`` = (x0, y0, x1, y1),
+    exclusive ends, restricts the rays to a window.
+    """
+    x0, y0, x1, y1 = roi if roi is not None else (0, 0, camera.width, camera.height)
+    v, u = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+    rays = np.zeros((y1 - y0, x1 - x0, 6), np.float32)
+    rays[..., 3] = (u - camera.cx) / camera.fx
+    rays[..., 4] = (v - camera.cy) / camera.fy
+    rays[..., 5] = 1.0
+    return rays
+
+
+@dataclass
+class _Prepared:
+    vertices: np.ndarray  # (N, 3) float64
+    faces: np.ndarray  # (M, 3) uint32
+    colors: np.ndarray | None  # (N, 3) float32 in [0, 1]
+    uv: np.ndarray | None
+    texture: np.ndarray | None  # (h, w, 3) float32 in [0, 1]
+    extras: dict = field(default_factory=dict)
+
+
+class Renderer:
+    """Renders posed meshes; meshes are registered once under a key (e.g. obj_id)."""
+
+    def __init__(self, meshes: Mapping[Hashable, Mesh] | None = None) -> None:
+        self._meshes: dict[Hashable, _Prepared] = {}
+        for key, mesh in (meshes or {}).items():
+            self.add_mesh(key, mesh)
+
+    def add_mesh(self, key: Hashable, mesh: Mesh) -> None:
+        colors = None if mesh.vertex_colors is None else mesh.vertex_colors.astype(np.float32) / 255.0
+        texture = None if mesh.texture is None else mesh.texture.astype(np.float32) / 255.0
+        self._meshes[key] = _Prepared(
+            mesh.vertices.astype(np.float64), mesh.faces.astype(np.uint32), colors, mesh.uv, texture
+        )
+
+    def __contains__(self, key: Hashable) -> bool:
+        return key in self._meshes
+
+    def render(
+        self,
+        camera: CameraIntrinsics,
+        objects: Sequence[tuple[Hashable, Pose]],
+        *,
+        colour: bool = True,
+        lights: Sequence[Light] = (Light(),),
+        ambient: float = 0.35,
+        background: np.ndarray | None = None,
+        roi: tuple[int, int, int, int] | None = None,
+    ) -> RenderOutput:
+        """Render ``objects`` ((key, pose) pairs) seen by ``camera``.
+
+        Args:
+            colour: also shade colour (vertex colours, texture, or mid gray).
+            lights: directional lights for Lambertian shading, plus ``ambient``.
+            background: (H, W, 3) uint8 image behind the objects (black if None).
+            roi: (x0, y0, x1, y1) window to cast rays in; outputs keep full size.
+        """
+        o3d = open3d()
+        h, w = camera.height, camera.width
+        depth = np.zeros((h, w), np.float32)
+        instance = np.full((h, w), -1, np.int32)
+        normals = np.zeros((h, w, 3), np.float32)
+        rgb = None
+        if colour:
+            rgb = np.zeros((h, w, 3), np.uint8) if background is None else np.array(background, np.uint8)
+        if not objects:
+            return RenderOutput(depth, instance, normals, rgb)
+        scene = o3d.t.geometry.RaycastingScene()
+        for key, pose in objects:
+            prep = self._meshes[key]
+            verts = (prep.vertices @ pose.R.T + pose.t).astype(np.float32)
+            scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(prep.faces))
+        x0, y0, x1, y1 = roi if roi is not None else (0, 0, w, h)
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+        if x1 <= x0 or y1 <= y0:
+            return RenderOutput(depth, instance, normals, rgb)
+        rays = pixel_rays(camera, (x0, y0, x1, y1))
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy()
+        geom = hit["geometry_ids"].numpy()
+        ok = np.isfinite(t) & (geom != _INVALID)
+        win = (slice(y0, y1), slice(x0, x1))
+        depth[win] = np.where(ok, t, 0.0)
+        instance[win] = np.where(ok, geom.astype(np.int64), -1)
+        n = hit["primitive_normals"].numpy()
+        facing = (n * rays[..., 3:]).sum(-1, keepdims=True) > 0
+        n = np.where(facing, -n, n)
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+        normals[win] = np.where(ok[..., None], n, 0.0)
+        if colour:
+            sub = rgb[win]
+            shaded = self._shade(objects, geom, hit["primitive_ids"].numpy(), hit["primitive_uvs"].numpy(),
+                                 ok, n, rays[..., 3:], lights, ambient)
+            sub[ok] = shaded
+            rgb[win] = sub
+        return RenderOutput(depth, instance, normals, rgb)
+
+    def _shade(self, objects, geom, prim, bary, ok, n, dirs, lights, ambient) -> np.ndarray:
+        """(K, 3) uint8 colours of the K hit pixels."""
+        albedo = np.full((int(ok.sum()), 3), 0.6, np.float32)
+        g, p, b = geom[ok].astype(np.int64), prim[ok].astype(np.int64), bary[ok]
+        weights = np.stack([1.0 - b[:, 0] - b[:, 1], b[:, 0], b[:, 1]], axis=1).astype(np.float32)
+        for index, (key, _pose) in enumerate(objects):
+            sel = g == index
+            if not sel.any():
+                continue
+            prep = self._meshes[key]
+            corners = prep.faces[p[sel]].astype(np.int64)  # (k, 3) vertex ids
+            wts = weights[sel][:, :, None]
+            if prep.texture is not None:
+                uv = (prep.uv[corners] * wts).sum(1)
+                th, tw = prep.texture.shape[:2]
+                col = np.clip(np.round(uv[:, 0] * (tw - 1)), 0, tw - 1).astype(np.int64)
+                row = np.clip(np.round((1.0 - uv[:, 1]) * (th - 1)), 0, th - 1).astype(np.int64)
+                albedo[sel] = prep.texture[row, col]
+            elif prep.colors is not None:
+                albedo[sel] = (prep.colors[corners] * wts).sum(1)
+        normal = n[ok]
+        light = np.full(len(normal), ambient, np.float32)
+        for lt in lights:
+            d = np.asarray(lt.direction, np.float32)
+            d = d / np.linalg.norm(d)
+            light += lt.intensity * np.clip(-(normal @ d), 0.0, None)
+        return np.clip(albedo * light[:, None] * 255.0, 0, 255).astype(np.uint8)
+
+
+def render_depth(mesh: Mesh, pose: Pose, camera: CameraIntrinsics,
+                 roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """(H, W) float32 depth in mm of one mesh at ``pose`` (0 = background)."""
+    return Renderer({0: mesh}).render(camera, [(0, pose)], colour=False, roi=roi).depth

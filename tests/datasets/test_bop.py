@@ -1,0 +1,199 @@
+"""The BOP reader on a tiny folder written by hand (not by posekit's writer), and the writer round trip."""
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from posekit.datasets import BopDataset, Target, symmetry_transforms
+from posekit.datasets.ply import read_mesh, write_ply
+from posekit.datasets.writer import BopWriter, GtWrite, mesh_diameter
+from posekit.errors import DatasetError
+from posekit.testing import box_model
+from posekit.types import CameraIntrinsics, Pose
+
+PLY_ASCII = """ply
+format ascii 1.0
+element vertex 4
+property float x
+property float y
+property float z
+property uchar red
+property uchar green
+property uchar blue
+element face 2
+property list uchar int vertex_indices
+end_header
+0 0 0 255 0 0
+100 0 0 0 255 0
+0 100 0 0 0 255
+0 0 100 10 20 30
+3 0 1 2
+3 0 2 3
+"""
+
+# A real GT rotation with BOP's precision (orthonormal to ~1e-3): lmo scene 2, image 0, object 1.
+R_BOP = [0.0963063, 0.99404401, 0.0510079, 0.57332098, -0.0135081, -0.81922001, -0.81365103, 0.10814, -0.57120699]
+
+
+def handmade(root, rgb_ext=".png", folder="rgb", split="test"):
+    (root / "models").mkdir(parents=True)
+    (root / "models" / "obj_000001.ply").write_text(PLY_ASCII)
+    (root / "models" / "models_info.json").write_text(json.dumps({
+        "1": {"diameter": 141.42, "min_x": 0, "min_y": 0, "min_z": 0, "size_x": 100, "size_y": 100, "size_z": 100,
+              "symmetries_discrete": [[-1, 0, 0, 100, 0, -1, 0, 100, 0, 0, 1, 0, 0, 0, 0, 1]]}}))
+    scene = root / split / "000002"
+    for sub in (folder, "depth", "mask_visib", "mask"):
+        (scene / sub).mkdir(parents=True)
+    rgb = np.zeros((4, 6, 3), np.uint8)
+    rgb[..., 2] = 200  # red in BGR order on disk
+    cv2.imwrite(str(scene / folder / f"000007{rgb_ext}"), rgb if folder == "rgb" else rgb[..., 2])
+    depth = np.full((4, 6), 5000, np.uint16)
+    depth[0, 0] = 0
+    cv2.imwrite(str(scene / "depth" / "000007.png"), depth)
+    mask = np.zeros((4, 6), np.uint8)
+    mask[1:3, 2:5] = 255
+    cv2.imwrite(str(scene / "mask_visib" / "000007_000000.png"), mask)
+    (scene / "scene_camera.json").write_text(json.dumps(
+        {"7": {"cam_K": [500.0, 0, 3.0, 0, 500.0, 2.0, 0, 0, 1], "depth_scale": 0.1}}))
+    (scene / "scene_gt.json").write_text(json.dumps(
+        {"7": [{"cam_R_m2c": R_BOP, "cam_t_m2c": [10.0, -5.0, 800.0], "obj_id": 1}]}))
+    (scene / "scene_gt_info.json").write_text(json.dumps(
+        {"7": [{"bbox_visib": [2, 1, 3, 2], "visib_fract": 0.003}]}))
+    (root / "test_targets_bop19.json").write_text(json.dumps(
+        [{"im_id": 7, "inst_count": 1, "obj_id": 1, "scene_id": 2}]))
+    return root
+
+
+def test_handmade_folder_reads(tmp_path):
+    ds = BopDataset(handmade(tmp_path / "tiny"))
+    assert ds.name == "tiny" and ds.obj_ids == [1] and ds.splits == ["test"]
+    split = ds.split("test")
+    assert split.image_keys() == [(2, 7)]
+    assert split.targets() == [Target(2, 7, 1, 1)]
+    frame = split.frame(2, 7)
+    assert frame.camera == CameraIntrinsics(500, 500, 3, 2, 6, 4)
+    assert frame.rgb[0, 0].tolist() == [200, 0, 0]  # BGR on disk -> RGB
+    assert frame.depth[1, 1] == pytest.approx(500.0) and frame.depth[0, 0] == 0  # 5000 * 0.1 mm
+    (gt,) = split.gt(2, 7)
+    assert gt.obj_id == 1 and gt.pose.t.tolist() == [10.0, -5.0, 800.0]
+    assert gt.visib_fract == pytest.approx(0.003)  # nearly invisible objects are kept
+    assert split.mask(2, 7, 0).sum() == 6
+    model = ds.models()[1]
+    assert model.diameter == pytest.approx(141.42)
+    assert model.mesh.vertices.shape == (4, 3) and model.mesh.vertex_colors[1].tolist() == [0, 255, 0]
+    assert len(model.symmetries) == 2 and model.geometric_symmetries is None
+
+
+def test_jpg_and_gray_images(tmp_path):
+    split = BopDataset(handmade(tmp_path / "a", rgb_ext=".jpg")).split("test")
+    assert split.frame(2, 7).rgb.shape == (4, 6, 3)
+    split = BopDataset(handmade(tmp_path / "b", folder="gray")).split("test")
+    frame = split.frame(2, 7)
+    assert (frame.rgb[..., 0] == frame.rgb[..., 1]).all() and frame.rgb[0, 0, 0] == 200
+
+
+def test_typed_split_name(tmp_path):
+    ds = BopDataset(handmade(tmp_path / "tless", split="test_primesense"))
+    assert ds.split("test").path.name == "test_primesense"
+
+
+@pytest.mark.parametrize("breakage, message", [
+    (lambda r: (r / "models" / "models_info.json").write_text("{bad json"), r"models_info.json, line 1.*malformed JSON"),
+    (lambda r: (r / "test" / "000002" / "depth" / "000007.png").unlink(), r"000007.png: image not found"),
+    (lambda r: (r / "test" / "000002" / "depth" / "000007.png").write_bytes(b"not a png"), r"cannot decode"),
+    (lambda r: (r / "test" / "000002" / "scene_camera.json").write_text('{"7": {}}'), r"scene_camera.json: no cam_K"),
+])
+def test_errors_name_the_file(tmp_path, breakage, message):
+    root = handmade(tmp_path / "x")
+    breakage(root)
+    ds = BopDataset(root)
+    with pytest.raises(DatasetError, match=message):
+        ds.models()
+        ds.split("test").frame(2, 7)
+
+
+def test_missing_folders_are_clear(tmp_path):
+    with pytest.raises(DatasetError, match="not found"):
+        BopDataset(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no models/"):
+        BopDataset(tmp_path / "empty")
+    ds = BopDataset(handmade(tmp_path / "y"))
+    with pytest.raises(DatasetError, match=r"no split 'val' \(splits here: test\)"):
+        ds.split("val")
+
+
+def test_continuous_symmetry_discretised_like_bop():
+    syms = symmetry_transforms({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}, 0.01)
+    assert len(syms) == math.ceil(math.pi / 0.01) == 315
+    assert np.allclose(syms[0], np.eye(4))
+    angle = np.arctan2(syms[1, 1, 0], syms[1, 0, 0])
+    assert angle == pytest.approx(2 * math.pi / 315)
+    both = symmetry_transforms({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+                                "symmetries_discrete": [np.diag([1, -1, -1, 1]).ravel().tolist()]}, 0.01)
+    assert len(both) == 630
+
+
+def test_ply_roundtrip_with_texture(tmp_path):
+    mesh = box_model(1).mesh
+    write_ply(tmp_path / "obj_000001.ply", mesh)
+    back = read_mesh(tmp_path / "obj_000001.ply")
+    assert np.array_equal(back.vertices, mesh.vertices) and np.array_equal(back.faces, mesh.faces)
+    assert np.array_equal(back.vertex_colors, mesh.vertex_colors)
+    from posekit.types import Mesh
+
+    uv = (mesh.vertices[:, :2] - mesh.vertices[:, :2].min(0)) / np.ptp(mesh.vertices[:, :2], axis=0)
+    tex = np.random.default_rng(0).integers(0, 255, (8, 8, 3), dtype=np.uint8)
+    textured = Mesh(mesh.vertices, mesh.faces, uv=uv, texture=tex)
+    write_ply(tmp_path / "obj_000002.ply", textured)
+    back = read_mesh(tmp_path / "obj_000002.ply")
+    assert np.allclose(back.uv, uv, atol=1e-6) and np.array_equal(back.texture, tex)
+
+
+def test_writer_then_reader_gives_back_poses_and_images(tmp_path):
+    root = tmp_path / "written"
+    writer = BopWriter(root)
+    model = box_model(3)
+    info = writer.write_models({3: model.mesh}, {3: {"symmetries_discrete": [np.diag([-1, -1, 1, 1]).ravel().tolist()]}},
+                               geometric_symmetries={3: {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}})
+    assert info[3]["diameter"] == pytest.approx(mesh_diameter(model.mesh.vertices))
+    cam = CameraIntrinsics(500, 500, 15.5, 11.5, 32, 24)
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)
+    depth = np.round(rng.uniform(300, 900, (24, 32)), 1).astype(np.float32)
+    depth[0, :5] = 0
+    mask = np.zeros((24, 32), bool)
+    mask[5:10, 5:20] = True
+    vis = mask.copy()
+    vis[5:10, 15:20] = False
+    pose = Pose(np.asarray(R_BOP).reshape(3, 3), np.array([1.5, -2.25, 640.125]))
+    with writer.scene("test", 4) as scene:
+        scene.add_image(0, rgb, depth, cam, 0.1, [GtWrite(3, pose, mask, vis)])
+    writer.write_targets([Target(4, 0, 3, 1)])
+    ds = BopDataset(root)
+    split = ds.split("test")
+    frame = split.frame(4, 0)
+    assert np.array_equal(frame.rgb, rgb)
+    assert np.allclose(frame.depth, depth, atol=0.051)
+    (gt,) = split.gt(4, 0)
+    assert np.allclose(gt.pose.R, pose.R, atol=1e-8) and np.allclose(gt.pose.t, pose.t)
+    assert gt.visib_fract == pytest.approx(50 / 75) and gt.bbox_visib == (5.0, 5.0, 10.0, 5.0)
+    assert np.array_equal(split.mask(4, 0, 0), vis) and np.array_equal(split.mask(4, 0, 0, visible=False), mask)
+    m = ds.models()[3]
+    assert len(m.symmetries) == 2 and len(m.geometric_symmetries) == 72
+
+
+def test_iterating_frames_is_lazy(tmp_path):
+    root = tmp_path / "lazy"
+    writer = BopWriter(root)
+    writer.write_models({1: box_model(1).mesh})
+    cam = CameraIntrinsics(500, 500, 7.5, 5.5, 16, 12)
+    with writer.scene("test", 1) as scene:
+        for im in range(5):
+            scene.add_image(im, np.zeros((12, 16, 3), np.uint8), np.full((12, 16), 500.0), cam, 1.0, [])
+    split = BopDataset(root).split("test")
+    it = split.frames()
+    first = next(it)
+    assert first.im_id == 0 and [f.im_id for f in it] == [1, 2, 3, 4]
