@@ -24,3 +24,7 @@ class DatasetError(PosekitError):
 
 class ResultsError(PosekitError):
     """A results CSV is malformed: the message names the file and line."""
+
+
+class TrainingError(PosekitError):
+    """A detector cannot be trained as asked (bad setting, no training data): the message says why."""

@@ -15,7 +15,7 @@ import numpy as np
 from ._open3d import open3d
 from .types import CameraIntrinsics, Mesh, Pose
 
-__all__ = ["Light", "RenderOutput", "Renderer", "render_depth", "pixel_rays"]
+__all__ = ["Light", "RenderOutput", "Renderer", "ModelRaycaster", "render_depth", "pixel_rays", "projected_window"]
 
 _INVALID = np.uint32(0xFFFFFFFF)
 
@@ -184,3 +184,76 @@ def render_depth(mesh: Mesh, pose: Pose, camera: CameraIntrinsics,
                  roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """(H, W) float32 depth in mm of one mesh at ``pose`` (0 = background)."""
     return Renderer({0: mesh}).render(camera, [(0, pose)], colour=False, roi=roi).depth
+
+
+Window = tuple[int, int, int, int]
+
+
+def projected_window(vertices: np.ndarray, pose: Pose, camera: CameraIntrinsics) -> Window | None:
+    """(x0, y0, x1, y1), exclusive ends, of the pixels a posed model can cover; None if none.
+
+    Every projected triangle lies in the box of the projected vertices; a model
+    reaching behind the camera gets the whole image.
+    """
+    pts = np.asarray(vertices, np.float64) @ pose.R.T + pose.t
+    if (pts[:, 2] <= 1e-6).any():
+        return (0, 0, camera.width, camera.height) if (pts[:, 2] > 1e-6).any() else None
+    uv = camera.project(pts)
+    x0, y0 = np.floor(uv.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(camera.width, x1), min(camera.height, y1)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return (int(x0), int(y0), int(x1), int(y1))
+
+
+class ModelRaycaster:
+    """Depth of one posed model at a time, with one prebuilt scene per mesh.
+
+    The rays move into the object's frame (``R^T (d - t)``) instead of the mesh
+    into the camera's, so each mesh's acceleration structure is built once:
+    several times faster than :class:`Renderer` for the many small renders that
+    evaluation and hypothesis scoring need.
+    """
+
+    def __init__(self, meshes: Mapping[Hashable, Mesh] | None = None) -> None:
+        self._meshes: dict[Hashable, Mesh] = dict(meshes or {})
+        self._scenes: dict[Hashable, object] = {}
+        self.renders = 0
+
+    def add_mesh(self, key: Hashable, mesh: Mesh) -> None:
+        self._meshes[key] = mesh
+        self._scenes.pop(key, None)
+
+    def __contains__(self, key: Hashable) -> bool:
+        return key in self._meshes
+
+    def vertices(self, key: Hashable) -> np.ndarray:
+        return self._meshes[key].vertices
+
+    def _scene(self, key: Hashable):
+        if key not in self._scenes:
+            o3d = open3d()
+            mesh = self._meshes[key]
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
+                                o3d.core.Tensor(np.ascontiguousarray(mesh.faces, np.uint32)))
+            self._scenes[key] = scene
+        return self._scenes[key]
+
+    def window(self, key: Hashable, pose: Pose, camera: CameraIntrinsics) -> Window | None:
+        return projected_window(self._meshes[key].vertices, pose, camera)
+
+    def depth(self, key: Hashable, pose: Pose, camera: CameraIntrinsics, window: Window | None = None) -> np.ndarray:
+        """(h, w) float32 depth in mm (0 = background) of the model at ``pose`` inside ``window``.
+
+        Same rays as :func:`pixel_rays`; the full image when ``window`` is None.
+        """
+        o3d = open3d()
+        rays = pixel_rays(camera, window)
+        R = np.asarray(pose.R, np.float64)
+        rays[..., :3] = (-(R.T @ pose.t)).astype(np.float32)
+        rays[..., 3:] = rays[..., 3:] @ R.astype(np.float32)  # rows d -> R^T d
+        t_hit = self._scene(key).cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))["t_hit"].numpy()
+        self.renders += 1
+        return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)

@@ -9,14 +9,58 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from posekit.hookspecs import PluginRecord, hookimpl
+from posekit.plugins.detectors._common import DEFAULTS as LEARNED_DETECTOR_DEFAULTS
+from posekit.plugins.pose.ppf.defaults import DEFAULTS_FULL, DEFAULTS_MASKED
 
 
 @hookimpl
 def posekit_plugins() -> Iterator[PluginRecord]:
+    yield PluginRecord(
+        name="ppf-full",
+        kind="pose",
+        factory="posekit.plugins.pose.ppf.estimator:PPFFull",
+        summary="baseline: point-pair-feature voting over the whole scene for every target object",
+        defaults=DEFAULTS_FULL,
+    )
+    yield PluginRecord(
+        name="ppf-masked",
+        kind="pose",
+        factory="posekit.plugins.pose.ppf.estimator:PPFMasked",
+        summary="hybrid: point-pair-feature voting inside each detection's mask, for its object",
+        defaults=DEFAULTS_MASKED,
+    )
     yield PluginRecord(
         name="none",
         kind="verifier",
         factory="posekit.plugins.verifiers.passthrough:PassThrough",
         summary="no symmetry resolution: hypotheses pass unchanged",
         defaults={},
+    )
+    yield PluginRecord(
+        name="precomputed",
+        kind="detector",
+        factory="posekit.plugins.detectors.precomputed:PrecomputedDetector",
+        summary="detections from a JSON file in BOP's default-detections format (COCO RLE)",
+        defaults={"path": "", "min_score": 0.0, "score_tolerance": 0.05},
+    )
+    yield PluginRecord(
+        name="oracle",
+        kind="detector",
+        factory="posekit.plugins.detectors.oracle:OracleDetector",
+        summary="ground-truth visible masks of the split (measures the pose stage alone)",
+        defaults={"min_visib_fract": 0.0},
+    )
+    yield PluginRecord(
+        name="maskrcnn",
+        kind="detector",
+        factory="posekit.plugins.detectors.maskrcnn:MaskRCNNDetector",
+        summary="Mask R-CNN (torchvision, FPN) trained by `posekit train-detector`; ONNX Runtime or torch",
+        defaults=LEARNED_DETECTOR_DEFAULTS,
+    )
+    yield PluginRecord(
+        name="retinamask",
+        kind="detector",
+        factory="posekit.plugins.detectors.retinamask:RetinaMaskDetector",
+        summary="RetinaMask (RetinaNet + mask branch) trained by `posekit train-detector`; ONNX Runtime or torch",
+        defaults=LEARNED_DETECTOR_DEFAULTS,
     )

@@ -98,3 +98,18 @@ def test_roi_matches_full_render():
     part = render_depth(mesh, pose, CAM, roi=(200, 150, 450, 350))
     assert np.array_equal(full[150:350, 200:450], part[150:350, 200:450])
     assert (part[:150] == 0).all()
+
+
+def test_model_raycaster_matches_renderer():
+    from posekit.render import ModelRaycaster, projected_window
+
+    mesh = box_model(1).mesh
+    pose = Pose(rot([0.3, 1, 0.2], 50), np.array([12.0, -8.0, 450.0]))
+    full = render_depth(mesh, pose, CAM)
+    rc = ModelRaycaster({1: mesh})
+    win = projected_window(mesh.vertices, pose, CAM)
+    x0, y0, x1, y1 = win
+    crop = rc.depth(1, pose, CAM, win)
+    assert np.abs(crop - full[y0:y1, x0:x1]).max() < 1e-3
+    assert (full[:y0] == 0).all() and (full[y1:] == 0).all()  # nothing outside the window
+    assert np.abs(rc.depth(1, pose, CAM) - full).max() < 1e-3

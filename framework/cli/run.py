@@ -1,0 +1,30 @@
+"""``posekit run``: a combination over a dataset split, written as BOP results."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ._common import build_pipeline, combination_options
+
+
+@click.command("run")
+@click.option("--dataset", "dataset_dir", required=True, type=click.Path(file_okay=False), help="BOP dataset folder.")
+@click.option("--split", default="test", show_default=True)
+@click.option("--out", default=None, help="Results CSV (default results/{method}_{dataset}-{split}.csv).")
+@click.option("--limit", type=int, default=None, help="Only the first N target images (file order).")
+@combination_options
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def command(dataset_dir, split, out, limit, registry, detector, pose, verifier, params, device, quiet) -> None:
+    """Run detector + pose estimator + verifier on a split; resumable (reruns skip finished images)."""
+    from ..datasets import BopDataset
+    from ..pipeline import run_split
+    from ..results import results_filename
+
+    dataset = BopDataset(dataset_dir)
+    pipeline = build_pipeline(dataset.name, registry, detector, pose, verifier, params, device)
+    out_path = Path(out) if out else Path("results") / results_filename(pipeline.label, dataset.name, split)
+    click.echo(f"combination: {pipeline.label}", err=True)
+    summary = run_split(dataset, split, pipeline, out_path, limit=limit, progress=not quiet)
+    for line in summary.lines():
+        click.echo(line)

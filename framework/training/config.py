@@ -1,0 +1,182 @@
+"""Training settings of a detector, with the ``quick`` and ``full`` presets."""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from ..errors import TrainingError
+
+__all__ = ["TrainConfig", "DETECTORS", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "lr_at"]
+
+#: The learned detectors and their backbones (the networks are in posekit.training.models).
+DETECTORS = ("maskrcnn", "retinamask")
+BACKBONES = ("tiny", "resnet18", "resnet34", "resnet50")
+#: Training sets: the paper's cut-and-paste images, optionally with the dataset's train_pbr renders.
+TRAINSETS = ("cutpaste", "cutpaste+pbr")
+SETTINGS = ("quick", "full")
+CROP_SOURCES = ("auto", "train_pbr", "val", "render")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How to train one detector on one dataset.
+
+    Attributes:
+        detector: ``"maskrcnn"`` or ``"retinamask"``.
+        trainset: ``"cutpaste"`` or ``"cutpaste+pbr"``.
+        setting: ``"quick"``, ``"full"`` or ``"custom"`` (a preset changed by hand).
+        backbone: ``tiny``, ``resnet18``, ``resnet34`` or ``resnet50``.
+        input_size: network input (width, height) in pixels.
+        images: cut-and-paste images generated; ``val_fraction`` of them are kept for validation.
+        val_fraction: fraction of the images (and of train_pbr images) held out for validation.
+        max_objects: most objects pasted per image (the paper: 20).
+        pbr_images: most train_pbr images mixed in by ``cutpaste+pbr`` (0: all).
+        epochs: most epochs; early stopping may end sooner.
+        patience: epochs without a better validation mAP@0.5 before stopping.
+        batch_size: images per SGD step.
+        lr: peak learning rate (after a linear warmup of ``warmup_iters`` steps, then cosine decay).
+        momentum, weight_decay: SGD's (the paper: 0.9 and L2 1e-5).
+        optimizer: ``"sgd"`` (the paper's) or ``"adamw"`` (momentum is its beta1).
+        aug_prob: fraction of training samples given a horizontal flip or a colour variation.
+        crops: where object crops come from: ``auto`` (train_pbr if the dataset has it, else
+            rendered from the models), ``train_pbr``, ``val`` or ``render``.
+        crops_per_object: most crops kept per object.
+        backgrounds: a folder of background images (e.g. COCO), or "" for procedural ones.
+        weights: a pretrained checkpoint to start from (torchvision or posekit state dict), or "".
+        norm: ``auto`` (GroupNorm from scratch, frozen BatchNorm with ``weights``), ``gn``, ``bn``, ``frozen_bn``.
+        fpn_channels, light_heads: network width (see :class:`~posekit.training.models.ModelSpec`).
+        box_batch, mask_batch, rpn_post_nms_train, rpn_post_nms_test: RoI sampling sizes
+            (see :class:`~posekit.training.models.ModelSpec`).
+        seed: seeds the image generation, the split and the initialisation.
+        device: ``"cpu"`` or ``"cuda"``.
+        threads: torch CPU threads (0: torch's default).
+    """
+
+    detector: str
+    trainset: str = "cutpaste"
+    setting: str = "full"
+    backbone: str = "resnet18"
+    input_size: tuple[int, int] = (512, 384)
+    images: int = 10000
+    val_fraction: float = 0.1
+    max_objects: int = 20
+    pbr_images: int = 0
+    epochs: int = 24
+    patience: int = 5
+    batch_size: int = 4
+    lr: float = 0.02
+    momentum: float = 0.9
+    weight_decay: float = 1e-5
+    optimizer: str = "sgd"
+    warmup_iters: int = 300
+    aug_prob: float = 0.7
+    crops: str = "auto"
+    crops_per_object: int = 200
+    backgrounds: str = ""
+    weights: str = ""
+    norm: str = "auto"
+    fpn_channels: int = 256
+    light_heads: bool = False
+    box_batch: int = 512
+    mask_batch: int = 64
+    rpn_post_nms_train: int = 2000
+    rpn_post_nms_test: int = 1000
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        def check(name: str, ok: bool, allowed: str) -> None:
+            if not ok:
+                raise TrainingError(f"training setting {name}={getattr(self, name)!r} is invalid: {allowed}")
+
+        check("detector", self.detector in DETECTORS, f"use one of {', '.join(DETECTORS)}")
+        check("trainset", self.trainset in TRAINSETS, f"use one of {', '.join(TRAINSETS)}")
+        check("backbone", self.backbone in BACKBONES, f"use one of {', '.join(BACKBONES)}")
+        check("crops", self.crops in CROP_SOURCES, f"use one of {', '.join(CROP_SOURCES)}")
+        check("optimizer", self.optimizer in ("sgd", "adamw"), "use sgd or adamw")
+        check("norm", self.norm in ("auto", "gn", "bn", "frozen_bn"), "use auto, gn, bn or frozen_bn")
+        check("device", self.device.split(":")[0] in ("cpu", "cuda"), "use cpu or cuda")
+        size = tuple(int(v) for v in self.input_size)
+        check("input_size", len(size) == 2 and min(size) >= 32, "two integers (width, height), each >= 32")
+        object.__setattr__(self, "input_size", size)
+        check("images", self.images >= 10, "at least 10")
+        check("val_fraction", 0.0 < self.val_fraction < 1.0, "a fraction in (0, 1)")
+        check("max_objects", 1 <= self.max_objects <= 100, "1 to 100 (the paper: 20)")
+        check("epochs", self.epochs >= 1, "at least 1")
+        check("batch_size", self.batch_size >= 1, "at least 1")
+        check("lr", self.lr > 0, "positive")
+        check("aug_prob", 0.0 <= self.aug_prob <= 1.0, "a probability")
+
+    @classmethod
+    def preset(cls, setting: str, detector: str, trainset: str = "cutpaste", device: str = "cpu",
+               **overrides: Any) -> TrainConfig:
+        """The ``quick`` or ``full`` setting, with ``overrides`` applied (setting becomes ``custom``).
+
+        ``quick`` trains a small residual net at 320 x 240 on 600 images for CPU tests
+        and the demo (about a minute here); ``full`` is the paper's: 10,000 images at
+        512 x 384, ResNet-50 on a GPU, ResNet-18 (the lighter CPU default) otherwise.
+        """
+        if setting == "quick":
+            base = cls(detector, trainset, "quick", backbone="tiny", input_size=(320, 240), images=600,
+                       epochs=8, patience=3, batch_size=4, lr=0.02, warmup_iters=50, fpn_channels=64,
+                       light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300,
+                       crops_per_object=60, pbr_images=300, device=device)
+        elif setting == "full":
+            backbone = "resnet50" if device.startswith("cuda") else "resnet18"
+            base = cls(detector, trainset, "full", backbone=backbone, device=device)
+        else:
+            raise TrainingError(f"unknown training setting {setting!r}; use quick or full")
+        overrides = {k: v for k, v in overrides.items() if v is not None}
+        changed = {k: v for k, v in overrides.items() if getattr(base, k) != (tuple(v) if isinstance(v, list) else v)}
+        if changed:
+            return replace(base, setting="custom" if changed.keys() - {"device", "threads"} else setting, **overrides)
+        return base
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["input_size"] = list(self.input_size)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        args = {k: v for k, v in data.items() if k in known}
+        if "input_size" in args:
+            args["input_size"] = tuple(args["input_size"])
+        return cls(**args)
+
+    def digest(self) -> str:
+        """A short hash of the settings that change the result (not device or threads)."""
+        data = {k: v for k, v in self.to_dict().items() if k not in ("device", "threads")}
+        return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+
+    @property
+    def resolved_norm(self) -> str:
+        """``norm`` with ``auto`` resolved: GroupNorm from scratch, frozen BN for BN-trained weights.
+
+        A posekit weights.pt keeps the normalisation it was trained with; another
+        checkpoint (torchvision's, trained with BatchNorm) gets frozen BatchNorm.
+        """
+        if self.norm != "auto":
+            return self.norm
+        if not self.weights:
+            return "gn"
+        from .models import checkpoint_norm
+
+        return checkpoint_norm(self.weights) or "frozen_bn"
+
+
+def lr_at(it: int, total: int, config: TrainConfig) -> float:
+    """Learning rate at step ``it`` of ``total``: linear warmup from lr / 100, then cosine decay to lr / 100.
+
+    The warmup lasts ``config.warmup_iters`` steps, at most a quarter of the run.
+    """
+    warm = min(config.warmup_iters, max(total // 4, 1))
+    if it < warm:
+        return config.lr * (0.01 + 0.99 * it / warm)
+    frac = (it - warm) / max(total - warm, 1)
+    return config.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))

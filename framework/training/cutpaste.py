@@ -1,0 +1,375 @@
+"""Cut-and-paste training images (the paper's augmentation).
+
+Object crops (an RGB patch and its exact mask) come from rendered images: the
+dataset's ``train_pbr`` renders, its validation images, or renders of its models
+made here (:func:`crops_from_split`, :func:`render_crops`). Each training image
+pastes up to ``max_objects`` of them, with a random in-plane rotation, scale and
+position, onto a background (a user's photos, or a procedural one: gradients,
+value noise, random shapes). Later pastes occlude earlier ones: the instance map
+is updated pixel by pixel, and an instance left with too little visible area is
+dropped from the labels. Every image is a pure function of ``(seed, index)``, so
+10,000 images need no disk and the validation images are fixed.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrainingError
+
+__all__ = [
+    "Crop",
+    "Sample",
+    "Placement",
+    "CutPasteGenerator",
+    "BackgroundSource",
+    "compose",
+    "procedural_background",
+    "crops_from_split",
+    "render_crops",
+]
+
+_IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+@dataclass(frozen=True)
+class Crop:
+    """One object cut from an image.
+
+    Attributes:
+        obj_id: the dataset's object id.
+        rgb: (h, w, 3) uint8 patch (the object's box in the source image).
+        mask: (h, w) bool, the object's visible pixels in the patch.
+        source_width: width in pixels of the image it was cut from (sets its scale).
+    """
+
+    obj_id: int
+    rgb: np.ndarray
+    mask: np.ndarray
+    source_width: int
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training image at the network's input size.
+
+    Attributes:
+        image: (H, W, 3) uint8 RGB.
+        instance_map: (H, W) int16, index of the visible instance per pixel, -1 for none.
+        obj_ids: (N,) int64 object id of each instance index.
+    """
+
+    image: np.ndarray
+    instance_map: np.ndarray
+    obj_ids: np.ndarray
+
+    @property
+    def masks(self) -> np.ndarray:
+        """(N, H, W) bool visible masks."""
+        return self.instance_map[None] == np.arange(len(self.obj_ids), dtype=np.int16)[:, None, None]
+
+    def boxes(self) -> np.ndarray:
+        """(N, 4) float32 tight boxes x0, y0, x1, y1 (exclusive ends) of the masks, pixels."""
+        out = np.zeros((len(self.obj_ids), 4), np.float32)
+        for i, m in enumerate(self.masks):
+            ys, xs = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+            out[i] = (xs[0], ys[0], xs[-1] + 1, ys[-1] + 1)
+        return out
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a crop goes: centre (x, y) in pixels, scale factor, rotation in degrees, colour gain."""
+
+    crop: Crop
+    centre: tuple[float, float]
+    scale: float
+    angle_deg: float
+    gain: float = 1.0
+
+
+def _affine(crop: Crop, p: Placement) -> np.ndarray:
+    """(2, 3) map from crop pixels to canvas pixels: rotate and scale about the crop centre."""
+    import cv2
+
+    h, w = crop.mask.shape
+    M = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), p.angle_deg, p.scale)
+    M[:, 2] += np.array(p.centre) - np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    return M
+
+
+def _window(M: np.ndarray, shape: tuple[int, int], w: int, h: int) -> tuple[int, int, int, int] | None:
+    """Canvas rectangle (x0, y0, x1, y1), exclusive ends, covering the warped crop; None if outside."""
+    ch, cw = shape
+    corners = np.array([[-1, -1, 1], [cw, -1, 1], [-1, ch, 1], [cw, ch, 1]], np.float64) @ M.T
+    x0, y0 = np.floor(corners.min(0)).astype(int)
+    x1, y1 = np.ceil(corners.max(0)).astype(int) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+
+
+def compose(background: np.ndarray, placements: Sequence[Placement], *, min_visible: float = 0.25,
+            min_pixels: int = 20) -> Sample:
+    """Paste crops onto ``background`` in order; later ones occlude earlier ones.
+
+    Each crop's RGB is warped bilinearly and its mask by nearest neighbour; the
+    warped mask's pixels are copied, so an instance's mask is exactly the pixels
+    pasted for it and still visible.
+
+    Args:
+        background: (H, W, 3) uint8 canvas (not modified).
+        placements: crops with their pose on the canvas.
+        min_visible: instances with less than this fraction of their pasted pixels
+            still visible are dropped from the labels (their pixels stay).
+        min_pixels: instances with fewer visible pixels are dropped likewise.
+    """
+    import cv2
+
+    canvas = np.array(background, dtype=np.uint8, copy=True)
+    h, w = canvas.shape[:2]
+    ids = np.full((h, w), -1, np.int16)
+    pasted, obj_ids = [], []
+    for p in placements:
+        M = _affine(p.crop, p)
+        window = _window(M, p.crop.mask.shape, w, h)
+        if window is None:
+            continue
+        x0, y0, x1, y1 = window
+        M[:, 2] -= (x0, y0)  # warp into the window only
+        size = (x1 - x0, y1 - y0)
+        mask = cv2.warpAffine(p.crop.mask.astype(np.uint8), M, size, flags=cv2.INTER_NEAREST,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        n = int(mask.sum())
+        if n == 0:
+            continue
+        rgb = cv2.warpAffine(p.crop.rgb, M, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if p.gain != 1.0:
+            rgb = np.clip(rgb.astype(np.float32) * p.gain, 0, 255).astype(np.uint8)
+        canvas[y0:y1, x0:x1][mask] = rgb[mask]
+        ids[y0:y1, x0:x1][mask] = len(pasted)
+        pasted.append(n)
+        obj_ids.append(p.crop.obj_id)
+    visible = np.bincount(ids[ids >= 0].ravel(), minlength=len(pasted)) if pasted else np.zeros(0, int)
+    keep = [i for i, n in enumerate(pasted) if visible[i] >= max(min_pixels, min_visible * n)]
+    remap = np.full(len(pasted) + 1, -1, np.int16)  # index -1 maps through the last slot
+    remap[keep] = np.arange(len(keep), dtype=np.int16)
+    ids = remap[ids]
+    return Sample(canvas, ids, np.array([obj_ids[i] for i in keep], dtype=np.int64))
+
+
+# -- backgrounds -------------------------------------------------------------------
+
+def _value_noise(rng: np.random.Generator, w: int, h: int, cells: int) -> np.ndarray:
+    import cv2
+
+    grid = rng.random((cells + 1, int(cells * h / w) + 2, 3)).astype(np.float32)
+    return cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
+
+
+def procedural_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A random (height, width, 3) uint8 background: gradient or noise, shapes, grain."""
+    import cv2
+
+    kind = rng.integers(3)
+    if kind == 0:  # linear gradient between two colours
+        a, b = rng.random(3), rng.random(3)
+        angle = rng.uniform(0, 2 * np.pi)
+        v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+        t = (u * np.cos(angle) + v * np.sin(angle))
+        t = (t - t.min()) / max(float(np.ptp(t)), 1.0)
+        img = a[None, None] * (1 - t[..., None]) + b[None, None] * t[..., None]
+    elif kind == 1:  # multi-octave value noise
+        img = sum(_value_noise(rng, width, height, c) * wgt for c, wgt in ((3, 0.5), (9, 0.3), (27, 0.2)))
+        img = img * rng.uniform(0.5, 1.0, 3) + rng.uniform(0, 0.4, 3)
+    else:  # flat colour
+        img = np.broadcast_to(rng.random(3), (height, width, 3))
+    img = np.clip(np.asarray(img, np.float32) * 255, 0, 255).astype(np.uint8)
+    img = np.ascontiguousarray(img)
+    scale = min(width, height)
+    for _ in range(int(rng.integers(0, 16))):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        shape = rng.integers(4)
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        size = int(rng.uniform(0.03, 0.3) * scale)
+        if shape == 0:
+            cv2.rectangle(img, (x, y), (x + size, y + int(size * rng.uniform(0.3, 2))), colour, -1)
+        elif shape == 1:
+            cv2.circle(img, (x, y), max(2, size // 2), colour, -1)
+        elif shape == 2:
+            end = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+            cv2.line(img, (x, y), end, colour, int(rng.integers(1, 6)))
+        else:
+            pts = (rng.random((int(rng.integers(3, 7)), 2)) * size + (x, y)).astype(np.int32)
+            cv2.fillPoly(img, [pts], colour)
+    grain = rng.normal(0, rng.uniform(0, 8), img.shape)
+    return np.clip(img + grain, 0, 255).astype(np.uint8)
+
+
+class BackgroundSource:
+    """Backgrounds: random crops of a folder's images, or procedural ones when no folder is given."""
+
+    def __init__(self, folder: str | Path | None = None) -> None:
+        self.files: list[Path] = []
+        if folder:
+            root = Path(folder)
+            if not root.is_dir():
+                raise TrainingError(f"{root}: backgrounds folder not found")
+            self.files = sorted(p for p in root.rglob("*") if p.suffix.lower() in _IMAGE_EXTS)
+            if not self.files:
+                raise TrainingError(f"{root}: no images ({', '.join(sorted(_IMAGE_EXTS))}) for backgrounds")
+
+    def __call__(self, rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+        if not self.files:
+            return procedural_background(rng, width, height)
+        import cv2
+
+        path = self.files[int(rng.integers(len(self.files)))]
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise TrainingError(f"{path}: cannot decode background image; remove it from the folder")
+        img = img[:, :, ::-1]
+        ih, iw = img.shape[:2]
+        frac = rng.uniform(0.5, 1.0)  # random window with the target's aspect ratio
+        cw = min(iw, int(ih * width / height)) * frac
+        ch = cw * height / width
+        x0, y0 = rng.uniform(0, iw - cw), rng.uniform(0, ih - ch)
+        win = img[int(y0): int(y0 + ch), int(x0): int(x0 + cw)]
+        return np.ascontiguousarray(cv2.resize(win, (width, height), interpolation=cv2.INTER_AREA))
+
+
+# -- the generator -------------------------------------------------------------------
+
+class CutPasteGenerator:
+    """Cut-and-paste images as a pure function of (seed, index).
+
+    Args:
+        crops: the object crops to paste (every object should have some).
+        size: (width, height) of the images, the network input size.
+        max_objects: most pastes per image (uniform in 1..max_objects).
+        seed: base seed.
+        backgrounds: the background source (procedural by default).
+        scale_range: random scale relative to the crop's own scale (log-uniform).
+    """
+
+    def __init__(self, crops: Sequence[Crop], size: tuple[int, int], max_objects: int = 20, seed: int = 0,
+                 backgrounds: BackgroundSource | None = None, scale_range: tuple[float, float] = (0.7, 1.4)) -> None:
+        if not crops:
+            raise TrainingError("cut-and-paste needs object crops, and none were found")
+        self.crops = list(crops)
+        self.size = (int(size[0]), int(size[1]))
+        self.max_objects, self.seed = int(max_objects), int(seed)
+        self.backgrounds = backgrounds or BackgroundSource()
+        self.scale_range = scale_range
+        by_obj: dict[int, list[int]] = {}
+        for i, c in enumerate(self.crops):
+            by_obj.setdefault(c.obj_id, []).append(i)
+        self._by_obj = [np.array(v) for _, v in sorted(by_obj.items())]
+
+    def placements(self, rng: np.random.Generator) -> list[Placement]:
+        """Random placements: objects drawn evenly over object ids, then crops within each."""
+        w, h = self.size
+        n = int(rng.integers(1, self.max_objects + 1))
+        lo, hi = np.log(self.scale_range[0]), np.log(self.scale_range[1])
+        out = []
+        for _ in range(n):
+            group = self._by_obj[int(rng.integers(len(self._by_obj)))]
+            crop = self.crops[int(group[rng.integers(len(group))])]
+            scale = w / crop.source_width * math.exp(rng.uniform(lo, hi))
+            out.append(Placement(crop, (float(rng.uniform(0, w)), float(rng.uniform(0, h))), scale,
+                                 float(rng.uniform(0, 360)), float(rng.uniform(0.8, 1.2))))
+        return out
+
+    def __call__(self, index: int) -> Sample:
+        rng = np.random.default_rng([self.seed, int(index)])
+        background = self.backgrounds(rng, *self.size)
+        return compose(background, self.placements(rng))
+
+
+# -- crop sources --------------------------------------------------------------------
+
+def crops_from_split(split, obj_ids: Sequence[int], per_object: int, *, min_visib: float = 0.6,
+                     min_pixels: int = 200, seed: int = 0, keys: Sequence[tuple[int, int]] | None = None) -> list[Crop]:
+    """Cut object crops from a split's images with their visible masks.
+
+    Instances at least ``min_visib`` visible and ``min_pixels`` large qualify; up to
+    ``per_object`` of them per object are drawn at random (over ``keys``, default all
+    images) and cut along their visible box.
+    """
+    rng = np.random.default_rng(seed)
+    wanted = set(int(o) for o in obj_ids)
+    candidates: dict[int, list[tuple[int, int, int, tuple[float, ...]]]] = {o: [] for o in wanted}
+    for sid, im in keys if keys is not None else split.image_keys():
+        for g in split.gt(sid, im):
+            box = g.bbox_visib
+            if g.obj_id in wanted and box is not None and g.visib_fract >= min_visib and box[2] * box[3] >= min_pixels:
+                candidates[g.obj_id].append((sid, im, g.gt_index, box))
+    chosen: dict[tuple[int, int], list[tuple[int, int, tuple[float, ...]]]] = {}
+    for obj_id, cands in candidates.items():
+        for j in rng.permutation(len(cands))[:per_object]:
+            sid, im, gi, box = cands[j]
+            chosen.setdefault((sid, im), []).append((obj_id, gi, box))
+    crops = []
+    for (sid, im), items in sorted(chosen.items()):
+        rgb = split.frame(sid, im).rgb
+        for obj_id, gi, (x, y, bw, bh) in items:
+            mask = split.mask(sid, im, gi)
+            win = (slice(int(y), int(y + bh)), slice(int(x), int(x + bw)))
+            if mask[win].sum() < min_pixels / 2:
+                continue
+            crops.append(Crop(obj_id, np.ascontiguousarray(rgb[win]), np.ascontiguousarray(mask[win]), rgb.shape[1]))
+    return crops
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    a, b, c, d = q
+    return np.array([
+        [a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+        [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
+        [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d],
+    ])
+
+
+def render_crops(models, camera, obj_ids: Sequence[int], per_object: int, *,
+                 distance_mm: tuple[float, float] | None = None, seed: int = 0) -> list[Crop]:
+    """Render each object alone at random orientations and cut it out.
+
+    Args:
+        models: {obj_id: ObjectModel}.
+        camera: the dataset's camera (sets the crops' scale: source_width = camera.width).
+        distance_mm: range of object distances; default 3 to 8 diameters of the largest object.
+        seed: seeds the orientations, distances and lights.
+    """
+    from ..render import Light, Renderer
+    from ..types import Pose
+
+    rng = np.random.default_rng(seed)
+    renderer = Renderer({o: models[o].mesh for o in obj_ids})
+    if distance_mm is None:
+        d = max(models[o].diameter for o in obj_ids)
+        distance_mm = (3.0 * d, 8.0 * d)
+    crops = []
+    for obj_id in obj_ids:
+        for _ in range(per_object):
+            z = rng.uniform(*distance_mm)
+            pose = Pose(_random_rotation(rng), np.array([0.0, 0.0, z]))
+            r = models[obj_id].diameter / 2.0 * camera.fx / z + 2
+            cx, cy = camera.cx, camera.cy
+            roi = (int(cx - r), int(cy - r), int(cx + r) + 2, int(cy + r) + 2)
+            light = Light(tuple(rng.normal(size=3) + (0, 0, 2)), float(rng.uniform(0.4, 0.9)))
+            out = renderer.render(camera, [(obj_id, pose)], lights=(light,), ambient=float(rng.uniform(0.2, 0.5)),
+                                  roi=roi)
+            mask = out.instance == 0
+            if mask.sum() < 20:
+                continue
+            ys, xs = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+            win = (slice(ys[0], ys[-1] + 1), slice(xs[0], xs[-1] + 1))
+            rgb, m = np.array(out.rgb[win]), mask[win]
+            rgb[~m] = rgb[m].mean(axis=0)  # no black fringe where bilinear warping mixes in the surround
+            crops.append(Crop(obj_id, rgb, np.ascontiguousarray(m), camera.width))
+    return crops

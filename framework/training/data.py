@@ -1,0 +1,190 @@
+"""The training and validation images of a detector: cut-and-paste, optionally with train_pbr.
+
+:class:`TrainingData` lists items (``("cutpaste", index)`` or ``("pbr", (scene_id,
+im_id))``), fixed by the seed: the last ``val_fraction`` of the cut-and-paste
+indices and a seeded ``val_fraction`` of the train_pbr images are validation.
+Training items get the online augmentation (a horizontal flip or a colour
+variation) with probability ``aug_prob``; validation items never do.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import TrainingError
+from .cutpaste import BackgroundSource, Crop, CutPasteGenerator, Sample, crops_from_split, render_crops
+
+__all__ = ["TrainingData", "augment", "load_pbr_sample", "collect_crops", "is_gray_dataset"]
+
+Item = tuple[str, object]
+_PBR_CACHE_LIMIT = 3000
+
+
+def is_gray_dataset(dataset) -> bool:
+    """True when the dataset's images are gray (a ``gray/`` image folder, as ITODD)."""
+    for name in dataset.splits:
+        for scene in sorted(dataset.root.joinpath(name).iterdir()):
+            if scene.is_dir():
+                return (scene / "gray").is_dir() and not (scene / "rgb").is_dir()
+    return False
+
+
+def load_pbr_sample(split, key: tuple[int, int], size: tuple[int, int], min_pixels: int = 20) -> Sample:
+    """One train_pbr image at ``size`` (width, height) with its GT visible masks."""
+    import cv2
+
+    w, h = size
+    rgb = cv2.resize(split.frame(*key).rgb, (w, h), interpolation=cv2.INTER_AREA)
+    ids = np.full((h, w), -1, np.int16)
+    obj_ids = []
+    for g in split.gt(*key):
+        if g.visib_fract == 0.0:
+            continue
+        mask = cv2.resize(split.mask(*key, g.gt_index).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        mask &= ids < 0
+        if mask.sum() >= min_pixels:
+            ids[mask] = len(obj_ids)
+            obj_ids.append(g.obj_id)
+    return Sample(rgb, ids, np.array(obj_ids, dtype=np.int64))
+
+
+def _jitter_colour(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Brightness, contrast, saturation, hue and noise variation of an RGB uint8 image."""
+    import cv2
+
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.float32)
+    hsv[..., 0] = (hsv[..., 0] + rng.uniform(-10, 10)) % 180
+    hsv[..., 1] *= rng.uniform(0.7, 1.3)
+    img = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
+    mean = img.mean()
+    img = (img - mean) * rng.uniform(0.7, 1.3) + mean * rng.uniform(0.7, 1.3)
+    img += rng.normal(0, rng.uniform(0, 6), img.shape)
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.5, 1.2))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def augment(sample: Sample, rng: np.random.Generator, prob: float) -> Sample:
+    """With probability ``prob``: a horizontal flip (image and masks) or a colour variation, half each."""
+    if rng.random() >= prob:
+        return sample
+    if rng.random() < 0.5:
+        return Sample(np.ascontiguousarray(sample.image[:, ::-1]), np.ascontiguousarray(sample.instance_map[:, ::-1]),
+                      sample.obj_ids)
+    return Sample(_jitter_colour(sample.image, rng), sample.instance_map, sample.obj_ids)
+
+
+def _gt_distances(dataset) -> tuple[float, float] | None:
+    """Range (5th-95th percentile) of GT object distances in mm over the dataset's splits, if any."""
+    z = []
+    for name in dataset.splits:
+        split = dataset.split(name)
+        for key in split.image_keys()[:200]:
+            z += [g.pose.t[2] for g in split.gt(*key)]
+    if not z:
+        return None
+    return float(np.percentile(z, 5)), float(np.percentile(z, 95))
+
+
+def collect_crops(dataset, obj_ids: Sequence[int], source: str, per_object: int, seed: int) -> list[Crop]:
+    """Object crops for cut-and-paste.
+
+    ``auto``: crops from train_pbr when the dataset has it, topped up with renders of
+    the models for objects that got fewer than half of ``per_object``; ``train_pbr``
+    or ``val``: crops from that split only; ``render``: renders only.
+    """
+    crops: list[Crop] = []
+    if source in ("auto", "train_pbr", "val"):
+        name = "val" if source == "val" else "train_pbr"
+        if dataset.has_split(name):
+            crops = crops_from_split(dataset.split(name), obj_ids, per_object, seed=seed)
+        elif source != "auto":
+            raise TrainingError(f"{dataset.root}: no {name} split to cut object crops from; "
+                                "use --crops render or --crops auto")
+    if source in ("auto", "render"):
+        counts = {o: sum(c.obj_id == o for c in crops) for o in obj_ids}
+        need = [o for o in obj_ids if counts[o] < per_object / 2 or source == "render"]
+        if need:
+            camera = _camera(dataset)
+            n = per_object if source == "render" else max(per_object // 2, 1)
+            crops += render_crops(dataset.models(), camera, need, n, distance_mm=_gt_distances(dataset), seed=seed)
+    missing = sorted(set(obj_ids) - {c.obj_id for c in crops})
+    if missing:
+        raise TrainingError(f"{dataset.root}: no usable crops of objects {missing} (source {source!r})")
+    return crops
+
+
+def _camera(dataset):
+    if dataset.default_camera is not None:
+        return dataset.default_camera
+    for name in dataset.splits:
+        split = dataset.split(name)
+        keys = split.image_keys()
+        if keys:
+            return split.camera(*keys[0])[0]
+    raise TrainingError(f"{dataset.root}: no camera (camera.json or any split) to render crops with")
+
+
+@dataclass
+class _Split:
+    train: list[Item]
+    val: list[Item]
+
+
+class TrainingData:
+    """Items of one training run and the samples they stand for.
+
+    Args:
+        dataset: the BopDataset.
+        config: the TrainConfig.
+        obj_ids: the dataset's object ids (class k + 1 is obj_ids[k]).
+    """
+
+    def __init__(self, dataset, config, obj_ids: Sequence[int], *, progress: bool = False) -> None:
+        self.dataset, self.config = dataset, config
+        self.obj_ids = [int(o) for o in obj_ids]
+        self.size = config.input_size
+        crops = collect_crops(dataset, self.obj_ids, config.crops, config.crops_per_object, config.seed)
+        self.n_crops = len(crops)
+        backgrounds = BackgroundSource(config.backgrounds or None)
+        self.generator = CutPasteGenerator(crops, self.size, config.max_objects, config.seed, backgrounds)
+        n_val = max(1, int(round(config.images * config.val_fraction)))
+        n_train = config.images - n_val
+        split = _Split([("cutpaste", i) for i in range(n_train)],
+                       [("cutpaste", n_train + i) for i in range(n_val)])
+        self.pbr = None
+        if config.trainset == "cutpaste+pbr":
+            if not dataset.has_split("train_pbr"):
+                raise TrainingError(f"{dataset.root}: training set cutpaste+pbr needs a train_pbr split; "
+                                    "use --trainset cutpaste")
+            self.pbr = dataset.split("train_pbr")
+            keys = self.pbr.image_keys()
+            order = np.random.default_rng(config.seed).permutation(len(keys))
+            if config.pbr_images:
+                order = order[: config.pbr_images]
+            n_pbr_val = max(1, int(round(len(order) * config.val_fraction)))
+            split.val += [("pbr", keys[i]) for i in order[:n_pbr_val]]
+            split.train += [("pbr", keys[i]) for i in order[n_pbr_val:]]
+        self.train_items, self.val_items = split.train, split.val
+        self._pbr_cache: dict[tuple[int, int], Sample] = {}
+
+    def sample(self, item: Item) -> Sample:
+        kind, key = item
+        if kind == "cutpaste":
+            return self.generator(int(key))
+        key = tuple(key)
+        if key in self._pbr_cache:
+            return self._pbr_cache[key]
+        sample = load_pbr_sample(self.pbr, key, self.size)
+        if len(self._pbr_cache) < _PBR_CACHE_LIMIT:
+            self._pbr_cache[key] = sample
+        return sample
+
+    def training_sample(self, item: Item, epoch: int) -> Sample:
+        """The item's sample with this epoch's online augmentation."""
+        kind, key = item
+        salt = (1 << 40) + key[0] * 1_000_003 + key[1] if kind == "pbr" else int(key)
+        rng = np.random.default_rng([self.config.seed, 7919, epoch, salt])
+        return augment(self.sample(item), rng, self.config.aug_prob)

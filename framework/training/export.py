@@ -1,0 +1,70 @@
+"""The inference graph of a detector, and its export to ONNX.
+
+Both runtimes run the same graph: a (1, C, H, W) float image in [0, 1] at the
+network's input size goes in; boxes (N, 4) x0, y0, x1, y1 in input pixels,
+labels (N,) int64 (class k + 1 is the k-th object id), scores (N,) in [0, 1] and
+masks (N, 1, 28, 28) probabilities inside each box come out. Pasting masks to
+the frame's size happens after, in numpy (:mod:`posekit.training.runtime`), so
+ONNX Runtime needs no torch.
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from torchvision.models.detection.image_list import ImageList
+
+from .models import ModelSpec
+
+__all__ = ["InferenceGraph", "export_onnx", "OUTPUT_NAMES", "OPSET"]
+
+OUTPUT_NAMES = ("boxes", "labels", "scores", "masks")
+#: torchvision's detection ops (RoIAlign, NMS) export through the TorchScript exporter from opset 11.
+OPSET = 17
+
+
+class InferenceGraph(nn.Module):
+    """Normalise, pad to a multiple of 32, detect: the graph ONNX Runtime and torch both run."""
+
+    def __init__(self, model: nn.Module, spec: ModelSpec) -> None:
+        super().__init__()
+        self.model, self.spec = model.eval(), spec
+        mean = torch.tensor(model.transform.image_mean, dtype=torch.float32).view(1, -1, 1, 1)
+        std = torch.tensor(model.transform.image_std, dtype=torch.float32).view(1, -1, 1, 1)
+        self.register_buffer("mean", mean, persistent=False)
+        self.register_buffer("std", std, persistent=False)
+
+    def forward(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        w, h = self.spec.input_size
+        x = (image - self.mean) / self.std
+        pad_h, pad_w = (-h) % 32, (-w) % 32
+        if pad_h or pad_w:  # as GeneralizedRCNNTransform batches during training
+            x = nn.functional.pad(x, (0, pad_w, 0, pad_h))
+        images = ImageList(x, [(h, w)])
+        if self.spec.detector == "maskrcnn":
+            features = self.model.backbone(x)
+            proposals, _ = self.model.rpn(images, features)
+            detections, _ = self.model.roi_heads(features, proposals, images.image_sizes)
+        else:
+            detections = self.model.infer(images)
+        d = detections[0]
+        return d["boxes"], d["labels"], d["scores"], d["masks"]
+
+
+def export_onnx(model: nn.Module, spec: ModelSpec, path: str | Path) -> Path:
+    """Export ``model``'s inference graph to ``path`` (TorchScript exporter, opset :data:`OPSET`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    graph = InferenceGraph(model, spec).eval()
+    w, h = spec.input_size
+    example = torch.rand(1, spec.in_channels, h, w, generator=torch.Generator().manual_seed(0))
+    tmp = path.with_name(path.name + ".tmp")
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # tracer warnings about data-dependent shapes are expected here
+        torch.onnx.export(graph, (example,), str(tmp), dynamo=False, opset_version=OPSET,
+                          input_names=["image"], output_names=list(OUTPUT_NAMES),
+                          dynamic_axes={name: {0: "detections"} for name in OUTPUT_NAMES})
+    tmp.replace(path)
+    return path

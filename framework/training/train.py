@@ -1,0 +1,312 @@
+"""Training a detector: SGD on cut-and-paste images, validation mAP every epoch, early stopping.
+
+As in the paper: SGD with momentum 0.9 and L2 weight decay 1e-5. From scratch
+(no pretrained weights here) the learning rate is higher than the paper's 1e-4:
+a linear warmup to ``lr`` then cosine decay. Every epoch ends with the mask
+mAP@0.5 on the fixed validation images; the best epoch's weights are kept, and
+training stops after ``patience`` epochs without improvement. A checkpoint
+(weights, optimiser, history) is written every epoch: running the same command
+again resumes where it stopped. The result is a model folder (weights.pt,
+model.onnx, meta.json) that is also copied into the model store.
+"""
+from __future__ import annotations
+
+import datetime
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import TrainingError
+from ..types import Detection, bbox_from_mask
+from .anchors import box_sizes, plan_anchors
+from .config import TrainConfig, lr_at
+from .cutpaste import Sample
+from .data import TrainingData, is_gray_dataset
+from .models import ModelSpec, build_model, load_pretrained
+from .store import ONNX_FILE, WEIGHTS_FILE, ModelStore, write_meta
+
+__all__ = ["train_detector", "TrainResult", "prepare", "to_tensors", "evaluate_samples", "save_weights",
+           "load_weights"]
+
+CHECKPOINT_FILE = "checkpoint.pt"
+_ANCHOR_SAMPLES = 60
+_GRAD_CLIP = 10.0
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """A finished training: the model folder and its metadata."""
+
+    path: Path
+    meta: dict[str, Any]
+
+
+def prepare(dataset, config: TrainConfig, *, progress: bool = False) -> tuple[TrainingData, ModelSpec, dict]:
+    """The data and the architecture of a training run (levels and anchors from the object sizes)."""
+    obj_ids = dataset.obj_ids
+    if not obj_ids:
+        raise TrainingError(f"{dataset.root}: models_info.json lists no objects")
+    data = TrainingData(dataset, config, obj_ids, progress=progress)
+    picks = np.linspace(0, len(data.train_items) - 1, min(_ANCHOR_SAMPLES, len(data.train_items))).astype(int)
+    sizes = np.concatenate([box_sizes(data.sample(data.train_items[i]).boxes()) for i in picks] or [np.zeros(0)])
+    plan = plan_anchors(sizes, config.detector)
+    spec = ModelSpec(
+        config.detector, len(obj_ids), backbone=config.backbone, in_channels=1 if is_gray_dataset(dataset) else 3,
+        input_size=config.input_size, levels=plan.levels, anchor_sizes=plan.sizes, norm=config.resolved_norm,
+        fpn_channels=config.fpn_channels, light_heads=config.light_heads, box_batch=config.box_batch,
+        mask_batch=config.mask_batch,
+        rpn_post_nms_train=config.rpn_post_nms_train, rpn_post_nms_test=config.rpn_post_nms_test,
+    )
+    return data, spec, plan.as_dict()
+
+
+def to_tensors(sample: Sample, class_of: dict[int, int], in_channels: int, device: str) -> tuple[torch.Tensor, dict]:
+    """A sample as torchvision wants it: (C, H, W) float image in [0, 1] and a target dict."""
+    img = torch.from_numpy(np.ascontiguousarray(sample.image)).to(device).permute(2, 0, 1).float() / 255.0
+    if in_channels == 1:
+        img = img.mean(dim=0, keepdim=True)
+    masks = torch.from_numpy(sample.masks.astype(np.uint8)).to(device)
+    labels = torch.tensor([class_of[int(o)] for o in sample.obj_ids], dtype=torch.int64, device=device)
+    boxes = torch.from_numpy(sample.boxes()).to(device) if len(labels) else torch.zeros((0, 4), device=device)
+    return img, {"boxes": boxes, "labels": labels, "masks": masks}
+
+
+def save_weights(path: Path, model: torch.nn.Module, spec: ModelSpec) -> None:
+    """weights.pt: the spec and the CPU state dict (written atomically)."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"spec": spec.to_dict(), "state_dict": {k: v.cpu() for k, v in model.state_dict().items()}}, tmp)
+    os.replace(tmp, path)
+
+
+def load_weights(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module, ModelSpec]:
+    """Rebuild a network from a posekit weights.pt (eval mode, on ``device``)."""
+    path = Path(path)
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+        spec = ModelSpec.from_dict(raw["spec"])
+    except (OSError, KeyError, RuntimeError, TypeError) as exc:
+        raise TrainingError(f"{path}: not a posekit weights file ({type(exc).__name__}: {exc})") from None
+    model = build_model(spec)
+    model.load_state_dict(raw["state_dict"])
+    return model.to(device).eval(), spec
+
+
+@torch.no_grad()
+def evaluate_samples(model: torch.nn.Module, spec: ModelSpec, samples: Sequence[Sample], obj_ids: Sequence[int],
+                     device: str = "cpu", batch: int = 4):
+    """Mask and box mAP@0.5 of ``model`` (eval mode) on samples at the input size."""
+    from ..metrics.detection import detection_map
+
+    was_training = model.training
+    model.eval()
+    gt, pred = [], []
+    class_of = {o: k + 1 for k, o in enumerate(obj_ids)}
+    for start in range(0, len(samples), batch):
+        chunk = samples[start: start + batch]
+        images = [to_tensors(s, class_of, spec.in_channels, device)[0] for s in chunk]
+        for s, out in zip(chunk, model(images)):
+            gt.append([(int(o), m) for o, m in zip(s.obj_ids, s.masks)])
+            dets = []
+            for box, label, score, prob in zip(out["boxes"], out["labels"], out["scores"], out["masks"]):
+                mask = (prob[0] > 0.5).cpu().numpy()
+                if mask.any():
+                    dets.append(Detection(obj_ids[int(label) - 1], float(score), mask, bbox_from_mask(mask)))
+            pred.append(dets)
+    model.train(was_training)
+    return detection_map(gt, pred)
+
+
+class _Run:
+    """State of one training run (what the checkpoint holds)."""
+
+    def __init__(self) -> None:
+        self.epoch, self.iteration, self.best, self.best_box, self.best_epoch = 0, 0, -1.0, -1.0, -1
+        self.history: list[dict[str, Any]] = []
+        self.train_seconds, self.images_seen, self.done = 0.0, 0, False
+
+    def state(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
+
+def _optimizer(params, config: TrainConfig) -> torch.optim.Optimizer:
+    if config.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=config.lr, betas=(config.momentum, 0.999), weight_decay=config.weight_decay)
+    return torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
+
+
+def _setup_torch(config: TrainConfig) -> None:
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if config.device.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainingError("device cuda asked for, but torch finds no CUDA GPU; use --device cpu")
+
+
+def _resume(out: Path, config: TrainConfig, model, optimizer, run: _Run, echo: Callable[[str], None]) -> None:
+    path = out / CHECKPOINT_FILE
+    if not path.is_file():
+        return
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if ckpt.get("digest") != config.digest():
+        echo(f"{path}: made with other settings; starting afresh")
+        return
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    run.load(ckpt["run"])
+    echo(f"resuming from {path} after epoch {run.epoch}")
+
+
+def _save_checkpoint(out: Path, config: TrainConfig, model, optimizer, run: _Run) -> None:
+    tmp = out / (CHECKPOINT_FILE + ".tmp")
+    torch.save({"digest": config.digest(), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "run": run.state()}, tmp)
+    os.replace(tmp, out / CHECKPOINT_FILE)
+
+
+def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainConfig, run: _Run,
+           total_iters: int, progress: bool) -> float:
+    """One pass over the training items; returns the mean loss."""
+    from tqdm import tqdm
+
+    class_of = {o: k + 1 for k, o in enumerate(data.obj_ids)}
+    order = np.random.default_rng([config.seed, 104729, run.epoch]).permutation(len(data.train_items))
+    n_iter = math.ceil(len(order) / config.batch_size)
+    params = [p for p in model.parameters() if p.requires_grad]
+    model.train()
+    losses, start = [], time.perf_counter()
+    bar = tqdm(range(n_iter), desc=f"{config.detector} epoch {run.epoch + 1}/{config.epochs}", unit="it",
+               disable=not progress, leave=False)
+    for b in bar:
+        items = [data.train_items[i] for i in order[b * config.batch_size: (b + 1) * config.batch_size]]
+        batch = [to_tensors(data.training_sample(it, run.epoch), class_of, spec.in_channels, config.device)
+                 for it in items]
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(run.iteration, total_iters, config)
+        loss_dict = model([b_[0] for b_ in batch], [b_[1] for b_ in batch])
+        loss = sum(loss_dict.values())
+        if not torch.isfinite(loss):
+            raise TrainingError(f"training diverged at epoch {run.epoch + 1}, step {b} (loss {loss.item()}); "
+                                f"lower the learning rate (--lr, now {config.lr})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, _GRAD_CLIP)
+        optimizer.step()
+        run.iteration += 1
+        run.images_seen += len(items)
+        losses.append(loss.detach().item())
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+    bar.close()
+    run.train_seconds += time.perf_counter() - start
+    return float(np.mean(losses)) if losses else float("nan")
+
+
+def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: dict, data: TrainingData,
+            run: _Run) -> dict[str, Any]:
+    from .. import __version__
+    from .export import export_onnx
+
+    onnx, weights = out / ONNX_FILE, out / WEIGHTS_FILE
+    if not onnx.is_file() or onnx.stat().st_mtime < weights.stat().st_mtime:  # a resumed, finished run is exported
+        model, _ = load_weights(weights)
+        export_onnx(model, spec, onnx)
+    meta = {
+        "dataset": dataset.name,
+        "dataset_root": str(Path(dataset.root).resolve()),
+        "detector": config.detector,
+        "trainset": config.trainset,
+        "setting": config.setting,
+        "obj_ids": list(data.obj_ids),
+        "input_size": list(spec.input_size),
+        "in_channels": spec.in_channels,
+        "backbone": spec.backbone,
+        "anchors": anchors,
+        "spec": spec.to_dict(),
+        "val_map50": round(run.best, 6),
+        "val_box_map50": round(run.best_box, 6),
+        "best_epoch": run.best_epoch + 1,
+        "epochs_run": run.epoch,
+        "history": run.history,
+        "train_images": len(data.train_items),
+        "val_images": len(data.val_items),
+        "crops": data.n_crops,
+        "train_seconds": round(run.train_seconds, 2),
+        "train_images_per_s": round(run.images_seen / max(run.train_seconds, 1e-9), 3),
+        "pretrained": config.weights,
+        "config": config.to_dict(),
+        "posekit_version": __version__,
+        "torch_version": torch.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "weights": WEIGHTS_FILE,
+        "onnx": ONNX_FILE,
+    }
+    write_meta(out, meta)
+    return meta
+
+
+def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, *, store: ModelStore | None = None,
+                   save_to_store: bool = True, resume: bool = True, progress: bool = True,
+                   echo: Callable[[str], None] = print) -> TrainResult:
+    """Train ``config.detector`` on ``dataset`` and write a model folder.
+
+    Args:
+        dataset: a BopDataset (or its root folder).
+        config: the training settings (see :meth:`TrainConfig.preset`).
+        out: the model folder; default the model store's entry for (dataset, detector, trainset).
+        store: the model store (default: ``$POSEKIT_STORE`` or ``~/.cache/posekit/models``).
+        save_to_store: also copy the result into the store when ``out`` is elsewhere.
+        resume: continue from ``out``'s checkpoint when it was made with the same settings.
+        progress: show progress bars.
+        echo: where to print one-line progress messages.
+    """
+    from ..datasets import BopDataset
+
+    dataset = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
+    store = store or ModelStore()
+    out = Path(out) if out else store.entry_dir(dataset.name, config.detector, config.trainset)
+    out.mkdir(parents=True, exist_ok=True)
+    _setup_torch(config)
+    torch.manual_seed(config.seed)
+    data, spec, anchors = prepare(dataset, config, progress=progress)
+    echo(f"{config.detector} on {dataset.name} ({config.trainset}, {config.setting}): {len(data.train_items)} "
+         f"training / {len(data.val_items)} validation images, {data.n_crops} crops, levels P{spec.levels[0]}-"
+         f"P{spec.levels[-1]}, {spec.backbone} at {spec.input_size[0]}x{spec.input_size[1]}")
+    model = build_model(spec)
+    if config.weights:
+        loaded, total = load_pretrained(model, config.weights)
+        echo(f"initialised {loaded}/{total} tensors from {config.weights}")
+    model.to(config.device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = _optimizer(params, config)
+    run = _Run()
+    if resume:
+        _resume(out, config, model, optimizer, run, echo)
+    total_iters = config.epochs * math.ceil(len(data.train_items) / config.batch_size)
+    val_samples = [data.sample(it) for it in data.val_items]
+    while not run.done and run.epoch < config.epochs:
+        loss = _epoch(model, optimizer, data, spec, config, run, total_iters, progress)
+        scores = evaluate_samples(model, spec, val_samples, data.obj_ids, config.device)
+        run.history.append({"epoch": run.epoch + 1, "loss": round(loss, 5), "val_map50": round(scores.mask_map50, 5),
+                            "val_box_map50": round(scores.box_map50, 5), "train_seconds": round(run.train_seconds, 2)})
+        if scores.mask_map50 > run.best:
+            run.best, run.best_box, run.best_epoch = scores.mask_map50, scores.box_map50, run.epoch
+            save_weights(out / WEIGHTS_FILE, model, spec)
+        echo(f"epoch {run.epoch + 1}: loss {loss:.3f}, val mask mAP@0.5 {scores.mask_map50:.3f}, "
+             f"box {scores.box_map50:.3f} (best {run.best:.3f}, epoch {run.best_epoch + 1})")
+        run.epoch += 1
+        run.done = run.epoch - 1 - run.best_epoch >= config.patience
+        _save_checkpoint(out, config, model, optimizer, run)
+    run.done = True
+    _save_checkpoint(out, config, model, optimizer, run)
+    meta = _finish(out, dataset, config, spec, anchors, data, run)
+    if save_to_store:
+        store.save(out)
+    return TrainResult(out, meta)

@@ -1,0 +1,118 @@
+"""What the two learned detectors share: finding the trained model, loading it, detecting.
+
+A learned detector runs a trained model folder (weights.pt, model.onnx,
+meta.json; see :mod:`posekit.training.store`): the one named by the ``model``
+parameter, else the model store's entry for the dataset given to
+:meth:`~LearnedDetector.setup` (``trainset`` picks the training set; empty: the
+one of best validation mAP). ONNX Runtime runs it by default, torch on request.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from posekit.errors import PluginError
+from posekit.interfaces import Detector
+from posekit.types import Detection, Frame
+
+if TYPE_CHECKING:  # pragma: no cover
+    from posekit.datasets import BopSplit
+    from posekit.training.runtime import DetectorRuntime
+
+__all__ = ["LearnedDetector", "DEFAULTS"]
+
+#: Parameters of both learned detectors and their defaults (recorded in builtin.py).
+DEFAULTS: dict[str, Any] = {
+    "model": "",
+    "trainset": "",
+    "store": "",
+    "runtime": "onnx",
+    "device": "cpu",
+    "score_threshold": 0.3,
+    "mask_threshold": 0.5,
+    "max_detections": 100,
+    "threads": 0,
+}
+
+
+class LearnedDetector(Detector):
+    """A trained instance-segmentation network as a posekit detector.
+
+    Parameters (``self.params``):
+        model: a trained detector folder (as written by ``posekit train-detector --out``);
+            "" takes the model store's entry for the dataset given to setup.
+        trainset: with model "", the training set of the store entry ("cutpaste",
+            "cutpaste+pbr"); "" takes the entry of best validation mAP.
+        store: the model store folder ("" = $POSEKIT_STORE or ~/.cache/posekit/models).
+        runtime: "onnx" (ONNX Runtime) or "torch".
+        device: "cpu" or "cuda".
+        score_threshold: detections scoring lower are dropped.
+        mask_threshold: mask probability threshold after pasting.
+        max_detections: most detections per image, best first.
+        threads: intra-op threads of the runtime (0: its default).
+    """
+
+    #: The detector architecture a model folder must hold ("maskrcnn" or "retinamask").
+    architecture: ClassVar[str] = ""
+
+    def __init__(self, **params: Any) -> None:
+        merged = {**DEFAULTS, **params}
+        super().__init__(**merged)
+        if merged["runtime"] not in ("onnx", "torch"):
+            raise PluginError(f"{self.name}: runtime must be 'onnx' or 'torch', got {merged['runtime']!r}")
+        if str(merged["device"]).split(":")[0] not in ("cpu", "cuda"):
+            raise PluginError(f"{self.name}: device must be 'cpu' or 'cuda', got {merged['device']!r}")
+        if not 0.0 <= float(merged["score_threshold"]) <= 1.0:
+            raise PluginError(f"{self.name}: score_threshold must be in [0, 1], got {merged['score_threshold']}")
+        self._runtime: DetectorRuntime | None = None
+
+    @property
+    def model_dir(self):
+        return None if self._runtime is None else self._runtime.path
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        """The loaded model's meta.json (loads the ``model`` folder if not yet loaded)."""
+        return self._loaded().meta
+
+    def _load(self, folder) -> None:
+        from posekit.training.runtime import DetectorRuntime
+
+        runtime = DetectorRuntime(folder, self.params["runtime"], self.params["device"], int(self.params["threads"]))
+        found = runtime.meta.get("detector")
+        if found != self.architecture:
+            raise PluginError(f"{folder}: holds a {found} model, not {self.architecture}; "
+                              f"use the {found} detector or another model folder")
+        self._runtime = runtime
+
+    def _loaded(self) -> DetectorRuntime:
+        if self._runtime is None:
+            if not self.params["model"]:
+                raise PluginError(f"{self.name}: no model loaded; call setup(split) first, or give model=FOLDER")
+            self._load(self.params["model"])
+        assert self._runtime is not None
+        return self._runtime
+
+    def setup(self, split: BopSplit) -> None:
+        """Load the model for ``split``'s dataset (``model`` folder, else the store's entry)."""
+        from posekit.training.store import ModelStore
+
+        if self.params["model"]:
+            folder = self.params["model"]
+        else:
+            entry = ModelStore(self.params["store"] or None).get(split.dataset.name, self.architecture,
+                                                                  self.params["trainset"] or None)
+            folder = entry.path
+        self._load(folder)
+        unknown = sorted(set(self._runtime.meta["obj_ids"]) - set(split.dataset.obj_ids))
+        if unknown:
+            raise PluginError(f"{folder}: trained on objects {unknown} that dataset {split.dataset.name!r} "
+                              f"({split.dataset.root}) does not have; train a detector for this dataset")
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        """Instances in ``frame``: masks of its size, scores in [0, 1], the dataset's obj_ids."""
+        return self._loaded().detect(
+            frame.rgb,
+            score_threshold=float(self.params["score_threshold"]),
+            mask_threshold=float(self.params["mask_threshold"]),
+            max_detections=int(self.params["max_detections"]),
+        )

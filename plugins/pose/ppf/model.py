@@ -1,0 +1,316 @@
+"""The PPF model description: sampled points, quantised pair features, CSR table.
+
+Every ordered pair (m_r, m_i) of sampled model points gets the feature
+``F = (|d|, angle(n_r, d), angle(n_i, d), angle(n_r, n_i))`` with ``d = m_i - m_r``,
+quantised into one integer key. The table lists, key by key (CSR: ``offsets``
+into ``entry_ref``/``entry_alpha``), the reference point of each pair and its
+model-side angle ``alpha_m``: the angle about +x of the partner once the
+reference point is moved to the origin and its normal onto +x. Features are
+bounded (distance <= diameter, angles in [0, pi]), so the keys form a dense
+range and a CSR table needs no hashing.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from posekit.types import Mesh, ObjectModel
+
+from .geometry import align_to_x, angle_between
+
+__all__ = ["PPFParams", "PPFModel", "sample_surface", "voxel_downsample", "voxel_downsample_index", "cache_dir"]
+
+_VERSION = 6  # bump when the table layout or sampling changes (invalidates caches)
+
+
+@dataclass(frozen=True)
+class PPFParams:
+    """Sampling and quantisation, relative to the object diameter where it says so.
+
+    Attributes:
+        sample_step: voxel size for model and scene sampling, times the diameter.
+        dist_step: quantisation of the pair distance, times the diameter.
+        angle_step_deg: quantisation of the three feature angles, degrees.
+        alpha_bins: number of bins of the rotation angle about the normal.
+        spread: also file each model pair under the neighbouring feature bins it
+            lies close to (quarter-bin margin), against quantisation error.
+        skip_planar_deg: drop near-coplanar pairs (both normals within this many
+            degrees of perpendicular to the pair's direction and of each other),
+            in the model and the scene alike. Such pairs only say "on a plane";
+            on boxes and tables they fill huge buckets and swamp the votes. 0 = keep.
+        max_points: cap on the voting model's points; a larger sampling step is
+            used for objects that would exceed it (their scene is sampled alike).
+    """
+
+    sample_step: float = 0.05
+    dist_step: float = 0.05
+    angle_step_deg: float = 12.0
+    alpha_bins: int = 30
+    spread: bool = False
+    skip_planar_deg: float = 0.0
+    max_points: int = 0
+
+
+def cache_dir() -> Path:
+    """Folder of cached model descriptions (``POSEKIT_CACHE``, else ~/.cache/posekit)."""
+    root = os.environ.get("POSEKIT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "posekit")
+    return Path(root) / "ppf"
+
+
+def sample_surface(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` area-uniform surface samples (N, 3) mm and their face normals (N, 3)."""
+    v = mesh.vertices.astype(np.float64)
+    f = mesh.faces.astype(np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    keep = area > 1e-12
+    a, b, c, cross, area = a[keep], b[keep], c[keep], cross[keep], area[keep]
+    normals = cross / (2.0 * area[:, None])
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(area), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    w0, w1, w2 = 1 - s, s * (1 - r2), s * r2
+    pts = w0[:, None] * a[face] + w1[:, None] * b[face] + w2[:, None] * c[face]
+    return pts, normals[face]
+
+
+def voxel_downsample(points: torch.Tensor, normals: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """One point per voxel of size ``step`` and per normal direction class.
+
+    In each cell the point nearest to the cell's mean is kept with its normal;
+    splitting cells by the dominant normal axis and sign keeps both sides of
+    thin parts. Vectorized (unique + scatter).
+    """
+    idx = voxel_downsample_index(points, normals, step)
+    return points[idx], normals[idx]
+
+
+def voxel_downsample_index(points: torch.Tensor, normals: torch.Tensor, step: float) -> torch.Tensor:
+    """Indices of the points :func:`voxel_downsample` keeps, in cell order."""
+    if len(points) == 0:
+        return torch.zeros(0, dtype=torch.int64, device=points.device)
+    cell = torch.floor(points / step).to(torch.int64)
+    cell = cell - cell.min(0).values
+    dims = cell.max(0).values + 1
+    axis = normals.abs().argmax(1)
+    sign = (normals.gather(1, axis[:, None])[:, 0] > 0).to(torch.int64)
+    key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * 6 + axis * 2 + sign
+    uniq, inv = torch.unique(key, return_inverse=True)
+    count = torch.zeros(len(uniq), dtype=points.dtype, device=points.device).index_add_(
+        0, inv, torch.ones_like(points[:, 0]))
+    mean = torch.zeros(len(uniq), 3, dtype=points.dtype, device=points.device).index_add_(0, inv, points)
+    mean = mean / count[:, None]
+    dist = (points - mean[inv]).norm(dim=1)
+    best = torch.full((len(uniq),), float("inf"), dtype=points.dtype, device=points.device)
+    best = best.scatter_reduce(0, inv, dist, reduce="amin")
+    is_best = dist <= best[inv]
+    idx = torch.nonzero(is_best).squeeze(1)
+    # Ties: keep the first index per cell.
+    first = torch.full((len(uniq),), len(points), dtype=torch.int64, device=points.device)
+    return first.scatter_reduce(0, inv[idx], idx, reduce="amin")
+
+
+def planar_pairs(raw: torch.Tensor, angle_step: float, tol_deg: float) -> torch.Tensor:
+    """(P,) bool: pairs whose raw features (in bin units) say near-coplanar (see PPFParams)."""
+    if tol_deg <= 0:
+        return torch.zeros(len(raw), dtype=torch.bool, device=raw.device)
+    a = raw[:, 1:] * angle_step
+    tol = math.radians(tol_deg)
+    half = math.pi / 2
+    return ((a[:, 0] - half).abs() < tol) & ((a[:, 1] - half).abs() < tol) & (a[:, 2] < tol)
+
+
+def quantise_features(p1, n1, p2, n2, dist_step: float, angle_step: float, n_angle: int):
+    """Integer feature keys (and the raw features) of point pairs; shapes (P, 3) -> (P,)."""
+    d = p2 - p1
+    dist = d.norm(dim=-1)
+    a1 = angle_between(n1, d)
+    a2 = angle_between(n2, d)
+    a3 = angle_between(n1, n2)
+    raw = torch.stack([dist / dist_step, a1 / angle_step, a2 / angle_step, a3 / angle_step], -1)
+    q = torch.floor(raw).to(torch.int64)
+    q[:, 1:] = q[:, 1:].clamp(0, n_angle - 1)
+    key = ((q[:, 0] * n_angle + q[:, 1]) * n_angle + q[:, 2]) * n_angle + q[:, 3]
+    return key, raw
+
+
+def alpha_angle(p_ref: torch.Tensor, R_ref: torch.Tensor, p_other: torch.Tensor) -> torch.Tensor:
+    """Angle about +x of ``p_other`` in the frame where ``p_ref`` is the origin and its normal +x."""
+    local = (R_ref @ (p_other - p_ref)[..., None])[..., 0]
+    return torch.atan2(local[..., 2], local[..., 1])
+
+
+@dataclass
+class PPFModel:
+    """A built model description (tensors on ``device``)."""
+
+    obj_id: int
+    diameter: float
+    params: PPFParams
+    points: torch.Tensor  # (N, 3) float32 mm: sampled at sample_step * diameter
+    normals: torch.Tensor  # (N, 3)
+    ref_R: torch.Tensor  # (N, 3, 3): rotation taking each normal onto +x
+    offsets: torch.Tensor  # (n_keys + 1,) int64 CSR offsets
+    entry_code: torch.Tensor  # (E,) int64: m_r * 2 * alpha_bins + (alpha_bins - alpha_m bin) per entry
+    dense_points: torch.Tensor  # (M, 3) finer samples for ICP and verification
+    dense_normals: torch.Tensor  # (M, 3)
+    symmetries: torch.Tensor  # (K, 4, 4) shape symmetries, identity first
+    n_dist: int
+    n_angle: int
+    step: float  # sampling step in mm (sample_step * diameter, larger if max_points capped it)
+
+    @property
+    def dist_step(self) -> float:
+        return self.params.dist_step * self.diameter
+
+    @property
+    def angle_step(self) -> float:
+        return math.radians(self.params.angle_step_deg)
+
+    @property
+    def n_keys(self) -> int:
+        return self.n_dist * self.n_angle**3
+
+    @property
+    def device(self) -> torch.device:
+        return self.points.device
+
+    def to(self, device: str | torch.device) -> PPFModel:
+        fields = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
+        return PPFModel(**fields)
+
+    # -- building ---------------------------------------------------------------
+    @classmethod
+    def build(cls, model: ObjectModel, params: PPFParams = PPFParams(), device: str = "cpu",
+              use_cache: bool = True) -> PPFModel:
+        """Build (or load from the disk cache) the description of ``model``."""
+        path = cls._cache_path(model, params)
+        if use_cache and path.exists():
+            try:
+                data = torch.load(path, map_location=device, weights_only=True)
+                return cls._from_dict(model, params, data)
+            except Exception:  # a stale or truncated cache file: rebuild
+                path.unlink(missing_ok=True)
+        data = cls._build_tensors(model, params)
+        if use_cache:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".tmp{os.getpid()}")
+            torch.save(data, tmp)
+            os.replace(tmp, path)
+        return cls._from_dict(model, params, {k: v.to(device) for k, v in data.items()})
+
+    @staticmethod
+    def _cache_path(model: ObjectModel, params: PPFParams) -> Path:
+        h = hashlib.sha1()
+        h.update(np.ascontiguousarray(model.mesh.vertices).tobytes())
+        h.update(np.ascontiguousarray(model.mesh.faces).tobytes())
+        syms = model.geometric_symmetries if model.geometric_symmetries is not None else model.symmetries
+        h.update(np.ascontiguousarray(syms).tobytes())
+        h.update(json.dumps([asdict(params), model.diameter, _VERSION], sort_keys=True).encode())
+        return cache_dir() / f"obj{model.obj_id:06d}-{h.hexdigest()[:16]}.pt"
+
+    @classmethod
+    def _from_dict(cls, model: ObjectModel, params: PPFParams, d: dict) -> PPFModel:
+        n_angle = int(d["n_angle"].item())
+        n_dist = int(d["n_dist"].item())
+        return cls(model.obj_id, model.diameter, params, d["points"], d["normals"], d["ref_R"], d["offsets"],
+                   d["entry_code"].long(), d["dense_points"], d["dense_normals"], d["symmetries"], n_dist, n_angle,
+                   float(d["step"].item()))
+
+    @staticmethod
+    def _build_tensors(model: ObjectModel, params: PPFParams) -> dict[str, torch.Tensor]:
+        diam = model.diameter
+        step = params.sample_step * diam
+        mesh = model.mesh
+        area = _mesh_area(mesh)
+        count = int(min(400_000, max(20_000, 60 * area / (0.5 * step) ** 2)))
+        pts_np, nrm_np = sample_surface(mesh, count, seed=model.obj_id)
+        pts = torch.from_numpy(pts_np).float()
+        nrm = torch.from_numpy(nrm_np).float()
+        points, normals = voxel_downsample(pts, nrm, step)
+        dense_p, dense_n = voxel_downsample(pts, nrm, 0.5 * step)
+        while params.max_points and len(points) > params.max_points:
+            step *= 1.05 * math.sqrt(len(points) / params.max_points)
+            points, normals = voxel_downsample(pts, nrm, step)
+        ref_R = align_to_x(normals)
+        dist_step = params.dist_step * diam
+        angle_step = math.radians(params.angle_step_deg)
+        n_angle = int(math.ceil(math.pi / angle_step))
+        n_dist = int(math.floor(1.05 * diam / dist_step)) + 1
+        keys, refs, alphas = [], [], []
+        n = len(points)
+        idx = torch.arange(n)
+        for start in range(0, n, 512):  # rows in chunks: bounded memory
+            i = idx[start:start + 512]
+            ii = i[:, None].expand(-1, n).reshape(-1)
+            jj = idx[None, :].expand(len(i), -1).reshape(-1)
+            keep = ii != jj
+            ii, jj = ii[keep], jj[keep]
+            key, raw = quantise_features(points[ii], normals[ii], points[jj], normals[jj], dist_step, angle_step, n_angle)
+            alpha = alpha_angle(points[ii], ref_R[ii], points[jj])
+            ok = (raw[:, 0] < n_dist) & ~planar_pairs(raw, angle_step, params.skip_planar_deg)
+            key, raw, ii, alpha = key[ok], raw[ok], ii[ok], alpha[ok]
+            if params.spread:
+                key, ii, alpha = _spread(key, raw, ii, alpha, n_dist, n_angle)
+            keys.append(key)
+            refs.append(ii)
+            alphas.append(alpha)
+        key = torch.cat(keys)
+        # Random order inside each bucket: the first k entries of a bucket are a uniform
+        # sample of it, which lets voting cap the votes per scene pair (see voting.py).
+        gen = torch.Generator().manual_seed(model.obj_id)
+        shuffle = torch.randperm(len(key), generator=gen)
+        order = shuffle[torch.argsort(key[shuffle], stable=True)]
+        key = key[order]
+        n_keys = n_dist * n_angle**3
+        counts = torch.bincount(key, minlength=n_keys)
+        offsets = torch.zeros(n_keys + 1, dtype=torch.int64)
+        offsets[1:] = torch.cumsum(counts, 0)
+        syms = model.geometric_symmetries if model.geometric_symmetries is not None else model.symmetries
+        n_alpha = params.alpha_bins
+        a_m = torch.floor((torch.cat(alphas)[order] + math.pi) / (2 * math.pi) * n_alpha).long().clamp(0, n_alpha - 1)
+        code = torch.cat(refs)[order] * (2 * n_alpha) + (n_alpha - a_m)
+        return {
+            "points": points, "normals": normals, "ref_R": ref_R, "offsets": offsets,
+            "entry_code": code.to(torch.int32),
+            "dense_points": dense_p, "dense_normals": dense_n,
+            "symmetries": torch.from_numpy(np.array(syms)).float(),
+            "n_dist": torch.tensor(n_dist), "n_angle": torch.tensor(n_angle), "step": torch.tensor(step),
+        }
+
+
+def _mesh_area(mesh: Mesh) -> float:
+    v = mesh.vertices.astype(np.float64)
+    f = mesh.faces.astype(np.int64)
+    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+
+def _spread(key, raw, ii, alpha, n_dist, n_angle):
+    """File pairs also under the neighbouring bin of each dimension they lie within a quarter bin of."""
+    frac = raw - torch.floor(raw)
+    q = torch.floor(raw).to(torch.int64)
+    q[:, 1:] = q[:, 1:].clamp(0, n_angle - 1)
+    offs = torch.where(frac < 0.25, -1, torch.where(frac > 0.75, 1, 0))
+    out_k, out_i, out_a = [key], [ii], [alpha]
+    for mask_bits in range(1, 16):
+        dims = torch.tensor([(mask_bits >> d) & 1 for d in range(4)], dtype=torch.bool)
+        moved = q + offs * dims.to(torch.int64)
+        sel = ((offs != 0) | ~dims).all(1)
+        limit = torch.tensor([n_dist - 1, n_angle - 1, n_angle - 1, n_angle - 1])
+        sel &= ((moved >= 0) & (moved <= limit)).all(1)
+        if not sel.any():
+            continue
+        m = moved[sel]
+        out_k.append(((m[:, 0] * n_angle + m[:, 1]) * n_angle + m[:, 2]) * n_angle + m[:, 3])
+        out_i.append(ii[sel])
+        out_a.append(alpha[sel])
+    return torch.cat(out_k), torch.cat(out_i), torch.cat(out_a)

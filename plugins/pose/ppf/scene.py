@@ -1,0 +1,89 @@
+"""Scene points and normals from an organised depth image (torch, any device)."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from posekit.types import CameraIntrinsics
+
+__all__ = ["SceneCloud", "organised_cloud"]
+
+
+class SceneCloud:
+    """Back-projected points and normals of (a window of) a depth image.
+
+    Attributes:
+        points: (h, w, 3) float32 camera coordinates in mm (smoothed).
+        normals: (h, w, 3) float32 unit normals facing the camera (0 where invalid).
+        valid: (h, w) bool: depth present and a normal could be estimated.
+        depth: (h, w) float32 raw depth in mm (0 = missing).
+        x0, y0: the window's top-left pixel in the full image.
+    """
+
+    def __init__(self, points, normals, valid, depth, x0: int, y0: int) -> None:
+        self.points, self.normals, self.valid, self.depth = points, normals, valid, depth
+        self.x0, self.y0 = x0, y0
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.valid.shape)
+
+
+def _box(x: torch.Tensor, r: int) -> torch.Tensor:
+    """Sum over (2r+1)^2 windows of (C, h, w), zero padded."""
+    k = 2 * r + 1
+    return F.avg_pool2d(x[None], k, stride=1, padding=r, count_include_pad=True)[0] * (k * k)
+
+
+def organised_cloud(
+    depth: torch.Tensor,
+    camera: CameraIntrinsics,
+    roi: tuple[int, int, int, int] | None = None,
+    smooth_radius: int = 2,
+    normal_radius: int = 2,
+    max_jump: float = 0.03,
+) -> SceneCloud:
+    """Points and normals of ``depth`` (H, W) mm inside ``roi`` = (x0, y0, x1, y1).
+
+    Depth is smoothed by a valid-weighted box filter of radius ``smooth_radius``
+    (pixels whose window straddles a depth jump keep their raw depth); normals
+    are the cross product of central differences ``normal_radius`` pixels
+    apart, invalid where a neighbour is missing or the depth jumps by more than
+    ``max_jump`` times the depth.
+    """
+    H, W = depth.shape
+    x0, y0, x1, y1 = roi if roi is not None else (0, 0, W, H)
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+    z = depth[y0:y1, x0:x1].float()
+    valid = z > 0
+    if smooth_radius > 0:
+        vz = torch.stack([z * valid, valid.float(), z * z * valid])
+        s = _box(vz, smooth_radius)
+        n = s[1].clamp_min(1.0)
+        mean = s[0] / n
+        var = (s[2] / n - mean * mean).clamp_min(0)
+        # Smooth only where the window is one surface (std small relative to depth).
+        flat = var.sqrt() < max_jump * z * 0.5
+        z = torch.where(valid & flat, mean, z)
+    h, w = z.shape
+    v, u = torch.meshgrid(torch.arange(y0, y1, device=z.device, dtype=z.dtype),
+                          torch.arange(x0, x1, device=z.device, dtype=z.dtype), indexing="ij")
+    pts = torch.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], -1)
+    r = normal_radius
+    normals = torch.zeros_like(pts)
+    ok = torch.zeros_like(valid)
+    if h > 2 * r and w > 2 * r:
+        c = pts[r:-r, r:-r]
+        du = pts[r:-r, 2 * r:] - pts[r:-r, : -2 * r]
+        dv = pts[2 * r:, r:-r] - pts[: -2 * r, r:-r]
+        nrm = torch.linalg.cross(dv, du, dim=-1)
+        length = nrm.norm(dim=-1)
+        nrm = nrm / length.clamp_min(1e-12)[..., None]
+        nrm = torch.where(((nrm * c).sum(-1) > 0)[..., None], -nrm, nrm)  # face the camera
+        zc = z[r:-r, r:-r]
+        neigh = torch.stack([z[r:-r, 2 * r:], z[r:-r, : -2 * r], z[2 * r:, r:-r], z[: -2 * r, r:-r]])
+        good = valid[r:-r, r:-r] & (neigh > 0).all(0) & ((neigh - zc).abs() < max_jump * zc).all(0)
+        good &= length > 0
+        normals[r:-r, r:-r] = torch.where(good[..., None], nrm, torch.zeros_like(nrm))
+        ok[r:-r, r:-r] = good
+    return SceneCloud(pts, normals, ok, depth[y0:y1, x0:x1].float(), x0, y0)

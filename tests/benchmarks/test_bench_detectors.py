@@ -1,0 +1,90 @@
+"""Benchmarks of the learned detectors (``make bench``): inference per 640 x 480 image, training steps.
+
+Networks are randomly initialised (timing does not depend on the weights, except
+through the number of detections: the heads are set so that every image gives
+``max_detections`` of them, the worst case). Two architectures per detector: the
+quick setting's (tiny backbone, 320 x 240) and the full setting's CPU default
+(ResNet-18 FPN, 512 x 384).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from posekit.training.store import write_meta  # noqa: E402
+
+SETTINGS = {
+    "quick": dict(backbone="tiny", input_size=(320, 240), fpn_channels=64, light_heads=True, box_batch=64,
+                  mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300, levels=(2, 3, 4)),
+    "full": dict(backbone="resnet18", input_size=(512, 384), levels=(2, 3, 4, 5, 6)),
+}
+
+
+def _model_dir(tmp_path_factory, detector: str, setting: str):
+    from posekit.training.export import export_onnx
+    from posekit.training.models import ModelSpec, build_model
+    from posekit.training.train import save_weights
+
+    kw = dict(SETTINGS[setting])
+    if detector == "retinamask":
+        kw["levels"] = tuple(lv for lv in kw["levels"] if lv >= 3) + ((7,) if setting == "full" else ())
+    spec = ModelSpec(detector, 8, score_floor=0.0, **kw)
+    torch.manual_seed(0)
+    model = build_model(spec).eval()
+    folder = tmp_path_factory.mktemp(f"bench-{detector}-{setting}")
+    save_weights(folder / "weights.pt", model, spec)
+    export_onnx(model, spec, folder / "model.onnx")
+    write_meta(folder, {"dataset": "bench", "detector": detector, "trainset": "cutpaste", "obj_ids": list(range(1, 9)),
+                        "input_size": list(spec.input_size), "in_channels": 3, "spec": spec.to_dict()})
+    return folder, model, spec
+
+
+@pytest.fixture(scope="module", params=[(d, s) for d in ("maskrcnn", "retinamask") for s in ("quick", "full")],
+                ids=lambda p: f"{p[0]}-{p[1]}")
+def bench_model(request, tmp_path_factory):
+    return request.param, _model_dir(tmp_path_factory, *request.param)
+
+
+@pytest.fixture(scope="module")
+def image():
+    rng = np.random.default_rng(0)
+    return rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+
+
+@pytest.mark.parametrize("runtime", ["onnx", "torch"])
+def test_inference_per_640x480_image(benchmark, bench_model, image, runtime):
+    from posekit.training.runtime import DetectorRuntime
+
+    (detector, setting), (folder, _, _) = bench_model
+    rt = DetectorRuntime(folder, runtime)
+    rt.detect(image, score_threshold=0.0)  # warm up
+    benchmark.extra_info.update(detector=detector, setting=setting, runtime=runtime)
+    dets = benchmark.pedantic(rt.detect, args=(image,), kwargs={"score_threshold": 0.0}, rounds=5, iterations=1)
+    assert all(d.mask.shape == (480, 640) for d in dets)
+
+
+def test_training_step_images_per_second(benchmark, bench_model):
+    from posekit.training.cutpaste import CutPasteGenerator, Crop
+    from posekit.training.train import to_tensors
+
+    (detector, setting), (_, model, spec) = bench_model
+    w, h = spec.input_size
+    crops = [Crop(o, np.full((40, 30, 3), 30 * o, np.uint8), np.ones((40, 30), bool), 640) for o in range(1, 9)]
+    gen = CutPasteGenerator(crops, (w, h), 20, seed=0)
+    batch = [to_tensors(gen(i), {o: o for o in range(1, 9)}, 3, "cpu") for i in range(4)]
+    model.train()
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9, weight_decay=1e-5)
+
+    def step():
+        loss = sum(model([b[0] for b in batch], [b[1] for b in batch]).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()  # warm up
+    benchmark.extra_info.update(detector=detector, setting=setting, batch=len(batch))
+    benchmark.pedantic(step, rounds=3, iterations=1)
+    model.eval()
+    benchmark.extra_info["images_per_s"] = len(batch) / benchmark.stats.stats.mean

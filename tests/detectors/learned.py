@@ -1,0 +1,111 @@
+"""Checks shared by the maskrcnn and retinamask plugin tests."""
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from posekit import get_plugin
+from posekit.datasets import BopDataset
+from posekit.errors import PluginError
+from posekit.testing import DetectorContract, box_scene_frame
+from posekit.training.store import ModelStore, load_meta, write_meta
+from tests.training.fixtures import tiny_dataset, trained_model
+
+
+class LearnedDetectorTests(DetectorContract):
+    """The contract on a tiny trained model, plus loading from the store and the two runtimes."""
+
+    detector_name = ""
+
+    @pytest.fixture
+    def root(self, tmp_path_factory):
+        return tiny_dataset(tmp_path_factory.getbasetemp())
+
+    @pytest.fixture
+    def model_dir(self, tmp_path_factory):  # cached: trained once per session
+        return trained_model(tmp_path_factory.getbasetemp(), self.detector_name)
+
+    @pytest.fixture
+    def detector(self, model_dir):
+        # score_threshold 0: a one-epoch model is weak; the contract wants detections to check.
+        return get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0)
+
+    @pytest.fixture
+    def frames(self, root):
+        split = BopDataset(root).split("test")
+        return list(split.frames()) + [box_scene_frame()[0]]
+
+    @pytest.fixture
+    def object_ids(self):
+        return {1, 2}
+
+    def test_detects_something_to_check(self, detector, frames):
+        assert sum(len(detector.detect(f)) for f in frames) > 0
+
+    def test_sorted_by_score_and_capped(self, model_dir, frames):
+        det = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0, max_detections=3)
+        for frame in frames:
+            scores = [d.score for d in det.detect(frame)]
+            assert scores == sorted(scores, reverse=True) and len(scores) <= 3
+
+    def test_setup_loads_store_entry(self, model_dir, root, tmp_path, monkeypatch):
+        monkeypatch.setenv("POSEKIT_STORE", str(tmp_path / "store"))
+        entry = ModelStore().save(model_dir)
+        assert entry.path == tmp_path / "store" / "tiny" / self.detector_name / "cutpaste"
+        det = get_plugin("detector", self.detector_name, score_threshold=0.0)
+        split = BopDataset(root).split("test")
+        det.setup(split)
+        assert det.model_dir == entry.path
+        frame = next(split.frames())
+        direct = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0)
+        assert [(d.obj_id, d.score) for d in det.detect(frame)] == [(d.obj_id, d.score) for d in direct.detect(frame)]
+
+    def test_missing_store_entry_says_how_to_train(self, root, tmp_path, monkeypatch):
+        monkeypatch.setenv("POSEKIT_STORE", str(tmp_path / "empty"))
+        det = get_plugin("detector", self.detector_name)
+        with pytest.raises(PluginError, match="posekit train-detector"):
+            det.setup(BopDataset(root).split("test"))
+
+    def test_detect_without_model_or_setup_is_an_error(self):
+        with pytest.raises(PluginError, match="setup"):
+            get_plugin("detector", self.detector_name).detect(box_scene_frame()[0])
+
+    def test_folder_of_other_architecture_rejected(self, model_dir, tmp_path):
+        other = tmp_path / "other"
+        shutil.copytree(model_dir, other)
+        meta = load_meta(other)
+        meta["detector"] = "maskrcnn" if self.detector_name == "retinamask" else "retinamask"
+        write_meta(other, meta)
+        with pytest.raises(PluginError, match=f"not {self.detector_name}"):
+            get_plugin("detector", self.detector_name, model=str(other)).detect(box_scene_frame()[0])
+
+    def test_unknown_objects_rejected_at_setup(self, model_dir, root, tmp_path):
+        other = tmp_path / "other"
+        shutil.copytree(model_dir, other)
+        meta = load_meta(other)
+        meta["obj_ids"] = [1, 99]
+        write_meta(other, meta)
+        det = get_plugin("detector", self.detector_name, model=str(other))
+        with pytest.raises(PluginError, match=r"\[99\]"):
+            det.setup(BopDataset(root).split("test"))
+
+    def test_torch_runtime_gives_the_same_detections(self, model_dir, frames):
+        onnx = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0)
+        torch_ = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0,
+                            runtime="torch")
+        for frame in frames:
+            a, b = onnx.detect(frame), torch_.detect(frame)
+            assert len(a) == len(b)
+            for da, db in zip(a, b):
+                assert da.obj_id == db.obj_id and abs(da.score - db.score) < 1e-3
+                assert np.abs(np.subtract(da.bbox_xywh, db.bbox_xywh)).max() < 1.0
+                inter, union = (da.mask & db.mask).sum(), (da.mask | db.mask).sum()
+                assert inter / union > 0.95
+
+    def test_bad_parameters(self):
+        with pytest.raises(PluginError, match="runtime"):
+            get_plugin("detector", self.detector_name, runtime="tensorrt")
+        with pytest.raises(PluginError, match="score_threshold"):
+            get_plugin("detector", self.detector_name, score_threshold=2.0)

@@ -1,0 +1,100 @@
+"""The precomputed detector: contract, file formats BOP publishes, path resolution, errors."""
+import json
+
+import numpy as np
+import pytest
+
+from posekit import get_plugin
+from posekit.datasets.writer import BopWriter, GtWrite
+from posekit.datasets import BopDataset
+from posekit.detections_io import mask_to_rle, write_detections
+from posekit.errors import DatasetError
+from posekit.plugins.detectors.precomputed import PrecomputedDetector
+from posekit.testing import DetectorContract, box_model, box_scene_frame
+from posekit.types import Detection, Pose
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return box_scene_frame()
+
+
+@pytest.fixture(scope="module")
+def det_file(tmp_path_factory, scene):
+    frame, mask = scene
+    path = tmp_path_factory.mktemp("dets") / "dets.json"
+    write_detections(path, {frame.key: [Detection.from_mask(1, 0.8, mask)]}, {frame.key: 0.05})
+    return path
+
+
+class TestPrecomputedContract(DetectorContract):
+    @pytest.fixture
+    def detector(self, det_file):
+        return get_plugin("detector", "precomputed", path=str(det_file))
+
+
+def test_returns_the_file_detections(det_file, scene):
+    frame, mask = scene
+    det = PrecomputedDetector(path=str(det_file))
+    (d,) = det.detect(frame)
+    assert d.obj_id == 1 and d.score == 0.8
+    np.testing.assert_array_equal(d.mask, mask)
+    assert det.times == {frame.key: 0.05}
+    other = type(frame)(3, 4, frame.camera, frame.rgb, frame.depth)
+    assert det.detect(other) == []
+
+
+def test_bop_style_file_with_both_rle_forms_and_clipped_scores(tmp_path, scene):
+    frame, mask = scene
+    # Uncompressed RLE: column-major run lengths, written here with numpy.
+    flat = mask.T.ravel().astype(np.int8)
+    change = np.flatnonzero(np.diff(flat)) + 1
+    runs = np.diff(np.concatenate([[0], change, [flat.size]])).tolist()
+    if flat[0]:
+        runs = [0] + runs
+    h, w = mask.shape
+    entries = [
+        {"scene_id": 0, "image_id": 0, "category_id": 1, "score": 1.003, "bbox": [0, 0, 1, 1],
+         "segmentation": mask_to_rle(mask), "time": 0.2},
+        {"scene_id": 0, "image_id": 0, "category_id": 1, "score": -0.002, "bbox": [0, 0, 1, 1],
+         "segmentation": {"size": [h, w], "counts": runs}, "time": 0.2},
+    ]
+    path = tmp_path / "bop.json"
+    path.write_text(json.dumps(entries))
+    a, b = PrecomputedDetector(path=str(path)).detect(frame)
+    assert (a.score, b.score) == (1.0, 0.0)
+    np.testing.assert_array_equal(a.mask, mask)
+    np.testing.assert_array_equal(b.mask, mask)
+    assert len(PrecomputedDetector(path=str(path), min_score=0.5).detect(frame)) == 1
+
+
+def test_setup_resolves_placeholders_and_dataset_relative_path(tmp_path, scene):
+    frame, mask = scene
+    root = tmp_path / "mini"
+    writer = BopWriter(root)
+    writer.write_models({1: box_model(1).mesh})
+    with writer.scene("test", 0) as sw:
+        sw.add_image(0, frame.rgb, frame.depth, frame.camera, 1.0,
+                     [GtWrite(1, Pose(np.eye(3), np.array([0, 0, 500.0])), mask, mask)])
+    split = BopDataset(root).split("test")
+    write_detections(root / "detections" / "cnos_mini-test.json", {(0, 0): [Detection.from_mask(1, 0.6, mask)]})
+    det = PrecomputedDetector(path="detections/cnos_{dataset}-{split}.json")
+    det.setup(split)
+    assert det.resolve_path(split) == root / "detections" / "cnos_mini-test.json"
+    assert [d.score for d in det.detect(frame)] == [0.6]
+
+
+def test_errors_name_file_and_entry(tmp_path, scene):
+    frame, _ = scene
+    with pytest.raises(DatasetError, match="not found"):
+        PrecomputedDetector(path=str(tmp_path / "missing.json")).detect(frame)
+    with pytest.raises(DatasetError, match="'path'"):
+        PrecomputedDetector().detect(frame)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{"scene_id": 0, "image_id": 0, "category_id": 1, "score": 0.5}]))
+    with pytest.raises(DatasetError, match=r"bad.json: entry 0: missing key 'segmentation'"):
+        PrecomputedDetector(path=str(bad)).detect(frame)
+    small = tmp_path / "small.json"
+    write_detections(small, {frame.key: [Detection.from_mask(1, 0.5, np.ones((4, 5), bool))]})
+    with pytest.raises(DatasetError, match=r"small.json: entry 0: mask is 5x4"):
+        PrecomputedDetector(path=str(small)).detect(frame)

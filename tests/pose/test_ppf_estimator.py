@@ -1,0 +1,119 @@
+"""PPF estimators on rendered scenes with known poses."""
+import numpy as np
+import pytest
+
+from posekit.datasets import symmetry_transforms
+from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked
+from posekit.testing import PoseEstimatorContract
+from posekit.types import Detection, Pose
+from tests.pose.conftest import CAM, cylinder_mesh, object_model, plate, render_scene, rot, ycb_mesh
+
+DRILL_POSES = [
+    Pose(rot([1, 0.3, 0.2], 40), np.array([20.0, -15.0, 650.0])),
+    Pose(rot([0.2, 1, -0.5], 130), np.array([-30.0, 10.0, 780.0])),
+]
+
+
+def mssd(est: Pose, gt: Pose, vertices, syms) -> float:
+    """Maximum symmetric surface distance, by brute force (independent of posekit.metrics)."""
+    v = vertices.astype(np.float64)
+    pe = est.apply(v)
+    best = np.inf
+    for S in syms:
+        pg = gt.apply(v @ S[:3, :3].T + S[:3, 3])
+        best = min(best, np.linalg.norm(pe - pg, axis=1).max())
+    return best
+
+
+def table_scene(mesh, pose, diameter, extra=(), noise=0.0, seed=0):
+    table = Pose(np.eye(3), np.array([0.0, 0.0, pose.t[2] + 0.6 * diameter + 5.0]))
+    return render_scene([(mesh, pose), (plate(), table), *extra], noise_sigma=noise, seed=seed)
+
+
+@pytest.mark.parametrize("pose", DRILL_POSES)
+def test_masked_recovers_known_pose_noise_free(pose):
+    mesh = ycb_mesh()
+    model = object_model(1, mesh)
+    frame, inst = table_scene(mesh, pose, model.diameter)
+    det = Detection.from_mask(1, 1.0, inst == 0)
+    (hyp,) = PPFMasked().estimate(frame, [det], {1: model})
+    assert hyp.detection is det
+    assert hyp.pose.rotation_error_deg(pose) < 2.0
+    assert hyp.pose.translation_error(pose) < 2.0
+    assert hyp.score > 0.3
+
+
+def test_full_scene_finds_the_object_among_clutter():
+    mesh, pose = ycb_mesh(), DRILL_POSES[0]
+    model = object_model(1, mesh)
+    box = (plate(120.0, 60.0), Pose(rot([1, 1, 0], 25), np.array([150.0, 80.0, 700.0])))
+    frame, _ = table_scene(mesh, pose, model.diameter, extra=[box])
+    hyps = PPFFull(ref_stride=8).estimate(frame, None, {1: model})
+    assert 1 <= len(hyps) <= 5
+    best = max(hyps, key=lambda h: h.score)
+    assert best.pose.rotation_error_deg(pose) < 2.0 and best.pose.translation_error(pose) < 2.0
+
+
+def test_noise_and_half_occlusion_within_bop_mssd():
+    mesh, pose = ycb_mesh(), DRILL_POSES[0]
+    model = object_model(1, mesh)
+    alone, inst_alone = table_scene(mesh, pose, model.diameter)
+    full_area = (inst_alone == 0).sum()
+    # An occluding panel in front of the left half of the object.
+    ys, xs = np.nonzero(inst_alone == 0)
+    u_mid = np.median(xs)
+    z = pose.t[2] - 0.6 * model.diameter
+    x_mid = (u_mid - CAM.cx) / CAM.fx * z
+    panel = (plate(400.0, 4.0), Pose(np.eye(3), np.array([x_mid - 200.0, 0.0, z])))
+    frame, inst = table_scene(mesh, pose, model.diameter, extra=[panel], noise=3.0, seed=1)
+    visible = inst == 0
+    assert 0.35 < visible.sum() / full_area < 0.65
+    (hyp,) = PPFMasked().estimate(frame, [Detection.from_mask(1, 1.0, visible)], {1: model})
+    assert mssd(hyp.pose, pose, mesh.vertices, model.symmetries) < 0.1 * model.diameter
+
+
+def test_symmetric_object_recovered_up_to_its_symmetry():
+    mesh = cylinder_mesh()
+    syms = symmetry_transforms({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+                                "symmetries_discrete": [np.diag([1.0, -1, -1, 1]).ravel().tolist()]}, np.radians(2.5))
+    model = object_model(1, mesh, symmetries=syms, geometric=syms)
+    pose = Pose(rot([1, 0.5, 0], 60), np.array([10.0, 5.0, 600.0]))
+    frame, inst = table_scene(mesh, pose, model.diameter)
+    (hyp,) = PPFMasked().estimate(frame, [Detection.from_mask(1, 1.0, inst == 0)], {1: model})
+    assert mssd(hyp.pose, pose, mesh.vertices, syms) < 0.03 * model.diameter
+    # The symmetry axis (model z) must match even though the angle about it is arbitrary.
+    axis_err = np.degrees(np.arccos(abs(hyp.pose.R[:, 2] @ pose.R[:, 2])))
+    assert axis_err < 2.0
+
+
+def test_no_hypothesis_without_evidence():
+    mesh, pose = ycb_mesh(), DRILL_POSES[0]
+    model = object_model(1, mesh)
+    frame, inst = table_scene(mesh, pose, model.diameter)
+    est = PPFMasked()
+    empty = Detection.from_mask(1, 1.0, np.zeros_like(inst, dtype=bool))
+    assert est.estimate(frame, [empty], {1: model}) == []
+    # A mask over pixels with no depth at all.
+    no_depth = frame.depth == 0
+    no_depth[:, :] = False
+    no_depth[:20, :20] = True
+    blank = type(frame)(0, 0, CAM, frame.rgb, np.where(no_depth, 0, frame.depth).astype(np.float32))
+    assert est.estimate(blank, [Detection.from_mask(1, 1.0, no_depth)], {1: model}) == []
+    # The object is absent: only the table and a box. Anything returned must score low.
+    table = Pose(np.eye(3), np.array([0.0, 0.0, 800.0]))
+    box = (plate(90.0, 50.0), Pose(rot([1, 0, 0], 30), np.array([0.0, 0.0, 700.0])))
+    scene, _ = render_scene([(plate(), table), box])
+    hyps = PPFFull(ref_stride=8).estimate(scene, None, {1: model})
+    assert all(h.score < 0.3 for h in hyps)
+
+
+class TestMaskedContract(PoseEstimatorContract):
+    @pytest.fixture
+    def estimator(self):
+        return PPFMasked()
+
+
+class TestFullContract(PoseEstimatorContract):
+    @pytest.fixture
+    def estimator(self):
+        return PPFFull(ref_stride=10)

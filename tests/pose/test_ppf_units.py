@@ -1,0 +1,129 @@
+"""Unit tests of the PPF building blocks, values worked out by hand."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from posekit.plugins.pose.ppf.clustering import cluster_poses, symmetric_distance
+from posekit.plugins.pose.ppf.geometry import (align_to_x, angle_between, matrix_to_quaternion,
+                                               quaternion_to_matrix, rot_x)
+from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, alpha_angle, quantise_features, voxel_downsample
+from posekit.plugins.pose.ppf.scene import organised_cloud
+from posekit.plugins.pose.ppf.voting import _expand_ranges, vote
+from tests.pose.conftest import CAM, object_model, rot, ycb_mesh
+
+
+def test_angle_between_is_robust_at_0_and_pi():
+    a = torch.tensor([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]])
+    b = torch.tensor([[1.0, 1e-8, 0], [-1.0, 1e-8, 0], [0.0, 2.0, 0]])
+    got = angle_between(a, b)
+    assert got.tolist() == pytest.approx([0.0, math.pi, math.pi / 2], abs=1e-6)
+
+
+def test_align_to_x_maps_normals_to_x():
+    n = torch.nn.functional.normalize(torch.randn(200, 3, dtype=torch.float64), dim=1)
+    n[0] = torch.tensor([-1.0, 0, 0], dtype=torch.float64)  # antiparallel special case
+    n[1] = torch.tensor([1.0, 0, 0], dtype=torch.float64)
+    R = align_to_x(n)
+    assert torch.allclose((R @ n[..., None])[..., 0], torch.tensor([1.0, 0, 0], dtype=torch.float64).expand(200, 3), atol=1e-9)
+    assert torch.allclose(R.transpose(1, 2) @ R, torch.eye(3, dtype=torch.float64).expand(200, 3, 3), atol=1e-9)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(200, dtype=torch.float64))
+
+
+def test_quaternion_roundtrip_and_rot_x():
+    R = torch.from_numpy(np.stack([rot([1, 2, 3], d) for d in (0, 10, 90, 179, 180)]))
+    assert torch.allclose(quaternion_to_matrix(matrix_to_quaternion(R)), R, atol=1e-9)
+    assert torch.allclose(rot_x(torch.tensor(math.pi / 2)), torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]), atol=1e-7)
+
+
+def test_feature_of_a_hand_made_pair():
+    # p1 at origin with normal +z, p2 one unit along x with normal +x:
+    # |d| = 1, angle(n1, d) = 90, angle(n2, d) = 0, angle(n1, n2) = 90 degrees.
+    p1, n1 = torch.tensor([[0.0, 0, 0]]), torch.tensor([[0.0, 0, 1]])
+    p2, n2 = torch.tensor([[1.0, 0, 0]]), torch.tensor([[1.0, 0, 0]])
+    key, raw = quantise_features(p1, n1, p2, n2, dist_step=0.25, angle_step=math.radians(30), n_angle=6)
+    assert raw[0].tolist() == pytest.approx([4.0, 3.0, 0.0, 3.0], abs=1e-5)
+    assert int(key[0]) == ((4 * 6 + 3) * 6 + 0) * 6 + 3
+
+
+def test_alpha_angle_in_the_normal_frame():
+    # Reference normal +z is rotated onto +x; a partner along +y stays at angle 0 about x.
+    R = align_to_x(torch.tensor([[0.0, 0, 1]]))
+    a = alpha_angle(torch.zeros(1, 3), R, torch.tensor([[0.0, 1.0, 0.0]]))
+    b = alpha_angle(torch.zeros(1, 3), R, torch.tensor([[0.0, -1.0, 0.0]]))
+    assert abs(abs(float(a - b)) - math.pi) < 1e-6
+
+
+def test_voxel_downsample_one_point_per_cell_and_side():
+    pts = torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [1.5, 0.1, 0.1], [0.15, 0.15, 0.15]])
+    nrm = torch.tensor([[0.0, 0, 1], [0.0, 0, 1], [0.0, 0, 1], [0.0, 0, -1]])
+    p, n = voxel_downsample(pts, nrm, 1.0)
+    assert len(p) == 3  # two cells, and the opposite-facing point in the first cell kept apart
+    assert sorted(n[:, 2].tolist()) == [-1.0, 1.0, 1.0]
+
+
+def test_expand_ranges():
+    out = _expand_ranges(torch.tensor([5, 0, 10]), torch.tensor([2, 1, 3]))
+    assert out.tolist() == [5, 6, 0, 10, 11, 12]
+
+
+def test_table_lists_every_model_pair_under_its_key():
+    model = object_model(1, ycb_mesh())
+    ppm = PPFModel.build(model, PPFParams(), use_cache=False)
+    n = len(ppm.points)
+    assert int(ppm.offsets[-1]) == len(ppm.entry_code) == n * (n - 1)  # all ordered pairs
+    rng = np.random.default_rng(0)
+    for i, j in rng.integers(0, n, size=(20, 2)):
+        if i == j:
+            continue
+        key, _ = quantise_features(ppm.points[i:i + 1], ppm.normals[i:i + 1], ppm.points[j:j + 1],
+                                   ppm.normals[j:j + 1], ppm.dist_step, ppm.angle_step, ppm.n_angle)
+        bucket = ppm.entry_code[ppm.offsets[key]:ppm.offsets[key + 1]] // (2 * ppm.params.alpha_bins)
+        assert i in bucket.tolist()
+
+
+def test_model_cache_roundtrip(tmp_path, monkeypatch):
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+    model = object_model(1, ycb_mesh())
+    a = PPFModel.build(model, PPFParams())
+    files = list((tmp_path / "ppf").iterdir())
+    assert len(files) == 1
+    b = PPFModel.build(model, PPFParams())
+    assert torch.equal(a.entry_code, b.entry_code) and torch.equal(a.offsets, b.offsets)
+    PPFModel.build(model, PPFParams(angle_step_deg=15.0))
+    assert len(list((tmp_path / "ppf").iterdir())) == 2  # keyed by parameters
+
+
+def test_voting_on_the_model_itself_peaks_at_identity():
+    model = object_model(1, ycb_mesh())
+    ppm = PPFModel.build(model, PPFParams(), use_cache=False)
+    refs = torch.arange(0, len(ppm.points), 25)
+    R, t, votes = vote(ppm, ppm.points, ppm.normals, refs, peaks_per_ref=1)
+    best = torch.argsort(votes, descending=True)[:10]
+    ang, dist, _ = symmetric_distance(torch.eye(3), torch.zeros(3), R[best], t[best], torch.eye(4)[None])
+    assert (torch.rad2deg(ang) < 12.0).all() and (dist < 0.05 * model.diameter).all()
+
+
+def test_clustering_merges_symmetric_equivalents():
+    # Two poses that differ by the object's 180-degree symmetry about z are one cluster.
+    S = torch.eye(4).repeat(2, 1, 1)
+    S[1, :3, :3] = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
+    R0 = torch.from_numpy(rot([0, 1, 1], 30)).float()
+    R = torch.stack([R0, R0 @ S[1, :3, :3], torch.from_numpy(rot([1, 0, 0], 90)).float() @ R0])
+    t = torch.tensor([[0.0, 0, 500], [1.0, 0, 500], [0.0, 0, 500]])
+    clusters = cluster_poses(R, t, torch.tensor([5.0, 4.0, 3.0]), S, dist_thresh=10.0, angle_thresh_deg=15.0)
+    assert [c.size for c in clusters] == [2, 1]
+    assert clusters[0].votes == 9.0 and torch.allclose(clusters[0].R, R0, atol=1e-5)
+
+
+def test_organised_normals_of_a_tilted_plane():
+    # Plane z = 600 + 0.5 x in front of the camera: normal (0.5, 0, -1)/|.| towards the camera.
+    v, u = np.mgrid[0:CAM.height, 0:CAM.width].astype(np.float64)
+    xr = (u - CAM.cx) / CAM.fx
+    depth = 600.0 / (1.0 - 0.5 * xr)
+    cloud = organised_cloud(torch.from_numpy(depth).float(), CAM)
+    n = cloud.normals[cloud.valid]
+    expected = torch.tensor([0.5, 0.0, -1.0]) / math.sqrt(1.25)
+    assert cloud.valid.float().mean() > 0.95
+    assert torch.allclose(n.mean(0), expected, atol=1e-3)

@@ -1,0 +1,33 @@
+"""FPN levels and anchors chosen from the instance sizes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posekit.training.anchors import box_sizes, plan_anchors
+
+
+def test_box_sizes():
+    np.testing.assert_allclose(box_sizes(np.array([[0, 0, 4, 9], [10, 10, 12, 10]])), [6.0, 0.0])
+
+
+def test_levels_cover_the_size_range():
+    sizes = np.linspace(30, 150, 1001)
+    plan = plan_anchors(sizes, "maskrcnn")
+    # p2 = 32.4 px: log2(32.4 / 4) = 3.02 -> P3; p98 = 147.6 px needs a largest anchor >= 147.6:
+    # P4's is 4 * 16 * 2^(2/3) = 101.6, P5's 203.2 -> P5.
+    assert plan.levels == (3, 4, 5)
+    np.testing.assert_allclose(plan.sizes[0], [32.0, 32 * 2 ** (1 / 3), 32 * 2 ** (2 / 3)], rtol=1e-4)
+    np.testing.assert_allclose(plan.sizes[-1][0], 128.0)
+    assert plan.size_range == pytest.approx((32.4, 147.6), abs=0.01)
+
+
+def test_levels_clamped_per_detector():
+    assert plan_anchors(np.full(10, 3.0), "maskrcnn").levels == (2,)
+    assert plan_anchors(np.linspace(700, 900, 10), "maskrcnn").levels == (5, 6)
+    assert plan_anchors(np.linspace(700, 900, 10), "retinamask").levels == (5, 6, 7)
+
+
+def test_no_sizes_gives_the_default_range():
+    assert plan_anchors(np.zeros(0), "retinamask").levels == (3, 4, 5, 6)
+    assert plan_anchors(np.zeros(0), "retinamask").as_dict()["aspect_ratios"] == [0.5, 1.0, 2.0]

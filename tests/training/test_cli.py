@@ -1,0 +1,70 @@
+"""`posekit train-detector` and `posekit detect` end to end on the tiny dataset."""
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from posekit.cli import cli, main
+from posekit.datasets import BopDataset
+from posekit.detections_io import read_detections
+
+
+def run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def cli_model(tmp_path_factory):
+    from .fixtures import tiny_dataset
+
+    root = tiny_dataset(tmp_path_factory.getbasetemp())
+    work = tmp_path_factory.mktemp("cli")
+    res = run("train-detector", "--dataset", root, "--detector", "maskrcnn", "--quick", "--input-size", 128, 96,
+              "--images", 12, "--epochs", 1, "--batch-size", 4, "--threads", 1, "--crops", "train_pbr",
+              "--out", work / "model", "--store", work / "store", "--quiet")
+    assert res.exit_code == 0, res.output
+    return root, work, res.output
+
+
+def test_train_detector_writes_folder_and_store(cli_model):
+    root, work, output = cli_model
+    assert "best validation mask mAP@0.5" in output and "model store:" in output
+    meta = json.loads((work / "model" / "meta.json").read_text())
+    assert meta["setting"] == "custom" and meta["config"]["images"] == 12 and meta["backbone"] == "tiny"
+    assert (work / "store" / "tiny" / "maskrcnn" / "cutpaste" / "model.onnx").is_file()
+
+
+def test_detect_writes_bop_detections_and_scores(cli_model, tmp_path):
+    root, work, _ = cli_model
+    out = tmp_path / "dets.json"
+    res = run("detect", "--dataset", root, "--split", "test", "--detector", "maskrcnn", "--model",
+              work / "model", "--score-threshold", 0.0, "--out", out, "--limit", 2, "--quiet")
+    assert res.exit_code == 0, res.output
+    assert "mask mAP@0.5" in res.output and "box mAP@0.5" in res.output
+    dets, times = read_detections(out)
+    keys = BopDataset(root).split("test").target_keys()[:2]
+    # BOP's format has entries only for images with detections.
+    assert "in 2 images" in res.output and set(times) <= set(keys) and all(t > 0 for t in times.values())
+    raw = json.loads(out.read_text())
+    assert raw and {"scene_id", "image_id", "category_id", "score", "bbox", "segmentation", "time"} <= set(raw[0])
+    assert {d.obj_id for v in dets.values() for d in v} <= {1, 2}
+    assert all(d.mask.shape == (96, 128) for v in dets.values() for d in v)
+
+
+def test_detect_uses_the_store_by_default(cli_model, tmp_path):
+    root, work, _ = cli_model
+    res = run("detect", "--dataset", root, "--detector", "maskrcnn", "--store", work / "store",
+              "--runtime", "torch", "--out", tmp_path / "d.json", "--limit", 1, "--quiet")
+    assert res.exit_code == 0, res.output
+    assert "in 1 images" in res.output
+
+
+def test_detect_without_a_trained_model_is_a_clear_error(tiny_root, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("POSEKIT_STORE", str(tmp_path / "empty"))
+    with pytest.raises(SystemExit) as info:
+        main(["detect", "--dataset", str(tiny_root), "--detector", "maskrcnn", "--out", str(tmp_path / "d.json")])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "posekit train-detector" in err and "Traceback" not in err

@@ -1,0 +1,57 @@
+"""Training settings: presets, overrides, validation, digests, learning-rate schedule."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from posekit.errors import TrainingError
+from posekit.training.config import TrainConfig, lr_at
+
+
+def test_presets():
+    quick = TrainConfig.preset("quick", "maskrcnn")
+    assert (quick.setting, quick.backbone, quick.input_size, quick.images) == ("quick", "tiny", (320, 240), 600)
+    full = TrainConfig.preset("full", "retinamask", "cutpaste+pbr")
+    assert (full.backbone, full.input_size, full.images, full.max_objects) == ("resnet18", (512, 384), 10000, 20)
+    assert (full.momentum, full.weight_decay) == (0.9, 1e-5)
+    assert TrainConfig.preset("full", "maskrcnn", device="cuda").backbone == "resnet50"
+
+
+def test_overrides_make_a_custom_setting():
+    assert TrainConfig.preset("quick", "maskrcnn", lr=0.05).setting == "custom"
+    assert TrainConfig.preset("quick", "maskrcnn", lr=None, threads=1).setting == "quick"
+    assert TrainConfig.preset("quick", "maskrcnn", input_size=[320, 240]).setting == "quick"
+    with pytest.raises(TrainingError, match="unknown training setting"):
+        TrainConfig.preset("medium", "maskrcnn")
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("detector", "yolo", "maskrcnn, retinamask"), ("trainset", "pbr", "cutpaste"), ("images", 3, "at least 10"),
+    ("max_objects", 0, "1 to 100"), ("lr", 0.0, "positive"), ("input_size", (16, 16), ">= 32"),
+    ("backbone", "vgg", "resnet50"), ("crops", "web", "render"),
+])
+def test_invalid_settings_name_the_setting(field, value, match):
+    args = {"detector": "maskrcnn", field: value}
+    with pytest.raises(TrainingError, match=match) as info:
+        TrainConfig(**args)
+    assert field in str(info.value)
+
+
+def test_digest_and_round_trip():
+    a = TrainConfig.preset("quick", "maskrcnn")
+    assert a.digest() == TrainConfig.preset("quick", "maskrcnn", threads=1).digest()
+    assert a.digest() != TrainConfig.preset("quick", "maskrcnn", lr=0.03).digest()
+    assert TrainConfig.from_dict(a.to_dict()) == a
+    assert a.resolved_norm == "gn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
+
+
+def test_learning_rate_schedule():
+    cfg = TrainConfig("maskrcnn", lr=0.1, warmup_iters=10)
+    assert lr_at(0, 100, cfg) == pytest.approx(0.001)
+    assert lr_at(5, 100, cfg) == pytest.approx(0.1 * (0.01 + 0.99 * 0.5))
+    assert lr_at(10, 100, cfg) == pytest.approx(0.1)
+    assert lr_at(55, 100, cfg) == pytest.approx(0.1 * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * 0.5))))
+    assert lr_at(100, 100, cfg) == pytest.approx(0.001)
+    # A warmup longer than a quarter of the run is shortened.
+    assert lr_at(25, 100, TrainConfig("maskrcnn", lr=0.1, warmup_iters=1000)) == pytest.approx(0.1)

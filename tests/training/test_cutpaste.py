@@ -1,0 +1,154 @@
+"""Cut-and-paste images: exact masks, occlusion, limits, determinism, backgrounds, crop sources."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from posekit.datasets import BopDataset
+from posekit.errors import TrainingError
+from posekit.training.cutpaste import (
+    BackgroundSource,
+    Crop,
+    CutPasteGenerator,
+    Placement,
+    Sample,
+    compose,
+    crops_from_split,
+    procedural_background,
+    render_crops,
+)
+
+W, H = 96, 64
+
+
+def square(obj_id: int, size: int, colour) -> Crop:
+    return Crop(obj_id, np.full((size, size, 3), colour, np.uint8), np.ones((size, size), bool), W)
+
+
+def disc(obj_id: int, radius: int, colour) -> Crop:
+    v, u = np.mgrid[0: 2 * radius + 1, 0: 2 * radius + 1]
+    mask = (u - radius) ** 2 + (v - radius) ** 2 <= radius**2
+    # The surround has the object's colour too, as render_crops fills it (bilinear warping mixes it in).
+    return Crop(obj_id, np.full(mask.shape + (3,), colour, np.uint8), mask, W)
+
+
+def test_masks_are_exactly_the_pasted_pixels():
+    bg = np.zeros((H, W, 3), np.uint8)
+    crops = [square(1, 16, (255, 0, 0)), square(2, 12, (0, 255, 0)), disc(3, 9, (0, 0, 255))]
+    placements = [Placement(crops[0], (20.0, 20.0), 1.3, 37.0), Placement(crops[1], (60.0, 30.0), 0.8, 80.0),
+                  Placement(crops[2], (75.0, 45.0), 1.0, 10.0)]
+    s = compose(bg, placements)
+    assert list(s.obj_ids) == [1, 2, 3]
+    masks = s.masks
+    for mask, colour in zip(masks, [(255, 0, 0), (0, 255, 0), (0, 0, 255)]):
+        assert mask.sum() > 50
+        np.testing.assert_array_equal(s.image[mask], np.broadcast_to(colour, (int(mask.sum()), 3)))
+    untouched = ~masks.any(0)
+    assert (s.image[untouched] == 0).all()
+    # The rotated square covers about (16 * 1.3)^2 pixels.
+    assert abs(masks[0].sum() - (16 * 1.3) ** 2) < 0.1 * (16 * 1.3) ** 2
+
+
+def test_later_pastes_occlude_earlier_ones():
+    bg = np.full((H, W, 3), 7, np.uint8)
+    a, b = square(1, 20, (200, 0, 0)), square(2, 20, (0, 200, 0))
+    # Unrotated 20 x 20 squares, the second shifted 10 px right: it hides half of the first.
+    s = compose(bg, [Placement(a, (30.5, 30.5), 1.0, 0.0), Placement(b, (40.5, 30.5), 1.0, 0.0)])
+    m = s.masks
+    assert m[0].sum() == 200 and m[1].sum() == 400
+    assert not (m[0] & m[1]).any()
+    np.testing.assert_array_equal(s.boxes(), [[21, 21, 31, 41], [31, 21, 51, 41]])
+
+
+def test_mostly_hidden_instances_are_dropped():
+    bg = np.zeros((H, W, 3), np.uint8)
+    a, b = square(1, 10, (200, 0, 0)), square(2, 20, (0, 200, 0))
+    s = compose(bg, [Placement(a, (30.5, 30.5), 1.0, 0.0), Placement(b, (38.5, 30.5), 1.0, 0.0)])
+    # Square 1 keeps a 3 x 10 strip (30 % of its pixels): kept at min_visible 0.25, dropped at 0.5.
+    assert list(s.obj_ids) == [1, 2] and s.masks[0].sum() == 30
+    s = compose(bg, [Placement(a, (30.5, 30.5), 1.0, 0.0), Placement(b, (38.5, 30.5), 1.0, 0.0)], min_visible=0.5)
+    assert list(s.obj_ids) == [2]
+    assert (s.instance_map >= -1).all() and s.instance_map.max() == 0
+
+
+def test_crop_outside_the_image_is_skipped():
+    s = compose(np.zeros((H, W, 3), np.uint8), [Placement(square(1, 8, (9, 9, 9)), (500.0, 500.0), 1.0, 0.0)])
+    assert len(s.obj_ids) == 0 and (s.instance_map == -1).all()
+
+
+def test_generator_is_deterministic_and_pastes_at_most_max_objects():
+    crops = [square(1, 10, (250, 10, 10)), disc(2, 6, (10, 250, 10))]
+    gen = CutPasteGenerator(crops, (W, H), max_objects=20, seed=3)
+    a, b = gen(5), gen(5)
+    np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(a.instance_map, b.instance_map)
+    assert not np.array_equal(gen(6).image, a.image)
+    assert not np.array_equal(CutPasteGenerator(crops, (W, H), 20, seed=4)(5).image, a.image)
+    counts = [len(gen.placements(np.random.default_rng(i))) for i in range(200)]
+    assert max(counts) == 20 and min(counts) >= 1
+    assert all(len(gen(i).obj_ids) <= 20 for i in range(20))
+    assert {int(o) for i in range(20) for o in gen(i).obj_ids} == {1, 2}
+
+
+def test_generator_needs_crops():
+    with pytest.raises(TrainingError, match="crops"):
+        CutPasteGenerator([], (W, H))
+
+
+def test_procedural_backgrounds_vary_and_have_the_size():
+    imgs = [procedural_background(np.random.default_rng(i), W, H) for i in range(6)]
+    assert all(i.shape == (H, W, 3) and i.dtype == np.uint8 for i in imgs)
+    assert len({i.tobytes() for i in imgs}) == 6
+    np.testing.assert_array_equal(procedural_background(np.random.default_rng(2), W, H), imgs[2])
+
+
+def test_background_folder(tmp_path):
+    img = np.zeros((50, 200, 3), np.uint8)
+    img[:, :100] = (0, 0, 255)  # BGR red on the left half
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    out = BackgroundSource(tmp_path)(np.random.default_rng(0), W, H)
+    assert out.shape == (H, W, 3)
+    assert set(np.unique(out[..., 1])) <= set(range(0, 3))  # only red and black, never green
+    with pytest.raises(TrainingError, match="not found"):
+        BackgroundSource(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(TrainingError, match="no images"):
+        BackgroundSource(tmp_path / "empty")
+
+
+def test_sample_masks_and_boxes():
+    ids = np.full((5, 6), -1, np.int16)
+    ids[1:3, 2:5] = 0
+    ids[4, 0] = 1
+    s = Sample(np.zeros((5, 6, 3), np.uint8), ids, np.array([7, 9]))
+    assert s.masks.shape == (2, 5, 6) and s.masks[0].sum() == 6 and s.masks[1].sum() == 1
+    np.testing.assert_array_equal(s.boxes(), [[2, 1, 5, 3], [0, 4, 1, 5]])
+
+
+def test_crops_from_split_match_the_gt_masks(tiny_root):
+    split = BopDataset(tiny_root).split("train_pbr")
+    crops = crops_from_split(split, [1, 2], per_object=3, min_visib=0.0, min_pixels=10)
+    assert {c.obj_id for c in crops} == {1, 2}
+    assert all(c.source_width == 128 and c.rgb.shape[:2] == c.mask.shape for c in crops)
+    c = crops[0]
+    # Every crop is some GT instance's visible mask inside its box.
+    found = False
+    for sid, im in split.image_keys():
+        for g in split.gt(sid, im):
+            x, y, w, h = (int(v) for v in g.bbox_visib)
+            m = split.mask(sid, im, g.gt_index)[y: y + h, x: x + w]
+            if m.shape == c.mask.shape and (m == c.mask).all():
+                found = True
+                np.testing.assert_array_equal(split.frame(sid, im).rgb[y: y + h, x: x + w], c.rgb)
+    assert found
+
+
+def test_render_crops(tiny_root):
+    ds = BopDataset(tiny_root)
+    crops = render_crops(ds.models(), ds.default_camera, [2], 3, seed=1)
+    assert len(crops) == 3 and all(c.obj_id == 2 and c.mask.any() for c in crops)
+    assert all(c.mask.shape == c.rgb.shape[:2] for c in crops)
+    # Tight crops: the mask touches all four borders.
+    for c in crops:
+        assert c.mask[0].any() and c.mask[-1].any() and c.mask[:, 0].any() and c.mask[:, -1].any()

@@ -1,0 +1,144 @@
+"""The networks: specs, pyramid levels, pretrained loading, RetinaMask's mask sampling, ONNX export."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from posekit.errors import PluginError
+from posekit.training.export import InferenceGraph, export_onnx
+from posekit.training.models import ModelSpec, build_backbone, build_model, load_pretrained
+from posekit.training.retinamask import jitter_boxes
+from posekit.training.runtime import paste_masks
+
+SMALL = dict(backbone="tiny", input_size=(96, 64), fpn_channels=16, light_heads=True, box_batch=16, mask_batch=4,
+             rpn_post_nms_train=50, rpn_post_nms_test=50)
+
+
+def test_spec_validation_and_round_trip():
+    spec = ModelSpec("retinamask", 3, levels=(3, 4, 5, 6, 7), **SMALL)
+    assert ModelSpec.from_dict(spec.to_dict()) == spec
+    assert spec.backbone_levels == (3, 4, 5) and len(spec.anchor_sizes) == 5
+    with pytest.raises(PluginError, match="up to P6"):
+        ModelSpec("maskrcnn", 3, levels=(5, 6, 7))
+    with pytest.raises(PluginError, match="consecutive"):
+        ModelSpec("maskrcnn", 3, levels=(2, 4))
+    with pytest.raises(PluginError, match="backbone"):
+        ModelSpec("maskrcnn", 3, backbone="vgg16")
+
+
+@pytest.mark.parametrize("detector,levels,names", [
+    ("maskrcnn", (3, 4, 5, 6), ["3", "4", "5", "p6"]),
+    ("retinamask", (2, 3, 4, 5, 6, 7), ["2", "3", "4", "5", "p6", "p7"]),
+    ("maskrcnn", (2, 3), ["2", "3"]),
+])
+def test_backbone_has_exactly_the_planned_levels(detector, levels, names):
+    spec = ModelSpec(detector, 2, levels=levels, **SMALL)
+    feats = build_backbone(spec).eval()(torch.zeros(1, 3, 64, 96))
+    assert list(feats) == names
+    for lv, f in zip(levels, feats.values()):
+        assert f.shape[1] == 16 and f.shape[-1] == int(np.ceil(96 / 2**lv))
+
+
+def test_gray_network_and_pretrained_resnet(tmp_path):
+    import torchvision
+
+    state = torchvision.models.resnet18(weights=None).state_dict()
+    path = tmp_path / "resnet18.pth"
+    torch.save(state, path)
+    spec = ModelSpec("maskrcnn", 2, backbone="resnet18", in_channels=1, norm="frozen_bn", input_size=(96, 64),
+                     levels=(3, 4, 5))
+    model = build_model(spec)
+    loaded, total = load_pretrained(model, path)
+    body = model.backbone.body.state_dict()
+    # Every tensor of conv1..layer4 (not fc: the detector body stops after layer4).
+    assert loaded == len([k for k in state if not k.startswith("fc.") and k in body])
+    np.testing.assert_allclose(body["conv1.weight"].numpy(), state["conv1.weight"].sum(1, keepdim=True).numpy(),
+                               rtol=1e-6)
+    assert torch.equal(body["layer2.0.conv1.weight"], state["layer2.0.conv1.weight"])
+    torch.save({"nothing": torch.zeros(3)}, tmp_path / "bad.pth")
+    with pytest.raises(PluginError, match="no tensor matches"):
+        load_pretrained(model, tmp_path / "bad.pth")
+    with pytest.raises(PluginError, match="not found"):
+        load_pretrained(model, tmp_path / "missing.pth")
+
+
+def test_jittered_mask_boxes_stay_positive():
+    from torchvision.ops import box_iou
+
+    gt = torch.tensor([[10.0, 10.0, 50.0, 40.0], [0.0, 0.0, 20.0, 62.0]])
+    boxes, idx = jitter_boxes(gt, 5, 0.1, (64, 96), torch.Generator().manual_seed(0))
+    assert boxes.shape == (10, 4) and idx.tolist() == [0, 1] * 5
+    assert torch.equal(boxes[:2], gt)
+    iou = box_iou(boxes, gt)[torch.arange(10), idx]
+    assert (iou > 0.5).all() and not torch.equal(boxes[2:4], gt)
+    assert (boxes[:, 2] <= 96).all() and (boxes[:, 3] <= 64).all() and (boxes >= 0).all()
+
+
+def test_paste_masks_matches_torchvision():
+    from torchvision.models.detection.roi_heads import paste_masks_in_image
+
+    rng = np.random.default_rng(0)
+    masks = rng.random((6, 28, 28)).astype(np.float32)
+    masks[:, 8:20, 8:20] += 0.6  # a blob in the middle
+    boxes = np.array([[10, 5, 60, 40], [0, 0, 30, 30], [70, 50, 96, 64], [33.3, 12.7, 41.9, 20.2],
+                      [-5, -5, 20, 20], [50, 10, 51, 11]], np.float32)
+    ours = paste_masks(masks, boxes, 64, 96, 0.5)
+    ref = paste_masks_in_image(torch.from_numpy(masks[:, None]), torch.from_numpy(boxes), (64, 96))[:, 0] > 0.5
+    assert ours.shape == (6, 64, 96)
+    agree = (ours == ref.numpy()).mean(axis=(1, 2))
+    assert (agree > 0.998).all()
+    assert paste_masks(np.zeros((0, 28, 28)), np.zeros((0, 4)), 5, 7).shape == (0, 5, 7)
+
+
+def _with_confident_random_head(model, detector):
+    """Random weights whose scores spread out (and exceed the floor), so outputs are comparable."""
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        if detector == "retinamask":
+            head = model.head.classification_head.cls_logits
+            head.weight.copy_(torch.randn(head.weight.shape, generator=gen) * 0.05)
+            head.bias.zero_()
+        else:
+            pred = model.roi_heads.box_predictor.cls_score
+            pred.weight.copy_(torch.randn(pred.weight.shape, generator=gen) * 0.5)
+
+
+@pytest.mark.parametrize("detector", ["maskrcnn", "retinamask"])
+def test_onnx_and_torch_graphs_agree(detector, tmp_path):
+    import onnxruntime as ort
+
+    torch.manual_seed(0)
+    spec = ModelSpec(detector, 3, levels=(3, 4, 5), score_floor=0.0, max_detections=30, **SMALL)
+    model = build_model(spec).eval()
+    _with_confident_random_head(model, detector)
+    path = export_onnx(model, spec, tmp_path / "m.onnx")
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = torch.rand(1, 3, 64, 96, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        ref = [t.numpy() for t in InferenceGraph(model, spec)(x)]
+    out = session.run(None, {"image": x.numpy()})
+    assert len(ref[0]) == 30 and len(out[0]) == 30
+    order = np.argsort(-ref[2])[:20]  # the 20 best: away from the cut at 30
+    np.testing.assert_array_equal(out[1][order], ref[1][order])
+    np.testing.assert_allclose(out[2][order], ref[2][order], atol=1e-3)
+    np.testing.assert_allclose(out[0][order], ref[0][order], atol=1.0)
+    a = paste_masks(out[3][order, 0], out[0][order], 64, 96)
+    b = paste_masks(ref[3][order, 0], ref[0][order], 64, 96)
+    iou = (a & b).sum((1, 2)) / np.maximum((a | b).sum((1, 2)), 1)
+    assert (iou[(a | b).any((1, 2))] > 0.95).all()
+    # Zero detections (a blank graph output) also run.
+    blank = session.run(None, {"image": np.zeros((1, 3, 64, 96), np.float32) - 100})
+    assert blank[3].ndim == 4
+
+
+def test_auto_norm_follows_the_checkpoint(tmp_path):
+    from posekit.training.config import TrainConfig
+    from posekit.training.train import save_weights
+
+    spec = ModelSpec("maskrcnn", 2, levels=(3, 4), norm="bn", **SMALL)
+    save_weights(tmp_path / "weights.pt", build_model(spec), spec)
+    torch.save({"conv1.weight": torch.zeros(64, 3, 7, 7)}, tmp_path / "resnet.pth")
+    assert TrainConfig("maskrcnn", weights=str(tmp_path / "weights.pt")).resolved_norm == "bn"
+    assert TrainConfig("maskrcnn", weights=str(tmp_path / "resnet.pth")).resolved_norm == "frozen_bn"
+    assert TrainConfig("maskrcnn").resolved_norm == "gn"

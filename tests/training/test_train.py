@@ -1,0 +1,135 @@
+"""The training loop on a tiny dataset: outputs, metadata, store copy, resuming, data pipeline."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from posekit.datasets import BopDataset
+from posekit.errors import TrainingError
+from posekit.training.cutpaste import Sample
+from posekit.training.data import TrainingData, augment, load_pbr_sample
+from posekit.training.store import ModelStore
+
+from .fixtures import tiny_config
+
+
+def test_training_writes_a_complete_model_folder(trained, tmp_path_factory):
+    detector, folder = trained
+    meta = json.loads((folder / "meta.json").read_text())
+    assert (folder / "weights.pt").is_file() and (folder / "model.onnx").is_file()
+    assert meta["detector"] == detector and meta["dataset"] == "tiny" and meta["trainset"] == "cutpaste"
+    assert meta["obj_ids"] == [1, 2] and meta["input_size"] == [128, 96] and meta["in_channels"] == 3
+    assert meta["train_images"] == 14 and meta["val_images"] == 2
+    hist = meta["history"]
+    assert len(hist) == 1 and math.isfinite(hist[0]["loss"]) and hist[0]["loss"] > 0
+    assert 0.0 <= meta["val_map50"] <= 1.0 and meta["val_map50"] == pytest.approx(hist[0]["val_map50"], abs=1e-5)
+    assert meta["train_images_per_s"] > 0 and meta["posekit_version"]
+    assert meta["spec"]["levels"] == meta["anchors"]["levels"]
+    # The fixture trains with a store: the result was copied there.
+    store = ModelStore(tmp_path_factory.getbasetemp() / "store")
+    assert store.find("tiny", detector, "cutpaste").path == store.entry_dir("tiny", detector, "cutpaste")
+
+
+def test_rerun_resumes_a_finished_run(trained, tiny_root, tmp_path):
+    from posekit.training.train import train_detector
+
+    detector, folder = trained
+    before = json.loads((folder / "meta.json").read_text())
+    lines = []
+    result = train_detector(tiny_root, tiny_config(detector), folder, save_to_store=False, progress=False,
+                            echo=lines.append)
+    assert any("resuming" in line for line in lines)
+    assert not any(line.startswith("epoch") for line in lines)  # nothing trained again
+    assert result.meta["history"] == before["history"]
+
+
+def test_changed_settings_start_afresh(tiny_root, tmp_path):
+    from posekit.training.train import train_detector
+
+    out = tmp_path / "m"
+    train_detector(tiny_root, tiny_config("maskrcnn", images=10, max_objects=2), out, save_to_store=False,
+                   progress=False, echo=lambda *_: None)
+    lines = []
+    train_detector(tiny_root, tiny_config("maskrcnn", images=10, max_objects=2, lr=0.005), out,
+                   save_to_store=False, progress=False, echo=lines.append)
+    assert any("other settings" in line for line in lines)
+    assert sum(line.startswith("epoch") for line in lines) == 1
+
+
+def test_training_data_split_is_fixed(tiny_root):
+    ds = BopDataset(tiny_root)
+    cfg = tiny_config("maskrcnn", images=20, trainset="cutpaste+pbr")
+    a, b = TrainingData(ds, cfg, ds.obj_ids), TrainingData(ds, cfg, ds.obj_ids)
+    assert a.val_items == b.val_items and a.train_items == b.train_items
+    assert [i for i in a.val_items if i[0] == "cutpaste"] == [("cutpaste", 18), ("cutpaste", 19)]
+    pbr_val = [i for i in a.val_items if i[0] == "pbr"]
+    assert len(pbr_val) == 1 and pbr_val[0] not in a.train_items
+    assert sum(i[0] == "pbr" for i in a.train_items) == 5
+    s = a.sample(a.train_items[0])
+    assert s.image.shape == (96, 128, 3)
+
+
+def test_cutpaste_pbr_needs_train_pbr(tmp_path):
+    from tests.training.scenes import make_dataset
+
+    root = make_dataset(tmp_path / "nopbr", n_objects=1, width=64, height=48, splits={"val": 1}, per_image=1)
+    ds = BopDataset(root)
+    with pytest.raises(TrainingError, match="train_pbr"):
+        TrainingData(ds, tiny_config("maskrcnn", trainset="cutpaste+pbr", crops="val"), ds.obj_ids)
+
+
+def test_pbr_sample_matches_gt(tiny_root):
+    split = BopDataset(tiny_root).split("train_pbr")
+    s = load_pbr_sample(split, (1, 0), (128, 96))
+    gts = split.gt(1, 0)
+    assert list(s.obj_ids) == [g.obj_id for g in gts if split.mask(1, 0, g.gt_index).sum() >= 20]
+    np.testing.assert_array_equal(s.masks[0], split.mask(1, 0, 0))
+    np.testing.assert_array_equal(s.image, split.frame(1, 0).rgb)
+
+
+def test_augment_flips_image_and_masks_together():
+    ids = np.full((4, 6), -1, np.int16)
+    ids[1, 0:2] = 0
+    img = np.zeros((4, 6, 3), np.uint8)
+    img[1, 0:2] = 255
+    s = Sample(img, ids, np.array([3]))
+    outs = [augment(s, np.random.default_rng(i), 1.0) for i in range(20)]
+    flipped = [o for o in outs if (o.instance_map[1, 4:6] == 0).all()]
+    coloured = [o for o in outs if (o.instance_map == ids).all()]
+    assert flipped and coloured and len(flipped) + len(coloured) == 20
+    for o in flipped:
+        assert (o.image[1, 4:6] == 255).all() and (o.image[1, 0:4] == 0).all()
+    assert all(augment(s, np.random.default_rng(i), 0.0) is s for i in range(5))
+
+
+def test_to_tensors():
+    from posekit.training.train import to_tensors
+
+    ids = np.full((4, 6), -1, np.int16)
+    ids[1:3, 2:5] = 0
+    img = np.full((4, 6, 3), 51, np.uint8)
+    x, target = to_tensors(Sample(img, ids, np.array([7])), {7: 1}, 1, "cpu")
+    assert tuple(x.shape) == (1, 4, 6) and float(x.max()) == pytest.approx(0.2)
+    assert target["labels"].tolist() == [1] and target["boxes"].tolist() == [[2, 1, 5, 3]]
+    assert target["masks"].shape == (1, 4, 6) and int(target["masks"].sum()) == 6
+    _, empty = to_tensors(Sample(img, np.full((4, 6), -1, np.int16), np.zeros(0, np.int64)), {7: 1}, 3, "cpu")
+    assert tuple(empty["boxes"].shape) == (0, 4) and tuple(empty["masks"].shape) == (0, 4, 6)
+
+
+def test_gray_dataset_trains_a_one_channel_network(tmp_path):
+    from posekit.training.runtime import DetectorRuntime
+    from posekit.training.train import train_detector
+    from tests.training.scenes import make_dataset
+
+    root = make_dataset(tmp_path / "gray", n_objects=1, width=64, height=48, splits={"train_pbr": 3, "test": 1},
+                        per_image=2, distance_mm=300.0, gray=True)
+    cfg = tiny_config("maskrcnn", input_size=(64, 48), images=10, max_objects=2)
+    result = train_detector(root, cfg, tmp_path / "m", save_to_store=False, progress=False, echo=lambda *_: None)
+    assert result.meta["in_channels"] == 1 and result.meta["spec"]["in_channels"] == 1
+    frame = BopDataset(root).split("test").frame(1, 0)
+    for runtime in ("onnx", "torch"):
+        dets = DetectorRuntime(tmp_path / "m", runtime).detect(frame.rgb, score_threshold=0.0)
+        assert all(d.mask.shape == (48, 64) and d.obj_id == 1 for d in dets)
