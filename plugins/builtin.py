@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from posekit.hookspecs import PluginRecord, hookimpl
-from posekit.plugins.detectors._common import DEFAULTS as LEARNED_DETECTOR_DEFAULTS
+from posekit.plugins.detectors._common import MASKRCNN_DEFAULTS, RETINAMASK_DEFAULTS
 from posekit.plugins.pose.ppf.defaults import DEFAULTS_FULL, DEFAULTS_MASKED
 
 
@@ -55,12 +55,12 @@ def posekit_plugins() -> Iterator[PluginRecord]:
         kind="detector",
         factory="posekit.plugins.detectors.maskrcnn:MaskRCNNDetector",
         summary="Mask R-CNN (torchvision, FPN) trained by `posekit train-detector`; ONNX Runtime or torch",
-        defaults=LEARNED_DETECTOR_DEFAULTS,
+        defaults=MASKRCNN_DEFAULTS,
     )
     yield PluginRecord(
         name="retinamask",
         kind="detector",
         factory="posekit.plugins.detectors.retinamask:RetinaMaskDetector",
         summary="RetinaMask (RetinaNet + mask branch) trained by `posekit train-detector`; ONNX Runtime or torch",
-        defaults=LEARNED_DETECTOR_DEFAULTS,
+        defaults=RETINAMASK_DEFAULTS,
     )

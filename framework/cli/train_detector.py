@@ -15,24 +15,27 @@ _TRAINSETS = ("cutpaste", "cutpaste+pbr")
 @click.option("--detector", required=True, type=click.Choice(_DETECTORS), help="Network to train.")
 @click.option("--trainset", default="cutpaste", show_default=True, type=click.Choice(_TRAINSETS),
               help="Cut-and-paste images, optionally with the dataset's train_pbr renders.")
-@click.option("--quick", is_flag=True, help="The quick setting (small net at 320x240, 600 images): minutes on a CPU.")
+@click.option("--quick", is_flag=True, help="The quick setting (small net at 320x240, 300 images): minutes on a CPU.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Model folder to write (default: the model store's entry).")
 @click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Model store folder (default: $POSEKIT_STORE or ~/.cache/posekit/models).")
 @click.option("--no-store", is_flag=True, help="With --out: do not copy the result into the model store.")
 @click.option("--backgrounds", type=click.Path(file_okay=False, exists=True, path_type=Path),
-              help="Folder of background images (e.g. COCO); default: procedural backgrounds.")
+              help="Folder of background images (e.g. COCO); default: the dataset's train_pbr scenes with "
+                   "the objects inpainted away, and procedural images.")
 @click.option("--weights", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Pretrained checkpoint to start from (torchvision ResNet/Mask R-CNN/RetinaNet state dict).")
 @click.option("--backbone", type=click.Choice(("tiny", "resnet18", "resnet34", "resnet50")),
               help="Backbone [full: resnet50 on cuda, resnet18 on cpu; quick: tiny].")
 @click.option("--input-size", type=(int, int), metavar="W H", help="Network input size [full 512 384, quick 320 240].")
-@click.option("--images", type=int, help="Cut-and-paste images, 10%% for validation [full 10000, quick 600].")
+@click.option("--images", type=int, help="Cut-and-paste images, 10% for validation [full 10000, quick 300].")
 @click.option("--epochs", type=int, help="Most epochs (early stopping may end sooner).")
 @click.option("--patience", type=int, help="Epochs without a better validation mAP before stopping.")
-@click.option("--lr", type=float, help="Peak learning rate of SGD (momentum 0.9, L2 1e-5).")
-@click.option("--batch-size", type=int, help="Images per SGD step.")
+@click.option("--lr", type=float, help="Peak learning rate [full: SGD 0.02; quick: AdamW 0.001].")
+@click.option("--optimizer", type=click.Choice(("sgd", "adamw")),
+              help="SGD, momentum 0.9, L2 1e-5 as the paper [full]; AdamW [quick].")
+@click.option("--batch-size", type=int, help="Images per step [full 4, quick 2].")
 @click.option("--crops", type=click.Choice(("auto", "train_pbr", "val", "render")),
               help="Where object crops come from [auto: train_pbr, topped up with renders].")
 @click.option("--device", default="cpu", show_default=True, help="cpu or cuda.")
@@ -43,7 +46,8 @@ _TRAINSETS = ("cutpaste", "cutpaste+pbr")
 def command(dataset_dir: Path, detector: str, trainset: str, quick: bool, out_dir: Path | None,
             store_dir: Path | None, no_store: bool, backgrounds: Path | None, weights: Path | None,
             backbone: str | None, input_size: tuple[int, int] | None, images: int | None, epochs: int | None,
-            patience: int | None, lr: float | None, batch_size: int | None, crops: str | None, device: str,
+            patience: int | None, lr: float | None, optimizer: str | None, batch_size: int | None,
+            crops: str | None, device: str,
             seed: int | None, threads: int, fresh: bool, quiet: bool) -> None:
     """Train a detector on cut-and-paste images of a dataset's objects and store it.
 
@@ -61,6 +65,7 @@ def command(dataset_dir: Path, detector: str, trainset: str, quick: bool, out_di
         "quick" if quick else "full", detector, trainset, device=device, threads=threads,
         backgrounds=str(backgrounds) if backgrounds else None, weights=str(weights) if weights else None,
         backbone=backbone, input_size=input_size, images=images, epochs=epochs, patience=patience, lr=lr,
+        optimizer=optimizer,
         batch_size=batch_size, crops=crops, seed=seed,
     )
     store = ModelStore(store_dir)

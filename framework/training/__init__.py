@@ -15,4 +15,11 @@ from __future__ import annotations
 from .config import TrainConfig
 from .store import ModelStore, StoreEntry, load_meta, store_root
 
-__all__ = ["TrainConfig", "ModelStore", "StoreEntry", "load_meta", "store_root"]
+__all__ = ["TrainConfig", "ModelStore", "StoreEntry", "load_meta", "store_root", "train_detector"]
+
+
+def train_detector(*args, **kwargs):
+    """:func:`posekit.training.train.train_detector` (imported on first call: it needs torch)."""
+    from .train import train_detector as train
+
+    return train(*args, **kwargs)

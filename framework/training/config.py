@@ -33,7 +33,7 @@ class TrainConfig:
         images: cut-and-paste images generated; ``val_fraction`` of them are kept for validation.
         val_fraction: fraction of the images (and of train_pbr images) held out for validation.
         max_objects: most objects pasted per image (the paper: 20).
-        pbr_images: most train_pbr images mixed in by ``cutpaste+pbr`` (0: all).
+        pbr_images: most train_pbr images mixed in by ``cutpaste+pbr`` (0: all; BOP ships 50,000).
         epochs: most epochs; early stopping may end sooner.
         patience: epochs without a better validation mAP@0.5 before stopping.
         batch_size: images per SGD step.
@@ -44,12 +44,17 @@ class TrainConfig:
         crops: where object crops come from: ``auto`` (train_pbr if the dataset has it, else
             rendered from the models), ``train_pbr``, ``val`` or ``render``.
         crops_per_object: most crops kept per object.
-        backgrounds: a folder of background images (e.g. COCO), or "" for procedural ones.
+        backgrounds: a folder of background images (e.g. COCO); "" for the dataset's own scenes
+            with the objects inpainted away (``scene_backgrounds`` train_pbr images, half the
+            backgrounds) and procedural ones (the other half).
+        scene_backgrounds: most train_pbr images made into backgrounds (0: procedural only).
+        distractors: random primitives rendered and pasted unlabelled on the backgrounds (0: none).
         weights: a pretrained checkpoint to start from (torchvision or posekit state dict), or "".
         norm: ``auto`` (GroupNorm from scratch, frozen BatchNorm with ``weights``), ``gn``, ``bn``, ``frozen_bn``.
         fpn_channels, light_heads: network width (see :class:`~posekit.training.models.ModelSpec`).
         box_batch, mask_batch, rpn_post_nms_train, rpn_post_nms_test: RoI sampling sizes
             (see :class:`~posekit.training.models.ModelSpec`).
+        score_floor: detections below this score are dropped inside the exported network.
         seed: seeds the image generation, the split and the initialisation.
         device: ``"cpu"`` or ``"cuda"``.
         threads: torch CPU threads (0: torch's default).
@@ -63,7 +68,7 @@ class TrainConfig:
     images: int = 10000
     val_fraction: float = 0.1
     max_objects: int = 20
-    pbr_images: int = 0
+    pbr_images: int = 10000
     epochs: int = 24
     patience: int = 5
     batch_size: int = 4
@@ -76,6 +81,8 @@ class TrainConfig:
     crops: str = "auto"
     crops_per_object: int = 200
     backgrounds: str = ""
+    scene_backgrounds: int = 200
+    distractors: int = 24
     weights: str = ""
     norm: str = "auto"
     fpn_channels: int = 256
@@ -84,6 +91,7 @@ class TrainConfig:
     mask_batch: int = 64
     rpn_post_nms_train: int = 2000
     rpn_post_nms_test: int = 1000
+    score_floor: float = 0.05
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
@@ -116,15 +124,19 @@ class TrainConfig:
                **overrides: Any) -> TrainConfig:
         """The ``quick`` or ``full`` setting, with ``overrides`` applied (setting becomes ``custom``).
 
-        ``quick`` trains a small residual net at 320 x 240 on 600 images for CPU tests
-        and the demo (about a minute here); ``full`` is the paper's: 10,000 images at
-        512 x 384, ResNet-50 on a GPU, ResNet-18 (the lighter CPU default) otherwise.
+        ``quick`` trains a small residual net at 320 x 240 on 300 images, 3 epochs, for CPU
+        tests and the demo (one to three minutes on 2 cores); ``full`` is the paper's: SGD,
+        10,000 images at 512 x 384, ResNet-50 on a GPU, ResNet-18 (the lighter CPU default)
+        otherwise.
         """
         if setting == "quick":
-            base = cls(detector, trainset, "quick", backbone="tiny", input_size=(320, 240), images=600,
-                       epochs=8, patience=3, batch_size=4, lr=0.02, warmup_iters=50, fpn_channels=64,
-                       light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300,
-                       crops_per_object=60, pbr_images=300, device=device)
+            # A few hundred steps from scratch: AdamW reaches about twice the mAP of SGD there
+            # (measured on lmo-like: 0.33 vs 0.15 after 900 images), batches of 2 give more steps.
+            base = cls(detector, trainset, "quick", backbone="tiny", input_size=(320, 240), images=300,
+                       epochs=3, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, norm="bn", warmup_iters=50,
+                       fpn_channels=64, light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300,
+                       rpn_post_nms_test=300, crops_per_object=60, pbr_images=300, scene_backgrounds=60,
+                       distractors=16, device=device)
         elif setting == "full":
             backbone = "resnet50" if device.startswith("cuda") else "resnet18"
             base = cls(detector, trainset, "full", backbone=backbone, device=device)

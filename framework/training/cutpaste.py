@@ -4,8 +4,10 @@ Object crops (an RGB patch and its exact mask) come from rendered images: the
 dataset's ``train_pbr`` renders, its validation images, or renders of its models
 made here (:func:`crops_from_split`, :func:`render_crops`). Each training image
 pastes up to ``max_objects`` of them, with a random in-plane rotation, scale and
-position, onto a background (a user's photos, or a procedural one: gradients,
-value noise, random shapes). Later pastes occlude earlier ones: the instance map
+position, onto a background (a user's photos; else the dataset's scenes with the
+objects inpainted away, or a procedural image: gradients, value noise,
+checkerboards, shapes), on which random rendered primitives are pasted
+unlabelled as distractors. Later pastes occlude earlier ones: the instance map
 is updated pixel by pixel, and an instance left with too little visible area is
 dropped from the labels. Every image is a pure function of ``(seed, index)``, so
 10,000 images need no disk and the validation images are fixed.
@@ -29,6 +31,8 @@ __all__ = [
     "BackgroundSource",
     "compose",
     "procedural_background",
+    "inpaint_objects",
+    "primitive_meshes",
     "crops_from_split",
     "render_crops",
 ]
@@ -170,11 +174,31 @@ def _value_noise(rng: np.random.Generator, w: int, h: int, cells: int) -> np.nda
     return cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
+def _checkerboard(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    import cv2
+
+    cell = rng.uniform(4, 30)
+    v, u = np.mgrid[0: 2 * height, 0: 2 * width].astype(np.float32)
+    board = ((np.floor(u / cell) + np.floor(v / cell)) % 2)[..., None]
+    a, b = rng.uniform(0, 255, 3), rng.uniform(0, 255, 3)
+    img = (a * board + b * (1 - board)).astype(np.uint8)
+    src = np.float32([[0, 0], [2 * width, 0], [2 * width, 2 * height], [0, 2 * height]])
+    squeeze = rng.uniform(0, 0.45) * width
+    dst = np.float32([[squeeze, 0], [width - squeeze, 0], [width, height], [0, height]])
+    dst += rng.normal(0, 0.05 * width, dst.shape).astype(np.float32)
+    M = cv2.getPerspectiveTransform(src, dst)
+    out = cv2.warpPerspective(img, M, (width, height), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT)
+    shade = np.linspace(rng.uniform(0.5, 1.0), rng.uniform(0.7, 1.2), height, dtype=np.float32)[:, None, None]
+    return np.clip(out * shade + rng.normal(0, 3, out.shape), 0, 255).astype(np.uint8)
+
+
 def procedural_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     """A random (height, width, 3) uint8 background: gradient or noise, shapes, grain."""
     import cv2
 
-    kind = rng.integers(3)
+    kind = rng.integers(4)
+    if kind == 3:  # a checkerboard (a table cloth, a tiled floor) seen in perspective
+        return _checkerboard(rng, width, height)
     if kind == 0:  # linear gradient between two colours
         a, b = rng.random(3), rng.random(3)
         angle = rng.uniform(0, 2 * np.pi)
@@ -209,10 +233,37 @@ def procedural_background(rng: np.random.Generator, width: int, height: int) -> 
     return np.clip(img + grain, 0, 255).astype(np.uint8)
 
 
-class BackgroundSource:
-    """Backgrounds: random crops of a folder's images, or procedural ones when no folder is given."""
+def _random_window(img: np.ndarray, rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A random window of ``img`` with the target aspect ratio, resized to (height, width), maybe mirrored."""
+    import cv2
 
-    def __init__(self, folder: str | Path | None = None) -> None:
+    ih, iw = img.shape[:2]
+    frac = rng.uniform(0.5, 1.0)
+    cw = min(iw, ih * width / height) * frac
+    ch = cw * height / width
+    x0, y0 = rng.uniform(0, iw - cw), rng.uniform(0, ih - ch)
+    win = img[int(y0): int(y0 + ch), int(x0): int(x0 + cw)]
+    if rng.random() < 0.5:
+        win = win[:, ::-1]
+    return np.ascontiguousarray(cv2.resize(win, (width, height), interpolation=cv2.INTER_AREA))
+
+
+class BackgroundSource:
+    """Backgrounds, then unlabelled clutter pasted on them.
+
+    Args:
+        folder: background photos (e.g. COCO); random windows of them are used. Without a
+            folder: ``scenes`` (images of the dataset's scenes with its objects removed,
+            see :func:`inpaint_objects`) for ``scene_fraction`` of the images, procedural
+            backgrounds (:func:`procedural_background`) for the rest.
+        scenes: (h, w, 3) uint8 images without target objects.
+        scene_fraction: share of backgrounds taken from ``scenes`` (when there are any).
+        distractors: crops of non-target things; 0 to ``max_distractors`` are pasted
+            (unlabelled) on each background, so that the network learns to ignore them.
+    """
+
+    def __init__(self, folder: str | Path | None = None, scenes: Sequence[np.ndarray] = (),
+                 scene_fraction: float = 0.5, distractors: Sequence[Crop] = (), max_distractors: int = 6) -> None:
         self.files: list[Path] = []
         if folder:
             root = Path(folder)
@@ -221,24 +272,52 @@ class BackgroundSource:
             self.files = sorted(p for p in root.rglob("*") if p.suffix.lower() in _IMAGE_EXTS)
             if not self.files:
                 raise TrainingError(f"{root}: no images ({', '.join(sorted(_IMAGE_EXTS))}) for backgrounds")
+        self.scenes = list(scenes)
+        self.scene_fraction = scene_fraction
+        self.distractors = list(distractors)
+        self.max_distractors = max_distractors
+
+    def _base(self, rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+        if self.files:
+            import cv2
+
+            path = self.files[int(rng.integers(len(self.files)))]
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is None:
+                raise TrainingError(f"{path}: cannot decode background image; remove it from the folder")
+            return _random_window(img[:, :, ::-1], rng, width, height)
+        if self.scenes and rng.random() < self.scene_fraction:
+            return _random_window(self.scenes[int(rng.integers(len(self.scenes)))], rng, width, height)
+        return procedural_background(rng, width, height)
 
     def __call__(self, rng: np.random.Generator, width: int, height: int) -> np.ndarray:
-        if not self.files:
-            return procedural_background(rng, width, height)
-        import cv2
+        img = self._base(rng, width, height)
+        if not self.distractors:
+            return img
+        n = int(rng.integers(0, self.max_distractors + 1))
+        picks = [self.distractors[int(i)] for i in rng.integers(len(self.distractors), size=n)]
+        clutter = [Placement(c, (float(rng.uniform(0, width)), float(rng.uniform(0, height))),
+                             width / c.source_width * float(np.exp(rng.uniform(-0.4, 0.4))),
+                             float(rng.uniform(0, 360)), float(rng.uniform(0.8, 1.2))) for c in picks]
+        return compose(img, clutter).image
 
-        path = self.files[int(rng.integers(len(self.files)))]
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise TrainingError(f"{path}: cannot decode background image; remove it from the folder")
-        img = img[:, :, ::-1]
-        ih, iw = img.shape[:2]
-        frac = rng.uniform(0.5, 1.0)  # random window with the target's aspect ratio
-        cw = min(iw, int(ih * width / height)) * frac
-        ch = cw * height / width
-        x0, y0 = rng.uniform(0, iw - cw), rng.uniform(0, ih - ch)
-        win = img[int(y0): int(y0 + ch), int(x0): int(x0 + cw)]
-        return np.ascontiguousarray(cv2.resize(win, (width, height), interpolation=cv2.INTER_AREA))
+
+def inpaint_objects(rgb: np.ndarray, masks: Sequence[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    """``rgb`` at ``size`` (width, height) with the masked objects painted over from their surround.
+
+    Args:
+        rgb: (H, W, 3) uint8 image of a scene.
+        masks: (H, W) bool masks of the objects to remove (e.g. all GT visible masks).
+        size: output (width, height).
+    """
+    import cv2
+
+    small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+    hole = np.zeros(small.shape[:2], np.uint8)
+    for m in masks:
+        hole |= cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+    hole = cv2.dilate(hole, np.ones((5, 5), np.uint8))
+    return cv2.inpaint(np.ascontiguousarray(small), hole, 5, cv2.INPAINT_TELEA)
 
 
 # -- the generator -------------------------------------------------------------------
@@ -373,3 +452,55 @@ def render_crops(models, camera, obj_ids: Sequence[int], per_object: int, *,
             rgb[~m] = rgb[m].mean(axis=0)  # no black fringe where bilinear warping mixes in the surround
             crops.append(Crop(obj_id, rgb, np.ascontiguousarray(m), camera.width))
     return crops
+
+
+def _box(size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    sx, sy, sz = size / 2
+    v = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return v, f
+
+
+def _cylinder(radius: float, height: float, n: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([radius * np.cos(theta), radius * np.sin(theta)], 1)
+    hz = height / 2
+    v = np.concatenate([np.c_[ring, np.full(n, -hz)], np.c_[ring, np.full(n, hz)], [[0, 0, -hz], [0, 0, hz]]])
+    i, j = np.arange(n), (np.arange(n) + 1) % n
+    f = np.concatenate([np.c_[i, j, i + n], np.c_[j, j + n, i + n],
+                        np.c_[np.full(n, 2 * n), j, i], np.c_[np.full(n, 2 * n + 1), i + n, j + n]])
+    return v, f
+
+
+def _sphere(radius: float, n: int = 24, rings: int = 11) -> tuple[np.ndarray, np.ndarray]:
+    theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    phi = np.linspace(0, np.pi, rings + 2)[1:-1]
+    ring_pts = [np.c_[radius * np.sin(p) * np.cos(theta), radius * np.sin(p) * np.sin(theta),
+                      np.full(n, radius * np.cos(p))] for p in phi]
+    v = np.concatenate(ring_pts + [[[0, 0, radius], [0, 0, -radius]]])
+    i, j = np.arange(n), (np.arange(n) + 1) % n
+    bands = [np.c_[a * n + i, a * n + j, (a + 1) * n + i] for a in range(rings - 1)]
+    bands += [np.c_[a * n + j, (a + 1) * n + j, (a + 1) * n + i] for a in range(rings - 1)]
+    caps = [np.c_[np.full(n, rings * n), j, i], np.c_[np.full(n, rings * n + 1), (rings - 1) * n + i, (rings - 1) * n + j]]
+    return v, np.concatenate(bands + caps)
+
+
+def primitive_meshes(rng: np.random.Generator, count: int, scale_mm: float):
+    """``count`` random boxes, cylinders and spheres (about ``scale_mm`` across) in random colours.
+
+    Returns:
+        {-k: ObjectModel} with negative ids (they are never targets), for :func:`render_crops`.
+    """
+    from ..types import Mesh, ObjectModel
+
+    out = {}
+    for k in range(1, count + 1):
+        size = rng.uniform(0.4, 1.5, 3) * scale_mm
+        kind = rng.integers(3)
+        v, f = _box(size) if kind == 0 else _cylinder(size[0] / 2, size[2]) if kind == 1 else _sphere(size[0] / 2)
+        shade = rng.uniform(0.75, 1.0, (len(v), 1))
+        colours = np.clip(rng.uniform(20, 235, 3) * shade, 0, 255).astype(np.uint8)
+        mesh = Mesh(v.astype(np.float32), f.astype(np.int32), vertex_colors=colours)
+        out[-k] = ObjectModel(-k, mesh, float(np.linalg.norm(v.max(0) - v.min(0))))
+    return out

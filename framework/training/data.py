@@ -14,12 +14,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import TrainingError
-from .cutpaste import BackgroundSource, Crop, CutPasteGenerator, Sample, crops_from_split, render_crops
+from .cutpaste import (
+    BackgroundSource,
+    Crop,
+    CutPasteGenerator,
+    Sample,
+    crops_from_split,
+    inpaint_objects,
+    primitive_meshes,
+    render_crops,
+)
 
-__all__ = ["TrainingData", "augment", "load_pbr_sample", "collect_crops", "is_gray_dataset"]
+__all__ = ["TrainingData", "augment", "load_pbr_sample", "collect_crops", "make_backgrounds", "is_gray_dataset"]
 
 Item = tuple[str, object]
-_PBR_CACHE_LIMIT = 3000
+#: train_pbr samples are kept in memory (at the input size) up to this many bytes.
+_PBR_CACHE_BYTES = 1 << 30
 
 
 def is_gray_dataset(dataset) -> bool:
@@ -91,29 +101,54 @@ def _gt_distances(dataset) -> tuple[float, float] | None:
 def collect_crops(dataset, obj_ids: Sequence[int], source: str, per_object: int, seed: int) -> list[Crop]:
     """Object crops for cut-and-paste.
 
-    ``auto``: crops from train_pbr when the dataset has it, topped up with renders of
-    the models for objects that got fewer than half of ``per_object``; ``train_pbr``
-    or ``val``: crops from that split only; ``render``: renders only.
+    ``auto``: crops from train_pbr when the dataset has it, plus ``per_object / 2``
+    renders of the models for each object that got fewer than half of ``per_object``
+    (``per_object`` renders each without train_pbr); ``train_pbr`` or ``val``: crops
+    from that split only; ``render``: ``per_object`` renders per object.
     """
     crops: list[Crop] = []
+    cut = False
     if source in ("auto", "train_pbr", "val"):
         name = "val" if source == "val" else "train_pbr"
         if dataset.has_split(name):
-            crops = crops_from_split(dataset.split(name), obj_ids, per_object, seed=seed)
+            crops, cut = crops_from_split(dataset.split(name), obj_ids, per_object, seed=seed), True
         elif source != "auto":
             raise TrainingError(f"{dataset.root}: no {name} split to cut object crops from; "
                                 "use --crops render or --crops auto")
     if source in ("auto", "render"):
         counts = {o: sum(c.obj_id == o for c in crops) for o in obj_ids}
-        need = [o for o in obj_ids if counts[o] < per_object / 2 or source == "render"]
+        need = [o for o in obj_ids if counts[o] < per_object / 2 or not cut]
         if need:
             camera = _camera(dataset)
-            n = per_object if source == "render" else max(per_object // 2, 1)
+            n = max(per_object // 2, 1) if cut else per_object
             crops += render_crops(dataset.models(), camera, need, n, distance_mm=_gt_distances(dataset), seed=seed)
     missing = sorted(set(obj_ids) - {c.obj_id for c in crops})
     if missing:
         raise TrainingError(f"{dataset.root}: no usable crops of objects {missing} (source {source!r})")
     return crops
+
+
+def make_backgrounds(dataset, config, obj_ids: Sequence[int]) -> BackgroundSource:
+    """The background source of a run: a user's folder, else inpainted train_pbr scenes and
+    procedural images; with rendered primitives as distractors."""
+    scenes = []
+    if not config.backgrounds and config.scene_backgrounds and dataset.has_split("train_pbr"):
+        split = dataset.split("train_pbr")
+        keys = split.image_keys()
+        pick = np.random.default_rng([config.seed, 31]).permutation(len(keys))[: config.scene_backgrounds]
+        for i in sorted(pick):
+            key = keys[int(i)]
+            masks = [split.mask(*key, g.gt_index) for g in split.gt(*key) if g.visib_fract != 0.0]
+            scenes.append(inpaint_objects(split.frame(*key).rgb, masks, config.input_size))
+    distractors: list[Crop] = []
+    if config.distractors:
+        models = dataset.models()
+        scale = float(np.median([models[o].diameter for o in obj_ids]))
+        rng = np.random.default_rng([config.seed, 37])
+        prims = primitive_meshes(rng, config.distractors, scale)
+        distractors = render_crops(prims, _camera(dataset), list(prims), 1,
+                                   distance_mm=_gt_distances(dataset), seed=config.seed + 1)
+    return BackgroundSource(config.backgrounds or None, scenes=scenes, distractors=distractors)
 
 
 def _camera(dataset):
@@ -142,13 +177,13 @@ class TrainingData:
         obj_ids: the dataset's object ids (class k + 1 is obj_ids[k]).
     """
 
-    def __init__(self, dataset, config, obj_ids: Sequence[int], *, progress: bool = False) -> None:
+    def __init__(self, dataset, config, obj_ids: Sequence[int]) -> None:
         self.dataset, self.config = dataset, config
         self.obj_ids = [int(o) for o in obj_ids]
         self.size = config.input_size
         crops = collect_crops(dataset, self.obj_ids, config.crops, config.crops_per_object, config.seed)
         self.n_crops = len(crops)
-        backgrounds = BackgroundSource(config.backgrounds or None)
+        backgrounds = make_backgrounds(dataset, config, self.obj_ids)
         self.generator = CutPasteGenerator(crops, self.size, config.max_objects, config.seed, backgrounds)
         n_val = max(1, int(round(config.images * config.val_fraction)))
         n_train = config.images - n_val
@@ -169,6 +204,7 @@ class TrainingData:
             split.train += [("pbr", keys[i]) for i in order[n_pbr_val:]]
         self.train_items, self.val_items = split.train, split.val
         self._pbr_cache: dict[tuple[int, int], Sample] = {}
+        self._pbr_cache_bytes = 0
 
     def sample(self, item: Item) -> Sample:
         kind, key = item
@@ -178,8 +214,10 @@ class TrainingData:
         if key in self._pbr_cache:
             return self._pbr_cache[key]
         sample = load_pbr_sample(self.pbr, key, self.size)
-        if len(self._pbr_cache) < _PBR_CACHE_LIMIT:
+        size = sample.image.nbytes + sample.instance_map.nbytes
+        if self._pbr_cache_bytes + size <= _PBR_CACHE_BYTES:
             self._pbr_cache[key] = sample
+            self._pbr_cache_bytes += size
         return sample
 
     def training_sample(self, item: Item, epoch: int) -> Sample:

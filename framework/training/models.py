@@ -17,7 +17,6 @@ loading a user's COCO/ImageNet checkpoint).
 """
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -300,8 +299,9 @@ def _build_retinamask(spec: ModelSpec) -> RetinaNet:
     backbone = build_backbone(spec)
     anchors = _anchor_generator(spec)
     n_anchors = anchors.num_anchors_per_location()[0]
-    norm = _group_norm if spec.norm == "gn" else None
-    head = RetinaNetHead(spec.fpn_channels, n_anchors, spec.num_classes + 1, norm_layer=norm)
+    # GroupNorm in the subnets (as torchvision's RetinaNet v2) whatever the backbone's norm:
+    # they see whole feature maps, so batch statistics play no part.
+    head = RetinaNetHead(spec.fpn_channels, n_anchors, spec.num_classes + 1, norm_layer=_group_norm)
     if spec.light_heads:  # two convolutions per subnet instead of four
         head.classification_head.conv = head.classification_head.conv[:2]
         head.regression_head.conv = head.regression_head.conv[:2]

@@ -48,12 +48,12 @@ class TrainResult:
     meta: dict[str, Any]
 
 
-def prepare(dataset, config: TrainConfig, *, progress: bool = False) -> tuple[TrainingData, ModelSpec, dict]:
+def prepare(dataset, config: TrainConfig) -> tuple[TrainingData, ModelSpec, dict]:
     """The data and the architecture of a training run (levels and anchors from the object sizes)."""
     obj_ids = dataset.obj_ids
     if not obj_ids:
         raise TrainingError(f"{dataset.root}: models_info.json lists no objects")
-    data = TrainingData(dataset, config, obj_ids, progress=progress)
+    data = TrainingData(dataset, config, obj_ids)
     picks = np.linspace(0, len(data.train_items) - 1, min(_ANCHOR_SAMPLES, len(data.train_items))).astype(int)
     sizes = np.concatenate([box_sizes(data.sample(data.train_items[i]).boxes()) for i in picks] or [np.zeros(0)])
     plan = plan_anchors(sizes, config.detector)
@@ -61,7 +61,7 @@ def prepare(dataset, config: TrainConfig, *, progress: bool = False) -> tuple[Tr
         config.detector, len(obj_ids), backbone=config.backbone, in_channels=1 if is_gray_dataset(dataset) else 3,
         input_size=config.input_size, levels=plan.levels, anchor_sizes=plan.sizes, norm=config.resolved_norm,
         fpn_channels=config.fpn_channels, light_heads=config.light_heads, box_batch=config.box_batch,
-        mask_batch=config.mask_batch,
+        mask_batch=config.mask_batch, score_floor=config.score_floor,
         rpn_post_nms_train=config.rpn_post_nms_train, rpn_post_nms_test=config.rpn_post_nms_test,
     )
     return data, spec, plan.as_dict()
@@ -121,6 +121,21 @@ def evaluate_samples(model: torch.nn.Module, spec: ModelSpec, samples: Sequence[
             pred.append(dets)
     model.train(was_training)
     return detection_map(gt, pred)
+
+
+class _LazySamples(Sequence):
+    """The validation samples, generated when read (10,000-image runs would hold a GB otherwise)."""
+
+    def __init__(self, data: TrainingData, items: Sequence) -> None:
+        self.data, self.items = data, list(items)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self.data.sample(it) for it in self.items[index]]
+        return self.data.sample(self.items[index])
 
 
 class _Run:
@@ -275,7 +290,7 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
     out.mkdir(parents=True, exist_ok=True)
     _setup_torch(config)
     torch.manual_seed(config.seed)
-    data, spec, anchors = prepare(dataset, config, progress=progress)
+    data, spec, anchors = prepare(dataset, config)
     echo(f"{config.detector} on {dataset.name} ({config.trainset}, {config.setting}): {len(data.train_items)} "
          f"training / {len(data.val_items)} validation images, {data.n_crops} crops, levels P{spec.levels[0]}-"
          f"P{spec.levels[-1]}, {spec.backbone} at {spec.input_size[0]}x{spec.input_size[1]}")
@@ -290,7 +305,7 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
     if resume:
         _resume(out, config, model, optimizer, run, echo)
     total_iters = config.epochs * math.ceil(len(data.train_items) / config.batch_size)
-    val_samples = [data.sample(it) for it in data.val_items]
+    val_samples = _LazySamples(data, data.val_items)
     while not run.done and run.epoch < config.epochs:
         loss = _epoch(model, optimizer, data, spec, config, run, total_iters, progress)
         scores = evaluate_samples(model, spec, val_samples, data.obj_ids, config.device)

@@ -18,7 +18,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from posekit.datasets import BopSplit
     from posekit.training.runtime import DetectorRuntime
 
-__all__ = ["LearnedDetector", "DEFAULTS"]
+__all__ = ["LearnedDetector", "DEFAULTS", "MASKRCNN_DEFAULTS", "RETINAMASK_DEFAULTS"]
 
 #: Parameters of both learned detectors and their defaults (recorded in builtin.py).
 DEFAULTS: dict[str, Any] = {
@@ -27,11 +27,14 @@ DEFAULTS: dict[str, Any] = {
     "store": "",
     "runtime": "onnx",
     "device": "cpu",
-    "score_threshold": 0.3,
+    "score_threshold": 0.25,
     "mask_threshold": 0.5,
     "max_detections": 100,
     "threads": 0,
 }
+MASKRCNN_DEFAULTS = dict(DEFAULTS)
+#: RetinaNet's sigmoid (focal-loss) scores run lower than Mask R-CNN's softmax scores.
+RETINAMASK_DEFAULTS = {**DEFAULTS, "score_threshold": 0.1}
 
 
 class LearnedDetector(Detector):
@@ -53,9 +56,11 @@ class LearnedDetector(Detector):
 
     #: The detector architecture a model folder must hold ("maskrcnn" or "retinamask").
     architecture: ClassVar[str] = ""
+    #: Parameter defaults (the registration record's).
+    defaults: ClassVar[dict[str, Any]] = DEFAULTS
 
     def __init__(self, **params: Any) -> None:
-        merged = {**DEFAULTS, **params}
+        merged = {**self.defaults, **params}
         super().__init__(**merged)
         if merged["runtime"] not in ("onnx", "torch"):
             raise PluginError(f"{self.name}: runtime must be 'onnx' or 'torch', got {merged['runtime']!r}")

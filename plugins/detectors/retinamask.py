@@ -6,7 +6,7 @@ defined in :mod:`posekit.training.retinamask`, inference and parameters in
 """
 from __future__ import annotations
 
-from ._common import LearnedDetector
+from ._common import RETINAMASK_DEFAULTS, LearnedDetector
 
 __all__ = ["RetinaMaskDetector"]
 
@@ -16,3 +16,4 @@ class RetinaMaskDetector(LearnedDetector):
 
     name = "retinamask"
     architecture = "retinamask"
+    defaults = RETINAMASK_DEFAULTS

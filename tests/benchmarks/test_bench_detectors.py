@@ -87,4 +87,5 @@ def test_training_step_images_per_second(benchmark, bench_model):
     benchmark.extra_info.update(detector=detector, setting=setting, batch=len(batch))
     benchmark.pedantic(step, rounds=3, iterations=1)
     model.eval()
-    benchmark.extra_info["images_per_s"] = len(batch) / benchmark.stats.stats.mean
+    if benchmark.stats is not None:  # None with --benchmark-disable
+        benchmark.extra_info["images_per_s"] = round(len(batch) / benchmark.stats.stats.mean, 3)

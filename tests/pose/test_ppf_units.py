@@ -8,7 +8,8 @@ import torch
 from posekit.plugins.pose.ppf.clustering import cluster_poses, symmetric_distance
 from posekit.plugins.pose.ppf.geometry import (align_to_x, angle_between, matrix_to_quaternion,
                                                quaternion_to_matrix, rot_x)
-from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, alpha_angle, quantise_features, voxel_downsample
+from posekit.plugins.pose.ppf.features import dense_pair_features, feature_key, planar
+from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample
 from posekit.plugins.pose.ppf.scene import organised_cloud
 from posekit.plugins.pose.ppf.voting import _expand_ranges, vote
 from tests.pose.conftest import CAM, object_model, rot, ycb_mesh
@@ -42,17 +43,44 @@ def test_feature_of_a_hand_made_pair():
     # |d| = 1, angle(n1, d) = 90, angle(n2, d) = 0, angle(n1, n2) = 90 degrees.
     p1, n1 = torch.tensor([[0.0, 0, 0]]), torch.tensor([[0.0, 0, 1]])
     p2, n2 = torch.tensor([[1.0, 0, 0]]), torch.tensor([[1.0, 0, 0]])
-    key, raw = quantise_features(p1, n1, p2, n2, dist_step=0.25, angle_step=math.radians(30), n_angle=6)
-    assert raw[0].tolist() == pytest.approx([4.0, 3.0, 0.0, 3.0], abs=1e-5)
-    assert int(key[0]) == ((4 * 6 + 3) * 6 + 0) * 6 + 3
+    f = dense_pair_features(p1, n1, align_to_x(n1), p2, n2)
+    deg = [math.degrees(float(a)) for a in (f.a1[0, 0], f.a2[0, 0], f.a3[0, 0])]
+    assert float(f.dist[0, 0]) == pytest.approx(1.0) and deg == pytest.approx([90.0, 0.0, 90.0], abs=1e-4)
+    key = feature_key(f, dist_step=0.3, angle_step=math.radians(30), n_angle=6)
+    assert int(key[0, 0]) == ((3 * 6 + 3) * 6 + 0) * 6 + 3
+
+
+def test_features_match_a_direct_computation():
+    g = torch.Generator().manual_seed(0)
+    P = torch.randn(40, 3, generator=g) * 50 + torch.tensor([0.0, 0.0, 900.0])
+    N = torch.nn.functional.normalize(torch.randn(40, 3, generator=g), dim=1)
+    f = dense_pair_features(P[:5], N[:5], align_to_x(N[:5]), P, N)
+    for r in range(5):
+        for j in range(40):
+            if r == j:
+                continue
+            d = P[j] - P[r]
+            assert float(f.dist[r, j]) == pytest.approx(float(d.norm()), rel=1e-4)
+            assert float(f.a1[r, j]) == pytest.approx(float(angle_between(N[r], d)), abs=2e-3)
+            assert float(f.a2[r, j]) == pytest.approx(float(angle_between(N[j], d)), abs=2e-3)
+            assert float(f.a3[r, j]) == pytest.approx(float(angle_between(N[r], N[j])), abs=2e-3)
+            local = align_to_x(N[r:r + 1])[0] @ d
+            assert float(f.theta[r, j]) == pytest.approx(math.atan2(float(local[2]), float(local[1])), abs=2e-3)
+
+
+def test_planar_pairs():
+    n = torch.tensor([[0.0, 0, 1], [0.0, 0, 1], [0.0, 1, 0]])
+    p = torch.tensor([[0.0, 0, 0], [10.0, 0, 0], [0.0, 10, 0]])
+    f = dense_pair_features(p[:1], n[:1], align_to_x(n[:1]), p, n)
+    assert planar(f, 12.0)[0, 1:].tolist() == [True, False]  # same plane; perpendicular planes
 
 
 def test_alpha_angle_in_the_normal_frame():
-    # Reference normal +z is rotated onto +x; a partner along +y stays at angle 0 about x.
-    R = align_to_x(torch.tensor([[0.0, 0, 1]]))
-    a = alpha_angle(torch.zeros(1, 3), R, torch.tensor([[0.0, 1.0, 0.0]]))
-    b = alpha_angle(torch.zeros(1, 3), R, torch.tensor([[0.0, -1.0, 0.0]]))
-    assert abs(abs(float(a - b)) - math.pi) < 1e-6
+    # Reference normal +z is rotated onto +x; partners at +y and -y are pi apart about x.
+    n = torch.tensor([[0.0, 0, 1]])
+    f = dense_pair_features(torch.zeros(1, 3), n, align_to_x(n), torch.tensor([[0.0, 1, 0], [0.0, -1, 0]]),
+                            torch.tensor([[0.0, 0, 1], [0.0, 0, 1]]))
+    assert abs(abs(float(f.theta[0, 0] - f.theta[0, 1])) - math.pi) < 1e-6
 
 
 def test_voxel_downsample_one_point_per_cell_and_side():
@@ -77,10 +105,25 @@ def test_table_lists_every_model_pair_under_its_key():
     for i, j in rng.integers(0, n, size=(20, 2)):
         if i == j:
             continue
-        key, _ = quantise_features(ppm.points[i:i + 1], ppm.normals[i:i + 1], ppm.points[j:j + 1],
-                                   ppm.normals[j:j + 1], ppm.dist_step, ppm.angle_step, ppm.n_angle)
+        f = dense_pair_features(ppm.points[i:i + 1], ppm.normals[i:i + 1], ppm.ref_R[i:i + 1],
+                                ppm.points[j:j + 1], ppm.normals[j:j + 1])
+        key = feature_key(f, ppm.dist_step, ppm.angle_step, ppm.n_angle)[0, 0]
         bucket = ppm.entry_code[ppm.offsets[key]:ppm.offsets[key + 1]] // (2 * ppm.params.alpha_bins)
         assert i in bucket.tolist()
+
+
+def test_coplanar_pairs_left_out_of_the_table():
+    from posekit.testing import box_model
+
+    model = box_model(1, (80.0, 60.0, 40.0))
+    full = PPFModel.build(model, PPFParams(), use_cache=False)
+    skip = PPFModel.build(model, PPFParams(skip_planar_deg=12.0), use_cache=False)
+    n = len(full.points)
+    assert len(full.entry_code) == n * (n - 1)
+    # Pairs on one face: sum over faces of (face area / total area)^2 = 18% for this box.
+    areas = np.array([80 * 60, 80 * 40, 60 * 40] * 2, dtype=float)
+    coplanar = ((areas / areas.sum()) ** 2).sum()
+    assert len(skip.entry_code) / len(full.entry_code) == pytest.approx(1 - coplanar, abs=0.03)
 
 
 def test_model_cache_roundtrip(tmp_path, monkeypatch):

@@ -14,7 +14,8 @@ def tiny_config(detector: str, **overrides) -> TrainConfig:
     args = dict(trainset="cutpaste", backbone="tiny", input_size=(128, 96), images=16, epochs=1, patience=1, batch_size=4,
                 lr=0.01, warmup_iters=2, fpn_channels=32, light_heads=True, box_batch=32, mask_batch=8,
                 rpn_post_nms_train=100, rpn_post_nms_test=100, crops_per_object=4, crops="train_pbr",
-                max_objects=4, threads=1)
+                max_objects=4, threads=1, scene_backgrounds=3, distractors=3,
+                score_floor=0.0)  # a one-epoch RetinaNet scores about 0.01: keep its detections to check
     args.update(overrides)
     return TrainConfig(detector, setting="custom", **args)
 

@@ -11,15 +11,17 @@ from posekit.training.config import TrainConfig, lr_at
 
 def test_presets():
     quick = TrainConfig.preset("quick", "maskrcnn")
-    assert (quick.setting, quick.backbone, quick.input_size, quick.images) == ("quick", "tiny", (320, 240), 600)
+    assert (quick.setting, quick.backbone, quick.input_size, quick.images) == ("quick", "tiny", (320, 240), 300)
+    assert (quick.optimizer, quick.batch_size, quick.norm) == ("adamw", 2, "bn")
     full = TrainConfig.preset("full", "retinamask", "cutpaste+pbr")
     assert (full.backbone, full.input_size, full.images, full.max_objects) == ("resnet18", (512, 384), 10000, 20)
-    assert (full.momentum, full.weight_decay) == (0.9, 1e-5)
+    assert (full.optimizer, full.momentum, full.weight_decay) == ("sgd", 0.9, 1e-5)
     assert TrainConfig.preset("full", "maskrcnn", device="cuda").backbone == "resnet50"
 
 
 def test_overrides_make_a_custom_setting():
     assert TrainConfig.preset("quick", "maskrcnn", lr=0.05).setting == "custom"
+    assert TrainConfig.preset("quick", "maskrcnn", lr=1e-3).setting == "quick"
     assert TrainConfig.preset("quick", "maskrcnn", lr=None, threads=1).setting == "quick"
     assert TrainConfig.preset("quick", "maskrcnn", input_size=[320, 240]).setting == "quick"
     with pytest.raises(TrainingError, match="unknown training setting"):
@@ -43,7 +45,7 @@ def test_digest_and_round_trip():
     assert a.digest() == TrainConfig.preset("quick", "maskrcnn", threads=1).digest()
     assert a.digest() != TrainConfig.preset("quick", "maskrcnn", lr=0.03).digest()
     assert TrainConfig.from_dict(a.to_dict()) == a
-    assert a.resolved_norm == "gn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
+    assert a.resolved_norm == "bn" and TrainConfig.preset("full", "maskrcnn").resolved_norm == "gn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
 
 
 def test_learning_rate_schedule():

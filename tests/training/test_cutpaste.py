@@ -15,6 +15,8 @@ from posekit.training.cutpaste import (
     Sample,
     compose,
     crops_from_split,
+    inpaint_objects,
+    primitive_meshes,
     procedural_background,
     render_crops,
 )
@@ -97,9 +99,9 @@ def test_generator_needs_crops():
 
 
 def test_procedural_backgrounds_vary_and_have_the_size():
-    imgs = [procedural_background(np.random.default_rng(i), W, H) for i in range(6)]
+    imgs = [procedural_background(np.random.default_rng(i), W, H) for i in range(12)]
     assert all(i.shape == (H, W, 3) and i.dtype == np.uint8 for i in imgs)
-    assert len({i.tobytes() for i in imgs}) == 6
+    assert len({i.tobytes() for i in imgs}) == 12
     np.testing.assert_array_equal(procedural_background(np.random.default_rng(2), W, H), imgs[2])
 
 
@@ -152,3 +154,40 @@ def test_render_crops(tiny_root):
     # Tight crops: the mask touches all four borders.
     for c in crops:
         assert c.mask[0].any() and c.mask[-1].any() and c.mask[:, 0].any() and c.mask[:, -1].any()
+
+
+def test_inpainting_removes_the_object():
+    img = np.zeros((40, 60, 3), np.uint8)
+    img[:, :30] = (200, 100, 0)
+    img[:, 30:] = (0, 100, 200)
+    obj = np.zeros((40, 60), bool)
+    obj[10:20, 5:15] = True
+    img[obj] = (255, 255, 255)
+    out = inpaint_objects(img, [obj], (60, 40))
+    assert out.shape == (40, 60, 3)
+    assert np.abs(out[obj].astype(int) - (200, 100, 0)).max() < 40  # filled from the left half's colour
+    far = np.zeros_like(obj)
+    far[30:, 40:] = True
+    np.testing.assert_array_equal(out[far], img[far])
+
+
+def test_scene_backgrounds_and_distractors():
+    scene = np.full((30, 40, 3), 77, np.uint8)
+    src = BackgroundSource(scenes=[scene], scene_fraction=1.0)
+    out = src(np.random.default_rng(0), W, H)
+    assert out.shape == (H, W, 3) and (out == 77).all()
+    clutter = [disc(-1, 8, (250, 0, 250))]
+    src = BackgroundSource(scenes=[scene], scene_fraction=1.0, distractors=clutter, max_distractors=3)
+    outs = [src(np.random.default_rng(i), W, H) for i in range(10)]
+    # Pasted (with a colour gain of 0.8-1.2), never labelled: magenta pixels or the scene's gray.
+    magenta = [(o[..., 1] == 0) & (o[..., 0] == o[..., 2]) & (o[..., 0] >= 200) for o in outs]
+    assert any(m.sum() > 50 for m in magenta)
+    assert all(((o == 77).all(-1) | m).all() for o, m in zip(outs, magenta))
+
+
+def test_primitive_distractors_render(tiny_root):
+    ds = BopDataset(tiny_root)
+    prims = primitive_meshes(np.random.default_rng(0), 3, 40.0)
+    assert sorted(prims) == [-3, -2, -1]
+    crops = render_crops(prims, ds.default_camera, list(prims), 1, distance_mm=(300.0, 400.0))
+    assert len(crops) == 3 and all(c.mask.sum() > 50 for c in crops)

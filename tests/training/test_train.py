@@ -133,3 +133,19 @@ def test_gray_dataset_trains_a_one_channel_network(tmp_path):
     for runtime in ("onnx", "torch"):
         dets = DetectorRuntime(tmp_path / "m", runtime).detect(frame.rgb, score_threshold=0.0)
         assert all(d.mask.shape == (48, 64) and d.obj_id == 1 for d in dets)
+
+
+def test_crop_sources(tiny_root, tmp_path):
+    from posekit.training.data import collect_crops
+    from tests.training.scenes import make_dataset
+
+    ds = BopDataset(tiny_root)
+    for source in ("val", "train_pbr", "render"):
+        crops = collect_crops(ds, [1, 2], source, 2, seed=0)
+        assert {c.obj_id for c in crops} == {1, 2} and all(c.source_width == 128 for c in crops)
+    assert len(collect_crops(ds, [1, 2], "render", 2, seed=0)) == 4
+    # auto without train_pbr: renders only.
+    root = make_dataset(tmp_path / "v", n_objects=1, width=64, height=48, splits={"val": 1}, per_image=1)
+    assert len(collect_crops(BopDataset(root), [1], "auto", 2, seed=0)) == 2
+    with pytest.raises(TrainingError, match="no train_pbr split"):
+        collect_crops(BopDataset(root), [1], "train_pbr", 2, seed=0)

@@ -12,8 +12,7 @@ _COMMON = {
     "skip_planar_deg": 12.0,  # drop near-coplanar pairs (model and scene); 0 = keep
     "max_model_points": 0,  # cap on voting model points (coarser step for big models); 0 = none
     "peaks_per_ref": 3,
-    "max_bucket": 0,  # model pairs sampled per scene pair (weighted); 0 = all
-    "max_partners": 60,  # neighbours sampled per reference point; 0 = all
+    "max_bucket": 0,  # scene pairs matching more model pairs than this do not vote; 0 = all vote
     "cluster_dist": 0.1,  # times the diameter
     "cluster_angle_deg": 18.0,
     "max_clusters": 12,  # clusters formed and coarsely scored
@@ -25,7 +24,14 @@ _COMMON = {
     "device": "cpu",
     "seed": 0,
 }
-DEFAULTS_FULL: dict[str, Any] = {**_COMMON, "use_detections": False, "ref_stride": 5, "max_refs": 0, "refine_top": 8,
-                                 "max_hypotheses": 5, "mask_dilation": 3}
-DEFAULTS_MASKED: dict[str, Any] = {**_COMMON, "use_detections": True, "ref_stride": 5, "max_refs": 20, "refine_top": 3,
-                                   "max_hypotheses": 1, "mask_dilation": 3}
+# The baseline votes with every scene point as a partner: sampling partners in a
+# cluttered scene leaves too few on the object. Inside a mask every partner is on
+# the object, so a sample suffices.
+DEFAULTS_FULL: dict[str, Any] = {
+    **_COMMON, "use_detections": False, "ref_stride": 5, "max_refs": 0, "max_partners": 0,
+    "max_clusters": 50, "refine_top": 16, "max_hypotheses": 5, "mask_dilation": 3,
+}
+DEFAULTS_MASKED: dict[str, Any] = {
+    **_COMMON, "use_detections": True, "ref_stride": 5, "max_refs": 20, "max_partners": 60,
+    "refine_top": 3, "max_hypotheses": 1, "mask_dilation": 3,
+}

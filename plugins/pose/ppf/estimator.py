@@ -183,6 +183,8 @@ class PPFVoting(PoseEstimator):
             coarse = score(Rs, ts)
         top = torch.argsort(coarse, descending=True)[: int(p["refine_top"])]
         Rs, ts = Rs[top], ts[top]
+        votes = torch.tensor([clusters[i].votes for i in top.tolist()], dtype=torch.float64)
+        vote_share = (votes / votes.max().clamp_min(1e-9)).sqrt()
         if p["icp"]:
             with self._timed("icp"):
                 Rs, ts = self._icp(Rs, ts, pts, nrm, model, sparse)
@@ -192,10 +194,16 @@ class PPFVoting(PoseEstimator):
             self._raycaster.add_mesh(model.obj_id, self._meshes[model.obj_id])
         mask = None if det is None else np.asarray(det.mask)
         with self._timed("render"):
+            surface = None if mask is not None else (model.dense_points.cpu().numpy().astype(np.float64),
+                                                     model.dense_normals.cpu().numpy().astype(np.float64))
             scores = torch.from_numpy(render_scores(
                 self._raycaster, model.obj_id, poses, np.asarray(frame.depth), frame.camera,
-                p["render_tol"] * model.diameter, mask,
+                p["render_tol"] * model.diameter, mask, surface,
             ))
+        if det is None:
+            # Full scene: the geometric check alone cannot reject poses sunk into planes
+            # that confirm one coplanar face; weigh in the cluster's share of the votes.
+            scores = scores * vote_share
         order = torch.argsort(scores, descending=True)
         chosen: list[int] = []
         syms = model.symmetries.to(Rs.dtype)

@@ -23,11 +23,12 @@ import torch
 
 from posekit.types import Mesh, ObjectModel
 
-from .geometry import align_to_x, angle_between
+from .features import alpha_bin, dense_pair_features, feature_key, planar
+from .geometry import align_to_x
 
 __all__ = ["PPFParams", "PPFModel", "sample_surface", "voxel_downsample", "voxel_downsample_index", "cache_dir"]
 
-_VERSION = 6  # bump when the table layout or sampling changes (invalidates caches)
+_VERSION = 7  # bump when the table layout or sampling changes (invalidates caches)
 
 
 @dataclass(frozen=True)
@@ -117,36 +118,6 @@ def voxel_downsample_index(points: torch.Tensor, normals: torch.Tensor, step: fl
     # Ties: keep the first index per cell.
     first = torch.full((len(uniq),), len(points), dtype=torch.int64, device=points.device)
     return first.scatter_reduce(0, inv[idx], idx, reduce="amin")
-
-
-def planar_pairs(raw: torch.Tensor, angle_step: float, tol_deg: float) -> torch.Tensor:
-    """(P,) bool: pairs whose raw features (in bin units) say near-coplanar (see PPFParams)."""
-    if tol_deg <= 0:
-        return torch.zeros(len(raw), dtype=torch.bool, device=raw.device)
-    a = raw[:, 1:] * angle_step
-    tol = math.radians(tol_deg)
-    half = math.pi / 2
-    return ((a[:, 0] - half).abs() < tol) & ((a[:, 1] - half).abs() < tol) & (a[:, 2] < tol)
-
-
-def quantise_features(p1, n1, p2, n2, dist_step: float, angle_step: float, n_angle: int):
-    """Integer feature keys (and the raw features) of point pairs; shapes (P, 3) -> (P,)."""
-    d = p2 - p1
-    dist = d.norm(dim=-1)
-    a1 = angle_between(n1, d)
-    a2 = angle_between(n2, d)
-    a3 = angle_between(n1, n2)
-    raw = torch.stack([dist / dist_step, a1 / angle_step, a2 / angle_step, a3 / angle_step], -1)
-    q = torch.floor(raw).to(torch.int64)
-    q[:, 1:] = q[:, 1:].clamp(0, n_angle - 1)
-    key = ((q[:, 0] * n_angle + q[:, 1]) * n_angle + q[:, 2]) * n_angle + q[:, 3]
-    return key, raw
-
-
-def alpha_angle(p_ref: torch.Tensor, R_ref: torch.Tensor, p_other: torch.Tensor) -> torch.Tensor:
-    """Angle about +x of ``p_other`` in the frame where ``p_ref`` is the origin and its normal +x."""
-    local = (R_ref @ (p_other - p_ref)[..., None])[..., 0]
-    return torch.atan2(local[..., 2], local[..., 1])
 
 
 @dataclass
@@ -246,24 +217,25 @@ class PPFModel:
         angle_step = math.radians(params.angle_step_deg)
         n_angle = int(math.ceil(math.pi / angle_step))
         n_dist = int(math.floor(1.05 * diam / dist_step)) + 1
-        keys, refs, alphas = [], [], []
+        keys, refs, a_bins = [], [], []
         n = len(points)
         idx = torch.arange(n)
-        for start in range(0, n, 512):  # rows in chunks: bounded memory
-            i = idx[start:start + 512]
-            ii = i[:, None].expand(-1, n).reshape(-1)
-            jj = idx[None, :].expand(len(i), -1).reshape(-1)
-            keep = ii != jj
-            ii, jj = ii[keep], jj[keep]
-            key, raw = quantise_features(points[ii], normals[ii], points[jj], normals[jj], dist_step, angle_step, n_angle)
-            alpha = alpha_angle(points[ii], ref_R[ii], points[jj])
-            ok = (raw[:, 0] < n_dist) & ~planar_pairs(raw, angle_step, params.skip_planar_deg)
-            key, raw, ii, alpha = key[ok], raw[ok], ii[ok], alpha[ok]
+        n_alpha = params.alpha_bins
+        for start in range(0, n, 256):  # reference rows in chunks: bounded memory
+            rows = idx[start:start + 256]
+            f = dense_pair_features(points[rows], normals[rows], ref_R[rows], points, normals)
+            key = feature_key(f, dist_step, angle_step, n_angle)
+            ok = (f.dist < n_dist * dist_step) & ~planar(f, params.skip_planar_deg)
+            ok[torch.arange(len(rows)), rows] = False  # no pair of a point with itself
+            r, j = torch.nonzero(ok, as_tuple=True)
+            key_rj, a_rj = key[r, j], alpha_bin(f.theta[r, j], n_alpha)
             if params.spread:
-                key, ii, alpha = _spread(key, raw, ii, alpha, n_dist, n_angle)
-            keys.append(key)
-            refs.append(ii)
-            alphas.append(alpha)
+                raw = torch.stack([f.dist[r, j] / dist_step, f.a1[r, j] / angle_step, f.a2[r, j] / angle_step,
+                                   f.a3[r, j] / angle_step], 1)
+                key_rj, r, a_rj = _spread(key_rj, raw, r, a_rj, n_dist, n_angle)
+            keys.append(key_rj)
+            refs.append(rows[r])
+            a_bins.append(a_rj)
         key = torch.cat(keys)
         # Random order inside each bucket: the first k entries of a bucket are a uniform
         # sample of it, which lets voting cap the votes per scene pair (see voting.py).
@@ -276,8 +248,7 @@ class PPFModel:
         offsets = torch.zeros(n_keys + 1, dtype=torch.int64)
         offsets[1:] = torch.cumsum(counts, 0)
         syms = model.geometric_symmetries if model.geometric_symmetries is not None else model.symmetries
-        n_alpha = params.alpha_bins
-        a_m = torch.floor((torch.cat(alphas)[order] + math.pi) / (2 * math.pi) * n_alpha).long().clamp(0, n_alpha - 1)
+        a_m = torch.cat(a_bins)[order]
         code = torch.cat(refs)[order] * (2 * n_alpha) + (n_alpha - a_m)
         return {
             "points": points, "normals": normals, "ref_R": ref_R, "offsets": offsets,

@@ -120,25 +120,34 @@ def render_scores(
     camera: CameraIntrinsics,
     tolerance: float,
     mask: np.ndarray | None = None,
+    surface: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Scores in [0, 1] of poses from their rendered depth against the observed depth.
 
     The model is rendered at each pose (in the window it covers, and the mask's).
     A rendered pixel *agrees* where the observed depth is within ``tolerance``
     mm, *violates* where the model would lie in front of what the sensor saw
-    by more than that (free space), and is occluded where it lies behind.
+    (free space), and is occluded where it lies behind.
 
-    Without a mask: score = (agreeing - violating) / rendered pixels, so a
-    hidden or floating pose scores low. With a detection mask: score =
-    (mask pixels explained by agreeing render pixels) / (mask pixels with depth)
-    times (1 - violating / rendered): the pose must explain the detected
-    instance and must not contradict the depth around it.
+    With a detection mask: score = (mask pixels explained by agreeing render
+    pixels) / (mask pixels with depth), times (1 - violating / rendered): the
+    pose must explain the detected instance and not contradict the depth around it.
+
+    Without a mask (full-scene search) the score is the fraction of the model's
+    surface that the scene confirms, as HALCON's surface matching defines it:
+    ``surface`` = (M, 3) samples and normals of the model; a sample counts if it
+    faces the camera, is not hidden by the model itself (its depth is the
+    render's there) and the observed depth agrees; the count is divided by M/2,
+    the most of a convex object's surface that one view shows, minus the
+    samples in free space. A pose sunk into a plane, with one face coinciding
+    with the table, so confirms only that face and scores low.
 
     Args:
         raycaster: a :class:`posekit.render.ModelRaycaster` holding the mesh under ``key``.
         poses: posekit Poses.
         depth: (H, W) observed depth in mm, 0 = missing.
         mask: optional (H, W) bool detection mask.
+        surface: model samples (M, 3) mm and normals (M, 3); required without a mask.
     """
     out = np.zeros(len(poses))
     mask_box = None
@@ -147,6 +156,8 @@ def render_scores(
         if len(xs) == 0:
             return out
         mask_box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+    elif surface is None:
+        raise ValueError("render_scores needs the model surface samples when there is no mask")
     for i, pose in enumerate(poses):
         win = raycaster.window(key, pose, camera)
         if win is None:
@@ -156,20 +167,42 @@ def render_scores(
         x0, y0, x1, y1 = win
         rendered = raycaster.depth(key, pose, camera, win)
         observed = depth[y0:y1, x0:x1]
-        r = rendered > 0
-        n_r = int(r.sum())
-        if n_r == 0:
-            continue
-        both = r & (observed > 0)
-        diff = rendered - observed
-        agree = both & (np.abs(diff) < tolerance)
-        violate = both & (diff < -tolerance)
-        if mask is None:
-            out[i] = max(0.0, (agree.sum() - violate.sum()) / n_r)
+        if mask is not None:
+            out[i] = _mask_score(rendered, observed, mask[y0:y1, x0:x1], tolerance)
         else:
-            m = mask[y0:y1, x0:x1]
-            with_depth = int((m & (observed > 0)).sum())
-            if with_depth == 0:
-                continue
-            out[i] = (agree & m).sum() / with_depth * (1.0 - violate.sum() / n_r)
+            out[i] = _surface_score(rendered, observed, win, pose, camera, surface, tolerance)
     return np.clip(out, 0.0, 1.0)
+
+
+def _mask_score(rendered, observed, m, tolerance) -> float:
+    r = rendered > 0
+    n_r = int(r.sum())
+    with_depth = int((m & (observed > 0)).sum())
+    if n_r == 0 or with_depth == 0:
+        return 0.0
+    both = r & (observed > 0)
+    diff = rendered - observed
+    agree = both & (np.abs(diff) < tolerance)
+    violate = both & (diff < -tolerance)
+    return float((agree & m).sum() / with_depth * (1.0 - violate.sum() / n_r))
+
+
+def _surface_score(rendered, observed, win, pose, camera, surface, tolerance) -> float:
+    pts, nrm = surface
+    p = pts @ pose.R.T + pose.t
+    n = nrm @ pose.R.T
+    facing = (n * p).sum(1) < 0
+    z = p[:, 2]
+    ok = facing & (z > 1e-6)
+    u = np.round(p[:, 0] / np.where(ok, z, 1.0) * camera.fx + camera.cx).astype(np.int64) - win[0]
+    v = np.round(p[:, 1] / np.where(ok, z, 1.0) * camera.fy + camera.cy).astype(np.int64) - win[1]
+    h, w = rendered.shape
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, z = u[ok], v[ok], z[ok]
+    r = rendered[v, u]
+    seen = (r > 0) & (np.abs(z - r) < tolerance)  # not hidden by the model itself
+    o = observed[v, u]
+    has = seen & (o > 0)
+    agree = has & (np.abs(z - o) < tolerance)
+    violate = has & (z < o - tolerance)
+    return float((agree.sum() - violate.sum()) / (0.5 * len(pts)))

@@ -6,7 +6,8 @@ import math
 import torch
 
 from .geometry import align_to_x, rot_x
-from .model import PPFModel, alpha_angle, planar_pairs, quantise_features
+from .features import PairFeatures, alpha_bin, dense_pair_features, feature_key, planar
+from .model import PPFModel
 
 __all__ = ["vote"]
 
@@ -32,7 +33,7 @@ def vote(
     ref_index: torch.Tensor,
     *,
     peaks_per_ref: int = 3,
-    chunk: int = 32,
+    chunk: int = 0,
     dedupe: bool = True,
     max_bucket: int = 0,
     max_partners: int = 0,
@@ -46,14 +47,12 @@ def vote(
         points, normals: (S, 3) sampled scene points (mm) and unit normals.
         ref_index: (R,) indices of the reference points into ``points``.
         peaks_per_ref: local maxima kept per reference point.
-        chunk: reference points voted at once (bounds memory).
+        chunk: reference points voted at once (bounds memory); 0 = default (48).
         dedupe: a reference point votes once per (feature key, scene alpha bin),
             so that repeated structure (planes) does not swamp the accumulator.
-        max_bucket: if > 0, a scene pair votes with at most this many model pairs of
-            its bucket (a uniform sample: buckets are shuffled at build time), each
-            vote weighted by bucket size / sample size so that the expected
-            accumulator is unchanged. Bounds the cost of the huge buckets of planar
-            pairs (boxes on tables) that otherwise dominate full-scene voting.
+        max_bucket: if > 0, scene pairs whose feature matches more than this many
+            model pairs do not vote: such common features say little about the pose
+            and cost the most (see PPFParams on coplanar pairs).
         max_partners: if > 0, each reference point pairs with a random sample of
             about this many of its neighbours within the diameter (seeded).
 
@@ -64,48 +63,60 @@ def vote(
     n_alpha = model.params.alpha_bins
     n_model = len(model.points)
     two_pi = 2.0 * math.pi
-    radius = 1.05 * model.diameter
+    radius = min(1.05 * model.diameter, model.n_dist * model.dist_step)
     out_R, out_t, out_v = [], [], []
     gen = torch.Generator().manual_seed(seed)
+    # Spatially sorted reference points make each chunk compact, so that only the
+    # scene points near the chunk (its box grown by the radius) are partners.
+    cell = torch.floor(points[ref_index] / radius).long()
+    cell -= cell.min(0).values
+    span = cell.max(0).values + 1
+    ref_index = ref_index[torch.argsort((cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2], stable=True)]
+    if chunk <= 0:
+        chunk = 48
     for start in range(0, len(ref_index), chunk):
         refs = ref_index[start:start + chunk]
-        c = len(refs)
-        d = torch.cdist(points[refs], points)  # (c, S)
-        near = (d <= radius) & (d > 0)
+        ref_pts, ref_nrm = points[refs], normals[refs]
+        lo_box = ref_pts.min(0).values - radius
+        hi_box = ref_pts.max(0).values + radius
+        sel = torch.nonzero(((points >= lo_box) & (points <= hi_box)).all(1)).squeeze(1)
+        R_s = align_to_x(ref_nrm)  # (c, 3, 3)
+        f = dense_pair_features(ref_pts, ref_nrm, R_s, points[sel], normals[sel])
+        ok = (f.dist <= radius) & (f.dist > 0) & ~planar(f, model.params.skip_planar_deg)
         if max_partners > 0:
-            n_near = near.sum(1, keepdim=True).clamp_min(1)
-            keep_p = (max_partners / n_near.float()).clamp(max=1.0)
-            draw = torch.rand(near.shape, generator=gen).to(dev)
-            near &= draw < keep_p
-        r_local, j = torch.nonzero(near, as_tuple=True)
+            # A random sample of about max_partners informative partners per reference point.
+            n_ok = ok.sum(1, keepdim=True).clamp_min(1)
+            keep_p = (max_partners / n_ok.float()).clamp(max=1.0)
+            ok &= torch.rand(ok.shape, generator=gen).to(dev) < keep_p
+        r_local, j = torch.nonzero(ok, as_tuple=True)
         if len(j) == 0:
             continue
-        ref_pts, ref_nrm = points[refs], normals[refs]
-        key, raw = quantise_features(ref_pts[r_local], ref_nrm[r_local], points[j], normals[j],
-                                     model.dist_step, model.angle_step, model.n_angle)
-        ok = (raw[:, 0] < model.n_dist) & ~planar_pairs(raw, model.angle_step, model.params.skip_planar_deg)
-        r_local, j, key = r_local[ok], j[ok], key[ok]
-        R_s = align_to_x(ref_nrm)  # (c, 3, 3)
-        theta_s = alpha_angle(ref_pts[r_local], R_s[r_local], points[j])
-        a_s = torch.floor((theta_s + math.pi) / two_pi * n_alpha).long().clamp(0, n_alpha - 1)
+        sub = PairFeatures(f.dist[r_local, j], f.a1[r_local, j], f.a2[r_local, j], f.a3[r_local, j], f.theta[r_local, j])
+        key = feature_key(sub, model.dist_step, model.angle_step, model.n_angle)
+        a_s = alpha_bin(sub.theta, n_alpha)
+        del f
         if dedupe:
             combo = (r_local * model.n_keys + key) * n_alpha + a_s
             uniq, inv = torch.unique(combo, return_inverse=True)
             first = torch.full((len(uniq),), len(combo), dtype=torch.int64, device=dev)
             first = first.scatter_reduce(0, inv, torch.arange(len(combo), device=dev), reduce="amin")
             r_local, key, a_s = r_local[first], key[first], a_s[first]
-        # Accumulator over (ref, m_r, a_s - a_m + n_alpha): one add per vote, no modulo;
-        # the two halves of the doubled alpha axis are folded afterwards.
-        pair_base = r_local * (n_model * 2 * n_alpha) + a_s
+        # Only reference points with at least one vote get an accumulator (on tables
+        # and walls most have none once coplanar pairs are skipped).
         lo = model.offsets[key]
         count = model.offsets[key + 1] - lo
         nz = count > 0
-        lo, count, pair_base = lo[nz], count[nz], pair_base[nz]
-        weight = None
-        if max_bucket > 0 and bool((count > max_bucket).any()):
-            capped = count.clamp_max(max_bucket)
-            weight = count.float() / capped.float()
-            count = capped
+        if max_bucket > 0:
+            nz &= count <= max_bucket
+        lo, count, r_local, a_s = lo[nz], count[nz], r_local[nz], a_s[nz]
+        if len(count) == 0:
+            continue
+        active, r_local = torch.unique(r_local, return_inverse=True)
+        refs, ref_pts, R_s = refs[active], ref_pts[active], R_s[active]
+        c = len(active)
+        # Accumulator over (ref, m_r, a_s - a_m + n_alpha): one add per vote, no modulo;
+        # the two halves of the doubled alpha axis are folded afterwards.
+        pair_base = r_local * (n_model * 2 * n_alpha) + a_s
         acc = torch.zeros(c * n_model * 2 * n_alpha, dtype=torch.float32, device=dev)
         csum = torch.cumsum(count, 0)
         total = int(csum[-1]) if len(csum) else 0
@@ -118,11 +129,7 @@ def vote(
                 continue
             entry = _expand_ranges(lo[a:b], count[a:b])
             flat = torch.repeat_interleave(pair_base[a:b], count[a:b]) + model.entry_code[entry]
-            if weight is None:
-                acc += torch.bincount(flat, minlength=acc.numel()).float()
-            else:
-                w = torch.repeat_interleave(weight[a:b], count[a:b])
-                acc += torch.bincount(flat, weights=w, minlength=acc.numel()).float()
+            acc += torch.bincount(flat, minlength=acc.numel()).float()
         acc = acc.view(c, n_model, 2 * n_alpha)
         acc = acc[..., :n_alpha] + acc[..., n_alpha:]
         # Neighbouring alpha bins share a peak (quantisation error): 3-bin circular window.

@@ -1,0 +1,80 @@
+"""Point pair features of many reference points against many partners, as dense matrices.
+
+For references r (c of them) and partners j (S), everything the voting needs
+comes from a few (c, S) matrix products: ``d_rj = p_j - p_r``,
+``|d|``, ``cos(n_r, d)``, ``cos(n_j, d)``, ``cos(n_r, n_j)``, and the angle
+``theta_rj`` of the partner about +x once the reference is moved to the origin
+with its normal on +x. Angles are ``atan2(sin, cos)`` with ``sin`` from the
+Lagrange identity, robust near 0 and pi. The model table and the scene use
+this same function, so equal geometry always gets equal keys.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["PairFeatures", "dense_pair_features", "feature_key"]
+
+
+@dataclass
+class PairFeatures:
+    """(c, S) matrices: distance (mm), the three angles (rad), and theta (rad)."""
+
+    dist: torch.Tensor
+    a1: torch.Tensor
+    a2: torch.Tensor
+    a3: torch.Tensor
+    theta: torch.Tensor
+
+
+def _angle(cos: torch.Tensor) -> torch.Tensor:
+    cos = cos.clamp(-1.0, 1.0)
+    return torch.atan2(torch.sqrt((1.0 - cos * cos).clamp_min(0.0)), cos)
+
+
+def dense_pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
+    """Features of every (reference, partner) pair.
+
+    Args:
+        ref_p, ref_n: (c, 3) reference points (mm) and unit normals.
+        ref_R: (c, 3, 3) rotations taking each reference normal onto +x.
+        P, N: (S, 3) partner points and unit normals.
+    """
+    centre = ref_p.mean(0, keepdim=True)  # centred coordinates keep float32 exact enough
+    rp, Pc = ref_p - centre, P - centre
+    gram = rp @ Pc.T
+    d2 = ((rp * rp).sum(1)[:, None] + (Pc * Pc).sum(1)[None, :] - 2.0 * gram).clamp_min(0.0)
+    dist = torch.sqrt(d2)
+    inv = 1.0 / dist.clamp_min(1e-9)
+    c1 = (ref_n @ Pc.T - (ref_n * rp).sum(1)[:, None]) * inv
+    c2 = ((N * Pc).sum(1)[None, :] - rp @ N.T) * inv
+    c3 = ref_n @ N.T
+    ry, rz = ref_R[:, 1, :], ref_R[:, 2, :]
+    y = ry @ Pc.T - (ry * rp).sum(1)[:, None]
+    z = rz @ Pc.T - (rz * rp).sum(1)[:, None]
+    return PairFeatures(dist, _angle(c1), _angle(c2), _angle(c3), torch.atan2(z, y))
+
+
+def feature_key(f: PairFeatures, dist_step: float, angle_step: float, n_angle: int) -> torch.Tensor:
+    """Integer keys ((d * A + a1) * A + a2) * A + a3 of quantised features (same shape)."""
+    qd = torch.floor(f.dist / dist_step).long()
+    q1 = torch.floor(f.a1 / angle_step).long().clamp(0, n_angle - 1)
+    q2 = torch.floor(f.a2 / angle_step).long().clamp(0, n_angle - 1)
+    q3 = torch.floor(f.a3 / angle_step).long().clamp(0, n_angle - 1)
+    return ((qd * n_angle + q1) * n_angle + q2) * n_angle + q3
+
+
+def planar(f: PairFeatures, tol_deg: float) -> torch.Tensor:
+    """Near-coplanar pairs: both normals near perpendicular to d, and near parallel."""
+    if tol_deg <= 0:
+        return torch.zeros_like(f.dist, dtype=torch.bool)
+    tol = math.radians(tol_deg)
+    half = math.pi / 2
+    return ((f.a1 - half).abs() < tol) & ((f.a2 - half).abs() < tol) & (f.a3 < tol)
+
+
+def alpha_bin(theta: torch.Tensor, n_alpha: int) -> torch.Tensor:
+    """Bin of an angle in [-pi, pi] among ``n_alpha`` equal bins."""
+    return torch.floor((theta + math.pi) / (2.0 * math.pi) * n_alpha).long().clamp(0, n_alpha - 1)
