@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from posekit.hookspecs import PluginRecord, hookimpl
 from posekit.plugins.detectors._common import MASKRCNN_DEFAULTS, RETINAMASK_DEFAULTS
 from posekit.plugins.pose.ppf.defaults import DEFAULTS_FULL, DEFAULTS_MASKED
+from posekit.plugins.verifiers.defaults import FEATUREPOINT_DEFAULTS
 
 
 @hookimpl
@@ -35,6 +36,13 @@ def posekit_plugins() -> Iterator[PluginRecord]:
         factory="posekit.plugins.verifiers.passthrough:PassThrough",
         summary="no symmetry resolution: hypotheses pass unchanged",
         defaults={},
+    )
+    yield PluginRecord(
+        name="featurepoint",
+        kind="verifier",
+        factory="posekit.plugins.verifiers.featurepoint:FeaturePointResolver",
+        summary="symmetric shapes: renders each symmetric pose, keeps the one with most consistent feature matches",
+        defaults=FEATUREPOINT_DEFAULTS,
     )
     yield PluginRecord(
         name="precomputed",

@@ -39,3 +39,22 @@ def plugin_site(tmp_path, monkeypatch):
     manager.reset()
     yield site
     manager.reset()
+
+
+@pytest.fixture(scope="session")
+def tiny_lmo(tmp_path_factory):
+    """A tiny lmo-like dataset (320x240; train_pbr 1x2, val 1x2, test 1x3 images), made once per session."""
+    from posekit.synth import SplitSize, generate
+
+    root = tmp_path_factory.mktemp("data") / "lmo-like"
+    generate("lmo-like", root, seed=3, sizes={"train_pbr": SplitSize(1, 2), "val": SplitSize(1, 2), "test": SplitSize(1, 3)},
+             width=320, height=240, progress=False)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def _isolated_caches(tmp_path_factory, monkeypatch):
+    """PPF tables and trained models go to per-session temp folders, never the user's cache."""
+    base = tmp_path_factory.getbasetemp()
+    monkeypatch.setenv("POSEKIT_CACHE", str(base / "cache"))
+    monkeypatch.setenv("POSEKIT_STORE", str(base / "store"))

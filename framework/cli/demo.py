@@ -1,18 +1,92 @@
-"""``posekit demo``: the main job on embedded synthetic data (what `make demo` runs)."""
+"""``posekit demo``: the main job on embedded synthetic data (what ``make demo`` runs).
+
+1. ``posekit synth --quick`` for each profile (LM-O-, T-LESS-, IC-BIN-, YCB-V-like);
+2. ``posekit select --quick``: train Mask R-CNN and RetinaMask per dataset, keep the better;
+3. ``posekit compare``: the selected hybrid against full-scene PPF voting on the same test images;
+4. print the table and the pictures' paths.
+
+Everything goes under ``--out`` (data, model store, caches, registry, results), so
+a rerun reuses what is done. No network is needed.
+"""
 from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
 
 import click
 
+PROFILES = ("lmo-like", "tless-like", "icbin-like", "ycbv-like")
+
+
+def _step(title: str) -> None:
+    click.echo(f"\n== {title}", err=True)
+
 
 @click.command("demo")
-def command() -> None:
-    """Run the demo: for now, show the installed plugins; the pipeline arrives with later issues."""
-    from ..manager import plugin_table
+@click.option("--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for everything the demo writes.")
+@click.option("--profiles", default=",".join(PROFILES), show_default=True, help="Synthetic profiles to run.")
+@click.option("--images", type=int, default=5, show_default=True,
+              help="Test images per dataset on which baseline and hybrid are compared.")
+@click.option("--detectors", default="maskrcnn,retinamask", show_default=True, help="Candidates for selection.")
+@click.option("--trainsets", default="cutpaste+pbr", show_default=True,
+              help="Training sets for selection (the full experiment uses cutpaste,cutpaste+pbr).")
+@click.option("--baseline-stride", type=int, default=10, show_default=True,
+              help="ppf-full's reference-point stride in the demo (the full experiment uses its default, 5).")
+@click.option("--seed", type=int, default=0, show_default=True)
+def command(out_dir, profiles, images, detectors, trainsets, baseline_stride, seed) -> None:
+    """Synthetic data -> detector selection -> hybrid vs full-scene baseline, in about 15 minutes on 2 cores."""
+    from ..compare import compare, plot_ar_vs_time, pose_overlays, write_json
+    from ..registry import Registry
+    from ..select import select
+    from ..synth import generate
 
-    click.echo("posekit demo: installed plugins")
-    for rec in plugin_table().list():
-        click.echo(f"  {rec.kind:9s} {rec.name:14s} {rec.summary}")
+    start = time.perf_counter()
+    out = Path(out_dir)
+    os.environ.setdefault("POSEKIT_STORE", str(out / "store"))
+    os.environ.setdefault("POSEKIT_CACHE", str(out / "cache"))
+    registry_file = out / "registry.toml"
+    if not registry_file.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        template = Path(__file__).resolve().parents[2] / "registry.toml"
+        if template.is_file():
+            shutil.copyfile(template, registry_file)
+    roots = []
+    names = [p.strip() for p in profiles.split(",") if p.strip()]
+    _step(f"1/3 synthetic data ({', '.join(names)}, quick size)")
+    for name in names:
+        root = out / "data" / name
+        if (root / "posekit_synth.json").exists() and (root / "test_targets_bop19.json").exists():
+            click.echo(f"{name}: already generated, reusing {root}", err=True)
+        else:
+            generate(name, root, seed=seed, quick=True, progress=True)
+        roots.append(root)
+    _step("2/3 detector selection (quick training, scored on each dataset's val split)")
+    for root in roots:
+        result = select(root, registry_file, detectors=[d for d in detectors.split(",") if d],
+                        trainsets=[t for t in trainsets.split(",") if t], setting="quick", progress=True,
+                        echo=lambda m: click.echo(m, err=True))
+        for line in result.lines():
+            click.echo(line, err=True)
+    _step(f"3/3 hybrid vs full-scene baseline on the first {images} test images of each dataset")
+    comp = compare(roots, out / "results", registry=Registry.load(registry_file), limit=images,
+                   baseline_overrides={"pose": {"ref_stride": baseline_stride}}, progress=True)
+    json_path = out / "comparison.json"
+    write_json(comp, json_path)
+    plot = plot_ar_vs_time(comp, out / "ar_vs_time.png")
+    overlays = pose_overlays(comp, roots, out / "overlays", per_dataset=1)
+    wall = time.perf_counter() - start
+    click.echo("\nposekit demo: the paper's Table 2 on this machine (synthetic quick data)\n")
+    click.echo(comp.table())
+    click.echo(f"\nwall time {wall / 60:.1f} min")
+    click.echo(f"json:     {json_path}\nplot:     {plot}")
+    for path in overlays:
+        click.echo(f"overlay:  {path}")
     click.echo(
-        "\nStill to come (not faked here): synthetic BOP data, evaluation, PPF voting, "
-        "trained detectors, and the hybrid-vs-full-scene comparison."
+        "\nThe full-size experiment (larger data, full training, all candidates, the baseline's own defaults):\n"
+        "  posekit synth --profile lmo-like --out data/lmo-like          # and the other profiles\n"
+        "  posekit select --dataset data/lmo-like                        # maskrcnn, retinamask x cutpaste, cutpaste+pbr\n"
+        "  posekit compare --dataset data/lmo-like [--dataset ...] --json cmp.json --plot cmp.png"
     )

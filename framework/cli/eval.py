@@ -34,9 +34,11 @@ def format_table(name: str, result, per_object: bool = False) -> str:
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write the scores as JSON here.")
 @click.option("--per-object", is_flag=True, help="Also print AR per object.")
+@click.option("--limit", type=int, default=None,
+              help="Only the first N target images (file order), as `posekit run --limit N` ran.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def command(dataset_dir: Path, split: str, results_csv: Path, json_out: Path | None,
-            per_object: bool, quiet: bool) -> None:
+            per_object: bool, limit: int | None, quiet: bool) -> None:
     """Evaluate a results CSV on a dataset split exactly as the BOP Challenge (2019+) does."""
     from ..datasets import BopDataset
     from ..errors import ResultsError
@@ -52,7 +54,8 @@ def command(dataset_dir: Path, split: str, results_csv: Path, json_out: Path | N
                        err=True)
     except ResultsError:
         pass  # a free-form name is fine for posekit; BOP's server needs METHOD_DATASET-SPLIT.csv
-    result = evaluate(dataset, split, rows, progress=not quiet)
+    keys = None if limit is None else dataset.split(split).target_keys()[:limit]
+    result = evaluate(dataset, split, rows, progress=not quiet, keys=keys)
     click.echo(format_table(f"{dataset.name} ({split})", result, per_object))
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)

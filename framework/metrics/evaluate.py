@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -144,8 +144,12 @@ def evaluate_rows(
     *,
     delta: float = 15.0,
     progress: bool = True,
+    keys: Collection[tuple[int, int]] | None = None,
 ) -> tuple[RecallCounter, int]:
-    """Match ``rows`` against the split's targets: (recall counter, number of estimates evaluated)."""
+    """Match ``rows`` against the split's targets: (recall counter, number of estimates evaluated).
+
+    ``keys`` restricts the evaluation to those (scene_id, im_id) images.
+    """
     from threadpoolctl import threadpool_limits
     from tqdm import tqdm
 
@@ -153,8 +157,10 @@ def evaluate_rows(
     for row in rows:
         by_key.setdefault((row.scene_id, row.im_id, row.obj_id), []).append(row)
     targets: dict[tuple[int, int], dict[int, int]] = {}
+    wanted = None if keys is None else set(keys)
     for t in split.targets():
-        targets.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
+        if wanted is None or (t.scene_id, t.im_id) in wanted:
+            targets.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
     missing = sorted({o for objs in targets.values() for o in objs} - set(models))
     if missing:
         raise DatasetError(f"{split.dataset.root}: targets name objects {missing} that have no evaluation model")
@@ -192,14 +198,18 @@ def _evaluate_image(split: BopSplit, key: tuple[int, int], targets: Mapping[int,
     return n_est
 
 
-def evaluate(dataset: BopDataset, split: str, rows: Sequence[ResultRow], *, progress: bool = True) -> EvalResult:
+def evaluate(dataset: BopDataset, split: str, rows: Sequence[ResultRow], *, progress: bool = True,
+             keys: Collection[tuple[int, int]] | None = None) -> EvalResult:
     """BOP 19 scores of ``rows`` on ``dataset``'s ``split`` (uses ``dataset.models_eval()``).
+
+    ``keys`` evaluates only those (scene_id, im_id) images (e.g. a run with ``--limit``).
 
     Raises:
         DatasetError: the split has no targets (no GT), or a target object has no model.
     """
     sp = dataset.split(split)
-    counter, n_est = evaluate_rows(sp, rows, dataset.models_eval(), delta=vsd_delta(dataset.name), progress=progress)
+    counter, n_est = evaluate_rows(sp, rows, dataset.models_eval(), delta=vsd_delta(dataset.name), progress=progress,
+                                   keys=keys)
     if counter.n_targets == 0:
         raise DatasetError(f"{sp.path}: no targets to evaluate (no ground truth at least 10 % visible)")
     if rows and n_est == 0:

@@ -29,12 +29,12 @@ DEFAULTS: dict[str, Any] = {
     "device": "cpu",
     "score_threshold": 0.25,
     "mask_threshold": 0.5,
-    "max_detections": 100,
+    "max_detections": 30,
     "threads": 0,
 }
 MASKRCNN_DEFAULTS = dict(DEFAULTS)
 #: RetinaNet's sigmoid (focal-loss) scores run lower than Mask R-CNN's softmax scores.
-RETINAMASK_DEFAULTS = {**DEFAULTS, "score_threshold": 0.1}
+RETINAMASK_DEFAULTS = {**DEFAULTS, "score_threshold": 0.15}
 
 
 class LearnedDetector(Detector):
@@ -50,7 +50,8 @@ class LearnedDetector(Detector):
         device: "cpu" or "cuda".
         score_threshold: detections scoring lower are dropped.
         mask_threshold: mask probability threshold after pasting.
-        max_detections: most detections per image, best first.
+        max_detections: most detections per image, best first (each costs the pose stage a
+            search; BOP images hold up to about 20 target instances).
         threads: intra-op threads of the runtime (0: its default).
     """
 

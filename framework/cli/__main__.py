@@ -1,0 +1,4 @@
+"""``python -m posekit.cli``: the same as the ``posekit`` command."""
+from . import main
+
+main()

@@ -1,0 +1,95 @@
+"""``posekit symmetries``: the geometric (shape-only) symmetries of each mesh of a models folder."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+
+def _models_folder(path: Path) -> Path:
+    """A models/ folder itself, or the models/ of a dataset root."""
+    return path / "models" if (path / "models").is_dir() else path
+
+
+def _mesh_files(folder: Path) -> dict[int, Path]:
+    from ..errors import DatasetError
+
+    out = {}
+    for ply in sorted(folder.glob("obj_*.ply")):
+        try:
+            out[int(ply.stem.split("_")[1])] = ply
+        except (IndexError, ValueError):
+            continue
+    if not out:
+        raise DatasetError(f"{folder}: no obj_NNNNNN.ply meshes (give a BOP models/ folder or a dataset root)")
+    return out
+
+
+def _given(folder: Path) -> tuple[str, dict[int, dict]]:
+    """The symmetries the folder already declares: the geometric file, else models_info.json."""
+    from ..datasets.bop import GEOMETRIC_SYMMETRIES_FILE, load_json
+
+    for name in (GEOMETRIC_SYMMETRIES_FILE, "models_info.json"):
+        if (folder / name).is_file():
+            return name, {int(k): v for k, v in load_json(folder / name).items()}
+    return "", {}
+
+
+@click.command("symmetries")
+@click.option("--models", "models_dir", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="BOP models/ folder (or a dataset root).")
+@click.option("--tolerance", type=float, default=0.01, show_default=True,
+              help="accepted surface distance after the rotation, times the diameter")
+@click.option("--samples", type=int, default=2000, show_default=True, help="surface samples tested per mesh")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="also write them in models_info form (e.g. as models/models_symmetries_geometric.json); "
+                   "'-' prints the JSON")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def command(models_dir: Path, tolerance: float, samples: int, json_out: Path | None, quiet: bool) -> None:
+    """Find each mesh's rotational symmetries from its shape alone and print them per object.
+
+    \b
+    posekit symmetries --models data/ycbv-like
+    posekit symmetries --models data/ycbv-like/models --json -
+    The 'declared' column compares with models_symmetries_geometric.json
+    (or models_info.json) when the folder has one.
+    """
+    from tqdm import tqdm
+
+    from ..datasets.bop import load_json
+    from ..datasets.ply import read_mesh
+    from ..errors import PosekitError
+    from ..symmetry_detect import find_symmetries, mesh_diameter, same_symmetries
+
+    if not 0 < tolerance < 1:
+        raise PosekitError(f"--tolerance {tolerance}: give a fraction of the diameter in (0, 1), e.g. 0.01")
+    folder = _models_folder(models_dir)
+    files = _mesh_files(folder)
+    info = {int(k): v for k, v in load_json(folder / "models_info.json").items()} \
+        if (folder / "models_info.json").is_file() else {}
+    source, given = _given(folder)
+    found: dict[int, dict] = {}
+    rows = []
+    for obj_id, path in tqdm(files.items(), desc="symmetries", unit="obj", disable=quiet):
+        mesh = read_mesh(path)
+        diameter = float(info.get(obj_id, {}).get("diameter") or mesh_diameter(mesh.vertices))
+        result = find_symmetries(mesh.vertices, mesh.faces, diameter=diameter, tolerance=tolerance,
+                                 n_samples=samples)
+        found[obj_id] = result.spec()
+        declared = ""
+        if obj_id in given:
+            same = same_symmetries(found[obj_id], given[obj_id], diameter)
+            declared = "same" if same else "differs"
+        rows.append((obj_id, f"{diameter:.1f}", result.describe(), declared))
+    header = ("obj_id", "diameter_mm", "symmetries", f"declared ({source})" if source else "declared")
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(4)]
+    for r in [header, *rows]:
+        click.echo("  ".join(str(v).ljust(w) for v, w in zip(r, widths)).rstrip())
+    if json_out is not None:
+        text = json.dumps({str(k): v for k, v in found.items()}, indent=2)
+        if str(json_out) == "-":
+            click.echo(text)
+        else:
+            json_out.write_text(text + "\n", encoding="utf-8")
+            click.echo(f"wrote {json_out}", err=True)

@@ -1,0 +1,129 @@
+"""Batched colour renders of one textured model at many poses (open3d ray casting, CPU).
+
+The rays move into the object's frame instead of the mesh into the camera's
+(as :class:`posekit.render.ModelRaycaster` does), so one acceleration
+structure per mesh serves every pose, and the rays of all K poses go through
+a single ``cast_rays`` call. Colour comes from the texture (through per-vertex
+uvs) or the vertex colours, shaded by a light at the camera plus ambient.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from posekit._open3d import open3d
+from posekit.types import Mesh
+
+__all__ = ["TexturedRaycaster", "BatchRender", "pixel_grid"]
+
+
+@dataclass(frozen=True)
+class BatchRender:
+    """K renders of one model on the same (h, w) pixel grid.
+
+    Attributes:
+        rgb: (K, h, w, 3) uint8 shaded colour, 0 where nothing is hit.
+        depth: (K, h, w) float32 camera z in mm, 0 where nothing is hit.
+        points: (K, h, w, 3) float32 hit points in model coordinates (mm), 0 where nothing is hit.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    points: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        """(K, h, w) bool: the model covers the pixel."""
+        return self.depth > 0
+
+
+def pixel_grid(x0: int, y0: int, x1: int, y1: int, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Full-image pixel coordinates (u, v), each (h, w) float64, of a window sampled at ``scale``.
+
+    Crop pixel (x, y) of the window ``[x0, x1) x [y0, y1)`` resized by ``scale``
+    is centred on image pixel ``(x0 + (x + 0.5) / scale - 0.5, y0 + ...)``.
+    """
+    w = max(1, int(round((x1 - x0) * scale)))
+    h = max(1, int(round((y1 - y0) * scale)))
+    sx, sy = (x1 - x0) / w, (y1 - y0) / h
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    return x0 + (u + 0.5) * sx - 0.5, y0 + (v + 0.5) * sy - 0.5
+
+
+class TexturedRaycaster:
+    """One textured (or vertex-coloured) mesh, rendered in batches of poses.
+
+    Args:
+        mesh: the model (mm); without texture and vertex colours it renders mid gray.
+        ambient: light that reaches every surface; the rest comes from the camera's direction.
+    """
+
+    def __init__(self, mesh: Mesh, ambient: float = 0.45) -> None:
+        o3d = open3d()
+        self._o3d = o3d
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
+                                  o3d.core.Tensor(np.ascontiguousarray(mesh.faces, np.uint32)))
+        self._faces = np.asarray(mesh.faces, np.int64)
+        self._uv = None if mesh.uv is None else np.asarray(mesh.uv, np.float32)
+        self._texture = None if mesh.texture is None else np.asarray(mesh.texture, np.float32)
+        self._colors = None if mesh.vertex_colors is None else np.asarray(mesh.vertex_colors, np.float32)
+        self.ambient = float(ambient)
+
+    def render(self, fx: float, fy: float, cx: float, cy: float, u: np.ndarray, v: np.ndarray,
+               poses: np.ndarray, max_rays: int = 2_000_000) -> BatchRender:
+        """Render the model at K poses on the pixel grid (u, v).
+
+        Args:
+            fx, fy, cx, cy: camera intrinsics (pixels).
+            u, v: (h, w) full-image pixel coordinates of the grid (see :func:`pixel_grid`).
+            poses: (K, 4, 4) object-to-camera transforms (mm).
+            max_rays: rays per ``cast_rays`` call (memory bound); the poses go in chunks.
+        """
+        poses = np.asarray(poses, np.float64)
+        h, w = u.shape
+        dirs = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1).reshape(-1, 3)  # (P, 3)
+        k_all = len(poses)
+        rgb = np.zeros((k_all, h * w, 3), np.uint8)
+        depth = np.zeros((k_all, h * w), np.float32)
+        points = np.zeros((k_all, h * w, 3), np.float32)
+        chunk = max(1, max_rays // max(1, h * w))
+        for start in range(0, k_all, chunk):
+            sl = slice(start, min(k_all, start + chunk))
+            rgb[sl], depth[sl], points[sl] = self._cast(dirs, poses[sl])
+        return BatchRender(rgb.reshape(k_all, h, w, 3), depth.reshape(k_all, h, w), points.reshape(k_all, h, w, 3))
+
+    def _cast(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        R, t = poses[:, :3, :3], poses[:, :3, 3]
+        origins = -np.einsum("kji,kj->ki", R, t)  # R^T (0 - t)
+        local = np.einsum("kji,pj->kpi", R, dirs)  # R^T d: z = 1 in the camera, so t_hit = depth
+        rays = np.concatenate([np.broadcast_to(origins[:, None], local.shape), local], axis=-1)
+        hit = self._scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)))
+        t_hit = hit["t_hit"].numpy()
+        ok = np.isfinite(t_hit)
+        depth = np.where(ok, t_hit, 0.0).astype(np.float32)
+        pts = np.where(ok[..., None], origins[:, None] + depth[..., None] * local, 0.0).astype(np.float32)
+        rgb = np.zeros(ok.shape + (3,), np.uint8)
+        if ok.any():
+            n_local = hit["primitive_normals"].numpy()[ok]
+            facing = np.abs(np.einsum("ni,ni->n", n_local, local[ok]))
+            facing /= np.maximum(np.linalg.norm(local[ok], axis=1) * np.linalg.norm(n_local, axis=1), 1e-12)
+            albedo = self._albedo(hit["primitive_ids"].numpy()[ok].astype(np.int64), hit["primitive_uvs"].numpy()[ok])
+            light = self.ambient + (1.0 - self.ambient) * facing
+            rgb[ok] = np.clip(albedo * light[:, None], 0, 255).astype(np.uint8)
+        return rgb, depth, pts
+
+    def _albedo(self, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """(n, 3) float32 colours 0..255 at hits on triangles ``prim`` with barycentric (b1, b2)."""
+        weights = np.stack([1.0 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], axis=1)[:, :, None]
+        corners = self._faces[prim]
+        if self._texture is not None:
+            uv = (self._uv[corners] * weights).sum(1)
+            th, tw = self._texture.shape[:2]
+            col = np.clip(np.round(uv[:, 0] * (tw - 1)), 0, tw - 1).astype(np.int64)
+            row = np.clip(np.round((1.0 - uv[:, 1]) * (th - 1)), 0, th - 1).astype(np.int64)
+            return self._texture[row, col]
+        if self._colors is not None:
+            return (self._colors[corners] * weights).sum(1)
+        return np.full((len(prim), 3), 153.0, np.float32)
