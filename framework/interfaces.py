@@ -34,6 +34,20 @@ class Plugin(ABC):
     def setup(self, split: BopSplit) -> None:  # noqa: B027 - optional hook
         """Prepare for frames of ``split`` (called once, before the first frame)."""
 
+    def export_state(self) -> Any:
+        """What :meth:`setup` built that is costly to rebuild (picklable), or None.
+
+        Distributed runs call it once on the driver after :meth:`setup` and hand
+        the value to every worker's :meth:`import_state`, so that workers do not
+        rebuild it (PPF tables, for instance). Plugins without such state keep
+        this default.
+        """
+        return None
+
+    def import_state(self, state: Any) -> None:  # noqa: B027 - optional hook
+        """Install a value of :meth:`export_state`; :meth:`setup` is called after it
+        and must then skip what is already installed."""
+
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in sorted(self.params.items()))
         return f"{type(self).__name__}({args})"

@@ -66,7 +66,8 @@ def command(dataset_dir: Path, split: str, detector: str, model_dir: Path | None
     write_detections(out_path, dets, times)
     n = sum(len(v) for v in dets.values())
     mean_t = sum(times.values()) / max(len(times), 1)
-    click.echo(f"{n} detections in {len(keys)} images ({mean_t:.3f} s per image) -> {out_path}")
+    images = f"{len(keys)} image{'s' if len(keys) != 1 else ''}"
+    click.echo(f"{n} detections in {images} ({mean_t:.3f} s per image) -> {out_path}")
     if keys and _has_gt(bop_split, keys):
         from ..metrics.detection import split_detection_map
 

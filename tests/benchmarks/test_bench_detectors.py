@@ -1,12 +1,14 @@
 """Benchmarks of the learned detectors (``make bench``): inference per 640 x 480 image, training steps.
 
 Networks are randomly initialised (timing does not depend on the weights, except
-through the number of detections: the heads are set so that every image gives
-``max_detections`` of them, the worst case). Two architectures per detector: the
+through the number of detections: with a score floor of 0 every image gives the
+most detections, 100, all pasted: the worst case). Two architectures per detector: the
 quick setting's (tiny backbone, 320 x 240) and the full setting's CPU default
-(ResNet-18 FPN, 512 x 384).
+(ResNet-18 FPN, 512 x 384). ``POSEKIT_BENCH_THREADS`` sets the threads (default 1).
 """
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
@@ -14,6 +16,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from posekit.training.store import write_meta  # noqa: E402
+
+#: torch and ONNX Runtime threads. One by default: on a shared 2-core machine two OpenMP
+#: threads spin-wait for each other and time several times slower, and less steadily.
+THREADS = int(os.environ.get("POSEKIT_BENCH_THREADS", "1"))
 
 SETTINGS = {
     "quick": dict(backbone="tiny", input_size=(320, 240), fpn_channels=64, light_heads=True, box_batch=64,
@@ -58,7 +64,7 @@ def test_inference_per_640x480_image(benchmark, bench_model, image, runtime):
     from posekit.training.runtime import DetectorRuntime
 
     (detector, setting), (folder, _, _) = bench_model
-    rt = DetectorRuntime(folder, runtime)
+    rt = DetectorRuntime(folder, runtime, threads=THREADS)
     rt.detect(image, score_threshold=0.0)  # warm up
     benchmark.extra_info.update(detector=detector, setting=setting, runtime=runtime)
     dets = benchmark.pedantic(rt.detect, args=(image,), kwargs={"score_threshold": 0.0}, rounds=5, iterations=1)
@@ -70,6 +76,7 @@ def test_training_step_images_per_second(benchmark, bench_model):
     from posekit.training.train import to_tensors
 
     (detector, setting), (_, model, spec) = bench_model
+    torch.set_num_threads(THREADS)
     w, h = spec.input_size
     crops = [Crop(o, np.full((40, 30, 3), 30 * o, np.uint8), np.ones((40, 30), bool), 640) for o in range(1, 9)]
     gen = CutPasteGenerator(crops, (w, h), 20, seed=0)

@@ -58,7 +58,7 @@ def test_detect_uses_the_store_by_default(cli_model, tmp_path):
     res = run("detect", "--dataset", root, "--detector", "maskrcnn", "--store", work / "store",
               "--runtime", "torch", "--out", tmp_path / "d.json", "--limit", 1, "--quiet")
     assert res.exit_code == 0, res.output
-    assert "in 1 images" in res.output
+    assert "in 1 image (" in res.output
 
 
 def test_detect_without_a_trained_model_is_a_clear_error(tiny_root, tmp_path, capsys, monkeypatch):

@@ -71,6 +71,22 @@ class PPFVoting(PoseEstimator):
         for obj_id in tqdm(sorted(models), desc="PPF models", unit="obj", leave=False):
             self.model_for(models[obj_id])
 
+    def export_state(self) -> dict[str, Any] | None:
+        """The built model descriptions (on the CPU), for workers of a distributed run."""
+        if not self._models:
+            return None
+        return {"params": self.ppf_params, "models": {k: m.to("cpu") for k, m in self._models.items()}}
+
+    def import_state(self, state: dict[str, Any] | None) -> None:
+        """Install :meth:`export_state`'s descriptions; :meth:`setup` then builds none of them.
+
+        Descriptions built with other sampling parameters are ignored (rebuilt).
+        """
+        if not state or state.get("params") != self.ppf_params:
+            return
+        for obj_id, model in state["models"].items():
+            self._models.setdefault(int(obj_id), model.to(self.device))
+
     def model_for(self, model: ObjectModel) -> PPFModel:
         self._meshes[model.obj_id] = model.mesh
         if model.obj_id not in self._models:
