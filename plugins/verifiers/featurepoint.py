@@ -16,9 +16,11 @@ and lets one render score a whole cell of nearby symmetric poses, so only
 ``max_symmetries`` representatives are rendered (one batched ray cast) while
 every symmetry of the list is scored.
 
+Only symmetries the texture breaks are candidates: geometric ones that differ
+by one of the evaluation's (texture-aware) symmetries look the same and count once.
 Hypotheses pass unchanged when the object has no symmetry (geometric_symmetries
 None is filled by :func:`posekit.symmetry_detect.find_symmetries` from the mesh),
-no texture or vertex colours, too few keypoints in its renders, or when no
+none that its texture breaks, no texture or vertex colours, too few keypoints in its renders, or when no
 symmetric pose beats the input by ``min_margin`` consistent matches. The score
 is the input's: the resolver changes which equivalent pose is reported, not how
 likely the detection is.
@@ -41,9 +43,10 @@ from posekit.render import projected_window
 from posekit.types import Frame, ObjectModel, Pose, PoseHypothesis
 
 from .defaults import FEATUREPOINT_DEFAULTS
-from .features import FEATURE_DETECTORS, detect_features, make_detector, ratio_matches
-from .raycast import BatchRender, TexturedRaycaster, pixel_grid
-from .symmetry_search import CandidateSet, consistent_counts
+from .evidence import MATCHING_MODES, Crop, EvidenceScorer
+from .features import FEATURE_DETECTORS, Features, make_detector
+from .raycast import TexturedRaycaster, pixel_grid
+from .symmetry_search import CandidateSet, distinct_modulo
 
 __all__ = ["FeaturePointResolver"]
 
@@ -59,29 +62,25 @@ class _ObjectPrep:
 
 
 @dataclass
-class _View:
-    """The crop a hypothesis is checked in."""
+class _Context:
+    """One hypothesis being resolved."""
 
-    window: tuple[int, int, int, int]  # (x0, y0, x1, y1) in the image, exclusive ends
-    u: np.ndarray  # (h, w) image x of each crop pixel
-    v: np.ndarray  # (h, w) image y
-    rgb: np.ndarray  # (h, w, 3) uint8 scene crop
-    region: np.ndarray | None  # (h, w) bool visible object (the detection's mask), None: the silhouette
-
-    def to_image(self, pts: np.ndarray) -> np.ndarray:
-        """(N, 2) crop pixels -> image pixels."""
-        x0, y0, x1, y1 = self.window
-        h, w = self.u.shape
-        sx, sy = (x1 - x0) / w, (y1 - y0) / h
-        return np.column_stack([x0 + (pts[:, 0] + 0.5) * sx - 0.5, y0 + (pts[:, 1] + 0.5) * sy - 0.5])
+    frame: Frame
+    hyp: PoseHypothesis
+    crop: Crop
+    scene: Features
+    raycaster: TexturedRaycaster
+    tol: float  # reprojection tolerance, image pixels
 
 
 class FeaturePointResolver(SymmetryResolver):
     """Resolves texture-broken geometric symmetries by feature-point matching against renders.
 
-    Parameters (``self.params``, defaults in :data:`FEATUREPOINT_DEFAULTS`): detector,
-    ratio, min_matches, min_margin, max_symmetries, reproj_tol_px, reproj_tol,
-    crop_margin, max_crop, border_px, max_features, symmetry_tolerance.
+    Parameters (``self.params``; defaults and one-line meanings in
+    ``posekit.plugins.verifiers.defaults.FEATUREPOINT_DEFAULTS``): detector, matching,
+    ratio, guided_ratio, min_matches, min_margin, max_symmetries, refine,
+    reproj_tol_px, reproj_tol, crop_margin, max_crop, border_px, support, max_features,
+    sift_contrast, render_blur, symmetry_tolerance.
     """
 
     name = "featurepoint"
@@ -92,17 +91,23 @@ class FeaturePointResolver(SymmetryResolver):
         if str(p["detector"]).lower() not in FEATURE_DETECTORS:
             raise PluginError(f"featurepoint verifier: detector {p['detector']!r}: use one of "
                               f"{', '.join(FEATURE_DETECTORS)}")
-        if not 0.0 < float(p["ratio"]) <= 1.0:
-            raise PluginError(f"featurepoint verifier: ratio {p['ratio']} must be in (0, 1]")
+        if p["matching"] not in MATCHING_MODES:
+            raise PluginError(f"featurepoint verifier: matching {p['matching']!r}: use one of "
+                              f"{', '.join(MATCHING_MODES)}")
+        for key in ("ratio", "guided_ratio"):
+            if not 0.0 < float(p[key]) <= 1.0:
+                raise PluginError(f"featurepoint verifier: {key} {p[key]} must be in (0, 1]")
         for key in ("min_matches", "max_symmetries", "max_crop"):
             if int(p[key]) < 1:
                 raise PluginError(f"featurepoint verifier: {key} {p[key]} must be at least 1")
-        self._detector, self._binary = make_detector(str(p["detector"]), int(p["max_features"]),
-                                                     float(p["sift_contrast"]))
+        detector, binary = make_detector(str(p["detector"]), int(p["max_features"]), float(p["sift_contrast"]))
+        self._scorer = EvidenceScorer(detector, binary, ratio=float(p["ratio"]), guided_ratio=float(p["guided_ratio"]),
+                                      matching=str(p["matching"]), border_px=int(p["border_px"]),
+                                      support=float(p["support"]), render_blur=float(p["render_blur"]))
         self._objects: dict[int, _ObjectPrep] = {}
         #: Counts of what happened to hypotheses ("changed", "kept", "no symmetry", ...).
         self.stats: Counter = Counter()
-        #: Seconds per stage (prep, render, features, match), summed over calls.
+        #: Seconds per stage (prep, render, evidence), summed over calls.
         self.timings: Counter = Counter()
 
     def setup(self, split) -> None:
@@ -112,7 +117,7 @@ class FeaturePointResolver(SymmetryResolver):
 
     def resolve(self, frame: Frame, hypotheses: Sequence[PoseHypothesis],
                 models: Mapping[int, ObjectModel]) -> list[PoseHypothesis]:
-        scene_cache: dict[Any, tuple[np.ndarray, np.ndarray | None]] = {}
+        scene_cache: dict[Any, Features] = {}
         out = []
         for hyp in hypotheses:
             model = models.get(hyp.obj_id)
@@ -132,12 +137,18 @@ class FeaturePointResolver(SymmetryResolver):
             found = find_symmetries(model.mesh.vertices, model.mesh.faces, diameter=model.diameter,
                                     tolerance=float(self.params["symmetry_tolerance"]))
             syms = found.transforms(GEOMETRIC_STEP)
-        if len(syms) <= 1:
+        radius = model.diameter / 2.0
+        n_geometric = len(syms)
+        syms = syms[distinct_modulo(syms, model.symmetries, radius, float(self.params["symmetry_tolerance"]) *
+                                    model.diameter)]
+        if n_geometric <= 1:
             prep = _ObjectPrep(model.mesh, None, None, "no symmetry")
+        elif len(syms) <= 1:  # every geometric symmetry is also the evaluation's: the texture keeps them
+            prep = _ObjectPrep(model.mesh, None, None, "texture keeps the symmetries")
         elif not model.mesh.is_textured:
             prep = _ObjectPrep(model.mesh, None, None, "no texture")
         else:
-            cands = CandidateSet.build(syms, int(self.params["max_symmetries"]), model.diameter / 2.0)
+            cands = CandidateSet.build(syms, int(self.params["max_symmetries"]), radius)
             prep = _ObjectPrep(model.mesh, cands, TexturedRaycaster(model.mesh))
         self._objects[model.obj_id] = prep
         self.timings["prep"] += time.perf_counter() - t0
@@ -150,30 +161,45 @@ class FeaturePointResolver(SymmetryResolver):
         if prep.candidates is None:
             self.stats[prep.reason] += 1
             return hyp
-        view = self._view(frame, hyp, model)
-        if view is None:
+        crop = self._crop(frame, hyp, model)
+        if crop is None:
             self.stats["outside the image"] += 1
             return hyp
+        cam = frame.camera
+        if crop.region is None:  # a full-scene hypothesis: its projected silhouette is the scene region
+            crop.region = prep.raycaster.render(cam.fx, cam.fy, cam.cx, cam.cy, crop.u, crop.v,
+                                                hyp.pose.matrix[None]).hit[0]
+        ctx = _Context(frame, hyp, crop, self._scene_features(crop, hyp, scene_cache), prep.raycaster,
+                       self._tolerance(frame, hyp, model))
         cands = prep.candidates
-        t0 = time.perf_counter()
-        poses = hyp.pose.matrix[None] @ cands.transforms[cands.reps]
-        renders = prep.raycaster.render(frame.camera.fx, frame.camera.fy, frame.camera.cx, frame.camera.cy,
-                                        view.u, view.v, poses)
-        self.timings["render"] += time.perf_counter() - t0
-        if view.region is None:
-            view.region = renders.hit[0]  # full-scene hypotheses: the projected silhouette
-        best, counts = self._score(frame, hyp, model, view, renders, cands, scene_cache)
-        if best is None:
+        # Stage 1: render the representatives; each scores every symmetry of its cell.
+        hard, soft = np.zeros(len(cands.transforms), np.int64), np.zeros(len(cands.transforms))
+        if not self._score(ctx, cands, cands.reps, [cands.members(r) for r in range(len(cands.reps))], hard, soft):
+            self.stats["too few keypoints"] += 1
             return hyp
-        need = max(int(self.params["min_matches"]), counts[0] + int(self.params["min_margin"]))
-        if best == 0 or counts[best] < need:
+        # Stage 2: render every symmetry of the best cell and score it with its own render.
+        best = int(np.argmax(soft))
+        if self.params["refine"] and best != 0:
+            members = cands.members(int(cands.cell[best]))
+            self._score(ctx, cands, members, [np.array([j]) for j in members], hard, soft)
+            best = int(np.argmax(soft))
+        # Moving within the identity's cell is a small correction; elsewhere it must beat the input clearly.
+        margin = 0.0 if cands.cell[best] == 0 else float(self.params["min_margin"])
+        if best == 0 or hard[best] < int(self.params["min_matches"]) or soft[best] < soft[0] + margin:
             self.stats["kept"] += 1
             return hyp
         self.stats["changed"] += 1
         pose = Pose.from_matrix(hyp.pose.matrix @ cands.transforms[best])
         return PoseHypothesis(hyp.obj_id, pose, hyp.score, hyp.detection)
 
-    def _view(self, frame: Frame, hyp: PoseHypothesis, model: ObjectModel) -> _View | None:
+    def _tolerance(self, frame: Frame, hyp: PoseHypothesis, model: ObjectModel) -> float:
+        """Reprojection tolerance in image pixels: a floor, or a fraction of the projected diameter."""
+        z = max(float(hyp.pose.t[2]), 1.0)
+        return max(float(self.params["reproj_tol_px"]),
+                   float(self.params["reproj_tol"]) * frame.camera.fx * model.diameter / z)
+
+    def _crop(self, frame: Frame, hyp: PoseHypothesis, model: ObjectModel) -> Crop | None:
+        """The window around the model's projection (resized to ``max_crop``), its detection region."""
         cam = frame.camera
         win = projected_window(model.mesh.vertices, hyp.pose, cam)
         if win is None:
@@ -189,63 +215,35 @@ class FeaturePointResolver(SymmetryResolver):
         rgb = frame.rgb[y0:y1, x0:x1]
         if (h, w) != rgb.shape[:2]:
             rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        rgb = np.ascontiguousarray(rgb)
         region = None
         if hyp.detection is not None:
-            mask = hyp.detection.mask[y0:y1, x0:x1].astype(np.uint8)
-            mask = cv2.dilate(mask, np.ones((5, 5), np.uint8))
+            mask = cv2.dilate(hyp.detection.mask[y0:y1, x0:x1].astype(np.uint8), np.ones((5, 5), np.uint8))
             region = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST) > 0
-        return _View((x0, y0, x1, y1), u, v, np.ascontiguousarray(rgb), region)
+        return Crop((x0, y0, x1, y1), u, v, rgb, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), region)
 
-    def _scene_features(self, view: _View, hyp: PoseHypothesis, scene_cache: dict):
-        key = (id(hyp.detection), view.window, view.u.shape) if hyp.detection is not None else None
-        if key is not None and key in scene_cache:
-            return scene_cache[key]
-        gray = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2GRAY)
-        feats = detect_features(self._detector, gray, view.region)
-        if key is not None:
+    def _scene_features(self, crop: Crop, hyp: PoseHypothesis, scene_cache: dict) -> Features:
+        """Scene keypoints of the crop; cached per detection and window within one frame."""
+        key = (id(hyp.detection), crop.window, crop.u.shape) if hyp.detection is not None else None
+        if key is None or key not in scene_cache:
+            t0 = time.perf_counter()
+            feats = self._scorer.scene_features(crop)
+            self.timings["evidence"] += time.perf_counter() - t0
+            if key is None:
+                return feats
             scene_cache[key] = feats
-        return feats
+        return scene_cache[key]
 
-    def _render_features(self, view: _View, renders: BatchRender, r: int):
-        """Keypoints of render ``r`` composited over the scene crop, inside the visible region."""
-        hit = renders.hit[r] & view.region
-        rgb = renders.rgb[r]
-        if float(self.params["render_blur"]) > 0:  # the camera's blur; also anti-aliases the point-sampled render
-            rgb = cv2.GaussianBlur(rgb, (0, 0), float(self.params["render_blur"]))
-        img = np.where(hit[..., None], rgb, view.rgb)
-        gray = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
-        b = int(self.params["border_px"])
-        inner = cv2.erode(hit.astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)) > 0 if b > 0 else hit
-        return detect_features(self._detector, gray, inner)
-
-    def _score(self, frame: Frame, hyp: PoseHypothesis, model: ObjectModel, view: _View,
-               renders: BatchRender, cands: CandidateSet, scene_cache: dict) -> tuple[int | None, np.ndarray]:
-        """The best candidate index (None: too little texture to decide) and every candidate's count."""
+    def _score(self, ctx: _Context, cands: CandidateSet, render_ids: np.ndarray,
+               scored: Sequence[np.ndarray], hard: np.ndarray, soft: np.ndarray) -> bool:
+        """Render ``cands.transforms[render_ids]`` in one batch; render k scores the symmetries ``scored[k]``."""
+        cam, crop = ctx.frame.camera, ctx.crop
         t0 = time.perf_counter()
-        scene_pts, scene_desc = self._scene_features(view, hyp, scene_cache)
-        rendered = [self._render_features(view, renders, r) for r in range(len(cands.reps))]
-        self.timings["features"] += time.perf_counter() - t0
-        min_matches = int(self.params["min_matches"])
-        if scene_desc is None or len(scene_pts) < min_matches or max(len(p) for p, _ in rendered) < min_matches:
-            self.stats["too few keypoints"] += 1
-            return None, np.zeros(len(cands.transforms), np.int64)
-        t0 = time.perf_counter()
-        scene_img = view.to_image(scene_pts)
-        z = max(float(hyp.pose.t[2]), 1.0)
-        tol = max(float(self.params["reproj_tol_px"]),
-                  float(self.params["reproj_tol"]) * frame.camera.fx * model.diameter / z)
-        counts = np.zeros(len(cands.transforms), np.int64)
-        h, w = view.u.shape
-        for r, (pts, desc) in enumerate(rendered):
-            iq, it = ratio_matches(desc, scene_desc, float(self.params["ratio"]), self._binary)
-            if len(iq) == 0:
-                continue
-            xi = np.clip(np.round(pts[iq, 0]).astype(int), 0, w - 1)
-            yi = np.clip(np.round(pts[iq, 1]).astype(int), 0, h - 1)
-            on = renders.hit[r, yi, xi]
-            members = cands.members(r)
-            counts[members] = consistent_counts(hyp.pose.matrix, cands.transforms[members],
-                                                renders.points[r, yi[on], xi[on]].astype(np.float64),
-                                                scene_img[it[on]], it[on], frame.camera.K, tol)
-        self.timings["match"] += time.perf_counter() - t0
-        return int(np.argmax(counts)), counts
+        renders = ctx.raycaster.render(cam.fx, cam.fy, cam.cx, cam.cy, crop.u, crop.v,
+                                       ctx.hyp.pose.matrix[None] @ cands.transforms[render_ids])
+        t1 = time.perf_counter()
+        ok = self._scorer.score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
+                                cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft)
+        self.timings["render"] += t1 - t0
+        self.timings["evidence"] += time.perf_counter() - t1
+        return ok

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CandidateSet", "transform_distance", "consistent_counts"]
+__all__ = ["CandidateSet", "transform_distance", "distinct_modulo", "project", "transfer", "consistent_counts"]
 
 
 def transform_distance(a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
@@ -27,6 +27,36 @@ def transform_distance(a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarra
     dR = np.linalg.norm(a[:, None, :3, :3] - b[None, :, :3, :3], axis=(2, 3))  # 2 sqrt(2) sin(theta / 2)
     dt = np.linalg.norm(a[:, None, :3, 3] - b[None, :, :3, 3], axis=2)
     return radius * dR / np.sqrt(2.0) + dt
+
+
+def distinct_modulo(transforms: np.ndarray, equivalent: np.ndarray, radius: float, tol: float) -> np.ndarray:
+    """Indices of ``transforms`` that the texture can tell apart: one per class of ``G ~ G @ S``, S in ``equivalent``.
+
+    Poses ``pose @ G`` and ``pose @ G @ S`` look the same when ``S`` is a
+    texture-aware symmetry (the evaluation's), so only one of them is a candidate.
+
+    Args:
+        transforms: (K, 4, 4) geometric symmetries, identity first.
+        equivalent: (L, 4, 4) texture-aware symmetries (identity included).
+        radius: object radius in mm; tol: mm (see :func:`transform_distance`).
+
+    Returns:
+        (K',) increasing indices into ``transforms``, 0 first.
+    """
+    T = np.asarray(transforms, np.float64)
+    E = np.asarray(equivalent, np.float64)
+    if len(E) <= 1:
+        return np.arange(len(T))
+    inv = np.linalg.inv(T)
+    left = np.ones(len(T), bool)
+    keep = []
+    for i in range(len(T)):  # over classes (a few hundred transforms at most), vectorised within
+        if not left[i]:
+            continue
+        keep.append(i)
+        same = transform_distance(inv[i][None] @ T[left], E, radius).min(axis=1) <= tol
+        left[np.flatnonzero(left)[same]] = False
+    return np.array(keep, np.int64)
 
 
 @dataclass(frozen=True)
@@ -69,6 +99,32 @@ class CandidateSet:
         return np.flatnonzero(self.cell == r)
 
 
+def project(T: np.ndarray, points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (J, M, 2) and depths (J, M) in mm of model points (M, 3) under J object-to-camera transforms (J, 4, 4)."""
+    cam = np.einsum("jab,mb->jma", T[:, :3, :3], points) + T[:, None, :3, 3]
+    z = np.maximum(cam[..., 2], 1e-6)
+    uv = np.stack([K[0, 0] * cam[..., 0] / z + K[0, 2], K[1, 1] * cam[..., 1] / z + K[1, 2]], axis=-1)
+    return uv, cam[..., 2]
+
+
+def transfer(pose: np.ndarray, sources: np.ndarray, target: np.ndarray, cam_points: np.ndarray,
+             K: np.ndarray) -> np.ndarray:
+    """Where the render at ``pose @ target`` shows the model point seen at ``cam_points`` under ``pose @ S_j``.
+
+    Args:
+        pose: (4, 4) object-to-camera transform (mm).
+        sources: (J, 4, 4) symmetry transforms S_j.
+        target: (4, 4) the rendered symmetry transform.
+        cam_points: (N, 3) camera points (mm) on the model's surface (shared by every symmetric pose).
+
+    Returns:
+        (J, N, 2) pixels in the render at ``pose @ target``.
+    """
+    inv = np.linalg.inv(pose[None] @ sources)  # camera -> model under S_j
+    T = (pose @ target)[None] @ inv
+    return project(T, cam_points, K)[0].reshape(len(sources), len(cam_points), 2)
+
+
 def consistent_counts(
     pose: np.ndarray,
     candidates: np.ndarray,
@@ -77,8 +133,8 @@ def consistent_counts(
     scene_index: np.ndarray,
     K: np.ndarray,
     tol_px: float,
-) -> np.ndarray:
-    """Per candidate symmetry, the distinct scene keypoints whose matched model point projects onto them.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate symmetry, the scene keypoints whose matched model point projects onto them.
 
     Args:
         pose: (4, 4) the hypothesis's object-to-camera transform (mm).
@@ -90,18 +146,18 @@ def consistent_counts(
         tol_px: reprojection tolerance in pixels.
 
     Returns:
-        (J,) int counts.
+        (J,) int counts of distinct scene keypoints within ``tol_px``, and (J,) float
+        soft counts: each distinct scene keypoint adds ``1 - (e / tol)^2`` for its best
+        reprojection error ``e`` below the tolerance, so that the more accurate of two
+        neighbouring symmetric poses scores higher.
     """
     J, M = len(candidates), len(model_points)
     if J == 0 or M == 0:
-        return np.zeros(J, np.int64)
-    T = pose[None] @ candidates  # (J, 4, 4)
-    cam = np.einsum("jab,mb->jma", T[:, :3, :3], model_points) + T[:, None, :3, 3]
-    z = np.maximum(cam[..., 2], 1e-6)
-    uv = np.stack([K[0, 0] * cam[..., 0] / z + K[0, 2], K[1, 1] * cam[..., 1] / z + K[1, 2]], axis=-1)
-    ok = (np.linalg.norm(uv - scene_points[None], axis=-1) < tol_px) & (cam[..., 2] > 0)  # (J, M)
+        return np.zeros(J, np.int64), np.zeros(J)
+    uv, z = project(pose[None] @ candidates, model_points, K)
+    err = np.linalg.norm(uv - scene_points[None], axis=-1)  # (J, M)
+    weight = np.where((err < tol_px) & (z > 0), 1.0 - (err / tol_px) ** 2, 0.0)
     ids = np.unique(scene_index, return_inverse=True)[1].reshape(-1)
-    seen = np.zeros((J, int(ids.max()) + 1), bool)
-    jj, mm = np.nonzero(ok)
-    seen[jj, ids[mm]] = True
-    return seen.sum(axis=1)
+    best = np.zeros((J, int(ids.max()) + 1))
+    np.maximum.at(best, (np.repeat(np.arange(J), M), np.tile(ids, J)), weight.reshape(-1))
+    return (best > 0).sum(axis=1), best.sum(axis=1)

@@ -1,0 +1,171 @@
+"""The ``featurepoint`` symmetry resolver on scenes rendered here with posekit.render.Renderer."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posekit.errors import PluginError, RegistryError
+from posekit.manager import get_plugin, list_plugins
+from posekit.plugins.verifiers.defaults import FEATUREPOINT_DEFAULTS
+from posekit.plugins.verifiers.featurepoint import FeaturePointResolver
+from posekit.registry import Registry
+from posekit.testing import SymmetryResolverContract, box_model
+from posekit.types import Mesh, ObjectModel, Pose
+
+from .scenes import (
+    CAN_STEP_DEG,
+    about_z,
+    base_pose,
+    can_model,
+    cylinder,
+    hypothesis,
+    label_texture,
+    render_scene,
+    rotation_error_deg,
+)
+
+Z_MM = 560.0  # the can is ~80 x 100 px: enough label for the detectors, quick to check
+
+
+class TestFeaturePointContract(SymmetryResolverContract):
+    @pytest.fixture
+    def resolver(self):
+        return get_plugin("verifier", "featurepoint")
+
+
+def _flip_x() -> np.ndarray:
+    return np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@pytest.mark.parametrize(("detector", "true_sym"), [
+    ("sift", about_z(97.0)),  # between two 5-degree samples
+    ("sift", _flip_x() @ about_z(212.0)),  # upside down and turned
+    ("orb", about_z(33.0)),
+])
+def test_textured_cylinder_resolved_within_the_sampling_step(detector, true_sym):
+    model = can_model()
+    wrong = base_pose(Z_MM)  # what depth-only voting may return: the right silhouette, the wrong label
+    truth = Pose.from_matrix(wrong.matrix @ true_sym)
+    frame, mask = render_scene(model, truth)
+    assert rotation_error_deg(wrong.R, truth.R) > 30.0
+    resolver = get_plugin("verifier", "featurepoint", detector=detector)
+    hyp = hypothesis(model, wrong, mask)
+    (out,) = resolver.resolve(frame, [hyp], {model.obj_id: model})
+    assert rotation_error_deg(out.pose.R, truth.R) <= CAN_STEP_DEG + 0.5
+    np.testing.assert_allclose(out.pose.t, truth.t, atol=1.0)  # symmetries about the centre keep it
+    assert out.score == hyp.score and out.detection is hyp.detection
+    assert resolver.stats["changed"] == 1
+
+
+def test_correct_pose_is_kept():
+    model = can_model()
+    truth = base_pose(Z_MM)
+    frame, mask = render_scene(model, truth)
+    resolver = get_plugin("verifier", "featurepoint")
+    (out,) = resolver.resolve(frame, [hypothesis(model, truth, mask)], {model.obj_id: model})
+    np.testing.assert_allclose(out.pose.matrix, truth.matrix, atol=1e-9)
+    assert resolver.stats["kept"] == 1
+
+
+def _asymmetric_mesh() -> Mesh:
+    """The textured cylinder with a wedge cut off one side: no rotation maps it onto itself."""
+    mesh = cylinder(texture=label_texture())
+    v = mesh.vertices.copy()
+    cut = v[:, 0] > 18.0
+    v[cut, 0] = 18.0 + (v[cut, 0] - 18.0) * 0.2 + 0.15 * (v[cut, 2] + 40.0)
+    return Mesh(v, mesh.faces, uv=mesh.uv, texture=mesh.texture)
+
+
+@pytest.mark.parametrize("declared", [False, True])
+def test_object_without_symmetries_is_untouched(declared):
+    mesh = _asymmetric_mesh()
+    geo = np.eye(4)[None] if declared else None  # declared: identity only; else found from the mesh
+    model = ObjectModel(3, mesh, 100.0, geometric_symmetries=geo)
+    truth = base_pose(Z_MM)
+    frame, mask = render_scene(model, truth)
+    wrong = Pose.from_matrix(truth.matrix @ about_z(90.0))  # texture would say otherwise: it must not be asked
+    resolver = get_plugin("verifier", "featurepoint")
+    hyp = hypothesis(model, wrong, mask)
+    (out,) = resolver.resolve(frame, [hyp], {model.obj_id: model})
+    assert out is hyp
+    assert resolver.stats["no symmetry"] == 1
+
+
+@pytest.mark.parametrize("colour", [None, (170, 120, 60)])
+def test_textureless_symmetric_object_keeps_its_input_pose(colour):
+    # None: no texture, no vertex colours; a colour: rendered, but one flat colour gives no evidence.
+    model = can_model(mesh=cylinder(colour=colour))
+    wrong = base_pose(Z_MM)
+    frame, mask = render_scene(model, Pose.from_matrix(wrong.matrix @ about_z(97.0)))
+    resolver = get_plugin("verifier", "featurepoint")
+    hyp = hypothesis(model, wrong, mask)
+    (out,) = resolver.resolve(frame, [hyp], {model.obj_id: model})
+    np.testing.assert_allclose(out.pose.matrix, wrong.matrix, atol=1e-12)
+    expected = "no texture" if colour is None else ("too few keypoints", "kept")
+    assert any(resolver.stats[k] == 1 for k in np.atleast_1d(expected))
+
+
+def test_symmetries_are_found_from_the_mesh_when_not_declared():
+    model = can_model(geometric=False)  # geometric_symmetries None: the resolver finds them
+    resolver = get_plugin("verifier", "featurepoint")
+    prep = resolver._prep(model)
+    assert prep.candidates is not None
+    # continuous about z every 5 degrees, times the flip: 72 x 2 proper rotations
+    assert len(prep.candidates.transforms) == 144
+    assert resolver._prep(model) is prep  # per-object work is cached
+
+
+def test_several_hypotheses_one_output_each_in_order():
+    model = can_model()
+    box = box_model(2)
+    wrong = base_pose(Z_MM)
+    frame, mask = render_scene(model, Pose.from_matrix(wrong.matrix @ about_z(140.0)))
+    hyps = [hypothesis(model, wrong, mask), hypothesis(box, wrong, mask, 0.3)]
+    out = get_plugin("verifier", "featurepoint").resolve(frame, hyps, {1: model})  # no model 2: passes
+    assert [h.obj_id for h in out] == [1, 2] and out[1] is hyps[1]
+    assert rotation_error_deg(out[0].pose.R, (wrong.matrix @ about_z(140.0))[:3, :3]) <= CAN_STEP_DEG + 0.5
+
+
+@pytest.mark.parametrize(("key", "value"), [("detector", "surf"), ("matching", "nearest"), ("ratio", 1.5),
+                                            ("guided_ratio", 0.0), ("min_matches", 0), ("max_symmetries", 0)])
+def test_bad_parameters_name_the_parameter(key, value):
+    with pytest.raises(PluginError, match=key if key != "detector" else "surf"):
+        FeaturePointResolver(**{key: value})
+
+
+def test_registered_and_selectable_in_the_registry(tmp_path):
+    record = {r.name: r for r in list_plugins("verifier")}["featurepoint"]
+    assert record.defaults == FEATUREPOINT_DEFAULTS
+    path = tmp_path / "registry.toml"
+    path.write_text('[datasets.ycbv]\ndetector = "oracle"\npose = "ppf-masked"\nverifier = "featurepoint"\n'
+                    '[datasets.ycbv.params.verifier]\ndetector = "orb"\n')
+    combo = Registry.load(path).combination_for("ycbv")
+    assert combo.verifier == "featurepoint" and combo.params_for("verifier") == {"detector": "orb"}
+    resolver = get_plugin("verifier", combo.verifier, **combo.params_for("verifier"))
+    assert isinstance(resolver, FeaturePointResolver) and resolver.params["detector"] == "orb"
+    path.write_text(path.read_text() + "no_such_parameter = 1\n")
+    with pytest.raises(RegistryError):
+        Registry.load(path)
+
+
+def test_symmetries_the_texture_keeps_are_not_resolved():
+    # a plain can: its evaluation symmetries are the geometric ones, so any of its poses is right
+    plain = can_model(mesh=cylinder(colour=(170, 120, 60)))
+    model = ObjectModel(1, plain.mesh, plain.diameter, symmetries=plain.geometric_symmetries,
+                        geometric_symmetries=plain.geometric_symmetries)
+    wrong = base_pose(Z_MM)
+    frame, mask = render_scene(model, Pose.from_matrix(wrong.matrix @ about_z(97.0)))
+    resolver = get_plugin("verifier", "featurepoint")
+    hyp = hypothesis(model, wrong, mask)
+    assert resolver.resolve(frame, [hyp], {1: model})[0] is hyp
+    assert resolver.stats["texture keeps the symmetries"] == 1
+
+
+def test_akaze_is_used_where_opencv_has_it():
+    import cv2
+
+    if hasattr(cv2, "AKAZE_create"):
+        assert FeaturePointResolver(detector="akaze").params["detector"] == "akaze"
+    else:  # OpenCV 5 moved AKAZE to the contrib modules: the error says which detectors there are
+        with pytest.raises(PluginError, match="not in this OpenCV build.*sift, orb"):
+            FeaturePointResolver(detector="akaze")

@@ -1,0 +1,42 @@
+"""Batched textured ray casting against posekit.render.Renderer (an independent renderer)."""
+from __future__ import annotations
+
+import numpy as np
+
+from posekit.plugins.verifiers.raycast import TexturedRaycaster, pixel_grid
+from posekit.render import Renderer
+from posekit.types import Pose
+
+from .scenes import CAMERA, about_z, base_pose, cylinder, label_texture
+
+
+def test_batch_matches_the_renderer_and_reports_model_points():
+    mesh = cylinder(texture=label_texture())
+    poses = [Pose.from_matrix(base_pose(500.0).matrix @ about_z(a)) for a in (0.0, 50.0, 130.0)]
+    u, v = pixel_grid(0, 0, CAMERA.width, CAMERA.height)
+    cam = CAMERA
+    batch = TexturedRaycaster(mesh).render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, np.stack([p.matrix for p in poses]))
+    renderer = Renderer({1: mesh})
+    for k, pose in enumerate(poses):
+        ref = renderer.render(cam, [(1, pose)], colour=True)
+        hit = batch.hit[k]
+        assert (hit != (ref.depth > 0)).mean() < 0.002  # silhouettes agree up to edge pixels
+        both = hit & (ref.depth > 0)
+        assert np.abs(batch.depth[k][both] - ref.depth[both]).max() < 0.05  # mm
+        # the hit points, moved by the pose, project back onto their pixels at their depth
+        X = batch.points[k][both].astype(np.float64)
+        C = X @ pose.R.T + pose.t
+        np.testing.assert_allclose(C[:, 2], batch.depth[k][both], atol=0.05)
+        np.testing.assert_allclose(cam.fx * C[:, 0] / C[:, 2] + cam.cx, u[both], atol=0.05)
+        # the same texels: both scale one albedo by a grey shading, so the chromaticities agree
+        a = batch.rgb[k][both].astype(float) + 1.0
+        b = ref.rgb[both].astype(float) + 1.0
+        diff = np.abs(a / a.sum(1, keepdims=True) - b / b.sum(1, keepdims=True)).max(1)
+        assert np.median(diff) < 0.01 and np.quantile(diff, 0.9) < 0.05
+
+
+def test_window_resampled_grid():
+    u, v = pixel_grid(10, 20, 110, 70, 0.5)
+    assert u.shape == (25, 50)
+    # crop pixel (0, 0) covers image pixels 10..11: its centre is 10.5
+    assert u[0, 0] == 10.5 and v[0, 0] == 20.5 and u[0, -1] == 108.5
