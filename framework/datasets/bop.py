@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import json
+import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +56,40 @@ def load_json(path: Path) -> Any:
         raise DatasetError(f"{path}, line {exc.lineno}, column {exc.colno}: malformed JSON: {exc.msg}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path}: cannot read: {exc}") from None
+
+
+def _int_keyed(path: Path, raw: Any, what: str) -> dict[int, Any]:
+    """A JSON object keyed by integer ids (``{"0": ...}``) as {int: value}; DatasetError naming the file."""
+    if not isinstance(raw, dict):
+        raise DatasetError(f"{path}: must map {what} ids to entries (a JSON object), got {type(raw).__name__}")
+    out = {}
+    for k, v in raw.items():
+        try:
+            out[int(k)] = v
+        except ValueError:
+            raise DatasetError(f"{path}: key {k!r} is not an integer {what} id") from None
+    return out
+
+
+def _at_entry(path: Path, im_id: int) -> str:
+    """``"PATH, line N"`` of image ``im_id``'s entry (its ``"im_id":`` key) in an image-keyed JSON file.
+
+    Only for error messages: the file is scanned again; just ``PATH`` when the
+    key is not found (e.g. the whole file on one line).
+    """
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return str(path)
+    key = re.compile(rf'^\s*[{{,]?\s*"{int(im_id)}"\s*:')
+    for number, line in enumerate(lines, start=1):
+        if key.match(line):
+            return f"{path}, line {number}"
+    return str(path)
+
+
+#: What a malformed but well-formed JSON entry raises when read (wrong types, missing keys).
+_ENTRY_ERRORS = (KeyError, ValueError, TypeError, AttributeError, IndexError)
 
 
 def _read_image(path: Path, flags: int) -> np.ndarray:
@@ -105,22 +140,22 @@ class _Scene:
 
     @functools.cached_property
     def camera_json(self) -> dict[int, dict[str, Any]]:
-        raw = load_json(self.path / "scene_camera.json")
-        return {int(k): v for k, v in raw.items()}
+        path = self.path / "scene_camera.json"
+        return _int_keyed(path, load_json(path), "image")
 
     @functools.cached_property
     def gt_json(self) -> dict[int, list[dict[str, Any]]]:
         path = self.path / "scene_gt.json"
         if not path.exists():
             return {}
-        return {int(k): v for k, v in load_json(path).items()}
+        return _int_keyed(path, load_json(path), "image")
 
     @functools.cached_property
     def gt_info_json(self) -> dict[int, list[dict[str, Any]]]:
         path = self.path / "scene_gt_info.json"
         if not path.exists():
             return {}
-        return {int(k): v for k, v in load_json(path).items()}
+        return _int_keyed(path, load_json(path), "image")
 
     @functools.cached_property
     def image_folder(self) -> str:
@@ -186,8 +221,12 @@ class BopSplit:
         out = []
         for sid, im in self.image_keys():
             counts: dict[int, int] = {}
-            for inst in self._scene(sid).gt_json.get(im, []):
-                counts[int(inst["obj_id"])] = counts.get(int(inst["obj_id"]), 0) + 1
+            try:
+                for inst in self._scene(sid).gt_json.get(im, []):
+                    counts[int(inst["obj_id"])] = counts.get(int(inst["obj_id"]), 0) + 1
+            except _ENTRY_ERRORS as exc:
+                where = _at_entry(self._scene(sid).path / "scene_gt.json", im)
+                raise DatasetError(f"{where}: image {im}: each instance needs an integer obj_id ({exc!r})") from None
             out += [Target(sid, im, obj, n) for obj, n in sorted(counts.items())]
         return out
 
@@ -214,14 +253,22 @@ class BopSplit:
         try:
             entry = scene.camera_json[int(im_id)]
             K = entry["cam_K"]
-        except KeyError:
-            raise DatasetError(f"{scene.path / 'scene_camera.json'}: no cam_K for image {im_id}") from None
+        except (KeyError, TypeError):
+            raise DatasetError(f"{_at_entry(scene.path / 'scene_camera.json', im_id)}: no cam_K for image {im_id}"
+                               ) from None
         width, height = self._image_size(scene_id, im_id)
         try:
             cam = CameraIntrinsics.from_K(K, width, height)
-        except ValueError as exc:
-            raise DatasetError(f"{scene.path / 'scene_camera.json'}: image {im_id}: {exc}") from None
-        return cam, float(entry.get("depth_scale", 1.0))
+            depth_scale = float(entry.get("depth_scale", 1.0))
+            if not (np.isfinite(depth_scale) and depth_scale > 0):
+                raise ValueError(f"depth_scale must be a positive number, got {depth_scale}")
+        except _ENTRY_ERRORS as exc:
+            raise DatasetError(f"{_at_entry(scene.path / 'scene_camera.json', im_id)}: image {im_id}: {exc}") from None
+        return cam, depth_scale
+
+    def image_file(self, scene_id: int, im_id: int, folder: str = "depth") -> Path:
+        """The file of one image in ``folder`` ("depth", "rgb", "gray"); DatasetError when missing."""
+        return self._scene(scene_id).image_path(folder, im_id)
 
     def frame(self, scene_id: int, im_id: int) -> Frame:
         """Load one image pair (RGB and depth in mm) as a :class:`Frame`."""
@@ -261,6 +308,10 @@ class BopSplit:
         scene = self._scene(scene_id)
         gts = scene.gt_json.get(int(im_id), [])
         infos = scene.gt_info_json.get(int(im_id), [])
+        for name, value in (("scene_gt.json", gts), ("scene_gt_info.json", infos)):
+            if not isinstance(value, list):
+                raise DatasetError(f"{_at_entry(scene.path / name, im_id)}: image {im_id}: must be a list of "
+                                   f"instances, got {type(value).__name__}")
         out = []
         for i, inst in enumerate(gts):
             try:
@@ -268,12 +319,20 @@ class BopSplit:
                 t = np.asarray(inst["cam_t_m2c"], dtype=np.float64).reshape(3)
                 pose = Pose(R, t)
                 obj_id = int(inst["obj_id"])
-            except (KeyError, ValueError) as exc:
-                raise DatasetError(f"{scene.path / 'scene_gt.json'}: image {im_id}, instance {i}: {exc}") from None
-            info = infos[i] if i < len(infos) else {}
-            box = info.get("bbox_visib")
-            out.append(GtInstance(obj_id, pose, i, float(info.get("visib_fract", -1.0)),
-                                  tuple(map(float, box)) if box is not None else None))
+            except _ENTRY_ERRORS as exc:
+                raise DatasetError(f"{_at_entry(scene.path / 'scene_gt.json', im_id)}: image {im_id}, instance {i}: "
+                                   f"{exc!r}") from None
+            try:
+                info = infos[i] if i < len(infos) else {}
+                box = info.get("bbox_visib")
+                box = tuple(float(v) for v in box) if box is not None else None
+                if box is not None and len(box) != 4:
+                    raise ValueError(f"bbox_visib needs 4 numbers, got {len(box)}")
+                visib = float(info.get("visib_fract", -1.0))
+            except _ENTRY_ERRORS as exc:
+                where = _at_entry(scene.path / "scene_gt_info.json", im_id)
+                raise DatasetError(f"{where}: image {im_id}, instance {i}: {exc!r}") from None
+            out.append(GtInstance(obj_id, pose, i, visib, box))
         return out
 
     def mask(self, scene_id: int, im_id: int, gt_index: int, visible: bool = True) -> np.ndarray:
@@ -315,11 +374,11 @@ class BopDataset:
     @functools.cached_property
     def models_info(self) -> dict[int, dict[str, Any]]:
         path = self.root / "models" / "models_info.json"
-        raw = load_json(path)
-        try:
-            return {int(k): v for k, v in raw.items()}
-        except (AttributeError, ValueError):
-            raise DatasetError(f"{path}: must map object ids to entries") from None
+        info = _int_keyed(path, load_json(path), "object")
+        for obj_id, entry in info.items():
+            if not isinstance(entry, dict):
+                raise DatasetError(f"{path}: object {obj_id}: entry must be a JSON object, got {type(entry).__name__}")
+        return info
 
     @property
     def obj_ids(self) -> list[int]:
@@ -330,7 +389,7 @@ class BopDataset:
         path = self.root / "models" / GEOMETRIC_SYMMETRIES_FILE
         if not path.exists():
             return None
-        return {int(k): v for k, v in load_json(path).items()}
+        return _int_keyed(path, load_json(path), "object")
 
     @functools.cached_property
     def default_camera(self) -> CameraIntrinsics | None:
@@ -341,7 +400,7 @@ class BopDataset:
         raw = load_json(files[0])
         try:
             return CameraIntrinsics(raw["fx"], raw["fy"], raw["cx"], raw["cy"], raw["width"], raw["height"])
-        except (KeyError, ValueError) as exc:
+        except _ENTRY_ERRORS as exc:
             raise DatasetError(f"{files[0]}: needs fx, fy, cx, cy, width, height ({exc})") from None
 
     def _load_models(self, folder: str) -> dict[int, ObjectModel]:
@@ -357,9 +416,12 @@ class BopDataset:
             try:
                 syms = symmetry_transforms(info, BOP_EVAL_STEP)
                 geo_syms = symmetry_transforms(geo[obj_id], GEOMETRIC_STEP) if geo and obj_id in geo else None
-            except (KeyError, ValueError, TypeError) as exc:
+            except _ENTRY_ERRORS as exc:
                 raise DatasetError(f"{self.root / 'models'}: bad symmetries of object {obj_id}: {exc}") from None
-            models[obj_id] = ObjectModel(obj_id, mesh, float(info["diameter"]), syms, geo_syms)
+            try:
+                models[obj_id] = ObjectModel(obj_id, mesh, float(info["diameter"]), syms, geo_syms)
+            except _ENTRY_ERRORS as exc:
+                raise DatasetError(f"{self.root / 'models' / 'models_info.json'}: object {obj_id}: {exc}") from None
         return models
 
     @functools.cache
