@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .datasets import BopDataset
+from .executors import Executor
 from .metrics import EvalResult, evaluate
 from .metrics.evaluate import core_average
 from .pipeline import Pipeline, run_split
@@ -98,8 +99,13 @@ def compare(
     baseline_overrides: dict[str, dict[str, Any]] | None = None,
     hybrid_overrides: dict[str, dict[str, Any]] | None = None,
     progress: bool = True,
+    executor: Executor | None = None,
 ) -> Comparison:
-    """Run and evaluate baseline and hybrid on each dataset's first ``limit`` test images."""
+    """Run and evaluate baseline and hybrid on each dataset's first ``limit`` test images.
+
+    ``executor`` (default: this process) runs both methods, so their times per
+    image are measured alike.
+    """
     out_dir = Path(out_dir)
     comp = Comparison()
     for root in roots:
@@ -112,7 +118,7 @@ def compare(
         for method, (combo, overrides) in combos.items():
             pipeline = Pipeline(combo, overrides)
             csv = out_dir / results_filename(pipeline.label, dataset.name, split)
-            run_split(dataset, split, pipeline, csv, keys=keys, progress=progress)
+            run_split(dataset, split, pipeline, csv, keys=keys, progress=progress, executor=executor)
             result = evaluate(dataset, split, read_results(csv), progress=progress, keys=keys)
             comp.datasets[dataset.name][method] = MethodScores(pipeline.label, result, csv)
     return comp

@@ -6,6 +6,9 @@ finish; ``run_split`` journals each result as it comes and sorts the final
 file, so every executor writes the same rows.
 
 * :class:`LocalExecutor`: here, one image after the other.
+* :class:`ProcessExecutor`: over N processes of this machine, one CPU thread
+  each (on a small machine this beats one process with N threads: the torch
+  stages of one image do not keep several cores busy).
 * :class:`RayExecutor`: spread over a Ray cluster (``pip install posekit[ray]``).
   One actor per worker holds a pipeline built from the same combination; the
   object models and what the plugins' ``setup`` built (PPF tables, through
@@ -36,7 +39,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .pipeline import ImageResult, Pipeline
     from .types import ObjectModel
 
-__all__ = ["Executor", "LocalExecutor", "RayExecutor", "ExecutorError", "make_executor"]
+__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "RayExecutor", "ExecutorError", "make_executor"]
 
 #: One task: an image key and its target obj_ids (empty: every object).
 Task = tuple[tuple[int, int], Sequence[int]]
@@ -140,6 +143,95 @@ class PipelineWorker:
         if self.split is None:
             raise RuntimeError("worker not set up: its install() failed")
         return process_image(self.split, self.pipeline, tuple(key), obj_ids, keep_hyps=keep_hyps)
+
+
+_WORKER: PipelineWorker | None = None
+
+
+def _process_init(spec: dict[str, Any], shipped: dict[str, Any], threads: int) -> None:
+    """Initialiser of a :class:`ProcessExecutor` worker: thread limits first, then the pipeline."""
+    global _WORKER
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    _WORKER = PipelineWorker(spec)
+    _WORKER.install(shipped)
+
+
+def _process_task(key: tuple[int, int], obj_ids: Sequence[int], keep_hyps: bool) -> ImageResult:
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.process(key, obj_ids, keep_hyps)
+
+
+class ProcessExecutor(Executor):
+    """Images spread over ``workers`` processes of this machine (``threads`` CPU threads each).
+
+    The driver sets the pipeline up once and hands the object models and the
+    plugins' :meth:`~posekit.interfaces.Plugin.export_state` to every worker
+    when it starts. A worker that dies (killed, out of memory) breaks the pool:
+    a fresh pool takes the unfinished images, each up to ``max_attempts`` tries.
+    """
+
+    name = "processes"
+
+    def __init__(self, workers: int | None = None, threads: int = 1, max_attempts: int = 3) -> None:
+        super().__init__()
+        if workers is not None and workers < 1:
+            raise ExecutorError(f"--workers must be at least 1, got {workers}")
+        self.workers = workers or os.cpu_count() or 1
+        self.threads, self.max_attempts = max(1, int(threads)), max(1, int(max_attempts))
+
+    def _pool(self, spec, shipped, n: int):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_process_init, initargs=(spec, shipped, self.threads))
+
+    def run(self, split, pipeline, tasks, *, keep_hyps=False):
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        from .pipeline import ImageResult, Skipped
+
+        t0 = time.perf_counter()
+        pipeline.setup(split)
+        spec = {"root": str(split.dataset.root.resolve()), "split": split.name,
+                "combination": pipeline.combination, "overrides": pipeline.overrides,
+                "sys_path": [p for p in sys.path if p], "env": _posekit_env()}
+        shipped = {"models": split.models, "states": {k: p.export_state() for k, p in pipeline.plugins.items()}}
+        n = max(1, min(self.workers, len(tasks)))
+        queue, attempts = deque(tasks), {}
+        pool = self._pool(spec, shipped, n)
+        self.startup_seconds = time.perf_counter() - t0
+        try:
+            while queue:
+                running = {pool.submit(_process_task, tuple(k), list(o), keep_hyps): (k, o) for k, o in queue}
+                queue.clear()
+                broken = False
+                while running:
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        task = running.pop(fut)
+                        try:
+                            yield fut.result()
+                        except BrokenProcessPool as exc:
+                            broken = True
+                            key = tuple(task[0])
+                            attempts[key] = attempts.get(key, 0) + 1
+                            if attempts[key] < self.max_attempts:
+                                self.retried += 1
+                                queue.append(task)
+                            else:
+                                msg = f"lost {attempts[key]} times with its worker process; last: {exc}"
+                                yield ImageResult(key, skipped=Skipped(key, "worker", msg, reason="worker lost"))
+                if broken:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    pool = self._pool(spec, shipped, n)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _posekit_env() -> dict[str, str]:
@@ -313,11 +405,15 @@ def _short(exc: BaseException) -> str:
 
 
 def make_executor(name: str, address: str | None = None, workers: int | None = None) -> Executor:
-    """The executor called ``name`` ("local" or "ray")."""
+    """The executor called ``name`` ("local", "processes" or "ray")."""
     if name == "local":
         if address is not None or workers is not None:
-            raise ExecutorError("--address and --workers go with --executor ray")
+            raise ExecutorError("--address and --workers go with --executor ray or processes")
         return LocalExecutor()
+    if name == "processes":
+        if address is not None:
+            raise ExecutorError("--address goes with --executor ray")
+        return ProcessExecutor(workers=workers)
     if name == "ray":
         return RayExecutor(address=address, workers=workers)
-    raise ExecutorError(f"unknown executor {name!r}; use local or ray")
+    raise ExecutorError(f"unknown executor {name!r}; use local, processes or ray")

@@ -21,7 +21,7 @@ from .datasets import BopDataset
 from .errors import PosekitError
 from .registry import Combination, DatasetEntry, Registry
 
-__all__ = ["Candidate", "Selection", "select", "choose_verifier"]
+__all__ = ["Candidate", "Selection", "select", "choose_verifier", "train_candidates"]
 
 
 @dataclass
@@ -123,6 +123,94 @@ def _score_ar(dataset: BopDataset, split_name: str, cand: Candidate, verifier: s
     return evaluate(dataset, split_name, read_results(csv), progress=progress).ar
 
 
+def _in_store(model_store, dataset_name: str, det: str, ts: str, setting: str, overrides: dict | None) -> bool:
+    entry = model_store.find(dataset_name, det, ts)
+    return entry is not None and entry.meta.get("setting") in (setting, "custom" if overrides else setting)
+
+
+def _train_job(root: str, det: str, ts: str, setting: str, device: str, overrides: dict[str, Any],
+               store: str | None) -> tuple[str, str, str, float, float]:
+    """One candidate's training in a worker process (one CPU thread); returns what the parent reports."""
+    import os
+    import sys
+
+    os.environ["OMP_NUM_THREADS"] = "1"
+    from .training import ModelStore, TrainConfig, train_detector
+
+    config = TrainConfig.preset(setting, det, ts, device=device, **{"threads": 1, **overrides})
+    dataset = BopDataset(root)
+    name = dataset.name
+
+    def echo(message: str) -> None:
+        print(f"[{name} {det}/{ts}] {message}", file=sys.stderr, flush=True)
+
+    trained = train_detector(dataset, config, store=ModelStore(store), progress=False, echo=echo)
+    return name, det, ts, float(trained.meta.get("val_map50", -1)), float(trained.meta.get("train_seconds", 0))
+
+
+def train_candidates(
+    roots: Sequence[str | Path],
+    *,
+    detectors: Sequence[str] = ("maskrcnn", "retinamask"),
+    trainsets: Sequence[str] = ("cutpaste", "cutpaste+pbr"),
+    setting: str = "full",
+    jobs: int = 2,
+    retrain: bool = False,
+    store: str | None = None,
+    device: str = "cpu",
+    train_overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+) -> list[tuple[str, str, str]]:
+    """Train every (dataset, detector, training set) not yet in the model store, ``jobs`` at a time.
+
+    With ``jobs`` > 1 each training runs in its own process with one CPU
+    thread: on a small machine, N one-thread trainings side by side train
+    faster than one training with N threads (measured here: 11.8 vs 8.4 images
+    per second for two). ``jobs`` = 1 trains here, one after the other.
+    :func:`select` then finds them in the store. Returns the (dataset,
+    detector, trainset) trained.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    from .training import ModelStore
+
+    model_store = ModelStore(store)
+    todo = []
+    for root in roots:
+        dataset = BopDataset(root)
+        for det in detectors:
+            for ts in trainsets:
+                if ts == "cutpaste+pbr" and not dataset.has_split("train_pbr"):
+                    continue
+                if retrain or not _in_store(model_store, dataset.name, det, ts, setting, train_overrides):
+                    todo.append((str(root), det, ts))
+    if not todo:
+        return []
+    done = []
+    if jobs <= 1:
+        for root, det, ts in tqdm(todo, desc="training detectors", unit="model", disable=not progress):
+            name, det, ts, val_map, seconds = _train_job(root, det, ts, setting, device, dict(train_overrides or {}),
+                                                         store)
+            echo(f"trained {det}/{ts} on {name}: held-out mAP@0.5 {val_map:.3f} in {seconds:.0f} s")
+            done.append((name, det, ts))
+        return done
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo))), mp_context=ctx) as pool:
+        futures = [pool.submit(_train_job, root, det, ts, setting, device, dict(train_overrides or {}), store)
+                   for root, det, ts in todo]
+        bar = tqdm(as_completed(futures), total=len(futures), desc=f"training {len(todo)} detectors, {jobs} at a time",
+                   unit="model", disable=not progress)
+        for fut in bar:
+            name, det, ts, val_map, seconds = fut.result()
+            echo(f"trained {det}/{ts} on {name}: held-out mAP@0.5 {val_map:.3f} in {seconds:.0f} s")
+            done.append((name, det, ts))
+    return done
+
+
 def select(
     root: str | Path,
     registry_path: str | Path,
@@ -138,8 +226,13 @@ def select(
     progress: bool = True,
     echo: Callable[[str], None] = print,
     train_overrides: dict[str, Any] | None = None,
+    jobs: int = 1,
 ) -> Selection:
-    """Train/reuse and score every candidate; write the winner to the registry (unless pinned)."""
+    """Train/reuse and score every candidate; write the winner to the registry (unless pinned).
+
+    ``jobs`` > 1 trains the missing candidates side by side first (see
+    :func:`train_candidates`).
+    """
     from tqdm import tqdm
 
     from .training import ModelStore, TrainConfig, train_detector
@@ -154,6 +247,12 @@ def select(
         result.pinned = True
         return result
     model_store = ModelStore(store)
+    fresh: set[tuple[str, str]] = set()
+    if jobs > 1:
+        fresh = {(d, t) for _, d, t in train_candidates(
+            [root], detectors=detectors, trainsets=trainsets, setting=setting, jobs=jobs, retrain=retrain,
+            store=store, device=device, train_overrides=train_overrides, progress=progress, echo=echo)}
+        retrain = False
     val = _val_split(dataset)
     result.verifier = choose_verifier(dataset)
     pairs = [(d, t) for d in detectors for t in trainsets]
@@ -163,8 +262,9 @@ def select(
             continue
         cand = Candidate(det, ts)
         entry = model_store.find(dataset.name, det, ts)
-        if entry is not None and not retrain and entry.meta.get("setting") in (setting, "custom" if train_overrides else setting):
-            cand.model = str(entry.path)
+        if entry is not None and not retrain and _in_store(model_store, dataset.name, det, ts, setting,
+                                                           train_overrides):
+            cand.model, cand.trained = str(entry.path), (det, ts) in fresh
         else:
             config = TrainConfig.preset(setting, det, ts, device=device, **(train_overrides or {}))
             trained = train_detector(dataset, config, store=model_store, progress=progress, echo=echo)

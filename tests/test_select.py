@@ -75,3 +75,18 @@ def test_verifier_chosen_only_where_texture_breaks_a_shape_symmetry(tiny_lmo):
     from posekit.datasets import BopDataset
 
     assert sel.choose_verifier(BopDataset(tiny_lmo)) == "none"  # lmo-like: no symmetric shapes
+
+
+def test_train_candidates_trains_only_what_the_store_lacks(tiny_lmo, tmp_path, fake_training):
+    store, trained = fake_training
+    done = sel.train_candidates([tiny_lmo], setting="quick", jobs=1, store=str(store), progress=False,
+                                echo=lambda m: None)
+    assert sorted(done) == sorted(("lmo-like", d, t) for d in ("maskrcnn", "retinamask")
+                                  for t in ("cutpaste", "cutpaste+pbr"))
+    assert len(trained) == 4
+    assert sel.train_candidates([tiny_lmo], setting="quick", jobs=1, store=str(store), progress=False) == []
+    # select then reuses them all, scoring each
+    reg_path = tmp_path / "registry.toml"
+    reg_path.write_text(REG)
+    result = sel.select(tiny_lmo, reg_path, setting="quick", store=str(store), progress=False, echo=lambda m: None)
+    assert len(trained) == 4 and len(result.candidates) == 4 and result.winner.trainset == "cutpaste+pbr"

@@ -19,18 +19,22 @@ import click
 @click.option("--param", "params", multiple=True, metavar="KIND.KEY=VALUE", help="Hybrid parameter override.")
 @click.option("--baseline-param", "baseline_params", multiple=True, metavar="pose.KEY=VALUE",
               help="Baseline (ppf-full) parameter override, e.g. pose.ref_stride=10.")
+@click.option("--executor", "executor_name", type=click.Choice(["local", "processes", "ray"]), default="local",
+              show_default=True, help="Where both methods process their images (see `posekit run --help`).")
+@click.option("--workers", type=int, default=None, help="Worker processes or Ray workers.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(datasets, split, limit, out_dir, json_out, plot_out, overlays, registry, params, baseline_params,
-            quiet) -> None:
+            executor_name, workers, quiet) -> None:
     """Run the registry's combination and ppf-full on the same test images; print AR and time."""
     from ..compare import compare, plot_ar_vs_time, pose_overlays, write_json
+    from ..executors import make_executor
     from ..registry import Registry
     from ._common import parse_params, registry_path
 
     reg = Registry.load(registry_path(registry))
     comp = compare(datasets, out_dir, registry=reg, split=split, limit=limit,
                    baseline_overrides=parse_params(baseline_params), hybrid_overrides=parse_params(params),
-                   progress=not quiet)
+                   progress=not quiet, executor=make_executor(executor_name, workers=workers))
     click.echo(comp.table())
     if json_out:
         write_json(comp, json_out)

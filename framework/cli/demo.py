@@ -20,30 +20,40 @@ import click
 PROFILES = ("lmo-like", "tless-like", "icbin-like", "ycbv-like")
 
 
+_START = time.perf_counter()
+
+
 def _step(title: str) -> None:
-    click.echo(f"\n== {title}", err=True)
+    minutes, seconds = divmod(int(time.perf_counter() - _START), 60)
+    click.echo(f"\n== [{minutes}:{seconds:02d}] {title}", err=True)
 
 
 @click.command("demo")
 @click.option("--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False),
               help="Folder for everything the demo writes.")
 @click.option("--profiles", default=",".join(PROFILES), show_default=True, help="Synthetic profiles to run.")
-@click.option("--images", type=int, default=5, show_default=True,
+@click.option("--images", type=int, default=2, show_default=True,
               help="Test images per dataset on which baseline and hybrid are compared.")
 @click.option("--detectors", default="maskrcnn,retinamask", show_default=True, help="Candidates for selection.")
 @click.option("--trainsets", default="cutpaste+pbr", show_default=True,
               help="Training sets for selection (the full experiment uses cutpaste,cutpaste+pbr).")
+@click.option("--train-images", type=int, default=200, show_default=True,
+              help="Cut-and-paste images per detector candidate (the quick setting has 300).")
+@click.option("--train-epochs", type=int, default=3, show_default=True, help="Epochs per detector candidate.")
 @click.option("--baseline-stride", type=int, default=10, show_default=True,
               help="ppf-full's reference-point stride in the demo (the full experiment uses its default, 5).")
 @click.option("--seed", type=int, default=0, show_default=True)
-def command(out_dir, profiles, images, detectors, trainsets, baseline_stride, seed) -> None:
+def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, baseline_stride,
+            seed) -> None:
     """Synthetic data -> detector selection -> hybrid vs full-scene baseline, in about 15 minutes on 2 cores."""
     from ..compare import compare, plot_ar_vs_time, pose_overlays, write_json
     from ..registry import Registry
-    from ..select import select
+    from ..executors import ProcessExecutor
+    from ..select import select, train_candidates
     from ..synth import generate
 
-    start = time.perf_counter()
+    global _START
+    start = _START = time.perf_counter()
     out = Path(out_dir)
     os.environ.setdefault("POSEKIT_STORE", str(out / "store"))
     os.environ.setdefault("POSEKIT_CACHE", str(out / "cache"))
@@ -55,24 +65,30 @@ def command(out_dir, profiles, images, detectors, trainsets, baseline_stride, se
             shutil.copyfile(template, registry_file)
     roots = []
     names = [p.strip() for p in profiles.split(",") if p.strip()]
-    _step(f"1/3 synthetic data ({', '.join(names)}, quick size)")
+    _step(f"1/4 synthetic data ({', '.join(names)}, quick size)")
     for name in names:
         root = out / "data" / name
         if (root / "posekit_synth.json").exists() and (root / "test_targets_bop19.json").exists():
             click.echo(f"{name}: already generated, reusing {root}", err=True)
         else:
-            generate(name, root, seed=seed, quick=True, progress=True)
+            generate(name, root, seed=seed, quick=True, progress=True, workers=2)
         roots.append(root)
-    _step("2/3 detector selection (quick training, scored on each dataset's val split)")
+    overrides = {k: v for k, v in (("images", train_images), ("epochs", train_epochs)) if v is not None}
+    dets = [d for d in detectors.split(",") if d]
+    tsets = [t for t in trainsets.split(",") if t]
+    _step(f"2/4 detector training ({len(dets) * len(tsets) * len(roots)} candidates, 2 at a time, quick setting)")
+    train_candidates(roots, detectors=dets, trainsets=tsets, setting="quick", jobs=2,
+                     train_overrides=overrides or None, echo=lambda m: click.echo(m, err=True))
+    _step("3/4 detector selection (mask mAP@0.5 on each dataset's val split)")
     for root in roots:
-        result = select(root, registry_file, detectors=[d for d in detectors.split(",") if d],
-                        trainsets=[t for t in trainsets.split(",") if t], setting="quick", progress=True,
-                        echo=lambda m: click.echo(m, err=True))
+        result = select(root, registry_file, detectors=dets, trainsets=tsets, setting="quick", progress=True,
+                        echo=lambda m: click.echo(m, err=True), train_overrides=overrides or None)
         for line in result.lines():
             click.echo(line, err=True)
-    _step(f"3/3 hybrid vs full-scene baseline on the first {images} test images of each dataset")
+    _step(f"4/4 hybrid vs full-scene baseline on the first {images} test images of each dataset")
     comp = compare(roots, out / "results", registry=Registry.load(registry_file), limit=images,
-                   baseline_overrides={"pose": {"ref_stride": baseline_stride}}, progress=True)
+                   baseline_overrides={"pose": {"ref_stride": baseline_stride}}, progress=True,
+                   executor=ProcessExecutor(workers=2))
     json_path = out / "comparison.json"
     write_json(comp, json_path)
     plot = plot_ar_vs_time(comp, out / "ar_vs_time.png")

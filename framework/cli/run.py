@@ -14,11 +14,13 @@ from ._common import build_pipeline, combination_options
 @click.option("--out", default=None, help="Results CSV (default results/{method}_{dataset}-{split}.csv).")
 @click.option("--limit", type=int, default=None, help="Only the first N target images (file order).")
 @combination_options
-@click.option("--executor", "executor_name", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-              help="Where images are processed: here, or spread over a Ray cluster (pip install 'posekit[ray]').")
+@click.option("--executor", "executor_name", type=click.Choice(["local", "processes", "ray"]), default="local",
+              show_default=True,
+              help="Where images are processed: here; over --workers processes of this machine (one CPU thread "
+                   "each); or spread over a Ray cluster (pip install 'posekit[ray]').")
 @click.option("--address", default=None,
               help="Ray cluster address (e.g. ray://head:10001 or auto); default: start a local Ray.")
-@click.option("--workers", type=int, default=None, help="Ray workers (default: the cluster's CPUs).")
+@click.option("--workers", type=int, default=None, help="Worker processes or Ray workers (default: the machine's or the cluster's CPUs).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def command(dataset_dir, split, out, limit, registry, detector, pose, verifier, params, device,
             executor_name, address, workers, quiet) -> None:

@@ -22,17 +22,26 @@ def _csv(value: str) -> list[str]:
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--images", type=int, default=None, help="Override the number of cut-and-paste training images.")
 @click.option("--epochs", type=int, default=None, help="Override the number of training epochs.")
+@click.option("--jobs", type=int, default=1, show_default=True,
+              help="Train this many candidates side by side, one process and one CPU thread each "
+                   "(on a small machine 2 one-thread trainings beat one with 2 threads).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(datasets, detectors, trainsets, quick, by, registry, retrain, store, device, images, epochs,
-            quiet) -> None:
+            jobs, quiet) -> None:
     """Train (or reuse) every detector x training set, score on validation, write the best to registry.toml."""
-    from ..select import select
+    from ..select import select, train_candidates
     from ._common import registry_path
 
     overrides = {k: v for k, v in (("images", images), ("epochs", epochs)) if v is not None}
+    setting = "quick" if quick else "full"
+    if jobs > 1:
+        train_candidates(datasets, detectors=_csv(detectors), trainsets=_csv(trainsets), setting=setting, jobs=jobs,
+                         retrain=retrain, store=store, device=device, train_overrides=overrides,
+                         progress=not quiet, echo=lambda m: click.echo(m, err=True))
+        retrain = False
     for root in datasets:
         result = select(root, registry_path(registry), detectors=_csv(detectors), trainsets=_csv(trainsets),
-                        setting="quick" if quick else "full", by=by, retrain=retrain, store=store, device=device,
+                        setting=setting, by=by, retrain=retrain, store=store, device=device,
                         progress=not quiet, echo=lambda m: click.echo(m, err=True), train_overrides=overrides)
         for line in result.lines():
             click.echo(line)

@@ -27,14 +27,18 @@ DEFAULTS: dict[str, Any] = {
     "store": "",
     "runtime": "onnx",
     "device": "cpu",
-    "score_threshold": 0.25,
+    # Low: the pose stage re-scores every detection (its score times the fit of the
+    # recovered pose), so a weak detection of the right object still wins over a
+    # confident one whose pose does not fit. Measured with a quick Mask R-CNN on
+    # lmo-like (val mAP 0.21): AR 0.35 at 0.25, 0.43 at 0.05.
+    "score_threshold": 0.05,
     "mask_threshold": 0.5,
     "max_detections": 30,
     "threads": 0,
 }
 MASKRCNN_DEFAULTS = dict(DEFAULTS)
 #: RetinaNet's sigmoid (focal-loss) scores run lower than Mask R-CNN's softmax scores.
-RETINAMASK_DEFAULTS = {**DEFAULTS, "score_threshold": 0.15}
+RETINAMASK_DEFAULTS = {**DEFAULTS, "score_threshold": 0.03}
 
 
 class LearnedDetector(Detector):

@@ -11,6 +11,7 @@ FEATUREPOINT_DEFAULTS: dict[str, Any] = {
     "min_matches": 4,  # consistent matches the chosen symmetric pose needs
     "min_margin": 2.0,  # ... and how much more soft-count than the input pose has
     "max_symmetries": 24,  # symmetric poses rendered per hypothesis (the rest are scored from their cells)
+    "max_per_object": 3,  # resolve only the best N hypotheses of each object per image (0: all); the rest pass
     "refine": True,  # then render every symmetric pose of the best cell
     "reproj_tol_px": 5.0,  # a match is consistent when it reprojects within max(this,
     "reproj_tol": 0.03,  # ... this times the projected diameter) pixels

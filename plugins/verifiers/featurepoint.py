@@ -78,7 +78,7 @@ class FeaturePointResolver(SymmetryResolver):
 
     Parameters (``self.params``; defaults and one-line meanings in
     ``posekit.plugins.verifiers.defaults.FEATUREPOINT_DEFAULTS``): detector, matching,
-    ratio, guided_ratio, min_matches, min_margin, max_symmetries, refine,
+    ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, refine,
     reproj_tol_px, reproj_tol, crop_margin, max_crop, border_px, support, max_features,
     sift_contrast, render_blur, symmetry_tolerance.
     """
@@ -97,6 +97,8 @@ class FeaturePointResolver(SymmetryResolver):
         for key in ("ratio", "guided_ratio"):
             if not 0.0 < float(p[key]) <= 1.0:
                 raise PluginError(f"featurepoint verifier: {key} {p[key]} must be in (0, 1]")
+        if int(p["max_per_object"]) < 0:
+            raise PluginError(f"featurepoint verifier: max_per_object {p['max_per_object']} must be 0 (all) or more")
         for key in ("min_matches", "max_symmetries", "max_crop"):
             if int(p[key]) < 1:
                 raise PluginError(f"featurepoint verifier: {key} {p[key]} must be at least 1")
@@ -118,10 +120,25 @@ class FeaturePointResolver(SymmetryResolver):
     def resolve(self, frame: Frame, hypotheses: Sequence[PoseHypothesis],
                 models: Mapping[int, ObjectModel]) -> list[PoseHypothesis]:
         scene_cache: dict[Any, Features] = {}
+        limit = int(self.params["max_per_object"])
+        chosen = set(range(len(hypotheses)))
+        if limit > 0:  # only the best few of each object: those the evaluation (and a user) keeps
+            order = sorted(range(len(hypotheses)), key=lambda i: -hypotheses[i].score)
+            seen: Counter = Counter()
+            chosen = set()
+            for i in order:
+                seen[hypotheses[i].obj_id] += 1
+                if seen[hypotheses[i].obj_id] <= limit:
+                    chosen.add(i)
         out = []
-        for hyp in hypotheses:
+        for i, hyp in enumerate(hypotheses):
             model = models.get(hyp.obj_id)
-            out.append(hyp if model is None else self._resolve_one(frame, hyp, model, scene_cache))
+            if model is None or i not in chosen:
+                if model is not None:
+                    self.stats["below the best of its object"] += 1
+                out.append(hyp)
+            else:
+                out.append(self._resolve_one(frame, hyp, model, scene_cache))
         return out
 
     # -- per object -----------------------------------------------------------------

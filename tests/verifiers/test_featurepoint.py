@@ -126,8 +126,22 @@ def test_several_hypotheses_one_output_each_in_order():
     assert rotation_error_deg(out[0].pose.R, (wrong.matrix @ about_z(140.0))[:3, :3]) <= CAN_STEP_DEG + 0.5
 
 
+def test_only_the_best_hypotheses_of_an_object_are_resolved():
+    model = can_model()
+    wrong = base_pose(Z_MM)
+    truth = Pose.from_matrix(wrong.matrix @ about_z(140.0))
+    frame, mask = render_scene(model, truth)
+    hyps = [hypothesis(model, wrong, mask, 0.2), hypothesis(model, wrong, mask, 0.9)]
+    resolver = get_plugin("verifier", "featurepoint", max_per_object=1)
+    low, high = resolver.resolve(frame, hyps, {1: model})
+    assert low is hyps[0]  # below the best of its object: passed as it came
+    assert rotation_error_deg(high.pose.R, truth.R) <= CAN_STEP_DEG + 0.5
+    assert resolver.stats["below the best of its object"] == 1 and resolver.stats["changed"] == 1
+
+
 @pytest.mark.parametrize(("key", "value"), [("detector", "surf"), ("matching", "nearest"), ("ratio", 1.5),
-                                            ("guided_ratio", 0.0), ("min_matches", 0), ("max_symmetries", 0)])
+                                            ("guided_ratio", 0.0), ("min_matches", 0), ("max_symmetries", 0),
+                                            ("max_per_object", -1)])
 def test_bad_parameters_name_the_parameter(key, value):
     with pytest.raises(PluginError, match=key if key != "detector" else "surf"):
         FeaturePointResolver(**{key: value})
