@@ -9,7 +9,7 @@ STAMP := $(VENV)/.posekit-stamp
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
@@ -23,7 +23,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python -m pytest tests/benchmarks --benchmark-only --benchmark-columns=min,mean,median,rounds -q
+	$(BIN)/python -m pytest tests/benchmarks --benchmark-only --benchmark-columns=min,mean,median,rounds -q -s
 
 clean-venv:
 	rm -rf $(VENV)

@@ -37,7 +37,7 @@ def _step(title: str) -> None:
 @click.option("--detectors", default="maskrcnn,retinamask", show_default=True, help="Candidates for selection.")
 @click.option("--trainsets", default="cutpaste+pbr", show_default=True,
               help="Training sets for selection (the full experiment uses cutpaste,cutpaste+pbr).")
-@click.option("--train-images", type=int, default=200, show_default=True,
+@click.option("--train-images", type=int, default=150, show_default=True,
               help="Cut-and-paste images per detector candidate (the quick setting has 300).")
 @click.option("--train-epochs", type=int, default=3, show_default=True, help="Epochs per detector candidate.")
 @click.option("--baseline-stride", type=int, default=10, show_default=True,
