@@ -103,7 +103,7 @@ def test_typed_split_name(tmp_path):
     (lambda r: (r / "models" / "models_info.json").write_text("{bad json"), r"models_info.json, line 1.*malformed JSON"),
     (lambda r: (r / "test" / "000002" / "depth" / "000007.png").unlink(), r"000007.png: image not found"),
     (lambda r: (r / "test" / "000002" / "depth" / "000007.png").write_bytes(b"not a png"), r"cannot decode"),
-    (lambda r: (r / "test" / "000002" / "scene_camera.json").write_text('{"7": {}}'), r"scene_camera.json: no cam_K"),
+    (lambda r: (r / "test" / "000002" / "scene_camera.json").write_text('{"7": {}}'), r"scene_camera.json, line 1: no cam_K for image 7"),
 ])
 def test_errors_name_the_file(tmp_path, breakage, message):
     root = handmade(tmp_path / "x")
