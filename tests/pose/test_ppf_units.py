@@ -170,3 +170,28 @@ def test_organised_normals_of_a_tilted_plane():
     expected = torch.tensor([0.5, 0.0, -1.0]) / math.sqrt(1.25)
     assert cloud.valid.float().mean() > 0.95
     assert torch.allclose(n.mean(0), expected, atol=1e-3)
+
+
+def test_partners_at_the_edge_of_the_distance_range_do_not_break_voting():
+    # Partners at the voting radius, which can be the table's distance range
+    # (n_dist * dist_step), must not index past the CSR offsets: that happened on a
+    # ycbv-like scene (an IndexError; the dataset-level check is in the closing note
+    # of that fix). Here a table cut to 10 distance bins puts the radius there.
+    import dataclasses
+
+    model = object_model(1, ycb_mesh())
+    full = PPFModel.build(model, PPFParams(), use_cache=False)
+    n_dist = 10
+    n_keys = n_dist * full.n_angle**3
+    ppm = dataclasses.replace(full, n_dist=n_dist, offsets=full.offsets[: n_keys + 1].clone())
+    edge = torch.tensor(n_dist * ppm.dist_step, dtype=torch.float32)
+    d = [0.5 * edge]
+    for _ in range(8):  # the float32 distances just below the edge: floor(d / step) may round up
+        d.append(torch.nextafter(d[-1] if len(d) > 1 else edge, torch.tensor(0.0)))
+    d = torch.stack(d)
+    pts = torch.cat([torch.zeros(1, 3), torch.stack([d, torch.zeros(len(d)), torch.zeros(len(d))], 1)])
+    nrm = torch.tensor([[0.0, 0.0, 1.0]]).repeat(len(pts), 1)
+    nrm[1:, 0] = 0.6  # not coplanar with the reference
+    nrm = nrm / nrm.norm(dim=1, keepdim=True)
+    R, t, votes = vote(ppm, pts, nrm, torch.tensor([0]), peaks_per_ref=1)
+    assert torch.isfinite(votes).all() and len(votes) <= 1

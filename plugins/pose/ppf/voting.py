@@ -82,7 +82,7 @@ def vote(
         sel = torch.nonzero(((points >= lo_box) & (points <= hi_box)).all(1)).squeeze(1)
         R_s = align_to_x(ref_nrm)  # (c, 3, 3)
         f = dense_pair_features(ref_pts, ref_nrm, R_s, points[sel], normals[sel])
-        ok = (f.dist <= radius) & (f.dist > 0) & ~planar(f, model.params.skip_planar_deg)
+        ok = (f.dist < radius) & (f.dist > 0) & ~planar(f, model.params.skip_planar_deg)
         if max_partners > 0:
             # A random sample of about max_partners informative partners per reference point.
             n_ok = ok.sum(1, keepdim=True).clamp_min(1)
@@ -95,6 +95,9 @@ def vote(
         key = feature_key(sub, model.dist_step, model.angle_step, model.n_angle)
         a_s = alpha_bin(sub.theta, n_alpha)
         del f
+        inside = key < model.n_keys  # a distance within float rounding of the table's last bin
+        if not bool(inside.all()):
+            r_local, key, a_s = r_local[inside], key[inside], a_s[inside]
         if dedupe:
             combo = (r_local * model.n_keys + key) * n_alpha + a_s
             uniq, inv = torch.unique(combo, return_inverse=True)
