@@ -198,9 +198,7 @@ class ProcessExecutor(Executor):
 
         t0 = time.perf_counter()
         pipeline.setup(split)
-        spec = {"root": str(split.dataset.root.resolve()), "split": split.name,
-                "combination": pipeline.combination, "overrides": pipeline.overrides,
-                "sys_path": [p for p in sys.path if p], "env": _posekit_env()}
+        spec = worker_spec(split, pipeline)
         shipped = {"models": split.models, "states": {k: p.export_state() for k, p in pipeline.plugins.items()}}
         n = max(1, min(self.workers, len(tasks)))
         queue, attempts = deque(tasks), {}
@@ -232,6 +230,13 @@ class ProcessExecutor(Executor):
                     pool = self._pool(spec, shipped, n)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def worker_spec(split: BopSplit, pipeline: Pipeline) -> dict[str, Any]:
+    """What a :class:`PipelineWorker` in another process is built from (plain, picklable values)."""
+    return {"root": str(split.dataset.root.resolve()), "split": split.name,
+            "combination": pipeline.combination, "overrides": pipeline.overrides,
+            "sys_path": [p for p in sys.path if p], "env": _posekit_env()}
 
 
 def _posekit_env() -> dict[str, str]:
@@ -284,11 +289,6 @@ class RayExecutor(Executor):
             self._started_ray = True
         return ray
 
-    def _spec(self, split: BopSplit, pipeline: Pipeline) -> dict[str, Any]:
-        return {"root": str(split.dataset.root.resolve()), "split": split.name,
-                "combination": pipeline.combination, "overrides": pipeline.overrides,
-                "sys_path": [p for p in sys.path if p], "env": _posekit_env()}
-
     def _new_actor(self, ray, spec: dict[str, Any], shipped_ref: Any = None) -> Any:
         """A worker actor (1 CPU), installed with ``shipped_ref`` when given.
 
@@ -312,7 +312,7 @@ class RayExecutor(Executor):
     def run(self, split, pipeline, tasks, *, keep_hyps=False):
         t0 = time.perf_counter()
         ray = self._ray()
-        spec = self._spec(split, pipeline)
+        spec = worker_spec(split, pipeline)
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
         n = min(self.workers or cpus, cpus, len(tasks)) or 1  # more 1-CPU actors than CPUs would never start
         self.actors = [self._new_actor(ray, spec) for _ in range(n)]  # they import while the driver sets up
