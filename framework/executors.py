@@ -61,6 +61,22 @@ class Executor(ABC):
         #: Seconds of the last run spent before the first image (setup, starting workers).
         self.startup_seconds = 0.0
 
+    #: Tries per image before a task lost with its worker is reported (distributed executors).
+    max_attempts: int = 1
+
+    def _lost(self, task: Task, attempts: dict, error: str, requeue) -> ImageResult | None:
+        """A task lost with its worker: requeue it, or after ``max_attempts`` tries its Skipped result."""
+        from .pipeline import ImageResult, Skipped
+
+        key = tuple(task[0])
+        attempts[key] = attempts.get(key, 0) + 1
+        if attempts[key] < self.max_attempts:
+            self.retried += 1
+            requeue(task)
+            return None
+        msg = f"lost {attempts[key]} times with its worker; last: {error}"
+        return ImageResult(key, skipped=Skipped(key, "worker", msg, reason="worker lost"))
+
     @abstractmethod
     def run(self, split: BopSplit, pipeline: Pipeline, tasks: Sequence[Task], *,
             keep_hyps: bool = False) -> Iterator[ImageResult]:
@@ -194,8 +210,6 @@ class ProcessExecutor(Executor):
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        from .pipeline import ImageResult, Skipped
-
         t0 = time.perf_counter()
         pipeline.setup(split)
         spec = worker_spec(split, pipeline)
@@ -217,14 +231,9 @@ class ProcessExecutor(Executor):
                             yield fut.result()
                         except BrokenProcessPool as exc:
                             broken = True
-                            key = tuple(task[0])
-                            attempts[key] = attempts.get(key, 0) + 1
-                            if attempts[key] < self.max_attempts:
-                                self.retried += 1
-                                queue.append(task)
-                            else:
-                                msg = f"lost {attempts[key]} times with its worker process; last: {exc}"
-                                yield ImageResult(key, skipped=Skipped(key, "worker", msg, reason="worker lost"))
+                            lost = self._lost(task, attempts, str(exc), queue.append)
+                            if lost is not None:
+                                yield lost
                 if broken:
                     pool.shutdown(wait=False, cancel_futures=True)
                     pool = self._pool(spec, shipped, n)
@@ -334,8 +343,6 @@ class RayExecutor(Executor):
 
     def _schedule(self, ray, spec, shipped_ref, tasks: Sequence[Task], keep_hyps: bool) -> Iterator[ImageResult]:
         """One task per actor at a time; results as they complete; lost tasks resubmitted."""
-        from .pipeline import ImageResult, Skipped
-
         queue = deque(tasks)
         attempts: dict[tuple[int, int], int] = {}
         running: dict[Any, tuple[Task, int]] = {}  # object ref -> (task, actor slot)
@@ -350,15 +357,10 @@ class RayExecutor(Executor):
             try:
                 result = ray.get(ref)
             except ray.exceptions.RayError as exc:
-                key = tuple(task[0])
-                attempts[key] = attempts.get(key, 0) + 1
                 self._replace(ray, slot, spec, shipped_ref)
-                if attempts[key] < self.max_attempts:
-                    self.retried += 1
-                    queue.appendleft(task)
-                else:
-                    msg = f"lost {attempts[key]} times with its worker; last: {_short(exc)}"
-                    yield ImageResult(key, skipped=Skipped(key, "worker", msg, reason="worker lost"))
+                lost = self._lost(task, attempts, _short(exc), queue.appendleft)
+                if lost is not None:
+                    yield lost
                 idle.append(slot)
                 continue
             idle.append(slot)
