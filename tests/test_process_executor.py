@@ -1,14 +1,13 @@
 """The process executor: N local processes give the local file; a dying worker process is retried."""
 from __future__ import annotations
 
-import os
 
 import pytest
 
 from posekit.datasets import BopDataset
 from posekit.executors import ExecutorError, ProcessExecutor, make_executor
 from posekit.pipeline import Pipeline, run_split
-from tests.test_ray import PPF, counting, log_lines, same_rows
+from tests.test_ray import PPF, check_state_shipped_to_two_workers, counting, log_lines, same_rows
 from tests.test_robustness import expected_rows, got_rows, install_fakes
 
 
@@ -29,17 +28,7 @@ def test_two_processes_give_the_local_file(tiny_lmo, tmp_path):
 
 
 def test_state_is_built_on_the_driver_and_images_run_in_workers(fakes, tiny_lmo, tmp_path):
-    ds = BopDataset(tiny_lmo)
-    split = ds.split("test")
-    log = tmp_path / "calls.log"
-    summary = run_split(ds, "test", Pipeline(counting(log)), tmp_path / "p.csv", progress=False,
-                        executor=ProcessExecutor(workers=2))
-    assert got_rows(tmp_path / "p.csv") == expected_rows(split, split.target_keys())
-    built, setups, estimates = (log_lines(log, w) for w in ("built", "setup", "estimate"))
-    assert len(built) == 1 and built[0][1] == str(os.getpid())
-    assert len(setups) == 3 and len({s[1] for s in setups}) == 3  # driver + 2 worker processes
-    assert {e[3] for e in estimates} <= {s[1] for s in setups} - {str(os.getpid())}
-    assert summary.n_images == 3
+    check_state_shipped_to_two_workers(tiny_lmo, ProcessExecutor(workers=2), tmp_path)
 
 
 def test_a_worker_process_dying_is_retried_in_a_fresh_pool(fakes, tiny_lmo, tmp_path):

@@ -99,19 +99,28 @@ def test_ray_gives_the_local_file_with_ppf_tables_shipped(ray_cluster, tiny_lmo,
     assert sum(n for _, n in done) == summary.n_rows
 
 
-def test_state_is_built_once_and_every_image_done_once(ray_cluster, fakes, tiny_lmo, tmp_path):
-    ds = BopDataset(tiny_lmo)
+def check_state_shipped_to_two_workers(root, executor, tmp_path):
+    """Run the counting fakes with ``executor`` (2 workers); check state was built on the driver only.
+
+    Returns the split and the logged estimates (scene, im, obj, pid) for further checks.
+    """
+    ds = BopDataset(root)
     split = ds.split("test")
     log = tmp_path / "calls.log"
-    summary = run_split(ds, "test", Pipeline(counting(log)), tmp_path / "ray.csv", progress=False,
-                        executor=RayExecutor(workers=2))
-    assert got_rows(tmp_path / "ray.csv") == expected_rows(split, split.target_keys())
+    summary = run_split(ds, "test", Pipeline(counting(log)), tmp_path / "out.csv", progress=False,
+                        executor=executor)
+    assert got_rows(tmp_path / "out.csv") == expected_rows(split, split.target_keys())
     built, setups, estimates = (log_lines(log, w) for w in ("built", "setup", "estimate"))
     assert len(built) == 1 and built[0][1] == str(os.getpid())  # built on the driver only, then shipped
     assert len(setups) == 3 and len({s[1] for s in setups}) == 3  # driver + 2 workers, each its own process
-    assert sorted((int(e[1]), int(e[2])) for e in estimates) == split.target_keys()
     assert {e[3] for e in estimates} <= {s[1] for s in setups} - {str(os.getpid())}
     assert summary.n_images == 3
+    return split, estimates
+
+
+def test_state_is_built_once_and_every_image_done_once(ray_cluster, fakes, tiny_lmo, tmp_path):
+    split, estimates = check_state_shipped_to_two_workers(tiny_lmo, RayExecutor(workers=2), tmp_path)
+    assert sorted((int(e[1]), int(e[2])) for e in estimates) == split.target_keys()
 
 
 def test_a_worker_dying_in_a_task_is_retried_on_a_fresh_worker(ray_cluster, fakes, tiny_lmo, tmp_path):
