@@ -1,7 +1,6 @@
 """The process executor: N local processes give the local file; a dying worker process is retried."""
 from __future__ import annotations
 
-
 import pytest
 
 from posekit.datasets import BopDataset
