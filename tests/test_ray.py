@@ -6,8 +6,10 @@ Ray is not installed (``pip install posekit[ray]``).
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -157,22 +159,27 @@ def test_an_image_that_always_kills_its_worker_is_reported_and_retried_next_run(
 def test_a_worker_killed_from_outside_mid_run_is_replaced(ray_cluster, fakes, tiny_lmo, tmp_path):
     ds = BopDataset(tiny_lmo)
     split = ds.split("test")
-    executor = RayExecutor(workers=2)
-
+    keys = split.target_keys()
+    log = tmp_path / "c.log"
     killed = []
 
-    def kill_one(key, hyps):  # after the first image: one worker goes away for good
-        if not killed:
-            victim = executor.actors[0]
-            ray.kill(victim, no_restart=True)
-            with pytest.raises(ray.exceptions.RayActorError):
-                ray.get(victim.ready.remote(), timeout=60)
-            killed.append(victim)
+    def kill_one(key, hyps):  # after the first image: the worker stuck on the first task is killed
+        if killed:
+            return
+        for _ in range(600):
+            stuck = [e[3] for e in log_lines(log, "estimate") if (int(e[1]), int(e[2])) == keys[0]]
+            if stuck:
+                break
+            time.sleep(0.1)
+        os.kill(int(stuck[0]), signal.SIGKILL)
+        killed.append(int(stuck[0]))
 
-    summary = run_split(ds, "test", Pipeline(counting(tmp_path / "c.log")), tmp_path / "ray.csv", progress=False,
-                        executor=executor, on_image=kill_one)
-    assert got_rows(tmp_path / "ray.csv") == expected_rows(split, split.target_keys())
+    summary = run_split(ds, "test", Pipeline(counting(log, hang_im=keys[0][1])), tmp_path / "ray.csv",
+                        progress=False, executor=RayExecutor(workers=2), on_image=kill_one)
+    assert got_rows(tmp_path / "ray.csv") == expected_rows(split, keys)
     assert killed and summary.n_images == 3 and not summary.skipped and summary.retried == 1
+    tries = [e[3] for e in log_lines(log, "estimate") if (int(e[1]), int(e[2])) == keys[0]]
+    assert len(tries) == 2 and int(tries[0]) == killed[0] and tries[1] != tries[0]
 
 
 def test_workers_that_cannot_set_up_stop_the_run_with_an_error(ray_cluster, fakes, tiny_lmo, tmp_path):

@@ -33,11 +33,13 @@ def posekit_plugins():
                                defaults={"fault": "none", "bad_im": -1})
     yield posekit.PluginRecord(name="counting", kind="pose", factory="fake_impl:CountingPose",
                                summary="test: poses from ids, logs its calls",
-                               defaults={"log": "", "crash_im": -1, "crash_times": 1, "fail_import": False})
+                               defaults={"log": "", "crash_im": -1, "crash_times": 1, "hang_im": -1,
+                                         "fail_import": False})
 '''
 
 IMPL = '''
 import os
+import time
 
 import numpy as np
 
@@ -108,6 +110,11 @@ class CountingPose(PoseEstimator):
                 with open(marker, "a") as fh:
                     fh.write("x")
                 os._exit(3)
+        if frame.im_id == self.params["hang_im"]:  # the first try hangs until killed from outside
+            marker = self.params["log"] + f".hang{frame.im_id}"
+            if not os.path.exists(marker):
+                open(marker, "w").close()
+                time.sleep(120)
         out = []
         for d in detections:
             t = np.array([float(frame.im_id), float(d.obj_id), self.table[d.obj_id]])
