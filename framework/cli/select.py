@@ -25,9 +25,12 @@ def _csv(value: str) -> list[str]:
 @click.option("--jobs", type=int, default=1, show_default=True,
               help="Train this many candidates side by side, one process and one CPU thread each "
                    "(on a small machine 2 one-thread trainings beat one with 2 threads).")
+@click.option("--race", "race", type=int, default=None, metavar="EPOCHS",
+              help="Race the candidates: all train EPOCHS epochs and are scored on validation, then only each "
+                   "dataset's leader trains to the end (saves most of the losers' training time).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(datasets, detectors, trainsets, quick, by, registry, retrain, store, device, images, epochs,
-            jobs, quiet) -> None:
+            jobs, race, quiet) -> None:
     """Train (or reuse) every detector x training set, score on validation, write the best to registry.toml."""
     from ..select import select, train_candidates
     from ._common import registry_path
@@ -37,11 +40,12 @@ def command(datasets, detectors, trainsets, quick, by, registry, retrain, store,
     if jobs > 1:
         train_candidates(datasets, detectors=_csv(detectors), trainsets=_csv(trainsets), setting=setting, jobs=jobs,
                          retrain=retrain, store=store, device=device, train_overrides=overrides,
-                         progress=not quiet, echo=lambda m: click.echo(m, err=True))
+                         progress=not quiet, echo=lambda m: click.echo(m, err=True), race_epochs=race)
         retrain = False
     for root in datasets:
         result = select(root, registry_path(registry), detectors=_csv(detectors), trainsets=_csv(trainsets),
                         setting=setting, by=by, retrain=retrain, store=store, device=device,
-                        progress=not quiet, echo=lambda m: click.echo(m, err=True), train_overrides=overrides)
+                        progress=not quiet, echo=lambda m: click.echo(m, err=True), train_overrides=overrides,
+                        race_epochs=race)
         for line in result.lines():
             click.echo(line)

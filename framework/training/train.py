@@ -166,13 +166,17 @@ def _setup_torch(config: TrainConfig) -> None:
         raise TrainingError("device cuda asked for, but torch finds no CUDA GPU; use --device cpu")
 
 
-def _resume(out: Path, config: TrainConfig, model, optimizer, run: _Run, echo: Callable[[str], None]) -> None:
+def _resume(out: Path, config: TrainConfig, model, optimizer, run: _Run, echo: Callable[[str], None],
+            stop_after: int | None = None) -> None:
     path = out / CHECKPOINT_FILE
     if not path.is_file():
         return
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     if ckpt.get("digest") != config.digest():
         echo(f"{path}: made with other settings; starting afresh")
+        return
+    if stop_after is not None and ckpt["run"]["epoch"] > stop_after:
+        echo(f"{path}: {ckpt['run']['epoch']} epochs done, more than the {stop_after} asked for; starting afresh")
         return
     model.load_state_dict(ckpt["model"])
     optimizer.load_state_dict(ckpt["optimizer"])
@@ -249,6 +253,7 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
         "val_box_map50": round(run.best_box, 6),
         "best_epoch": run.best_epoch + 1,
         "epochs_run": run.epoch,
+        "complete": bool(run.done),
         "history": run.history,
         "train_images": len(data.train_items),
         "val_images": len(data.val_items),
@@ -269,7 +274,7 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
 
 def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, *, store: ModelStore | None = None,
                    save_to_store: bool = True, resume: bool = True, progress: bool = True,
-                   echo: Callable[[str], None] = print) -> TrainResult:
+                   echo: Callable[[str], None] = print, stop_after: int | None = None) -> TrainResult:
     """Train ``config.detector`` on ``dataset`` and write a model folder.
 
     Args:
@@ -281,6 +286,10 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
         resume: continue from ``out``'s checkpoint when it was made with the same settings.
         progress: show progress bars.
         echo: where to print one-line progress messages.
+        stop_after: stop after this many epochs of ``config``'s schedule (the learning
+            rate still decays over ``config.epochs``); the folder then holds a usable but
+            partial model (``meta["complete"]`` False) whose checkpoint a later call
+            without ``stop_after`` trains on to the end. Selection races candidates so.
     """
     from ..datasets import BopDataset
 
@@ -303,10 +312,11 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
     optimizer = _optimizer(params, config)
     run = _Run()
     if resume:
-        _resume(out, config, model, optimizer, run, echo)
+        _resume(out, config, model, optimizer, run, echo, stop_after)
     total_iters = config.epochs * math.ceil(len(data.train_items) / config.batch_size)
     val_samples = _LazySamples(data, data.val_items)
-    while not run.done and run.epoch < config.epochs:
+    last = config.epochs if stop_after is None else max(1, min(int(stop_after), config.epochs))
+    while not run.done and run.epoch < last:
         loss = _epoch(model, optimizer, data, spec, config, run, total_iters, progress)
         scores = evaluate_samples(model, spec, val_samples, data.obj_ids, config.device)
         run.history.append({"epoch": run.epoch + 1, "loss": round(loss, 5), "val_map50": round(scores.mask_map50, 5),
@@ -319,7 +329,8 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
         run.epoch += 1
         run.done = run.epoch - 1 - run.best_epoch >= config.patience
         _save_checkpoint(out, config, model, optimizer, run)
-    run.done = True
+    if run.epoch >= config.epochs:
+        run.done = True
     _save_checkpoint(out, config, model, optimizer, run)
     meta = _finish(out, dataset, config, spec, anchors, data, run)
     if save_to_store:

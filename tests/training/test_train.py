@@ -59,6 +59,27 @@ def test_changed_settings_start_afresh(tiny_root, tmp_path):
     assert sum(line.startswith("epoch") for line in lines) == 1
 
 
+def test_stop_after_leaves_a_partial_model_that_a_later_run_trains_on(tiny_root, tmp_path):
+    from posekit.training.train import train_detector
+
+    out, cfg = tmp_path / "m", tiny_config("maskrcnn", images=10, max_objects=2, epochs=2, patience=5)
+    first = train_detector(tiny_root, cfg, out, save_to_store=False, progress=False, echo=lambda *_: None,
+                           stop_after=1)
+    assert first.meta["complete"] is False and first.meta["epochs_run"] == 1 and len(first.meta["history"]) == 1
+    assert (out / "model.onnx").is_file()  # usable as it is: the race scores it
+    lines = []
+    second = train_detector(tiny_root, cfg, out, save_to_store=False, progress=False, echo=lines.append)
+    assert any("resuming" in line and "after epoch 1" in line for line in lines)
+    assert [line.split(":")[0] for line in lines if line.startswith("epoch")] == ["epoch 2"]
+    assert second.meta["complete"] is True and second.meta["epochs_run"] == 2
+    assert second.meta["history"][0] == first.meta["history"][0]
+    # A race asked again for 1 epoch cannot use a checkpoint 2 epochs on: it starts afresh.
+    lines = []
+    again = train_detector(tiny_root, cfg, out, save_to_store=False, progress=False, echo=lines.append, stop_after=1)
+    assert any("more than the 1 asked for" in line for line in lines)
+    assert again.meta["epochs_run"] == 1 and again.meta["complete"] is False
+
+
 def test_training_data_split_is_fixed(tiny_root):
     ds = BopDataset(tiny_root)
     cfg = tiny_config("maskrcnn", images=20, trainset="cutpaste+pbr")
