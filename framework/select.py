@@ -151,7 +151,8 @@ def _train_job(root: str, det: str, ts: str, setting: str, device: str, override
                ) -> tuple[str, str, str, float, float]:
     """One candidate's training in a worker process (one CPU thread); returns what the parent reports.
 
-    ``stop_after``: only that many epochs (a race's first leg), see :func:`train_detector`;
+    ``stop_after``: only that many epochs (a race's first leg), see :func:`train_detector`; the
+    partial model is then scored on validation here, in the worker, and its race.json written.
     ``fresh``: ignore a checkpoint already in the model folder.
     """
     import os
@@ -169,6 +170,12 @@ def _train_job(root: str, det: str, ts: str, setting: str, device: str, override
 
     trained = train_detector(dataset, config, store=ModelStore(store), progress=False, echo=echo,
                              stop_after=stop_after, resume=not fresh)
+    if stop_after is not None:
+        mask, box, scored_on = _race_score(dataset, det, Path(trained.path), progress=False)
+        (Path(trained.path) / RACE_FILE).write_text(json.dumps({
+            "digest": config.digest(), "epochs": stop_after, "map50": round(mask, 6), "box_map50": round(box, 6),
+            "scored_on": scored_on, "date": datetime.datetime.now().isoformat(timespec="seconds")}, indent=2))
+        echo(f"race: mask mAP@0.5 {mask:.3f} (box {box:.3f}) on the {scored_on} after {stop_after} epoch(s)")
     return name, det, ts, float(trained.meta.get("val_map50", -1)), float(trained.meta.get("train_seconds", 0))
 
 
@@ -307,14 +314,6 @@ def train_candidates(
                      overrides=overrides, store=store, jobs=jobs,
                      desc=f"race: first {race_epochs} epoch(s) of {len(unraced)} detectors", progress=progress,
                      echo=echo)
-    for _, ds, det, ts in unraced:
-        where = folder[ds.name, det, ts]
-        mask, box, scored_on = _race_score(ds, det, where, progress)
-        (where / RACE_FILE).write_text(json.dumps({
-            "digest": digest[det, ts], "epochs": race_epochs, "map50": round(mask, 6), "box_map50": round(box, 6),
-            "scored_on": scored_on, "date": datetime.datetime.now().isoformat(timespec="seconds")}, indent=2))
-        echo(f"race on {ds.name}: {det}/{ts} mask mAP@0.5 {mask:.3f} (box {box:.3f}) on the {scored_on} after "
-             f"{race_epochs} epoch(s)")
     leaders = []
     for root in dict.fromkeys(root for root, _, _, _ in cands):
         mine = [(ds, det, ts) for r, ds, det, ts in cands if r == root]

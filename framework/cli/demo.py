@@ -1,7 +1,8 @@
 """``posekit demo``: the main job on embedded synthetic data (what ``make demo`` runs).
 
 1. ``posekit synth --quick`` for each profile (LM-O-, T-LESS-, IC-BIN-, YCB-V-like);
-2. ``posekit select --quick``: train Mask R-CNN and RetinaMask per dataset, keep the better;
+2. ``posekit select --quick --race 1``: race Mask R-CNN and RetinaMask per dataset (both train
+   1 epoch and are scored on validation), then train the leader on to 6 epochs;
 3. ``posekit compare``: the selected hybrid against full-scene PPF voting on the same test images;
 4. print the table and the pictures' paths.
 
@@ -39,11 +40,14 @@ def _step(title: str) -> None:
               help="Training sets for selection (the full experiment uses cutpaste,cutpaste+pbr).")
 @click.option("--train-images", type=int, default=150, show_default=True,
               help="Cut-and-paste images per detector candidate (the quick setting has 300).")
-@click.option("--train-epochs", type=int, default=3, show_default=True, help="Epochs per detector candidate.")
+@click.option("--train-epochs", type=int, default=6, show_default=True,
+              help="Epochs of the selected detector (the race's winner).")
+@click.option("--race", "race", type=int, default=1, show_default=True,
+              help="Epochs every candidate trains before the choice (0: train every candidate to the end).")
 @click.option("--baseline-stride", type=int, default=10, show_default=True,
               help="ppf-full's reference-point stride in the demo (the full experiment uses its default, 5).")
 @click.option("--seed", type=int, default=0, show_default=True)
-def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, baseline_stride,
+def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, race, baseline_stride,
             seed) -> None:
     """Synthetic data -> detector selection -> hybrid vs full-scene baseline, in about 15 minutes on 2 cores."""
     from ..compare import compare, plot_ar_vs_time, pose_overlays, write_json
@@ -76,13 +80,19 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
     overrides = {k: v for k, v in (("images", train_images), ("epochs", train_epochs)) if v is not None}
     dets = [d for d in detectors.split(",") if d]
     tsets = [t for t in trainsets.split(",") if t]
-    _step(f"2/4 detector training ({len(dets) * len(tsets) * len(roots)} candidates, 2 at a time, quick setting)")
+    race_epochs = race if race and race < train_epochs else None
+    how = (f"race: all train {race_epochs} epoch{'s' if race_epochs != 1 else ''}, each dataset's leader on to {train_epochs}" if race_epochs
+           else f"{train_epochs} epochs each")
+    _step(f"2/4 detector training ({len(dets) * len(tsets) * len(roots)} candidates, 2 at a time, quick setting; "
+          f"{how})")
     train_candidates(roots, detectors=dets, trainsets=tsets, setting="quick", jobs=2,
-                     train_overrides=overrides or None, echo=lambda m: click.echo(m, err=True))
+                     train_overrides=overrides or None, echo=lambda m: click.echo(m, err=True),
+                     race_epochs=race_epochs)
     _step("3/4 detector selection (mask mAP@0.5 on each dataset's val split)")
     for root in roots:
         result = select(root, registry_file, detectors=dets, trainsets=tsets, setting="quick", progress=True,
-                        echo=lambda m: click.echo(m, err=True), train_overrides=overrides or None)
+                        echo=lambda m: click.echo(m, err=True), train_overrides=overrides or None,
+                        race_epochs=race_epochs)
         for line in result.lines():
             click.echo(line, err=True)
     _step(f"4/4 hybrid vs full-scene baseline on the first {images} test images of each dataset")
