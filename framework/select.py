@@ -203,9 +203,12 @@ def _run_jobs(jobs_list: Sequence[tuple[str, str, str, int | None, bool]], *, se
             done.append((name, det, ts))
         return done
     ctx = multiprocessing.get_context("spawn")
+    # Longest first (RetinaMask's epochs cost more), so no worker idles at the end while another
+    # still trains a long job started last; stable, so equal jobs keep their order.
+    order = sorted(jobs_list, key=lambda job: -_EPOCH_COST.get(job[1], 1.0))
     with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(jobs_list))), mp_context=ctx) as pool:
         futures = {pool.submit(_train_job, root, det, ts, setting, device, overrides, store, stop_after, fresh):
-                   stop_after for root, det, ts, stop_after, fresh in jobs_list}
+                   stop_after for root, det, ts, stop_after, fresh in order}
         bar = tqdm(as_completed(futures), total=len(futures), desc=f"{desc}, {jobs} at a time", unit="model",
                    disable=not progress)
         for fut in bar:
@@ -216,6 +219,10 @@ def _run_jobs(jobs_list: Sequence[tuple[str, str, str, int | None, bool]], *, se
 
 
 RACE_FILE = "race.json"
+
+#: Relative cost of one training epoch per detector (measured on CPU, quick setting: RetinaMask's
+#: dense head and focal loss over every anchor, ~35-44 s an epoch against ~26-30 s for Mask R-CNN).
+_EPOCH_COST = {"retinamask": 1.35, "maskrcnn": 1.0}
 
 
 def _config(setting: str, det: str, ts: str, device: str, overrides: dict[str, Any] | None):
