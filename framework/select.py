@@ -179,6 +179,11 @@ def _train_job(root: str, det: str, ts: str, setting: str, device: str, override
     return name, det, ts, float(trained.meta.get("val_map50", -1)), float(trained.meta.get("train_seconds", 0))
 
 
+#: Relative cost of one training epoch per detector (measured on CPU, quick setting: RetinaMask's
+#: dense head and focal loss over every anchor, ~35-44 s an epoch against ~26-30 s for Mask R-CNN).
+_EPOCH_COST = {"retinamask": 1.35, "maskrcnn": 1.0}
+
+
 def _run_jobs(jobs_list: Sequence[tuple[str, str, str, int | None, bool]], *, setting: str, device: str,
               overrides: dict[str, Any], store: str | None, jobs: int, desc: str, progress: bool,
               echo: Callable[[str], None]) -> list[tuple[str, str, str]]:
@@ -219,10 +224,6 @@ def _run_jobs(jobs_list: Sequence[tuple[str, str, str, int | None, bool]], *, se
 
 
 RACE_FILE = "race.json"
-
-#: Relative cost of one training epoch per detector (measured on CPU, quick setting: RetinaMask's
-#: dense head and focal loss over every anchor, ~35-44 s an epoch against ~26-30 s for Mask R-CNN).
-_EPOCH_COST = {"retinamask": 1.35, "maskrcnn": 1.0}
 
 
 def _config(setting: str, det: str, ts: str, device: str, overrides: dict[str, Any] | None):
