@@ -11,7 +11,7 @@ from ..errors import TrainingError
 
 __all__ = ["TrainConfig", "DETECTORS", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "lr_at"]
 
-#: The learned detectors and their backbones (the networks are in posekit.training.models).
+#: The learned detectors and their backbones (the networks are in posekit.training.models and .backbones).
 DETECTORS = ("maskrcnn", "retinamask")
 BACKBONES = ("tiny", "resnet18", "resnet34", "resnet50")
 #: Training sets: the paper's cut-and-paste images, optionally with the dataset's train_pbr renders.
@@ -177,7 +177,7 @@ class TrainConfig:
             return self.norm
         if not self.weights:
             return "gn"
-        from .models import checkpoint_norm
+        from .backbones import checkpoint_norm
 
         return checkpoint_norm(self.weights) or "frozen_bn"
 

@@ -1,4 +1,4 @@
-"""The networks: specs, pyramid levels, pretrained loading, RetinaMask's mask sampling, ONNX export."""
+"""The networks: specs, RetinaMask's mask sampling, ONNX export (backbones: test_backbones.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,7 +7,7 @@ import torch
 
 from posekit.errors import PluginError
 from posekit.training.export import InferenceGraph, export_onnx
-from posekit.training.models import ModelSpec, build_backbone, build_model, load_pretrained
+from posekit.training.models import ModelSpec, build_model
 from posekit.training.retinamask import jitter_boxes
 from posekit.training.runtime import paste_masks
 
@@ -25,42 +25,6 @@ def test_spec_validation_and_round_trip():
         ModelSpec("maskrcnn", 3, levels=(2, 4))
     with pytest.raises(PluginError, match="backbone"):
         ModelSpec("maskrcnn", 3, backbone="vgg16")
-
-
-@pytest.mark.parametrize("detector,levels,names", [
-    ("maskrcnn", (3, 4, 5, 6), ["3", "4", "5", "p6"]),
-    ("retinamask", (2, 3, 4, 5, 6, 7), ["2", "3", "4", "5", "p6", "p7"]),
-    ("maskrcnn", (2, 3), ["2", "3"]),
-])
-def test_backbone_has_exactly_the_planned_levels(detector, levels, names):
-    spec = ModelSpec(detector, 2, levels=levels, **SMALL)
-    feats = build_backbone(spec).eval()(torch.zeros(1, 3, 64, 96))
-    assert list(feats) == names
-    for lv, f in zip(levels, feats.values()):
-        assert f.shape[1] == 16 and f.shape[-1] == int(np.ceil(96 / 2**lv))
-
-
-def test_gray_network_and_pretrained_resnet(tmp_path):
-    import torchvision
-
-    state = torchvision.models.resnet18(weights=None).state_dict()
-    path = tmp_path / "resnet18.pth"
-    torch.save(state, path)
-    spec = ModelSpec("maskrcnn", 2, backbone="resnet18", in_channels=1, norm="frozen_bn", input_size=(96, 64),
-                     levels=(3, 4, 5))
-    model = build_model(spec)
-    loaded, total = load_pretrained(model, path)
-    body = model.backbone.body.state_dict()
-    # Every tensor of conv1..layer4 (not fc: the detector body stops after layer4).
-    assert loaded == len([k for k in state if not k.startswith("fc.") and k in body])
-    np.testing.assert_allclose(body["conv1.weight"].numpy(), state["conv1.weight"].sum(1, keepdim=True).numpy(),
-                               rtol=1e-6)
-    assert torch.equal(body["layer2.0.conv1.weight"], state["layer2.0.conv1.weight"])
-    torch.save({"nothing": torch.zeros(3)}, tmp_path / "bad.pth")
-    with pytest.raises(PluginError, match="no tensor matches"):
-        load_pretrained(model, tmp_path / "bad.pth")
-    with pytest.raises(PluginError, match="not found"):
-        load_pretrained(model, tmp_path / "missing.pth")
 
 
 def test_jittered_mask_boxes_stay_positive():
