@@ -12,6 +12,7 @@ from .errors import PluginError, PosekitError
 from .hookspecs import PLUGIN_KINDS, PluginRecord, hookimpl, hookspec
 from .interfaces import Detector, Plugin, PoseEstimator, SymmetryResolver
 from .manager import get_plugin, list_plugins
+from .params import Param, ParamError, ParamSpec
 from .types import CameraIntrinsics, Detection, Frame, Mesh, ObjectModel, Pose, PoseHypothesis
 
 __version__ = "0.1.0"
@@ -21,6 +22,9 @@ __all__ = [
     "hookimpl",
     "hookspec",
     "PluginRecord",
+    "Param",
+    "ParamSpec",
+    "ParamError",
     "PLUGIN_KINDS",
     "list_plugins",
     "get_plugin",

@@ -12,10 +12,15 @@ names a module (or object) with a ``posekit_plugins`` hook implementation::
             kind="detector",
             factory="my_package.detector:MyDetector",
             summary="What it does, in one line",
-            defaults={"threshold": 0.5},
+            params=posekit.ParamSpec(
+                posekit.Param("threshold", 0.5, "detections scoring lower are dropped", min=0, max=1),
+            ),
         )
 
 Records are data: listing plugins never imports their factories (nor torch).
+``params`` is the typed declaration (:mod:`posekit.params`) that ``--param``
+values are parsed and checked against; a record may give bare ``defaults``
+instead, whose types are then taken from the default values.
 """
 from __future__ import annotations
 
@@ -25,6 +30,8 @@ from types import MappingProxyType
 from typing import Any
 
 import pluggy
+
+from .params import ParamSpec
 
 PROJECT = "posekit"
 hookspec = pluggy.HookspecMarker(PROJECT)
@@ -43,7 +50,9 @@ class PluginRecord:
         kind: ``"detector"``, ``"pose"`` or ``"verifier"``.
         factory: ``"module:attr"`` of the plugin class, imported on first use.
         summary: one line for ``posekit plugins``.
-        defaults: the parameters the plugin accepts, with their default values.
+        defaults: the parameters the plugin accepts, with their default values
+            (derived from ``params`` when that is given).
+        params: the typed declaration of the parameters; inferred from ``defaults`` when not given.
         distribution: the package that registered it (filled in by the manager).
     """
 
@@ -53,6 +62,7 @@ class PluginRecord:
     summary: str = ""
     defaults: Mapping[str, Any] = field(default_factory=dict)
     distribution: str = ""
+    params: ParamSpec | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in PLUGIN_KINDS:
@@ -62,7 +72,13 @@ class PluginRecord:
         module, sep, attr = self.factory.partition(":")
         if not (module and sep and attr):
             raise ValueError(f"plugin {self.name!r}: factory must be 'module:attr', got {self.factory!r}")
-        object.__setattr__(self, "defaults", MappingProxyType(dict(self.defaults)))
+        if self.params is None:
+            object.__setattr__(self, "params", ParamSpec.infer(self.defaults))
+        elif not isinstance(self.params, ParamSpec):
+            raise ValueError(f"plugin {self.name!r}: params must be a posekit.ParamSpec, got {self.params!r}")
+        elif self.defaults and dict(self.defaults) != self.params.defaults:
+            raise ValueError(f"plugin {self.name!r}: give params or defaults, not both")
+        object.__setattr__(self, "defaults", MappingProxyType(self.params.defaults))
 
 
 class PosekitSpecs:

@@ -2,7 +2,9 @@
 
 A plugin is a class with a ``name`` and keyword parameters. It is built by
 :func:`posekit.get_plugin`, which fills in the defaults its registration
-record declares; :meth:`Plugin.setup` is called once with the dataset split
+record declares and checks every value against their typed declaration
+(:class:`~posekit.params.ParamSpec`); a class that sets ``params_spec`` to the
+same declaration gets the same defaults and checks when built directly; :meth:`Plugin.setup` is called once with the dataset split
 before the first frame, so a plugin can load models, ground truth (the oracle)
 or trained weights.
 """
@@ -12,6 +14,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from .params import ParamSpec
 from .types import Detection, Frame, ObjectModel, PoseHypothesis
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -27,8 +30,13 @@ class Plugin(ABC):
     name: ClassVar[str] = ""
     #: The plugin kind: "detector", "pose" or "verifier".
     kind: ClassVar[str] = ""
+    #: The typed parameter declaration (the registration record's), or None: parameters unchecked.
+    params_spec: ClassVar[ParamSpec | None] = None
 
     def __init__(self, **params: Any) -> None:
+        spec = type(self).params_spec
+        if spec is not None:
+            params = spec.resolve(params, owner=f"{self.kind} plugin {self.name!r}")
         self.params: dict[str, Any] = dict(params)
 
     def setup(self, split: BopSplit) -> None:  # noqa: B027 - optional hook

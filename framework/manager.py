@@ -164,17 +164,13 @@ def load_factory(record: PluginRecord) -> Any:
 
 
 def resolve_params(record: PluginRecord, params: dict[str, Any]) -> dict[str, Any]:
-    """Defaults overlaid with ``params``; unknown parameter names are an error."""
-    unknown = sorted(set(params) - set(record.defaults))
-    if unknown:
-        known = ", ".join(sorted(record.defaults)) or "none"
-        raise PluginError(
-            f"{record.kind} plugin {record.name!r} has no parameter {', '.join(map(repr, unknown))}; "
-            f"its parameters are: {known}"
-        )
-    merged = dict(record.defaults)
-    merged.update(params)
-    return merged
+    """Defaults overlaid with ``params``, each parsed and checked against the record's declaration.
+
+    Raises:
+        ParamError: an unknown parameter name, or a value of the wrong type or out of range.
+    """
+    assert record.params is not None  # filled in by PluginRecord
+    return record.params.resolve(params, owner=f"{record.kind} plugin {record.name!r}")
 
 
 def get_plugin(kind: str, name: str, **params: Any) -> Any:

@@ -43,6 +43,7 @@ from tomlkit.items import Table
 
 from .errors import RegistryError
 from .hookspecs import PLUGIN_KINDS
+from .params import ParamError, ParamSpec
 
 __all__ = ["Combination", "DatasetEntry", "Registry", "BUILTIN_DEFAULTS"]
 
@@ -141,8 +142,8 @@ def _line_of(text: str, table: str, key: str | None = None, occurrence: int = 0)
 class _Checker:
     """Validates a parsed registry; errors carry file, key and line."""
 
-    def __init__(self, path: Path, text: str, known: Mapping[str, Mapping[str, set[str]]] | None) -> None:
-        # known: kind -> plugin name -> its parameter names (None: do not check names)
+    def __init__(self, path: Path, text: str, known: Mapping[str, Mapping[str, ParamSpec]] | None) -> None:
+        # known: kind -> plugin name -> its parameter declaration (None: do not check names)
         self.path, self.text, self.known = path, text, known
 
     def fail(self, table: str, key: str | None, problem: str, occurrence: int = 0) -> None:
@@ -169,11 +170,17 @@ class _Checker:
                 self.fail(f"{table}.params", kind, f"must be a table of parameters, got {sub!r}")
             plugin = names.get(kind, BUILTIN_DEFAULTS[kind])
             allowed = None if self.known is None else self.known[kind].get(plugin)
-            for key in sub:
-                if allowed is not None and key not in allowed:
-                    listed = ", ".join(sorted(allowed)) or "none"
+            for key, val in sub.items():
+                if allowed is None:
+                    continue
+                if key not in allowed:
+                    listed = ", ".join(p.name for p in allowed) or "none"
                     self.fail(f"{table}.params.{kind}", key,
                               f"{kind} plugin {plugin!r} has no such parameter; its parameters: {listed}")
+                try:
+                    allowed[key].parse(val)
+                except ParamError as exc:
+                    self.fail(f"{table}.params.{kind}", key, f"{kind} plugin {plugin!r}: {exc}")
 
     def check(self, doc: Mapping[str, Any]) -> None:
         for key in doc:
@@ -259,7 +266,7 @@ class Registry:
         if check_plugins:
             from .manager import list_plugins
 
-            known = {kind: {r.name: set(r.defaults) for r in list_plugins(kind)} for kind in PLUGIN_KINDS}
+            known = {kind: {r.name: r.params for r in list_plugins(kind)} for kind in PLUGIN_KINDS}
         _Checker(path, text, known).check(_plain(doc))
         return cls(path, doc)
 

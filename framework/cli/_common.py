@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -17,18 +16,18 @@ def registry_path(value: str | None) -> Path:
 
 
 def parse_params(values: tuple[str, ...]) -> dict[str, dict[str, Any]]:
-    """``KIND.KEY=VALUE`` options -> {kind: {key: value}}; VALUE is a TOML literal or a bare string."""
+    """``KIND.KEY=VALUE`` options -> {kind: {key: "VALUE"}}.
+
+    Values stay strings here: each is parsed against the plugin's typed declaration
+    (:mod:`posekit.params`) when the plugin is built, before any work starts.
+    """
     out: dict[str, dict[str, Any]] = {"detector": {}, "pose": {}, "verifier": {}}
     for item in values:
         name, sep, raw = item.partition("=")
         kind, dot, key = name.partition(".")
         if not sep or not dot or kind not in out or not key:
             raise PosekitError(f"--param {item!r}: expected KIND.KEY=VALUE with KIND one of detector, pose, verifier")
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw
-        out[kind][key] = value
+        out[kind][key.strip()] = raw
     return out
 
 

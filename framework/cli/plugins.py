@@ -8,9 +8,16 @@ from ..hookspecs import PLUGIN_KINDS
 
 @click.command("plugins")
 @click.option("--kind", type=click.Choice(PLUGIN_KINDS), help="Only plugins of this kind.")
-@click.option("--params", "show_params", is_flag=True, help="Also print each plugin's default parameters.")
+@click.option("--params", "show_params", is_flag=True,
+              help="Also print each plugin's parameters: name, type, default, allowed values, meaning.")
 def command(kind: str | None, show_params: bool) -> None:
-    """List plugins: kind, name, distribution, summary."""
+    """List plugins: kind, name, distribution, summary.
+
+    \b
+    Examples:
+      posekit plugins
+      posekit plugins --kind pose --params
+    """
     from ..manager import plugin_table
 
     table = plugin_table()
@@ -21,8 +28,11 @@ def command(kind: str | None, show_params: bool) -> None:
     for row in rows:
         click.echo("  ".join(cell.ljust(w) for cell, w in zip(row[:3], widths)) + "  " + row[3])
         rec = next((r for r in records if (r.kind, r.name) == row[:2]), None)
-        if show_params and rec is not None and rec.defaults:
-            params = ", ".join(f"{k}={v!r}" for k, v in rec.defaults.items())
-            click.echo(" " * (widths[0] + 2) + f"params: {params}")
+        if show_params and rec is not None and rec.params:
+            rows_p = list(rec.params.describe())
+            w = [max(len(r[i]) for r in rows_p) for i in range(4)]
+            for r in rows_p:
+                cells = "  ".join(c.ljust(wi) for c, wi in zip(r[:4], w))
+                click.echo(" " * (widths[0] + 2) + f"{cells}  {r[4]}".rstrip())
     for failure in table.failures:
         click.echo(f"skipped {failure.entry_point} from {failure.distribution}: {failure.error}", err=True)

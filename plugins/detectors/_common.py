@@ -12,33 +12,35 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from posekit.errors import PluginError
 from posekit.interfaces import Detector
+from posekit.params import Param, ParamSpec
 from posekit.types import Detection, Frame
 
 if TYPE_CHECKING:  # pragma: no cover
     from posekit.datasets import BopSplit
     from posekit.training.runtime import DetectorRuntime
 
-__all__ = ["LearnedDetector", "DEFAULTS", "MASKRCNN_DEFAULTS", "RETINAMASK_DEFAULTS"]
+__all__ = ["LearnedDetector", "LEARNED_PARAMS", "MASKRCNN_PARAMS", "RETINAMASK_PARAMS"]
 
-#: Parameters of both learned detectors and their defaults (recorded in builtin.py).
-DEFAULTS: dict[str, Any] = {
-    "model": "",
-    "trainset": "",
-    "store": "",
-    "runtime": "onnx",
-    "device": "cpu",
+#: Parameters of both learned detectors (their registration records carry them).
+LEARNED_PARAMS = ParamSpec(
+    Param("model", "", "a trained detector folder (train-detector --out); \"\" = the model store's entry"),
+    Param("trainset", "", "with model \"\": the store entry's training set; \"\" = the best by validation mAP"),
+    Param("store", "", "the model store folder; \"\" = $POSEKIT_STORE or ~/.cache/posekit/models"),
+    Param("runtime", "onnx", "ONNX Runtime or torch", choices=("onnx", "torch")),
+    Param("device", "cpu", "device of the network", type="device"),
     # Low: the pose stage re-scores every detection (its score times the fit of the
     # recovered pose), so a weak detection of the right object still wins over a
     # confident one whose pose does not fit. Measured with a quick Mask R-CNN on
     # lmo-like (val mAP 0.21): AR 0.35 at 0.25, 0.43 at 0.05.
-    "score_threshold": 0.05,
-    "mask_threshold": 0.5,
-    "max_detections": 30,
-    "threads": 0,
-}
-MASKRCNN_DEFAULTS = dict(DEFAULTS)
+    Param("score_threshold", 0.05, "detections scoring lower are dropped", min=0, max=1),
+    Param("mask_threshold", 0.5, "mask probability threshold after pasting", above=0, below=1),
+    Param("max_detections", 30, "most detections per image, best first (each costs the pose stage a search)",
+          min=1),
+    Param("threads", 0, "intra-op threads of the runtime; 0 = its default", min=0),
+)
+MASKRCNN_PARAMS = LEARNED_PARAMS
 #: RetinaNet's sigmoid (focal-loss) scores run lower than Mask R-CNN's softmax scores.
-RETINAMASK_DEFAULTS = {**DEFAULTS, "score_threshold": 0.03}
+RETINAMASK_PARAMS = LEARNED_PARAMS.with_defaults(score_threshold=0.03)
 
 
 class LearnedDetector(Detector):
@@ -61,18 +63,10 @@ class LearnedDetector(Detector):
 
     #: The detector architecture a model folder must hold ("maskrcnn" or "retinamask").
     architecture: ClassVar[str] = ""
-    #: Parameter defaults (the registration record's).
-    defaults: ClassVar[dict[str, Any]] = DEFAULTS
+    params_spec: ClassVar[ParamSpec] = LEARNED_PARAMS
 
     def __init__(self, **params: Any) -> None:
-        merged = {**self.defaults, **params}
-        super().__init__(**merged)
-        if merged["runtime"] not in ("onnx", "torch"):
-            raise PluginError(f"{self.name}: runtime must be 'onnx' or 'torch', got {merged['runtime']!r}")
-        if str(merged["device"]).split(":")[0] not in ("cpu", "cuda"):
-            raise PluginError(f"{self.name}: device must be 'cpu' or 'cuda', got {merged['device']!r}")
-        if not 0.0 <= float(merged["score_threshold"]) <= 1.0:
-            raise PluginError(f"{self.name}: score_threshold must be in [0, 1], got {merged['score_threshold']}")
+        super().__init__(**params)
         self._runtime: DetectorRuntime | None = None
 
     @property

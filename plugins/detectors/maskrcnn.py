@@ -6,7 +6,7 @@ defined in :mod:`posekit.training.models`, inference and parameters in
 """
 from __future__ import annotations
 
-from ._common import MASKRCNN_DEFAULTS, LearnedDetector
+from ._common import MASKRCNN_PARAMS, LearnedDetector
 
 __all__ = ["MaskRCNNDetector"]
 
@@ -16,4 +16,4 @@ class MaskRCNNDetector(LearnedDetector):
 
     name = "maskrcnn"
     architecture = "maskrcnn"
-    defaults = MASKRCNN_DEFAULTS
+    params_spec = MASKRCNN_PARAMS

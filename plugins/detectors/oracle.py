@@ -9,12 +9,18 @@ from typing import TYPE_CHECKING, ClassVar
 
 from posekit.errors import PluginError
 from posekit.interfaces import Detector
+from posekit.params import Param, ParamSpec
 from posekit.types import Detection, Frame
 
 if TYPE_CHECKING:  # pragma: no cover
     from posekit.datasets import BopSplit
 
-__all__ = ["OracleDetector"]
+__all__ = ["OracleDetector", "ORACLE_PARAMS"]
+
+ORACLE_PARAMS = ParamSpec(
+    Param("min_visib_fract", 0.0, "instances less visible than this (visib_fract) are left out; "
+          "0 keeps every instance with a visible pixel", min=0, max=1),
+)
 
 
 class OracleDetector(Detector):
@@ -26,9 +32,10 @@ class OracleDetector(Detector):
     """
 
     name: ClassVar[str] = "oracle"
+    params_spec = ORACLE_PARAMS
 
     def __init__(self, **params) -> None:
-        super().__init__(**{"min_visib_fract": 0.0, **params})
+        super().__init__(**params)
         self._split: BopSplit | None = None
         self._keys: set[tuple[int, int]] = set()
 

@@ -13,12 +13,20 @@ from typing import TYPE_CHECKING, ClassVar
 from posekit.detections_io import SCORE_TOLERANCE, DetectionRecord, read_detection_records
 from posekit.errors import DatasetError
 from posekit.interfaces import Detector
+from posekit.params import Param, ParamSpec
 from posekit.types import Detection, Frame
 
 if TYPE_CHECKING:  # pragma: no cover
     from posekit.datasets import BopSplit
 
-__all__ = ["PrecomputedDetector"]
+__all__ = ["PrecomputedDetector", "PRECOMPUTED_PARAMS"]
+
+PRECOMPUTED_PARAMS = ParamSpec(
+    Param("path", "", "the detections JSON file; {dataset} and {split} are replaced by the split's names"),
+    Param("min_score", 0.0, "detections scoring below this are dropped", min=0, max=1),
+    Param("score_tolerance", SCORE_TOLERANCE, "scores up to this far outside [0, 1] are clipped into it",
+          min=0, max=1),
+)
 
 
 class PrecomputedDetector(Detector):
@@ -33,9 +41,10 @@ class PrecomputedDetector(Detector):
     """
 
     name: ClassVar[str] = "precomputed"
+    params_spec = PRECOMPUTED_PARAMS
 
     def __init__(self, **params) -> None:
-        super().__init__(**{"path": "", "min_score": 0.0, "score_tolerance": SCORE_TOLERANCE, **params})
+        super().__init__(**params)
         self._records: dict[tuple[int, int], list[DetectionRecord]] | None = None
         self._resolved: Path | None = None
         self.times: dict[tuple[int, int], float] = {}

@@ -6,7 +6,7 @@ defined in :mod:`posekit.training.retinamask`, inference and parameters in
 """
 from __future__ import annotations
 
-from ._common import RETINAMASK_DEFAULTS, LearnedDetector
+from ._common import RETINAMASK_PARAMS, LearnedDetector
 
 __all__ = ["RetinaMaskDetector"]
 
@@ -16,4 +16,4 @@ class RetinaMaskDetector(LearnedDetector):
 
     name = "retinamask"
     architecture = "retinamask"
-    defaults = RETINAMASK_DEFAULTS
+    params_spec = RETINAMASK_PARAMS

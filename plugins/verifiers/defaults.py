@@ -1,26 +1,33 @@
-"""Default parameters of the ``featurepoint`` verifier (no heavy imports: the registry reads them)."""
+"""Parameters of the ``featurepoint`` verifier: one typed declaration (no heavy imports: the registry reads it)."""
 from __future__ import annotations
 
-from typing import Any
+from posekit.params import Param, ParamSpec
 
-FEATUREPOINT_DEFAULTS: dict[str, Any] = {
-    "detector": "auto",  # sift | orb | akaze; auto = SIFT when OpenCV has it, else ORB
-    "matching": "both",  # ratio (ratio-test matches) | guided (descriptors at predicted positions) | both
-    "ratio": 0.9,  # Lowe's ratio test
-    "guided_ratio": 0.7,  # guided match: descriptor distance under this times its median to unrelated ones
-    "min_matches": 4,  # consistent matches the chosen symmetric pose needs
-    "min_margin": 2.0,  # ... and how much more soft-count than the input pose has
-    "max_symmetries": 24,  # symmetric poses rendered per hypothesis (the rest are scored from their cells)
-    "max_per_object": 3,  # resolve only the best N hypotheses of each object per image (0: all); the rest pass
-    "refine": True,  # then render every symmetric pose of the best cell
-    "reproj_tol_px": 5.0,  # a match is consistent when it reprojects within max(this,
-    "reproj_tol": 0.03,  # ... this times the projected diameter) pixels
-    "crop_margin": 8,  # pixels around the model's projection
-    "max_crop": 160,  # longest crop side in pixels (larger crops are resized)
-    "border_px": 3,  # keypoints this close (crop px) to the visible silhouette are no evidence,
-    "support": 0.5,  # ... nor those closer than this times their size (their descriptors see the background)
-    "max_features": 0,  # keypoints per crop, 0 = the detector's default
-    "sift_contrast": 0.02,  # SIFT's contrastThreshold
-    "render_blur": 0.7,  # Gaussian sigma (crop pixels) applied to renders, like the camera's blur
-    "symmetry_tolerance": 0.01,  # times the diameter: symmetries found from the mesh; same-as-texture-aware test
-}
+__all__ = ["FEATUREPOINT_PARAMS", "FEATUREPOINT_DEFAULTS"]
+
+FEATUREPOINT_PARAMS = ParamSpec(
+    Param("detector", "auto", "feature points: auto = SIFT when OpenCV has it, else ORB",
+          choices=("auto", "sift", "orb", "akaze")),
+    Param("matching", "both", "ratio-test matches, descriptors compared at the predicted positions, or both",
+          choices=("ratio", "guided", "both")),
+    Param("ratio", 0.9, "Lowe's ratio test", above=0, max=1),
+    Param("guided_ratio", 0.7, "a guided match: descriptor distance under this times its median to unrelated ones",
+          above=0, max=1),
+    Param("min_matches", 4, "consistent matches the chosen symmetric pose needs", min=1),
+    Param("min_margin", 2.0, "... and how much more soft-count than the input pose it has", min=0),
+    Param("max_symmetries", 24, "symmetric poses rendered per hypothesis (the rest are scored from their cells)",
+          min=1),
+    Param("max_per_object", 3, "resolve only the best N hypotheses of each object per image; 0 = all", min=0),
+    Param("refine", True, "then render every symmetric pose of the best cell"),
+    Param("reproj_tol_px", 5.0, "a match is consistent when it reprojects within max(this, ...) pixels", min=0),
+    Param("reproj_tol", 0.03, "... this times the projected diameter", min=0, max=1),
+    Param("crop_margin", 8, "pixels around the model's projection", min=0),
+    Param("max_crop", 160, "longest crop side in pixels (larger crops are resized)", min=16),
+    Param("border_px", 3, "keypoints this close (crop pixels) to the visible silhouette are no evidence", min=0),
+    Param("support", 0.5, "... nor those closer than this times their size", min=0),
+    Param("max_features", 0, "keypoints per crop; 0 = the detector's default", min=0),
+    Param("sift_contrast", 0.02, "SIFT's contrastThreshold", above=0, max=1),
+    Param("render_blur", 0.7, "Gaussian sigma (crop pixels) applied to renders, like the camera's blur", min=0),
+    Param("symmetry_tolerance", 0.01, "times the diameter: symmetries found from the mesh", above=0, max=1),
+)
+FEATUREPOINT_DEFAULTS = FEATUREPOINT_PARAMS.defaults

@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .defaults import FEATUREPOINT_PARAMS
 from .features import Features, agreement, describe_at, detect_features, distances, ratio_matches
 from .raycast import BatchRender
 from .symmetry_search import consistent_counts, project, transfer
@@ -39,7 +40,7 @@ from .symmetry_search import consistent_counts, project, transfer
 __all__ = ["Crop", "EvidenceScorer", "MATCHING_MODES"]
 
 #: Values of the ``matching`` parameter.
-MATCHING_MODES = ("ratio", "guided", "both")
+MATCHING_MODES = FEATUREPOINT_PARAMS["matching"].choices
 
 
 @dataclass

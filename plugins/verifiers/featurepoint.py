@@ -37,14 +37,13 @@ import cv2
 import numpy as np
 
 from posekit.datasets.bop import GEOMETRIC_STEP
-from posekit.errors import PluginError
 from posekit.interfaces import SymmetryResolver
 from posekit.render import projected_window
 from posekit.types import Frame, ObjectModel, Pose, PoseHypothesis
 
-from .defaults import FEATUREPOINT_DEFAULTS
-from .evidence import MATCHING_MODES, Crop, EvidenceScorer
-from .features import FEATURE_DETECTORS, Features, make_detector
+from .defaults import FEATUREPOINT_PARAMS
+from .evidence import Crop, EvidenceScorer
+from .features import Features, make_detector
 from .raycast import TexturedRaycaster, pixel_grid
 from .symmetry_search import CandidateSet, distinct_modulo
 
@@ -76,32 +75,19 @@ class _Context:
 class FeaturePointResolver(SymmetryResolver):
     """Resolves texture-broken geometric symmetries by feature-point matching against renders.
 
-    Parameters (``self.params``; defaults and one-line meanings in
-    ``posekit.plugins.verifiers.defaults.FEATUREPOINT_DEFAULTS``): detector, matching,
+    Parameters (``self.params``; types, ranges and meanings in
+    ``posekit.plugins.verifiers.defaults.FEATUREPOINT_PARAMS``): detector, matching,
     ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, refine,
     reproj_tol_px, reproj_tol, crop_margin, max_crop, border_px, support, max_features,
     sift_contrast, render_blur, symmetry_tolerance.
     """
 
     name = "featurepoint"
+    params_spec = FEATUREPOINT_PARAMS
 
     def __init__(self, **params: Any) -> None:
-        super().__init__(**{**FEATUREPOINT_DEFAULTS, **params})
+        super().__init__(**params)
         p = self.params
-        if str(p["detector"]).lower() not in FEATURE_DETECTORS:
-            raise PluginError(f"featurepoint verifier: detector {p['detector']!r}: use one of "
-                              f"{', '.join(FEATURE_DETECTORS)}")
-        if p["matching"] not in MATCHING_MODES:
-            raise PluginError(f"featurepoint verifier: matching {p['matching']!r}: use one of "
-                              f"{', '.join(MATCHING_MODES)}")
-        for key in ("ratio", "guided_ratio"):
-            if not 0.0 < float(p[key]) <= 1.0:
-                raise PluginError(f"featurepoint verifier: {key} {p[key]} must be in (0, 1]")
-        if int(p["max_per_object"]) < 0:
-            raise PluginError(f"featurepoint verifier: max_per_object {p['max_per_object']} must be 0 (all) or more")
-        for key in ("min_matches", "max_symmetries", "max_crop"):
-            if int(p[key]) < 1:
-                raise PluginError(f"featurepoint verifier: {key} {p[key]} must be at least 1")
         detector, binary = make_detector(str(p["detector"]), int(p["max_features"]), float(p["sift_contrast"]))
         self._scorer = EvidenceScorer(detector, binary, ratio=float(p["ratio"]), guided_ratio=float(p["guided_ratio"]),
                                       matching=str(p["matching"]), border_px=int(p["border_px"]),

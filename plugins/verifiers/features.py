@@ -9,11 +9,13 @@ import numpy as np
 
 from posekit.errors import PluginError
 
+from .defaults import FEATUREPOINT_PARAMS
+
 __all__ = ["FEATURE_DETECTORS", "Features", "make_detector", "detect_features", "describe_at", "distances",
            "ratio_matches", "agreement", "pair_distances"]
 
 #: Names the ``detector`` parameter accepts ("auto": SIFT when this OpenCV has it, else ORB).
-FEATURE_DETECTORS = ("auto", "sift", "orb", "akaze")
+FEATURE_DETECTORS = FEATUREPOINT_PARAMS["detector"].choices
 
 
 def make_detector(name: str, max_features: int = 0, contrast: float = 0.04) -> tuple[Any, bool]:

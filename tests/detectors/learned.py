@@ -113,8 +113,8 @@ class LearnedDetectorTests(DetectorContract):
         with pytest.raises(PluginError, match="score_threshold"):
             get_plugin("detector", self.detector_name, score_threshold=2.0)
 
-    def test_class_defaults_match_the_record(self):
+    def test_class_and_record_share_one_declaration(self):
         from posekit.manager import get_record, load_factory
 
         record = get_record("detector", self.detector_name)
-        assert dict(load_factory(record).defaults) == dict(record.defaults)
+        assert load_factory(record).params_spec is record.params

@@ -1,37 +1,44 @@
-"""Default parameters of ``ppf-full`` and ``ppf-masked`` (no heavy imports: the registry reads them)."""
+"""Parameters of ``ppf-full`` and ``ppf-masked``: one typed declaration (no heavy imports: the registry reads it)."""
 from __future__ import annotations
 
-from typing import Any
+from posekit.params import Param, ParamSpec
 
-_COMMON = {
-    "sample_step": 0.05,  # voxel size, times the diameter (model and scene)
-    "dist_step": 0.05,  # feature distance quantisation, times the diameter
-    "angle_step_deg": 12.0,
-    "alpha_bins": 30,
-    "spread": False,
-    "skip_planar_deg": 12.0,  # drop near-coplanar pairs (model and scene); 0 = keep
-    "max_model_points": 0,  # cap on voting model points (coarser step for big models); 0 = none
-    "peaks_per_ref": 3,
-    "max_bucket": 0,  # scene pairs matching more model pairs than this do not vote; 0 = all vote
-    "cluster_dist": 0.1,  # times the diameter
-    "cluster_angle_deg": 18.0,
-    "max_clusters": 12,  # clusters formed and coarsely scored
-    "icp": True,
-    "icp_iterations": 15,
-    "support_tol": 0.03,  # times the diameter: coarse point-based scoring of clusters
-    "render_tol": 0.02,  # times the diameter: final render-based scoring
-    "min_score": 0.1,
-    "device": "cpu",
-    "seed": 0,
-}
+__all__ = ["PARAMS", "PARAMS_FULL", "PARAMS_MASKED", "DEFAULTS_FULL", "DEFAULTS_MASKED"]
+
+#: Every parameter of PPF voting; ``ppf-full`` and ``ppf-masked`` differ only in defaults.
+PARAMS = ParamSpec(
+    Param("sample_step", 0.05, "voxel size of model and scene sampling, times the model diameter", above=0, max=1),
+    Param("dist_step", 0.05, "feature distance quantisation, times the model diameter", above=0, max=1),
+    Param("angle_step_deg", 12.0, "feature angle quantisation, degrees", above=0, max=90),
+    Param("alpha_bins", 30, "bins of the rotation angle about the reference normal", min=4, max=360),
+    Param("spread", False, "also vote into the neighbouring feature bins"),
+    Param("skip_planar_deg", 12.0, "drop near-coplanar pairs (model and scene), degrees; 0 keeps them", min=0, max=90),
+    Param("max_model_points", 0, "cap on voting model points (a coarser step for big models); 0 = none", min=0),
+    Param("peaks_per_ref", 3, "pose candidates taken per reference point", min=1, max=100),
+    Param("max_bucket", 0, "scene pairs matching more model pairs than this do not vote; 0 = all vote", min=0),
+    Param("cluster_dist", 0.1, "pose clustering distance, times the model diameter", above=0, max=2),
+    Param("cluster_angle_deg", 18.0, "pose clustering angle, degrees", above=0, max=180),
+    Param("max_clusters", 12, "clusters formed and coarsely scored", min=1),
+    Param("icp", True, "refine the best clusters by point-to-plane ICP"),
+    Param("icp_iterations", 15, "ICP iterations (coarse; the fine pass runs half as many)", min=1, max=1000),
+    Param("support_tol", 0.03, "coarse point-based scoring tolerance, times the model diameter", above=0, max=1),
+    Param("render_tol", 0.02, "final render-based scoring tolerance, times the model diameter", above=0, max=1),
+    Param("min_score", 0.1, "hypotheses scoring lower are dropped", min=0, max=1),
+    Param("device", "cpu", "torch device of the voting", type="device"),
+    Param("seed", 0, "seeds the choice of reference points and partners", min=0),
+    Param("use_detections", True, "vote inside each detection's mask (ppf-masked) or over the whole scene"),
+    Param("ref_stride", 5, "every N-th scene point (in random order) is a reference point", min=1),
+    Param("max_refs", 20, "most reference points per search; 0 = all", min=0),
+    Param("max_partners", 60, "partner points sampled per reference; 0 = every scene point", min=0),
+    Param("refine_top", 3, "clusters refined by ICP and scored by rendering", min=1),
+    Param("max_hypotheses", 1, "poses returned per detection (ppf-masked) or object (ppf-full)", min=1),
+    Param("mask_dilation", 3, "pixels the detection mask is dilated by before voting", min=0, max=50),
+)
 # The baseline votes with every scene point as a partner: sampling partners in a
 # cluttered scene leaves too few on the object. Inside a mask every partner is on
 # the object, so a sample suffices.
-DEFAULTS_FULL: dict[str, Any] = {
-    **_COMMON, "use_detections": False, "ref_stride": 5, "max_refs": 0, "max_partners": 0,
-    "max_clusters": 50, "refine_top": 16, "max_hypotheses": 5, "mask_dilation": 3,
-}
-DEFAULTS_MASKED: dict[str, Any] = {
-    **_COMMON, "use_detections": True, "ref_stride": 5, "max_refs": 20, "max_partners": 60,
-    "refine_top": 3, "max_hypotheses": 1, "mask_dilation": 3,
-}
+PARAMS_FULL = PARAMS.with_defaults(use_detections=False, max_refs=0, max_partners=0, max_clusters=50,
+                                   refine_top=16, max_hypotheses=5)
+PARAMS_MASKED = PARAMS
+DEFAULTS_FULL = PARAMS_FULL.defaults
+DEFAULTS_MASKED = PARAMS_MASKED.defaults

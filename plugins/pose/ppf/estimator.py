@@ -23,7 +23,7 @@ from posekit.interfaces import PoseEstimator
 from posekit.render import ModelRaycaster
 from posekit.types import Detection, Frame, ObjectModel, Pose, PoseHypothesis
 
-from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED
+from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED, PARAMS_FULL, PARAMS_MASKED
 from .clustering import Cluster, cluster_poses, symmetric_distance
 from .model import PPFModel, PPFParams, voxel_downsample_index
 from .refine import consistency_scores, icp_refine, render_scores
@@ -36,10 +36,10 @@ class PPFVoting(PoseEstimator):
     """Point-pair-feature voting, over the whole scene or inside detection masks."""
 
     name = "ppf"
+    params_spec = PARAMS_MASKED
 
     def __init__(self, **params: Any) -> None:
-        merged = {**(DEFAULTS_MASKED if params.get("use_detections", True) else DEFAULTS_FULL), **params}
-        super().__init__(**merged)
+        super().__init__(**params)
         p = self.params
         self.ppf_params = PPFParams(p["sample_step"], p["dist_step"], p["angle_step_deg"], int(p["alpha_bins"]),
                                     bool(p["spread"]), float(p["skip_planar_deg"]), int(p["max_model_points"]))
@@ -280,15 +280,11 @@ class PPFFull(PPFVoting):
     """The full-scene baseline: every target object searched in the whole scene."""
 
     name = "ppf-full"
-
-    def __init__(self, **params: Any) -> None:
-        super().__init__(**{**DEFAULTS_FULL, **params})
+    params_spec = PARAMS_FULL
 
 
 class PPFMasked(PPFVoting):
     """The hybrid's pose stage: voting inside each detection's mask, for its object."""
 
     name = "ppf-masked"
-
-    def __init__(self, **params: Any) -> None:
-        super().__init__(**{**DEFAULTS_MASKED, **params})
+    params_spec = PARAMS_MASKED
