@@ -47,8 +47,9 @@ from .params import ParamError, ParamSpec
 
 __all__ = ["Combination", "DatasetEntry", "Registry", "BUILTIN_DEFAULTS"]
 
-#: What runs when neither the registry nor the command line says otherwise.
-BUILTIN_DEFAULTS = {"detector": "oracle", "pose": "ppf-masked", "verifier": "none"}
+#: What runs when neither the registry nor the command line says otherwise. No detector: the
+#: ground-truth ``oracle`` must be asked for by name, and a trained one is chosen by ``posekit select``.
+BUILTIN_DEFAULTS = {"detector": "", "pose": "ppf-masked", "verifier": "none"}
 
 _TOP_KEYS = {"defaults", "datasets"}
 _DEFAULT_KEYS = {"detector", "pose", "verifier", "params"}
@@ -169,6 +170,8 @@ class _Checker:
             if not isinstance(sub, Mapping):
                 self.fail(f"{table}.params", kind, f"must be a table of parameters, got {sub!r}")
             plugin = names.get(kind, BUILTIN_DEFAULTS[kind])
+            if not plugin and sub:
+                self.fail(f"{table}.params", kind, f"sets {kind} parameters but the table names no {kind}")
             allowed = None if self.known is None else self.known[kind].get(plugin)
             for key, val in sub.items():
                 if allowed is None:
@@ -243,17 +246,34 @@ def _plain(value: Any) -> Any:
 class Registry:
     """A registry.toml file, parsed and validated; edits keep the user's formatting."""
 
-    def __init__(self, path: Path, doc: tomlkit.TOMLDocument) -> None:
+    def __init__(self, path: Path, doc: tomlkit.TOMLDocument, exists: bool = True) -> None:
         self.path = Path(path)
         self._doc = doc
+        #: Whether the file existed when loaded (a missing default registry is an empty one).
+        self.exists = exists
 
     # -- reading -----------------------------------------------------------
     @classmethod
-    def load(cls, path: str | os.PathLike[str], *, check_plugins: bool = True) -> Registry:
-        """Parse and validate ``path``; a missing file is an empty registry."""
+    def load(cls, path: str | os.PathLike[str], *, check_plugins: bool = True, required: bool = False) -> Registry:
+        """Parse and validate ``path``.
+
+        Args:
+            path: the registry file.
+            check_plugins: check plugin names and parameters against the registered plugins.
+            required: a missing file is an error (a registry the user named); otherwise
+                it is an empty registry.
+
+        Raises:
+            RegistryError: naming the file (and the line and key of a problem).
+        """
         path = Path(path)
+        if path.is_dir():
+            raise RegistryError(f"{path}: is a folder; give the registry file (registry.toml)")
         if not path.exists():
-            return cls(path, tomlkit.document())
+            if required:
+                raise RegistryError(f"{path}: registry file not found; check the path, or write one with "
+                                    f"`posekit select --dataset DIR --registry {path}`")
+            return cls(path, tomlkit.document(), exists=False)
         try:
             text = path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as exc:
@@ -298,9 +318,19 @@ class Registry:
         return Combination(params={k: dict(v) for k, v in raw.get("params", {}).items()}, **names)
 
     def combination_for(self, dataset: str) -> Combination:
-        """The dataset's entry, else the registry's defaults, else the built-in ones."""
+        """The dataset's entry, else the registry's defaults, else the built-in ones (no detector)."""
         entry = self.entry(dataset)
         return entry.combination if entry is not None else self.defaults()
+
+    def source_of(self, dataset: str) -> str:
+        """Where :meth:`combination_for` takes the dataset's combination from, in words."""
+        if not self.exists:
+            return f"{self.path} does not exist"
+        if self.entry(dataset) is not None:
+            return f"{self.path} [datasets.{dataset}]"
+        if "defaults" in self._doc:
+            return f"{self.path} [defaults] (no [datasets.{dataset}] entry)"
+        return f"{self.path} has no [datasets.{dataset}] entry and no [defaults]"
 
     # -- writing -----------------------------------------------------------
     def set_entry(self, dataset: str, entry: DatasetEntry) -> bool:
