@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from .datasets.symmetry import rotation_about_axis, symmetry_transforms
+from .geometry import mesh_diameter
 from .types import Mesh
 
 __all__ = [
@@ -130,19 +131,6 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int =
     r1, r2 = np.where(flip, 1.0 - r1, r1), np.where(flip, 1.0 - r2, r2)
     t = tri[pick]
     return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
-
-
-def mesh_diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices, mm (over the convex hull's vertices)."""
-    from scipy.spatial import ConvexHull
-
-    v = np.asarray(vertices, np.float64)
-    try:
-        v = v[ConvexHull(v).vertices]
-    except Exception:  # flat or degenerate point sets: use them all (scipy raises QhullError)
-        pass
-    d = np.linalg.norm(v[:, None] - v[None], axis=-1)
-    return float(d.max())
 
 
 class SurfaceDistance:
@@ -401,11 +389,6 @@ def _about(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = centre - R @ centre
     return T
-
-
-def find_mesh_symmetries(mesh: Mesh, **kwargs: Any) -> SymmetryResult:
-    """:func:`find_symmetries` of a :class:`~posekit.types.Mesh`."""
-    return find_symmetries(mesh.vertices, mesh.faces, **kwargs)
 
 
 def same_symmetries(a: dict[str, Any], b: dict[str, Any], diameter: float, step: float = np.radians(5.0),

@@ -9,10 +9,11 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry import mesh_diameter
 from ..types import CameraIntrinsics, Mesh, Pose, bbox_from_mask
 from .bop import GEOMETRIC_SYMMETRIES_FILE, Target
 
-__all__ = ["BopWriter", "GtWrite", "mesh_diameter", "dump_json"]
+__all__ = ["BopWriter", "GtWrite", "dump_json"]
 
 
 def dump_json(path: Path, data: Any) -> None:
@@ -20,21 +21,6 @@ def dump_json(path: Path, data: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(data, indent=2, sort_keys=False)
     path.write_text(text + "\n", encoding="utf-8")
-
-
-def mesh_diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices, mm (over the convex hull's vertices)."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    v = np.asarray(vertices, dtype=np.float64)
-    try:
-        v = v[ConvexHull(v).vertices]
-    except (QhullError, ValueError):
-        pass  # degenerate (flat) meshes: use all vertices
-    if len(v) > 4000:
-        v = v[np.linspace(0, len(v) - 1, 4000).astype(int)]
-    d2 = ((v[:, None, :] - v[None, :, :]) ** 2).sum(-1)
-    return float(np.sqrt(d2.max()))
 
 
 @dataclass

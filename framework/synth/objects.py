@@ -50,10 +50,6 @@ def rot4(axis: Sequence[float], deg: float) -> np.ndarray:
     return T
 
 
-def _cyclic(axis: Sequence[float], n: int) -> list[np.ndarray]:
-    return [rot4(axis, 360.0 * k / n) for k in range(1, n)]
-
-
 def _d2() -> np.ndarray:
     """The three 180-degree rotations of a box with three different side lengths."""
     return np.stack([rot4(a, 180) for a in ((1, 0, 0), (0, 1, 0), (0, 0, 1))])

@@ -8,7 +8,8 @@ import pytest
 
 from posekit.datasets import BopDataset, Target, symmetry_transforms
 from posekit.datasets.ply import read_mesh, write_ply
-from posekit.datasets.writer import BopWriter, GtWrite, mesh_diameter
+from posekit.datasets.writer import BopWriter, GtWrite
+from posekit.geometry import mesh_diameter
 from posekit.errors import DatasetError
 from posekit.testing import box_model
 from posekit.types import CameraIntrinsics, Pose

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from posekit.datasets import rotation_about_axis
-from posekit.datasets.writer import mesh_diameter
+from posekit.geometry import mesh_diameter
 from posekit.render import Renderer
 from posekit.types import CameraIntrinsics, Frame, Mesh, ObjectModel, Pose
 

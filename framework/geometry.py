@@ -1,0 +1,32 @@
+"""Geometry shared by the dataset writer, the symmetry finder and the tests."""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["mesh_diameter"]
+
+
+def mesh_diameter(vertices: np.ndarray, chunk: int = 2048) -> float:
+    """Largest distance between two vertices, in the vertices' unit (BOP: mm).
+
+    Exact: the farthest pair lies on the convex hull, so only its vertices are
+    compared, in chunks of ``chunk`` rows (memory stays at chunk x hull size).
+    Flat or degenerate vertex sets, which have no 3D hull, are compared whole.
+
+    Args:
+        vertices: (N, 3) points, N >= 1.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if len(v) == 0:
+        raise ValueError("mesh_diameter: no vertices")
+    try:
+        v = v[ConvexHull(v).vertices]
+    except (QhullError, ValueError):
+        pass
+    best = 0.0
+    for start in range(0, len(v), chunk):
+        d2 = ((v[start:start + chunk, None, :] - v[None, :, :]) ** 2).sum(-1)
+        best = max(best, float(d2.max()))
+    return float(np.sqrt(best))
