@@ -5,6 +5,8 @@ from pathlib import Path
 
 import click
 
+from ..training.config import BACKBONES
+
 _DETECTORS = ("maskrcnn", "retinamask")
 _TRAINSETS = ("cutpaste", "cutpaste+pbr")
 
@@ -26,7 +28,7 @@ _TRAINSETS = ("cutpaste", "cutpaste+pbr")
                    "the objects inpainted away, and procedural images.")
 @click.option("--weights", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="Pretrained checkpoint to start from (torchvision ResNet/Mask R-CNN/RetinaNet state dict).")
-@click.option("--backbone", type=click.Choice(("tiny", "resnet18", "resnet34", "resnet50")),
+@click.option("--backbone", type=click.Choice(BACKBONES),
               help="Backbone [full: resnet50 on cuda, resnet18 on cpu; quick: tiny].")
 @click.option("--input-size", type=(int, int), metavar="W H", help="Network input size [full 512 384, quick 320 240].")
 @click.option("--images", type=int, help="Cut-and-paste images, 10% for validation [full 10000, quick 300].")

@@ -49,6 +49,7 @@ class ModelSpec:
         levels: FPN levels P_l used (stride 2**l px), consecutive.
         anchor_sizes: per level, the anchor sizes in pixels.
         norm: ``"gn"`` (GroupNorm), ``"bn"`` or ``"frozen_bn"``.
+        trainable_stages: of the body's stem and 4 stages, how many (from the top) are trained; 5: all.
         fpn_channels: FPN width (256 for ResNets; 64 for tiny).
         light_heads: smaller heads (2 convs instead of 4, a 256-wide box MLP) for CPU.
         max_detections: detections kept per image after NMS.
@@ -67,6 +68,7 @@ class ModelSpec:
     levels: tuple[int, ...] = (2, 3, 4, 5, 6)
     anchor_sizes: tuple[tuple[float, ...], ...] = ()
     norm: str = "gn"
+    trainable_stages: int = 5
     fpn_channels: int = 256
     light_heads: bool = False
     max_detections: int = 100
@@ -86,6 +88,8 @@ class ModelSpec:
             raise PluginError(f"in_channels must be 1 or 3, got {self.in_channels}")
         if self.norm not in ("gn", "bn", "frozen_bn"):
             raise PluginError(f"norm must be gn, bn or frozen_bn, got {self.norm!r}")
+        if not 0 <= self.trainable_stages <= 5:
+            raise PluginError(f"trainable_stages must be 0 to 5 (stem + 4 stages), got {self.trainable_stages}")
         levels = tuple(int(v) for v in self.levels)
         if not levels or list(levels) != list(range(levels[0], levels[-1] + 1)) or levels[0] < 2 or levels[0] > 5:
             raise PluginError(f"levels must be consecutive, starting at 2..5, got {self.levels}")

@@ -68,12 +68,16 @@ def _with_confident_random_head(model, detector):
             pred.weight.copy_(torch.randn(pred.weight.shape, generator=gen) * 0.5)
 
 
-@pytest.mark.parametrize("detector", ["maskrcnn", "retinamask"])
-def test_onnx_and_torch_graphs_agree(detector, tmp_path):
+@pytest.mark.parametrize("detector,backbone", [("maskrcnn", "tiny"), ("retinamask", "tiny"),
+                                              ("maskrcnn", "efficientnet-lite0"), ("retinamask", "efficientnet-lite2")])
+def test_onnx_and_torch_graphs_agree(detector, backbone, tmp_path):
     import onnxruntime as ort
 
     torch.manual_seed(0)
-    spec = ModelSpec(detector, 3, levels=(3, 4, 5), score_floor=0.0, max_detections=30, **SMALL)
+    # ImageNet backbones: their pretrained weights, frozen BatchNorm and own input scaling.
+    norm = "frozen_bn" if backbone != "tiny" else "gn"
+    spec = ModelSpec(detector, 3, levels=(3, 4, 5), score_floor=0.0, max_detections=30,
+                     **{**SMALL, "backbone": backbone, "norm": norm})
     model = build_model(spec).eval()
     _with_confident_random_head(model, detector)
     path = export_onnx(model, spec, tmp_path / "m.onnx")
