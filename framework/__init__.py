@@ -9,7 +9,7 @@ onnxruntime load only when a plugin that needs them is built.
 from __future__ import annotations
 
 from .errors import PluginError, PosekitError
-from .hookspecs import PLUGIN_KINDS, PluginRecord, hookimpl, hookspec
+from .hookspecs import PLUGIN_KINDS, PluginRecord, Trainable, hookimpl, hookspec
 from .interfaces import Detector, Plugin, PoseEstimator, SymmetryResolver
 from .manager import get_plugin, list_plugins
 from .params import Param, ParamError, ParamSpec
@@ -22,6 +22,7 @@ __all__ = [
     "hookimpl",
     "hookspec",
     "PluginRecord",
+    "Trainable",
     "Param",
     "ParamSpec",
     "ParamError",

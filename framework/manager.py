@@ -148,9 +148,34 @@ def get_record(kind: str, name: str) -> PluginRecord:
     return plugin_table().get(kind, name)
 
 
-def load_factory(record: PluginRecord) -> Any:
-    """Import the plugin's class (the ``module:attr`` of its record)."""
-    module_name, _, attr = record.factory.partition(":")
+def list_trainable() -> list[PluginRecord]:
+    """The detectors that carry a :class:`~posekit.hookspecs.Trainable` capability, sorted by name."""
+    return [r for r in plugin_table().list("detector") if r.trainable is not None]
+
+
+def get_trainable(name: str) -> PluginRecord:
+    """The record of trainable detector ``name``.
+
+    Raises:
+        PluginError: no detector of that name, or one that cannot be trained; the message
+            lists the trainable detectors installed.
+    """
+    table = plugin_table()
+    record = table.get("detector", name)
+    if record.trainable is None:
+        names = ", ".join(r.name for r in list_trainable()) or "none installed"
+        raise PluginError(f"detector {name!r} (from {record.distribution!r}) cannot be trained; "
+                          f"trainable detectors: {names}")
+    return record
+
+
+def import_object(target: str, record: PluginRecord) -> Any:
+    """Import ``target`` (``"module:attr"``, attr may be dotted) named by ``record``.
+
+    Raises:
+        PluginError: naming the plugin, its distribution and what failed to import.
+    """
+    module_name, _, attr = target.partition(":")
     try:
         obj: Any = importlib.import_module(module_name)
         for part in attr.split("."):
@@ -158,9 +183,14 @@ def load_factory(record: PluginRecord) -> Any:
     except Exception as exc:
         raise PluginError(
             f"{record.kind} plugin {record.name!r} (from {record.distribution!r}) cannot be loaded "
-            f"from {record.factory!r}: {type(exc).__name__}: {exc}"
+            f"from {target!r}: {type(exc).__name__}: {exc}"
         ) from exc
     return obj
+
+
+def load_factory(record: PluginRecord) -> Any:
+    """Import the plugin's class (the ``module:attr`` of its record)."""
+    return import_object(record.factory, record)
 
 
 def resolve_params(record: PluginRecord, params: dict[str, Any]) -> dict[str, Any]:

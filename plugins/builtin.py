@@ -2,7 +2,9 @@
 
 This module is posekit's own ``posekit`` entry point: built-ins register
 exactly as a third-party package would. Records are data only; the factories
-(and torch, open3d, onnxruntime) are imported when a plugin is built.
+(and torch, open3d, onnxruntime) are imported when a plugin is built. Each
+trainable detector's package makes its own record (with its
+:class:`~posekit.hookspecs.Trainable` capability); this hook yields it.
 """
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ from collections.abc import Iterator
 
 from posekit.hookspecs import PluginRecord, hookimpl
 from posekit.params import ParamSpec
-from posekit.plugins.detectors._common import MASKRCNN_PARAMS, RETINAMASK_PARAMS
+from posekit.plugins.detectors import maskrcnn, retinamask
 from posekit.plugins.detectors.oracle import ORACLE_PARAMS
 from posekit.plugins.detectors.precomputed import PRECOMPUTED_PARAMS
 from posekit.plugins.pose.ppf.defaults import PARAMS_FULL, PARAMS_MASKED
@@ -60,18 +62,7 @@ def posekit_plugins() -> Iterator[PluginRecord]:
         factory="posekit.plugins.detectors.oracle:OracleDetector",
         summary="ground-truth visible masks of the split (measures the pose stage alone)",
         params=ORACLE_PARAMS,
+        selectable=False,  # it reads the ground truth: never a candidate of `posekit select`
     )
-    yield PluginRecord(
-        name="maskrcnn",
-        kind="detector",
-        factory="posekit.plugins.detectors.maskrcnn:MaskRCNNDetector",
-        summary="Mask R-CNN (torchvision, FPN) trained by `posekit train-detector`; ONNX Runtime or torch",
-        params=MASKRCNN_PARAMS,
-    )
-    yield PluginRecord(
-        name="retinamask",
-        kind="detector",
-        factory="posekit.plugins.detectors.retinamask:RetinaMaskDetector",
-        summary="RetinaMask (RetinaNet + mask branch) trained by `posekit train-detector`; ONNX Runtime or torch",
-        params=RETINAMASK_PARAMS,
-    )
+    yield maskrcnn.record()
+    yield retinamask.record()

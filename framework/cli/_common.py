@@ -189,7 +189,7 @@ def param_option(kinds: Sequence[str] = PLUGIN_KINDS, *, name: str = "params", f
                  help: str | None = None) -> Callable:
     """``--param KIND.KEY=VALUE`` (repeatable): plugin parameters, parsed by :func:`parse_params`."""
     example = {"pose": "pose.icp=false", "detector": "detector.score_threshold=0.3",
-               "verifier": "verifier.detector=orb"}["pose" if "pose" in kinds else kinds[0]]
+               "verifier": "verifier.detector=orb"}.get("pose" if "pose" in kinds else kinds[0], "KIND.KEY=VALUE")
     text = help or (f"Plugin parameter, KIND one of {', '.join(kinds)}, e.g. {example} (repeatable); "
                     "`posekit plugins --params` lists each plugin's parameters, types and ranges.")
     return _option(flag, name, multiple=True, metavar="KIND.KEY=VALUE", help=text)

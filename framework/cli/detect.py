@@ -6,68 +6,85 @@ from pathlib import Path
 
 import click
 
+from ._common import (dataset_option, device_option, limit_option, out_option, param_option, parse_params,
+                      plural, posekit_command, progress, quiet_option, split_option, store_option)
+
+_EXAMPLES = [
+    "posekit detect --dataset data/lmo-like --split val --detector maskrcnn --out dets.json",
+    "posekit detect --dataset data/lmo-like --detector retinamask --model models/lmo-rm --out dets.json "
+    "--param detector.score_threshold=0.1",
+    "posekit detect --dataset data/lmo-like --detector oracle --out gt-dets.json --all-images",
+]
+
 
 def _has_gt(split, keys) -> bool:
     return any(split.gt(*k) for k in keys)
 
 
-@click.command("detect")
-@click.option("--dataset", "dataset_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="BOP dataset folder.")
-@click.option("--split", default="test", show_default=True, help="Split to run on.")
-@click.option("--detector", required=True, help="Detector plugin name (maskrcnn, retinamask, oracle, ...).")
-@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True, path_type=Path),
-              help="Trained detector folder (from `train-detector --out`); default: the model store's entry.")
-@click.option("--trainset", default="", help="With no --model: the store entry's training set (default: best).")
-@click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path),
-              help="Model store folder (default: $POSEKIT_STORE or ~/.cache/posekit/models).")
-@click.option("--runtime", type=click.Choice(("onnx", "torch")), help="Inference runtime [onnx].")
-@click.option("--device", help="cpu or cuda [cpu].")
-@click.option("--score-threshold", type=float, help="Drop detections scoring lower [the plugin's default].")
-@click.option("--param", "params", multiple=True, metavar="KEY=VALUE",
-              help="Any other detector parameter (repeatable); VALUE is a TOML literal or a bare string.")
-@click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Detections JSON to write.")
-@click.option("--limit", type=int, help="Only the first N images (those with targets, in file order).")
+@posekit_command("detect", examples=_EXAMPLES, env=["POSEKIT_STORE", "POSEKIT_DISABLE_PLUGIN_AUTOLOAD"])
+@dataset_option()
+@split_option()
+@click.option("--detector", required=True, metavar="NAME",
+              help="Detector plugin: maskrcnn, retinamask, oracle, precomputed or an installed third party's.")
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, exists=True, path_type=Path), metavar="DIR",
+              show_default="the model store's entry",
+              help="A trainable detector's model folder (from `train-detector --out-dir`).")
+@click.option("--trainset", default="", show_default="the best by validation mAP",
+              help="A trainable detector with no --model: the store entry's training set.")
+@store_option()
+@click.option("--runtime", type=click.Choice(("onnx", "torch")), default=None, show_default="onnx",
+              help="A trainable detector's inference runtime.")
+@device_option(default=None, show_default="the plugin's (cpu)", help="Torch device of the detector.")
+@click.option("--score-threshold", type=click.FloatRange(0, 1), default=None, show_default="the plugin's",
+              help="Drop detections scoring lower.")
+@param_option(kinds=("detector",))
+@out_option(required=True, help="Detections JSON to write (BOP's default-detections format, COCO RLE masks).")
+@limit_option()
 @click.option("--all-images", is_flag=True, help="Every image of the split, not only those with targets.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def command(dataset_dir: Path, split: str, detector: str, model_dir: Path | None, trainset: str,
-            store_dir: Path | None, runtime: str | None, device: str | None, score_threshold: float | None,
-            params: tuple[str, ...], out_path: Path, limit: int | None, all_images: bool, quiet: bool) -> None:
-    """Detect objects in a split's images; print mask and box mAP@0.5 when the split has GT."""
-    from tqdm import tqdm
+@quiet_option()
+def command(dataset: Path, split: str, detector: str, model_dir: Path | None, trainset: str, store: Path | None,
+            runtime: str | None, device: str | None, score_threshold: float | None, params: tuple[str, ...],
+            out: Path, limit: int | None, all_images: bool, quiet: bool) -> None:
+    """Detect objects in a split's images; print mask and box mAP@0.5 when the split has GT.
 
+    Any installed detector runs; a trainable one (maskrcnn, retinamask, a third
+    party's) loads its model folder (--model) or the model store's entry for the
+    dataset.
+    """
     from ..datasets import BopDataset
     from ..detections_io import write_detections
-    from ..manager import get_plugin
-    from ._common import parse_params
+    from ..manager import get_plugin, get_record
+    from ._common import check_out_file
 
-    dataset = BopDataset(dataset_dir)
-    bop_split = dataset.split(split)
-    options = parse_params(tuple(f"detector.{p}" for p in params))["detector"]
-    learned = detector in ("maskrcnn", "retinamask")
-    for key, value in (("model", str(model_dir) if model_dir else None), ("runtime", runtime), ("device", device),
-                       ("score_threshold", score_threshold)):
-        if value is not None:
-            options[key] = value
-    if learned:
-        options.setdefault("trainset", trainset)
-        options.setdefault("store", str(store_dir) if store_dir else "")
+    check_out_file(out, "detections file")
+    data = BopDataset(dataset)
+    bop_split = data.split(split)
+    options = parse_params(params, kinds=("detector",))["detector"]
+    record = get_record("detector", detector)
+    named = {"model": str(model_dir) if model_dir else None, "runtime": runtime, "device": device,
+             "score_threshold": score_threshold}
+    if record.trainable is not None:
+        named.update(trainset=trainset or None, store=str(store) if store else None)
+    for key, value in named.items():
+        if value is None:
+            continue
+        if key not in record.defaults:
+            raise click.UsageError(f"detector {detector!r} has no parameter {key!r} (given as --{key.replace('_', '-')})")
+        options[key] = value
     plugin = get_plugin("detector", detector, **options)
     plugin.setup(bop_split)
     keys = bop_split.image_keys() if all_images else bop_split.target_keys()
     keys = keys[:limit] if limit else keys
     dets, times = {}, {}
-    for frame in tqdm(bop_split.frames(keys), total=len(keys), desc=f"{detector} on {split}", unit="img",
-                      disable=quiet):
+    for frame in progress(bop_split.frames(keys), quiet=quiet, total=len(keys), desc=f"{detector} on {split}",
+                          unit="img"):
         start = time.perf_counter()
         dets[frame.key] = plugin.detect(frame)
         times[frame.key] = time.perf_counter() - start
-    write_detections(out_path, dets, times)
+    write_detections(out, dets, times)
     n = sum(len(v) for v in dets.values())
     mean_t = sum(times.values()) / max(len(times), 1)
-    images = f"{len(keys)} image{'s' if len(keys) != 1 else ''}"
-    click.echo(f"{n} detections in {images} ({mean_t:.3f} s per image) -> {out_path}")
+    click.echo(f"{plural(n, 'detection')} in {plural(len(keys), 'image')} ({mean_t:.3f} s per image) -> {out}")
     if keys and _has_gt(bop_split, keys):
         from ..metrics.detection import split_detection_map
 

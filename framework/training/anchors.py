@@ -5,7 +5,9 @@ training instances: level ``l`` (stride ``2**l`` pixels) carries anchors of
 ``ANCHOR_PER_STRIDE * 2**l * s`` pixels for the three scales ``s`` in
 :data:`SCALES` and the three aspect ratios in :data:`ASPECT_RATIOS`. The lowest
 level is the one whose anchors best match the 2nd percentile of the instance
-sizes, the highest the one that covers the 98th percentile.
+sizes, the highest the one that covers the 98th percentile, both within the
+range of levels the architecture can build (its record's
+:attr:`~posekit.hookspecs.Trainable.levels`).
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SCALES", "ASPECT_RATIOS", "ANCHOR_PER_STRIDE", "LEVEL_RANGE", "AnchorPlan", "plan_anchors", "box_sizes"]
+__all__ = ["SCALES", "ASPECT_RATIOS", "ANCHOR_PER_STRIDE", "AnchorPlan", "plan_anchors", "box_sizes"]
 
 #: Three scales per level, one octave split in thirds.
 SCALES = (1.0, 2.0 ** (1.0 / 3.0), 2.0 ** (2.0 / 3.0))
@@ -22,9 +24,6 @@ SCALES = (1.0, 2.0 ** (1.0 / 3.0), 2.0 ** (2.0 / 3.0))
 ASPECT_RATIOS = (0.5, 1.0, 2.0)
 #: Smallest anchor of a level, in units of the level's stride (RetinaNet's 32 px at P3).
 ANCHOR_PER_STRIDE = 4.0
-#: Pyramid levels each detector can build: P2-P5 from the backbone, then
-#: P6 by max-pooling (Mask R-CNN) or P6-P7 by strided convolutions (RetinaNet).
-LEVEL_RANGE = {"maskrcnn": (2, 6), "retinamask": (2, 7)}
 _DEFAULT_SIZES = (32.0, 256.0)
 
 
@@ -53,24 +52,26 @@ def box_sizes(boxes_xyxy: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None))
 
 
-def plan_anchors(sizes: np.ndarray, detector: str) -> AnchorPlan:
+def plan_anchors(sizes: np.ndarray, level_range: tuple[int, int]) -> AnchorPlan:
     """Choose the pyramid levels covering ``sizes``.
 
     Args:
         sizes: (N,) instance sizes in pixels at the network's input size
             (empty: torchvision's default range 32-256 px).
-        detector: ``"maskrcnn"`` or ``"retinamask"`` (sets the levels available).
+        level_range: (lowest, highest) level the network can build, e.g. Mask R-CNN's
+            (2, 6): P2-P5 from the backbone and P6 by max-pooling; the lowest is at most 5.
 
     Returns:
         The plan: lowest level nearest to log2(p2 / 4), highest level whose
-        largest anchor reaches the 98th percentile, both within the detector's range.
+        largest anchor reaches the 98th percentile, both within ``level_range``
+        (the lowest also at most P5, so RoI pooling has a backbone map).
     """
-    lo_bound, hi_bound = LEVEL_RANGE[detector]
+    lo_bound, hi_bound = (int(v) for v in level_range)
     s = np.asarray(sizes, dtype=np.float64)
     s = s[np.isfinite(s) & (s > 0)]
     s_lo, s_hi = (float(np.percentile(s, 2)), float(np.percentile(s, 98))) if len(s) else _DEFAULT_SIZES
     # The lowest level must be one the backbone produces, so RoI pooling has a map.
-    lowest = int(np.clip(round(math.log2(s_lo / ANCHOR_PER_STRIDE)), lo_bound, 5))
+    lowest = int(np.clip(round(math.log2(s_lo / ANCHOR_PER_STRIDE)), lo_bound, min(5, hi_bound)))
     highest = int(np.clip(math.ceil(math.log2(s_hi / ANCHOR_PER_STRIDE) - 2.0 / 3.0 - 1e-9), lowest, hi_bound))
     levels = tuple(range(lowest, highest + 1))
     sizes_out = tuple(tuple(round(ANCHOR_PER_STRIDE * 2.0**lv * sc, 3) for sc in SCALES) for lv in levels)

@@ -426,23 +426,22 @@ class ExtraLevels(ExtraFPNBlock):
         return results, names
 
 
-def build_backbone(spec: ModelSpec, extra: str | None = None) -> BackboneWithFPN:
+def build_backbone(spec: ModelSpec, extra: str = "pool") -> BackboneWithFPN:
     """Body plus an FPN with exactly the levels of ``spec``.
 
     Stages above the highest needed one are not run (IntermediateLayerGetter stops there).
 
     Args:
         spec: the network's spec (backbone, norm, levels, fpn_channels).
-        extra: how levels above P5 are made: ``"pool"`` (Mask R-CNN) or ``"conv"``
-            (RetinaNet); default by ``spec.detector``.
+        extra: how levels above P5 are made: ``"pool"`` (max-pooling, Mask R-CNN's) or
+            ``"conv"`` (strided convolutions, RetinaNet's); the architecture's builder says.
     """
     record = get_backbone(spec.backbone)
     body = build_body(spec)
     freeze_stages(body, spec.trainable_stages)
     stages = spec.backbone_levels
     return_layers = {f"layer{lv - 1}": str(lv) for lv in stages}
-    mode = extra or ("pool" if spec.detector == "maskrcnn" else "conv")
-    extra_block = ExtraLevels(len(spec.levels) - len(stages), spec.fpn_channels, mode)
+    extra_block = ExtraLevels(len(spec.levels) - len(stages), spec.fpn_channels, extra)
     fpn_norm = group_norm if spec.norm == "gn" else None
     return BackboneWithFPN(body, return_layers, [record.channels[lv - 2] for lv in stages], spec.fpn_channels,
                            extra_blocks=extra_block, norm_layer=fpn_norm)

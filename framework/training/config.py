@@ -4,15 +4,16 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from ..errors import TrainingError
 
-__all__ = ["TrainConfig", "DETECTORS", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "lr_at"]
+__all__ = ["TrainConfig", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "lr_at", "parse_train_params"]
 
-#: The learned detectors and their backbones (the networks are in posekit.training.models and .backbones).
-DETECTORS = ("maskrcnn", "retinamask")
+#: posekit's backbones (posekit.training.backbones); the trainable detectors are those whose plugin
+#: record carries a Trainable capability (posekit.manager.list_trainable), never a list here.
 BACKBONES = ("tiny", "resnet18", "resnet34", "resnet50", "efficientnet-lite0", "efficientnet-lite2")
 #: Training sets: the paper's cut-and-paste images, optionally with the dataset's train_pbr renders.
 TRAINSETS = ("cutpaste", "cutpaste+pbr")
@@ -25,7 +26,7 @@ class TrainConfig:
     """How to train one detector on one dataset.
 
     Attributes:
-        detector: ``"maskrcnn"`` or ``"retinamask"``.
+        detector: a trainable detector plugin, e.g. ``"maskrcnn"`` or ``"retinamask"``.
         trainset: ``"cutpaste"`` or ``"cutpaste+pbr"``.
         setting: ``"quick"``, ``"full"`` or ``"custom"`` (a preset changed by hand).
         backbone: a name of :data:`BACKBONES` (the networks: posekit.training.backbones);
@@ -105,9 +106,11 @@ class TrainConfig:
             if not ok:
                 raise TrainingError(f"training setting {name}={getattr(self, name)!r} is invalid: {allowed}")
 
-        check("detector", self.detector in DETECTORS, f"use one of {', '.join(DETECTORS)}")
+        trainable = _trainable(self.detector)
+        check("detector", trainable is not None, f"use one of {', '.join(_trainable_names()) or 'none installed'}")
         check("trainset", self.trainset in TRAINSETS, f"use one of {', '.join(TRAINSETS)}")
-        check("backbone", self.backbone in BACKBONES, f"use one of {', '.join(BACKBONES)}")
+        backbones = trainable.backbones or BACKBONES
+        check("backbone", self.backbone in backbones, f"use one of {', '.join(backbones)}")
         check("crops", self.crops in CROP_SOURCES, f"use one of {', '.join(CROP_SOURCES)}")
         check("optimizer", self.optimizer in ("sgd", "adamw"), "use sgd or adamw")
         check("norm", self.norm in ("auto", "gn", "bn", "frozen_bn"), "use auto, gn, bn or frozen_bn")
@@ -168,6 +171,9 @@ class TrainConfig:
 
     def digest(self) -> str:
         """A short hash of the settings that change the result (not device or threads)."""
+        own = _trainable(detector)
+        if own is not None and own.backbones:  # an architecture that brings its own backbones
+            base = replace(base, backbone=own.backbones[0])
         data = {k: v for k, v in self.to_dict().items() if k not in ("device", "threads")}
         return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -183,7 +189,8 @@ class TrainConfig:
         from .backbones import BACKBONES, checkpoint_norm
 
         if not self.weights:
-            return "frozen_bn" if BACKBONES[self.backbone].pretrained else "gn"
+            own = BACKBONES.get(self.backbone)  # None: a backbone the architecture builds itself
+            return "frozen_bn" if own is not None and own.pretrained else "gn"
 
         return checkpoint_norm(self.weights) or "frozen_bn"
 
@@ -198,3 +205,68 @@ def lr_at(it: int, total: int, config: TrainConfig) -> float:
         return config.lr * (0.01 + 0.99 * it / warm)
     frac = (it - warm) / max(total - warm, 1)
     return config.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+#: Fields a ``--param train.KEY=VALUE`` cannot set (they have options and meanings of their own).
+_NOT_PARAMS = ("detector", "trainset", "setting")
+
+
+def parse_train_params(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``--param train.KEY=VALUE`` values as :class:`TrainConfig` field values.
+
+    A value is parsed by the type of the field's default: an integer, a number, true/false,
+    text, or for ``input_size`` two integers ``W,H`` (or ``WxH``). Ranges are checked when
+    the config is made (:meth:`TrainConfig.__post_init__`).
+
+    Raises:
+        TrainingError: an unknown key (listing the known ones) or a value of the wrong type.
+    """
+    defaults = {f.name: f.default for f in fields(TrainConfig) if f.name not in _NOT_PARAMS}
+    out: dict[str, Any] = {}
+    for key, raw in values.items():
+        if key not in defaults:
+            raise TrainingError(f"training setting {key!r} does not exist; settings: {', '.join(defaults)}")
+        default = defaults[key]
+        try:
+            out[key] = _parse_setting(raw, default)
+        except ValueError:
+            kind = {bool: "true or false", int: "an integer", float: "a number", tuple: "two integers W,H"}
+            raise TrainingError(f"training setting {key}={raw!r} is invalid: expected "
+                                f"{kind.get(type(default), 'text')}") from None
+    return out
+
+
+def _parse_setting(raw: Any, default: Any) -> Any:
+    if not isinstance(raw, str):
+        return raw
+    text = raw.strip()
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false", "yes", "no", "on", "off", "1", "0"):
+            raise ValueError(raw)
+        return text.lower() in ("true", "yes", "on", "1")
+    if isinstance(default, int):
+        return int(text)
+    if isinstance(default, float):
+        value = float(text)
+        if not math.isfinite(value):
+            raise ValueError(raw)
+        return value
+    if isinstance(default, tuple):
+        parts = text.replace("x", ",").split(",")
+        if len(parts) != len(default):
+            raise ValueError(raw)
+        return tuple(int(v) for v in parts)
+    return text.strip("\"'")
+
+
+def _trainable(detector: str):
+    """The Trainable capability of detector plugin ``detector``, or None (unknown or not trainable)."""
+    from ..manager import list_trainable
+
+    return next((r.trainable for r in list_trainable() if r.name == detector), None)
+
+
+def _trainable_names() -> list[str]:
+    from ..manager import list_trainable
+
+    return [r.name for r in list_trainable()]
+
+

@@ -5,7 +5,8 @@ network's input size goes in; boxes (N, 4) x0, y0, x1, y1 in input pixels,
 labels (N,) int64 (class k + 1 is the k-th object id), scores (N,) in [0, 1] and
 masks (N, 1, 28, 28) probabilities inside each box come out. Pasting masks to
 the frame's size happens after, in numpy (:mod:`posekit.training.runtime`), so
-ONNX Runtime needs no torch.
+ONNX Runtime needs no torch. The detection head is the architecture's
+(:meth:`posekit.training.models.Architecture.detect`).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import torch
 from torch import Tensor, nn
 from torchvision.models.detection.image_list import ImageList
 
-from .models import ModelSpec
+from .models import Architecture, ModelSpec, architecture
 
 __all__ = ["InferenceGraph", "export_onnx", "OUTPUT_NAMES", "OPSET"]
 
@@ -26,11 +27,18 @@ OPSET = 17
 
 
 class InferenceGraph(nn.Module):
-    """Normalise, pad to a multiple of 32, detect: the graph ONNX Runtime and torch both run."""
+    """Normalise, pad to a multiple of 32, detect: the graph ONNX Runtime and torch both run.
 
-    def __init__(self, model: nn.Module, spec: ModelSpec) -> None:
+    Args:
+        model: the network of ``spec`` (put in eval mode).
+        spec: its spec; ``spec.detector`` names the architecture whose head runs.
+        arch: that architecture (default: looked up from the plugin table).
+    """
+
+    def __init__(self, model: nn.Module, spec: ModelSpec, arch: Architecture | None = None) -> None:
         super().__init__()
         self.model, self.spec = model.eval(), spec
+        self.arch = arch if arch is not None else architecture(spec.detector)
         mean = torch.tensor(model.transform.image_mean, dtype=torch.float32).view(1, -1, 1, 1)
         std = torch.tensor(model.transform.image_std, dtype=torch.float32).view(1, -1, 1, 1)
         self.register_buffer("mean", mean, persistent=False)
@@ -42,14 +50,7 @@ class InferenceGraph(nn.Module):
         pad_h, pad_w = (-h) % 32, (-w) % 32
         if pad_h or pad_w:  # as GeneralizedRCNNTransform batches during training
             x = nn.functional.pad(x, (0, pad_w, 0, pad_h))
-        images = ImageList(x, [(h, w)])
-        if self.spec.detector == "maskrcnn":
-            features = self.model.backbone(x)
-            proposals, _ = self.model.rpn(images, features)
-            detections, _ = self.model.roi_heads(features, proposals, images.image_sizes)
-        else:
-            detections = self.model.infer(images)
-        d = detections[0]
+        d = self.arch.detect(self.model, ImageList(x, [(h, w)]))[0]
         return d["boxes"], d["labels"], d["scores"], d["masks"]
 
 

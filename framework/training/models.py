@@ -1,39 +1,40 @@
-"""The two instance-segmentation networks, built from torchvision's parts.
+"""The networks of trainable detectors: their spec, the architecture interface, shared parts.
 
-* ``maskrcnn``: torchvision's :class:`~torchvision.models.detection.MaskRCNN`
-  on a ResNet + FPN backbone.
-* ``retinamask``: RetinaMask (Fu et al., 2019): torchvision's
-  :class:`~torchvision.models.detection.RetinaNet` plus a Mask R-CNN mask branch
-  (RoIAlign on the FPN levels, a small conv head) applied to its top-scoring
-  detections (:mod:`posekit.training.retinamask`).
+posekit knows an architecture only through the :class:`~posekit.hookspecs.Trainable`
+capability of a detector plugin's record: ``Trainable.architecture`` names an
+:class:`Architecture` object (``"module:attr"``), which builds the network and
+runs its inference head. Mask R-CNN and RetinaMask live in their plugin
+packages (``posekit.plugins.detectors.maskrcnn``, ``.retinamask``), each model
+with its builder; a third party's package registers its own the same way.
 
 A :class:`ModelSpec` says everything needed to rebuild a network (it is stored
 with the weights). The backbones, their input normalisation and their FPN are
-in :mod:`posekit.training.backbones`.
+in :mod:`posekit.training.backbones`; this module holds the parts several
+architectures share (the anchor generator, a Mask R-CNN mask branch).
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from torch import nn
-from torchvision.models.detection import MaskRCNN, RetinaNet
+from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
-from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.models.detection.retinanet import RetinaNetHead
 from torchvision.ops import MultiScaleRoIAlign
 
 from ..errors import PluginError
 from .anchors import ASPECT_RATIOS
-from .backbones import (BACKBONES, IMAGE_MEAN, IMAGE_STD, ExtraLevels, TinyResNet, build_backbone,
-                        checkpoint_norm, group_norm, load_pretrained, transform_args)
-from .config import DETECTORS
+from .backbones import BACKBONES
 
-# Backbone names re-exported for callers written before posekit.training.backbones existed.
-__all__ = ["ModelSpec", "build_model", "DETECTORS", "BACKBONES", "IMAGE_MEAN", "IMAGE_STD", "load_pretrained",
-           "checkpoint_norm", "build_backbone", "TinyResNet", "ExtraLevels"]
+__all__ = ["ModelSpec", "Architecture", "architecture", "build_model", "anchor_generator", "mask_branch"]
 
+
+def _trainable(detector: str):
+    from ..manager import get_trainable
+
+    return get_trainable(detector).trainable
 
 
 @dataclass(frozen=True)
@@ -41,23 +42,24 @@ class ModelSpec:
     """Everything that defines a network's architecture (stored in meta.json).
 
     Attributes:
-        detector: ``"maskrcnn"`` or ``"retinamask"``.
+        detector: the trainable detector plugin whose architecture this is (e.g. ``"maskrcnn"``).
         num_classes: object classes (without background); class k + 1 is obj_ids[k].
-        backbone: a key of :data:`BACKBONES`.
+        backbone: a key of :data:`~posekit.training.backbones.BACKBONES`, or one of the
+            backbones the architecture builds itself (its record's ``backbones``).
         in_channels: 3 (RGB) or 1 (gray datasets such as ITODD).
         input_size: (width, height) of the network input in pixels.
-        levels: FPN levels P_l used (stride 2**l px), consecutive.
+        levels: FPN levels P_l used (stride 2**l px), consecutive, within the architecture's range.
         anchor_sizes: per level, the anchor sizes in pixels.
         norm: ``"gn"`` (GroupNorm), ``"bn"`` or ``"frozen_bn"``.
         trainable_stages: of the body's stem and 4 stages, how many (from the top) are trained; 5: all.
         fpn_channels: FPN width (256 for ResNets; 64 for tiny).
-        light_heads: smaller heads (2 convs instead of 4, a 256-wide box MLP) for CPU.
+        light_heads: smaller heads (2 convs instead of 4, a narrower box MLP) for CPU.
         max_detections: detections kept per image after NMS.
         score_floor: detections below this score are dropped inside the network.
-        box_batch: RoIs sampled per image to train Mask R-CNN's box head (a quarter positive,
+        box_batch: RoIs sampled per image to train a two-stage box head (a quarter positive,
             which also train its mask head).
-        mask_batch: boxes per image that train RetinaMask's mask head.
-        rpn_post_nms_train, rpn_post_nms_test: proposals kept by the RPN.
+        mask_batch: boxes per image that train a one-stage detector's mask head.
+        rpn_post_nms_train, rpn_post_nms_test: proposals kept by a region proposal network.
     """
 
     detector: str
@@ -80,10 +82,10 @@ class ModelSpec:
     aspect_ratios: tuple[float, ...] = field(default=ASPECT_RATIOS)
 
     def __post_init__(self) -> None:
-        if self.detector not in DETECTORS:
-            raise PluginError(f"unknown detector {self.detector!r}; use one of {', '.join(DETECTORS)}")
-        if self.backbone not in BACKBONES:
-            raise PluginError(f"unknown backbone {self.backbone!r}; use one of {', '.join(BACKBONES)}")
+        trainable = _trainable(self.detector)  # PluginError naming the trainable detectors
+        allowed = trainable.backbones or tuple(BACKBONES)
+        if self.backbone not in allowed:
+            raise PluginError(f"unknown backbone {self.backbone!r} for {self.detector}; use one of {', '.join(allowed)}")
         if self.in_channels not in (1, 3):
             raise PluginError(f"in_channels must be 1 or 3, got {self.in_channels}")
         if self.norm not in ("gn", "bn", "frozen_bn"):
@@ -93,9 +95,9 @@ class ModelSpec:
         levels = tuple(int(v) for v in self.levels)
         if not levels or list(levels) != list(range(levels[0], levels[-1] + 1)) or levels[0] < 2 or levels[0] > 5:
             raise PluginError(f"levels must be consecutive, starting at 2..5, got {self.levels}")
-        top = 6 if self.detector == "maskrcnn" else 7
-        if levels[-1] > top:
-            raise PluginError(f"{self.detector} builds FPN levels up to P{top}, got {self.levels}")
+        lo, hi = trainable.levels
+        if levels[0] < lo or levels[-1] > hi:
+            raise PluginError(f"{self.detector} builds FPN levels P{lo} up to P{hi}, got {self.levels}")
         sizes = self.anchor_sizes or tuple(tuple(4.0 * 2.0**lv * 2.0 ** (k / 3) for k in range(3)) for lv in levels)
         if len(sizes) != len(levels):
             raise PluginError(f"need one anchor size tuple per level: {len(levels)} levels, {len(sizes)} tuples")
@@ -128,11 +130,72 @@ class ModelSpec:
         return tuple(lv for lv in self.levels if lv <= 5)
 
 
-def _anchor_generator(spec: ModelSpec) -> AnchorGenerator:
+class Architecture(ABC):
+    """A trainable detector's network: what its plugin package gives ``posekit.training``.
+
+    The record's :class:`~posekit.hookspecs.Trainable` names an instance of a subclass
+    (``"module:attr"``). Training calls :meth:`build` and then the network itself, as
+    torchvision's detection models: ``model(images, targets)`` in train mode returns a
+    dict of losses (targets hold ``boxes`` x0, y0, x1, y1 in pixels, ``labels`` k + 1
+    for the k-th object id, ``masks`` (N, H, W) uint8). Validation calls it in eval
+    mode (``model(images)``: per image ``boxes``, ``labels``, ``scores`` and ``masks``
+    (N, 1, H, W) probabilities at the image's size). Export and inference run
+    :meth:`detect`, the head of the inference graph both runtimes execute.
+    """
+
+    @abstractmethod
+    def build(self, spec: ModelSpec) -> nn.Module:
+        """The network of ``spec``, randomly initialised (or from packaged weights; never a download).
+
+        The module must have a torchvision-style ``transform`` whose ``image_mean`` and
+        ``image_std`` give the input normalisation (the inference graph applies them).
+        """
+
+    @abstractmethod
+    def detect(self, model: nn.Module, images: ImageList) -> list[dict[str, Tensor]]:
+        """Detections of the eval-mode ``model`` on normalised, padded ``images``.
+
+        Returns:
+            Per image: ``boxes`` (N, 4) x0, y0, x1, y1 in the input's pixels, ``labels``
+            (N,) int64, ``scores`` (N,) in [0, 1] and ``masks`` (N, 1, M, M) probabilities
+            inside each box (M = 28 for Mask R-CNN's head). Must trace to ONNX (opset 17).
+        """
+
+
+def architecture(detector: str) -> Architecture:
+    """The :class:`Architecture` of trainable detector ``detector`` (imported as its record says).
+
+    Raises:
+        PluginError: not a trainable detector, or its architecture cannot be imported.
+    """
+    from ..manager import get_trainable, import_object
+
+    record = get_trainable(detector)
+    found = import_object(record.trainable.architecture, record)
+    if not isinstance(found, Architecture):
+        raise PluginError(f"trainable detector {detector!r} (from {record.distribution!r}): "
+                          f"{record.trainable.architecture!r} is a {type(found).__name__}, "
+                          "not an instance of posekit.training.models.Architecture")
+    return found
+
+
+def build_model(spec: ModelSpec) -> nn.Module:
+    """The network of ``spec``, built by its architecture (no download, ever)."""
+    return architecture(spec.detector).build(spec)
+
+
+# -- parts several architectures share ------------------------------------------------
+def anchor_generator(spec: ModelSpec) -> AnchorGenerator:
+    """Anchors of ``spec``: its sizes per level, its aspect ratios at every level."""
     return AnchorGenerator(spec.anchor_sizes, (spec.aspect_ratios,) * len(spec.levels))
 
 
-def _mask_branch(spec: ModelSpec) -> tuple[MultiScaleRoIAlign, nn.Module, nn.Module]:
+def mask_branch(spec: ModelSpec) -> tuple[MultiScaleRoIAlign, nn.Module, nn.Module]:
+    """Mask R-CNN's mask branch on the body's FPN levels: RoIAlign (14 x 14), conv head, 28 x 28 predictor.
+
+    Returns:
+        (roi pool, head, predictor); the predictor has ``spec.num_classes + 1`` outputs.
+    """
     names = [str(lv) for lv in spec.backbone_levels]
     pool = MultiScaleRoIAlign(featmap_names=names, output_size=14, sampling_ratio=2)
     width = spec.fpn_channels
@@ -142,65 +205,3 @@ def _mask_branch(spec: ModelSpec) -> tuple[MultiScaleRoIAlign, nn.Module, nn.Mod
     head = MaskRCNNHeads(width, layers, 1, norm_layer=None)
     predictor = MaskRCNNPredictor(layers[-1], layers[-1], spec.num_classes + 1)
     return pool, head, predictor
-
-
-def _build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
-    backbone = build_backbone(spec)
-    names = [str(lv) for lv in spec.backbone_levels]
-    rep = 128 if spec.light_heads else 1024
-    box_pool = MultiScaleRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
-    box_head = TwoMLPHead(spec.fpn_channels * 49, rep)
-    mask_pool, mask_head, mask_predictor = _mask_branch(spec)
-    pre_train = max(spec.rpn_post_nms_train, 600)
-    return MaskRCNN(
-        backbone,
-        num_classes=None,
-        rpn_anchor_generator=_anchor_generator(spec),
-        rpn_pre_nms_top_n_train=pre_train,
-        rpn_post_nms_top_n_train=spec.rpn_post_nms_train,
-        rpn_pre_nms_top_n_test=spec.rpn_post_nms_test,
-        rpn_post_nms_top_n_test=spec.rpn_post_nms_test,
-        box_roi_pool=box_pool,
-        box_head=box_head,
-        box_predictor=FastRCNNPredictor(rep, spec.num_classes + 1),
-        box_score_thresh=spec.score_floor,
-        box_detections_per_img=spec.max_detections,
-        box_batch_size_per_image=spec.box_batch,
-        mask_roi_pool=mask_pool,
-        mask_head=mask_head,
-        mask_predictor=mask_predictor,
-        **transform_args(spec),
-    )
-
-
-def _build_retinamask(spec: ModelSpec) -> RetinaNet:
-    from .retinamask import RetinaMask
-
-    backbone = build_backbone(spec)
-    anchors = _anchor_generator(spec)
-    n_anchors = anchors.num_anchors_per_location()[0]
-    # GroupNorm in the subnets (as torchvision's RetinaNet v2) whatever the backbone's norm:
-    # they see whole feature maps, so batch statistics play no part.
-    head = RetinaNetHead(spec.fpn_channels, n_anchors, spec.num_classes + 1, norm_layer=group_norm)
-    if spec.light_heads:  # two convolutions per subnet instead of four
-        head.classification_head.conv = head.classification_head.conv[:2]
-        head.regression_head.conv = head.regression_head.conv[:2]
-    mask_pool, mask_head, mask_predictor = _mask_branch(spec)
-    return RetinaMask(
-        backbone,
-        num_classes=spec.num_classes + 1,
-        anchor_generator=anchors,
-        head=head,
-        mask_roi_pool=mask_pool,
-        mask_head=mask_head,
-        mask_predictor=mask_predictor,
-        mask_per_image=spec.mask_batch,
-        score_thresh=spec.score_floor,
-        detections_per_img=spec.max_detections,
-        **transform_args(spec),
-    )
-
-
-def build_model(spec: ModelSpec) -> nn.Module:
-    """The network of ``spec``, randomly initialised (no download, ever)."""
-    return _build_maskrcnn(spec) if spec.detector == "maskrcnn" else _build_retinamask(spec)

@@ -24,12 +24,14 @@ import numpy as np
 import torch
 
 from ..errors import TrainingError
+from ..manager import get_trainable
 from ..types import Detection, bbox_from_mask
 from .anchors import box_sizes, plan_anchors
 from .config import TrainConfig, lr_at
 from .cutpaste import Sample
 from .data import TrainingData, is_gray_dataset
-from .models import ModelSpec, build_model, load_pretrained
+from .backbones import load_pretrained
+from .models import ModelSpec, build_model
 from .store import ONNX_FILE, WEIGHTS_FILE, ModelStore, write_meta
 
 __all__ = ["train_detector", "TrainResult", "prepare", "to_tensors", "evaluate_samples", "save_weights",
@@ -56,7 +58,7 @@ def prepare(dataset, config: TrainConfig) -> tuple[TrainingData, ModelSpec, dict
     data = TrainingData(dataset, config, obj_ids)
     picks = np.linspace(0, len(data.train_items) - 1, min(_ANCHOR_SAMPLES, len(data.train_items))).astype(int)
     sizes = np.concatenate([box_sizes(data.sample(data.train_items[i]).boxes()) for i in picks] or [np.zeros(0)])
-    plan = plan_anchors(sizes, config.detector)
+    plan = plan_anchors(sizes, get_trainable(config.detector).trainable.levels)
     spec = ModelSpec(
         config.detector, len(obj_ids), backbone=config.backbone, in_channels=1 if is_gray_dataset(dataset) else 3,
         input_size=config.input_size, levels=plan.levels, anchor_sizes=plan.sizes, norm=config.resolved_norm,

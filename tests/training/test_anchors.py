@@ -6,6 +6,8 @@ import pytest
 
 from posekit.training.anchors import box_sizes, plan_anchors
 
+MASKRCNN, RETINAMASK = (2, 6), (2, 7)  # the level ranges their records declare
+
 
 def test_box_sizes():
     np.testing.assert_allclose(box_sizes(np.array([[0, 0, 4, 9], [10, 10, 12, 10]])), [6.0, 0.0])
@@ -13,7 +15,7 @@ def test_box_sizes():
 
 def test_levels_cover_the_size_range():
     sizes = np.linspace(30, 150, 1001)
-    plan = plan_anchors(sizes, "maskrcnn")
+    plan = plan_anchors(sizes, MASKRCNN)
     # p2 = 32.4 px: log2(32.4 / 4) = 3.02 -> P3; p98 = 147.6 px needs a largest anchor >= 147.6:
     # P4's is 4 * 16 * 2^(2/3) = 101.6, P5's 203.2 -> P5.
     assert plan.levels == (3, 4, 5)
@@ -22,12 +24,23 @@ def test_levels_cover_the_size_range():
     assert plan.size_range == pytest.approx((32.4, 147.6), abs=0.01)
 
 
-def test_levels_clamped_per_detector():
-    assert plan_anchors(np.full(10, 3.0), "maskrcnn").levels == (2,)
-    assert plan_anchors(np.linspace(700, 900, 10), "maskrcnn").levels == (5, 6)
-    assert plan_anchors(np.linspace(700, 900, 10), "retinamask").levels == (5, 6, 7)
+def test_levels_clamped_to_the_architecture_range():
+    assert plan_anchors(np.full(10, 3.0), MASKRCNN).levels == (2,)
+    assert plan_anchors(np.linspace(700, 900, 10), MASKRCNN).levels == (5, 6)
+    assert plan_anchors(np.linspace(700, 900, 10), RETINAMASK).levels == (5, 6, 7)
 
 
 def test_no_sizes_gives_the_default_range():
-    assert plan_anchors(np.zeros(0), "retinamask").levels == (3, 4, 5, 6)
-    assert plan_anchors(np.zeros(0), "retinamask").as_dict()["aspect_ratios"] == [0.5, 1.0, 2.0]
+    assert plan_anchors(np.zeros(0), RETINAMASK).levels == (3, 4, 5, 6)
+    assert plan_anchors(np.zeros(0), RETINAMASK).as_dict()["aspect_ratios"] == [0.5, 1.0, 2.0]
+
+
+def test_level_range_from_the_records():
+    from posekit.manager import get_trainable
+
+    assert get_trainable("maskrcnn").trainable.levels == MASKRCNN
+    assert get_trainable("retinamask").trainable.levels == RETINAMASK
+    # A range without P2 (an architecture whose body starts at stride 8) lifts tiny objects to P3,
+    # and a range ending below P5 keeps the lowest level inside it.
+    assert plan_anchors(np.full(10, 3.0), (3, 6)).levels == (3,)
+    assert plan_anchors(np.linspace(700, 900, 10), (2, 4)).levels == (4,)

@@ -23,7 +23,7 @@ def cli_model(tmp_path_factory):
     work = tmp_path_factory.mktemp("cli")
     res = run("train-detector", "--dataset", root, "--detector", "maskrcnn", "--quick", "--input-size", 128, 96,
               "--images", 12, "--epochs", 1, "--batch-size", 4, "--threads", 1, "--crops", "train_pbr",
-              "--out", work / "model", "--store", work / "store", "--quiet")
+              "--out-dir", work / "model", "--store", work / "store", "--quiet")
     assert res.exit_code == 0, res.output
     return root, work, res.output
 

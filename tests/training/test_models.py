@@ -8,7 +8,7 @@ import torch
 from posekit.errors import PluginError
 from posekit.training.export import InferenceGraph, export_onnx
 from posekit.training.models import ModelSpec, build_model
-from posekit.training.retinamask import jitter_boxes
+from posekit.plugins.detectors.retinamask.network import jitter_boxes
 from posekit.training.runtime import paste_masks
 
 SMALL = dict(backbone="tiny", input_size=(96, 64), fpn_channels=16, light_heads=True, box_batch=16, mask_batch=4,

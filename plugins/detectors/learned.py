@@ -1,10 +1,15 @@
-"""What the two learned detectors share: finding the trained model, loading it, detecting.
+"""What every trainable detector plugin shares: finding the trained model, loading it, detecting.
 
 A learned detector runs a trained model folder (weights.pt, model.onnx,
 meta.json; see :mod:`posekit.training.store`): the one named by the ``model``
 parameter, else the model store's entry for the dataset given to
 :meth:`~LearnedDetector.setup` (``trainset`` picks the training set; empty: the
 one of best validation mAP). ONNX Runtime runs it by default, torch on request.
+
+A trainable detector's plugin class is a three-line subclass (its ``name`` is
+the architecture a model folder must hold) whose record carries
+:data:`LEARNED_PARAMS` (or a copy with other defaults) and a
+:class:`~posekit.hookspecs.Trainable`; see ``posekit.plugins.detectors.maskrcnn``.
 """
 from __future__ import annotations
 
@@ -19,9 +24,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from posekit.datasets import BopSplit
     from posekit.training.runtime import DetectorRuntime
 
-__all__ = ["LearnedDetector", "LEARNED_PARAMS", "MASKRCNN_PARAMS", "RETINAMASK_PARAMS"]
+__all__ = ["LearnedDetector", "LEARNED_PARAMS"]
 
-#: Parameters of both learned detectors (their registration records carry them).
+#: Parameters of the learned detectors (their registration records carry them).
 LEARNED_PARAMS = ParamSpec(
     Param("model", "", "a trained detector folder (train-detector --out); \"\" = the model store's entry"),
     Param("trainset", "", "with model \"\": the store entry's training set; \"\" = the best by validation mAP"),
@@ -38,13 +43,13 @@ LEARNED_PARAMS = ParamSpec(
           min=1),
     Param("threads", 0, "intra-op threads of the runtime; 0 = its default", min=0),
 )
-MASKRCNN_PARAMS = LEARNED_PARAMS
-#: RetinaNet's sigmoid (focal-loss) scores run lower than Mask R-CNN's softmax scores.
-RETINAMASK_PARAMS = LEARNED_PARAMS.with_defaults(score_threshold=0.03)
 
 
 class LearnedDetector(Detector):
     """A trained instance-segmentation network as a posekit detector.
+
+    Subclasses set ``name`` (the trainable detector's, which a model folder's meta.json
+    must name) and ``params_spec`` (their record's declaration).
 
     Parameters (``self.params``):
         model: a trained detector folder (as written by ``posekit train-detector --out``);
@@ -61,8 +66,6 @@ class LearnedDetector(Detector):
         threads: intra-op threads of the runtime (0: its default).
     """
 
-    #: The detector architecture a model folder must hold ("maskrcnn" or "retinamask").
-    architecture: ClassVar[str] = ""
     params_spec: ClassVar[ParamSpec] = LEARNED_PARAMS
 
     def __init__(self, **params: Any) -> None:
@@ -83,8 +86,8 @@ class LearnedDetector(Detector):
 
         runtime = DetectorRuntime(folder, self.params["runtime"], self.params["device"], int(self.params["threads"]))
         found = runtime.meta.get("detector")
-        if found != self.architecture:
-            raise PluginError(f"{folder}: holds a {found} model, not {self.architecture}; "
+        if found != self.name:
+            raise PluginError(f"{folder}: holds a {found} model, not {self.name}; "
                               f"use the {found} detector or another model folder")
         self._runtime = runtime
 
@@ -103,7 +106,7 @@ class LearnedDetector(Detector):
         if self.params["model"]:
             folder = self.params["model"]
         else:
-            entry = ModelStore(self.params["store"] or None).get(split.dataset.name, self.architecture,
+            entry = ModelStore(self.params["store"] or None).get(split.dataset.name, self.name,
                                                                   self.params["trainset"] or None)
             folder = entry.path
         self._load(folder)

@@ -1,4 +1,4 @@
-"""RetinaMask (Fu, Shvets & Berg, 2019): RetinaNet with a mask branch.
+"""RetinaMask (Fu, Shvets & Berg, 2019): RetinaNet with a mask branch (the network; its builder: :mod:`.model`).
 
 torchvision's :class:`~torchvision.models.detection.RetinaNet` finds boxes; a
 Mask R-CNN mask branch (:class:`~torchvision.ops.MultiScaleRoIAlign` on the FPN

@@ -1,0 +1,70 @@
+"""Mask R-CNN (He et al., 2017) from torchvision's parts, on posekit's backbones.
+
+The backbone body and its FPN come from :func:`posekit.training.backbones.build_backbone`
+with exactly the levels of the spec (P6 by max-pooling); the RPN's anchors and the mask
+branch from :mod:`posekit.training.models`. Light heads (for CPU) use a 128-wide box
+MLP instead of 1024 and two mask convolutions instead of four.
+"""
+from __future__ import annotations
+
+from torch import Tensor, nn
+from torchvision.models.detection import MaskRCNN
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.image_list import ImageList
+from torchvision.ops import MultiScaleRoIAlign
+
+from posekit.training.backbones import build_backbone, transform_args
+from posekit.training.models import Architecture, ModelSpec, anchor_generator, mask_branch
+
+__all__ = ["MaskRCNNArchitecture", "ARCHITECTURE", "build_maskrcnn"]
+
+
+def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
+    """torchvision's :class:`~torchvision.models.detection.MaskRCNN` for ``spec``, randomly initialised."""
+    backbone = build_backbone(spec, extra="pool")
+    names = [str(lv) for lv in spec.backbone_levels]
+    rep = 128 if spec.light_heads else 1024
+    box_pool = MultiScaleRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
+    box_head = TwoMLPHead(spec.fpn_channels * 49, rep)
+    mask_pool, mask_head, mask_predictor = mask_branch(spec)
+    pre_train = max(spec.rpn_post_nms_train, 600)
+    return MaskRCNN(
+        backbone,
+        num_classes=None,
+        rpn_anchor_generator=anchor_generator(spec),
+        rpn_pre_nms_top_n_train=pre_train,
+        rpn_post_nms_top_n_train=spec.rpn_post_nms_train,
+        rpn_pre_nms_top_n_test=spec.rpn_post_nms_test,
+        rpn_post_nms_top_n_test=spec.rpn_post_nms_test,
+        box_roi_pool=box_pool,
+        box_head=box_head,
+        box_predictor=FastRCNNPredictor(rep, spec.num_classes + 1),
+        box_score_thresh=spec.score_floor,
+        box_detections_per_img=spec.max_detections,
+        box_batch_size_per_image=spec.box_batch,
+        mask_roi_pool=mask_pool,
+        mask_head=mask_head,
+        mask_predictor=mask_predictor,
+        **transform_args(spec),
+    )
+
+
+def two_stage_detect(model: nn.Module, images: ImageList) -> list[dict[str, Tensor]]:
+    """A torchvision two-stage model's inference after its transform: backbone, RPN, RoI heads."""
+    features = model.backbone(images.tensors)
+    proposals, _ = model.rpn(images, features)
+    detections, _ = model.roi_heads(features, proposals, images.image_sizes)
+    return detections
+
+
+class MaskRCNNArchitecture(Architecture):
+    """Mask R-CNN: :func:`build_maskrcnn`; the export head runs backbone, RPN and RoI heads."""
+
+    def build(self, spec: ModelSpec) -> nn.Module:
+        return build_maskrcnn(spec)
+
+    def detect(self, model: nn.Module, images: ImageList) -> list[dict[str, Tensor]]:
+        return two_stage_detect(model, images)
+
+
+ARCHITECTURE = MaskRCNNArchitecture()
