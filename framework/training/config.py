@@ -44,6 +44,11 @@ class TrainConfig:
         momentum, weight_decay: SGD's (the paper: 0.9 and L2 1e-5).
         optimizer: ``"sgd"`` (the paper's) or ``"adamw"`` (momentum is its beta1).
         aug_prob: fraction of training samples given a horizontal flip or a colour variation.
+        aug_light, aug_material, aug_edges, aug_occluders: probabilities of the per-object domain
+            randomisation (relighting, recolouring, soft edges, occluders pasted over it); see
+            :class:`~posekit.training.augment.Randomisation`.
+        aug_exposure, aug_hsv, aug_blur, aug_motion_blur, aug_noise, aug_jpeg: probabilities of
+            the camera effects applied to each composed training image.
         crops: where object crops come from: ``auto`` (train_pbr if the dataset has it, else
             rendered from the models), ``train_pbr``, ``val`` or ``render``.
         crops_per_object: most crops kept per object.
@@ -51,6 +56,7 @@ class TrainConfig:
             with the objects inpainted away (``scene_backgrounds`` train_pbr images, half the
             backgrounds) and procedural ones (the other half).
         scene_backgrounds: most train_pbr images made into backgrounds (0: procedural only).
+        scene_fraction: share of backgrounds taken from those scenes (the rest procedural).
         distractors: random primitives rendered and pasted unlabelled on the backgrounds (0: none).
         weights: a pretrained checkpoint to start from (torchvision or posekit state dict), or "".
         norm: ``auto`` (GroupNorm from scratch, frozen BatchNorm with ``weights`` or an ImageNet
@@ -82,6 +88,17 @@ class TrainConfig:
     optimizer: str = "sgd"
     warmup_iters: int = 300
     aug_prob: float = 0.7
+    aug_light: float = 0.5
+    aug_material: float = 0.5
+    aug_edges: float = 0.5
+    aug_occluders: float = 0.3
+    aug_exposure: float = 0.5
+    aug_hsv: float = 0.3
+    aug_blur: float = 0.3
+    aug_motion_blur: float = 0.1
+    aug_noise: float = 0.5
+    aug_jpeg: float = 0.3
+    scene_fraction: float = 0.5
     crops: str = "auto"
     crops_per_object: int = 200
     backgrounds: str = ""
@@ -126,6 +143,10 @@ class TrainConfig:
         check("lr", self.lr > 0, "positive")
         check("trainable_stages", 0 <= self.trainable_stages <= 5, "0 to 5 (stem + 4 stages; 5: all)")
         check("aug_prob", 0.0 <= self.aug_prob <= 1.0, "a probability")
+        for name in ("light", "material", "edges", "occluders", "exposure", "hsv", "blur", "motion_blur", "noise",
+                     "jpeg"):
+            check(f"aug_{name}", 0.0 <= getattr(self, f"aug_{name}") <= 1.0, "a probability")
+        check("scene_fraction", 0.0 <= self.scene_fraction <= 1.0, "a fraction in [0, 1]")
 
     @classmethod
     def preset(cls, setting: str, detector: str, trainset: str = "cutpaste", device: str = "cpu",

@@ -16,12 +16,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import TrainingError
+
+if TYPE_CHECKING:
+    from .augment import Randomiser
 
 __all__ = [
     "Crop",
@@ -87,13 +91,19 @@ class Sample:
 
 @dataclass(frozen=True)
 class Placement:
-    """Where a crop goes: centre (x, y) in pixels, scale factor, rotation in degrees, colour gain."""
+    """Where a crop goes: centre (x, y) in pixels, scale factor, rotation in degrees, colour gain.
+
+    ``label`` False pastes the crop as an unlabelled occluder (it hides what it covers);
+    ``edge_sigma`` > 0 blends its edges over that many pixels (defocus), its mask stays sharp.
+    """
 
     crop: Crop
     centre: tuple[float, float]
     scale: float
     angle_deg: float
     gain: float = 1.0
+    label: bool = True
+    edge_sigma: float = 0.0
 
 
 def _affine(crop: Crop, p: Placement) -> np.ndarray:
@@ -153,7 +163,15 @@ def compose(background: np.ndarray, placements: Sequence[Placement], *, min_visi
         rgb = cv2.warpAffine(p.crop.rgb, M, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if p.gain != 1.0:
             rgb = np.clip(rgb.astype(np.float32) * p.gain, 0, 255).astype(np.uint8)
-        canvas[y0:y1, x0:x1][mask] = rgb[mask]
+        if p.edge_sigma > 0:  # a soft edge: the crop fades into what is behind it
+            alpha = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), p.edge_sigma)[..., None]
+            region = canvas[y0:y1, x0:x1].astype(np.float32)
+            canvas[y0:y1, x0:x1] = np.clip(alpha * rgb + (1.0 - alpha) * region + 0.5, 0, 255).astype(np.uint8)
+        else:
+            canvas[y0:y1, x0:x1][mask] = rgb[mask]
+        if not p.label:
+            ids[y0:y1, x0:x1][mask] = -1
+            continue
         ids[y0:y1, x0:x1][mask] = len(pasted)
         pasted.append(n)
         obj_ids.append(p.crop.obj_id)
@@ -362,10 +380,46 @@ class CutPasteGenerator:
                                  float(rng.uniform(0, 360)), float(rng.uniform(0.8, 1.2))))
         return out
 
-    def __call__(self, index: int) -> Sample:
+    def randomise(self, placements: Sequence[Placement], randomiser: Randomiser,
+                  rng: np.random.Generator) -> list[Placement]:
+        """Each placement's crop relit and recoloured, its edges maybe soft, occluders pasted over it.
+
+        Occluders are the background source's distractor crops (none without distractors),
+        centred within half the object's size of its centre, each right after its object.
+        """
+        occluders = self.backgrounds.distractors
+        w = self.size[0]
+        out = []
+        for p in placements:
+            c = p.crop
+            rgb = randomiser.crop(c.rgb, rng)
+            out.append(replace(p, crop=Crop(c.obj_id, rgb, c.mask, c.source_width), edge_sigma=randomiser.edge_sigma(rng)))
+            count = randomiser.occluder_count(rng)
+            if not occluders:
+                continue
+            half = 0.5 * p.scale * max(c.mask.shape)
+            for _ in range(count):
+                d = occluders[int(rng.integers(len(occluders)))]
+                centre = (p.centre[0] + float(rng.uniform(-half, half)), p.centre[1] + float(rng.uniform(-half, half)))
+                out.append(Placement(d, centre, w / d.source_width * float(np.exp(rng.uniform(-0.5, 0.2))),
+                                     float(rng.uniform(0, 360)), float(rng.uniform(0.8, 1.2)), label=False,
+                                     edge_sigma=randomiser.edge_sigma(rng)))
+        return out
+
+    def __call__(self, index: int, randomiser: Randomiser | None = None, epoch: int = 0) -> Sample:
+        """Image ``index``; with ``randomiser``, its domain randomisation for ``epoch``.
+
+        The layout (background, objects, poses) depends on ``index`` only, so an image's
+        randomised versions differ in look, not in content, from epoch to epoch.
+        """
         rng = np.random.default_rng([self.seed, int(index)])
         background = self.backgrounds(rng, *self.size)
-        return compose(background, self.placements(rng))
+        placements = self.placements(rng)
+        if randomiser is None:
+            return compose(background, placements)
+        dr = np.random.default_rng([self.seed, int(index), 104651, int(epoch)])
+        sample = compose(background, self.randomise(placements, randomiser, dr))
+        return Sample(randomiser.image(sample.image, dr), sample.instance_map, sample.obj_ids)
 
 
 # -- crop sources --------------------------------------------------------------------

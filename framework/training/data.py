@@ -3,7 +3,8 @@
 :class:`TrainingData` lists items (``("cutpaste", index)`` or ``("pbr", (scene_id,
 im_id))``), fixed by the seed: the last ``val_fraction`` of the cut-and-paste
 indices and a seeded ``val_fraction`` of the train_pbr images are validation.
-Training items get the online augmentation (a horizontal flip or a colour
+Training items get the domain randomisation of :mod:`~posekit.training.augment`
+(new for every epoch) and the online augmentation (a horizontal flip or a colour
 variation) with probability ``aug_prob``; validation items never do.
 """
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import TrainingError
+from .augment import Randomisation, Randomiser
 from .cutpaste import (
     BackgroundSource,
     Crop,
@@ -148,7 +150,8 @@ def make_backgrounds(dataset, config, obj_ids: Sequence[int]) -> BackgroundSourc
         prims = primitive_meshes(rng, config.distractors, scale)
         distractors = render_crops(prims, _camera(dataset), list(prims), 1,
                                    distance_mm=_gt_distances(dataset), seed=config.seed + 1)
-    return BackgroundSource(config.backgrounds or None, scenes=scenes, distractors=distractors)
+    return BackgroundSource(config.backgrounds or None, scenes=scenes, scene_fraction=config.scene_fraction,
+                            distractors=distractors)
 
 
 def _camera(dataset):
@@ -185,6 +188,8 @@ class TrainingData:
         self.n_crops = len(crops)
         backgrounds = make_backgrounds(dataset, config, self.obj_ids)
         self.generator = CutPasteGenerator(crops, self.size, config.max_objects, config.seed, backgrounds)
+        dr = Randomisation.from_config(config)
+        self.randomiser = Randomiser(dr) if dr.per_object or dr.per_image else None
         n_val = max(1, int(round(config.images * config.val_fraction)))
         n_train = config.images - n_val
         split = _Split([("cutpaste", i) for i in range(n_train)],
@@ -221,8 +226,15 @@ class TrainingData:
         return sample
 
     def training_sample(self, item: Item, epoch: int) -> Sample:
-        """The item's sample with this epoch's online augmentation."""
+        """The item's sample with this epoch's domain randomisation and online augmentation."""
         kind, key = item
         salt = (1 << 40) + key[0] * 1_000_003 + key[1] if kind == "pbr" else int(key)
         rng = np.random.default_rng([self.config.seed, 7919, epoch, salt])
-        return augment(self.sample(item), rng, self.config.aug_prob)
+        if self.randomiser is None:
+            sample = self.sample(item)
+        elif kind == "cutpaste":
+            sample = self.generator(int(key), self.randomiser, epoch)
+        else:  # a train_pbr render: only the camera effects
+            base = self.sample(item)
+            sample = Sample(self.randomiser.image(base.image, rng), base.instance_map, base.obj_ids)
+        return augment(sample, rng, self.config.aug_prob)
