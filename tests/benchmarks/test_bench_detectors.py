@@ -2,9 +2,11 @@
 
 Networks are randomly initialised (timing does not depend on the weights, except
 through the number of detections: with a score floor of 0 every image gives the
-most detections, 100, all pasted: the worst case). Two architectures per detector: the
-quick setting's (tiny backbone, 320 x 240) and the full setting's CPU default
-(ResNet-18 FPN, 512 x 384). ``POSEKIT_BENCH_THREADS`` sets the threads (default 1).
+most detections, 100, all pasted: the worst case). Each detector with each backbone
+(``tiny``, ``efficientnet-lite0`` with its ImageNet weights, frozen BatchNorm and the
+preset's frozen stages, ``resnet18``) at the quick setting's size (320 x 240, light
+heads) and the full setting's (512 x 384, full heads). ``POSEKIT_BENCH_THREADS`` sets
+the threads (default 1).
 """
 from __future__ import annotations
 
@@ -22,24 +24,34 @@ from posekit.training.store import write_meta  # noqa: E402
 THREADS = int(os.environ.get("POSEKIT_BENCH_THREADS", "1"))
 
 SETTINGS = {
-    "quick": dict(backbone="tiny", input_size=(320, 240), fpn_channels=64, light_heads=True, box_batch=64,
+    "quick": dict(input_size=(320, 240), fpn_channels=64, light_heads=True, box_batch=64,
                   mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300, levels=(2, 3, 4)),
-    "full": dict(backbone="resnet18", input_size=(512, 384), levels=(2, 3, 4, 5, 6)),
+    "full": dict(input_size=(512, 384), levels=(2, 3, 4, 5, 6)),
 }
+BACKBONES = ("tiny", "efficientnet-lite0", "resnet18")
 
 
-def _model_dir(tmp_path_factory, detector: str, setting: str):
+def _backbone_args(backbone: str, setting: str) -> dict:
+    """The backbone as the presets train it: frozen BatchNorm and frozen early stages for ImageNet bodies."""
+    from posekit.training.config import TrainConfig
+
+    preset = TrainConfig.preset(setting, "maskrcnn", backbone=backbone)
+    return dict(backbone=backbone, norm=preset.resolved_norm,
+                trainable_stages=preset.trainable_stages)
+
+
+def _model_dir(tmp_path_factory, detector: str, setting: str, backbone: str):
     from posekit.training.export import export_onnx
     from posekit.training.models import ModelSpec, build_model
     from posekit.training.train import save_weights
 
-    kw = dict(SETTINGS[setting])
+    kw = dict(SETTINGS[setting], **_backbone_args(backbone, setting))
     if detector == "retinamask":
         kw["levels"] = tuple(lv for lv in kw["levels"] if lv >= 3) + ((7,) if setting == "full" else ())
     spec = ModelSpec(detector, 8, score_floor=0.0, **kw)
     torch.manual_seed(0)
     model = build_model(spec).eval()
-    folder = tmp_path_factory.mktemp(f"bench-{detector}-{setting}")
+    folder = tmp_path_factory.mktemp(f"bench-{detector}-{setting}-{backbone}")
     save_weights(folder / "weights.pt", model, spec)
     export_onnx(model, spec, folder / "model.onnx")
     write_meta(folder, {"dataset": "bench", "detector": detector, "trainset": "cutpaste", "obj_ids": list(range(1, 9)),
@@ -47,8 +59,8 @@ def _model_dir(tmp_path_factory, detector: str, setting: str):
     return folder, model, spec
 
 
-@pytest.fixture(scope="module", params=[(d, s) for d in ("maskrcnn", "retinamask") for s in ("quick", "full")],
-                ids=lambda p: f"{p[0]}-{p[1]}")
+@pytest.fixture(scope="module", params=[(d, s, b) for d in ("maskrcnn", "retinamask") for s in ("quick", "full")
+                                        for b in BACKBONES], ids=lambda p: "-".join(p))
 def bench_model(request, tmp_path_factory):
     return request.param, _model_dir(tmp_path_factory, *request.param)
 
@@ -63,10 +75,10 @@ def image():
 def test_inference_per_640x480_image(benchmark, bench_model, image, runtime):
     from posekit.training.runtime import DetectorRuntime
 
-    (detector, setting), (folder, _, _) = bench_model
+    (detector, setting, backbone), (folder, _, _) = bench_model
     rt = DetectorRuntime(folder, runtime, threads=THREADS)
     rt.detect(image, score_threshold=0.0)  # warm up
-    benchmark.extra_info.update(detector=detector, setting=setting, runtime=runtime)
+    benchmark.extra_info.update(detector=detector, setting=setting, backbone=backbone, runtime=runtime)
     dets = benchmark.pedantic(rt.detect, args=(image,), kwargs={"score_threshold": 0.0}, rounds=5, iterations=1)
     assert all(d.mask.shape == (480, 640) for d in dets)
 
@@ -75,14 +87,16 @@ def test_training_step_images_per_second(benchmark, bench_model):
     from posekit.training.cutpaste import CutPasteGenerator, Crop
     from posekit.training.train import to_tensors
 
-    (detector, setting), (_, model, spec) = bench_model
+    (detector, setting, backbone), (_, model, spec) = bench_model
     torch.set_num_threads(THREADS)
     w, h = spec.input_size
     crops = [Crop(o, np.full((40, 30, 3), 30 * o, np.uint8), np.ones((40, 30), bool), 640) for o in range(1, 9)]
     gen = CutPasteGenerator(crops, (w, h), 20, seed=0)
     batch = [to_tensors(gen(i), {o: o for o in range(1, 9)}, 3, "cpu") for i in range(4)]
     model.train()
-    opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9, weight_decay=1e-5)
+    # Only what trains: frozen stages take no gradient, as in training.
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-3, momentum=0.9,
+                          weight_decay=1e-5)
 
     def step():
         loss = sum(model([b[0] for b in batch], [b[1] for b in batch]).values())
@@ -91,7 +105,7 @@ def test_training_step_images_per_second(benchmark, bench_model):
         opt.step()
 
     step()  # warm up
-    benchmark.extra_info.update(detector=detector, setting=setting, batch=len(batch))
+    benchmark.extra_info.update(detector=detector, setting=setting, backbone=backbone, batch=len(batch))
     benchmark.pedantic(step, rounds=3, iterations=1)
     model.eval()
     if benchmark.stats is not None:  # None with --benchmark-disable
