@@ -9,7 +9,7 @@ AR-against-time plot and pose overlays.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,12 +17,14 @@ from typing import Any
 import numpy as np
 
 from .datasets import BopDataset
+from .errors import PosekitError
 from .executors import Executor
 from .metrics import EvalResult, evaluate
 from .metrics.evaluate import core_average
-from .pipeline import Pipeline, run_split
+from .pipeline import NoDetectorError, Pipeline
 from .registry import Combination, Registry
-from .results import read_results, results_filename
+from .results import atomic_write_text, read_results, results_filename
+from .runner import RunSummary, run_split
 
 __all__ = ["MethodScores", "Comparison", "compare", "BASELINE"]
 
@@ -33,13 +35,20 @@ _KEYS = ("ar", "ar_vsd", "ar_mssd", "ar_mspd", "time_per_image")
 
 @dataclass
 class MethodScores:
+    """One method's scores on one dataset, the results file, and the run's summary (None: not run here)."""
+
     combo: str
     result: EvalResult
     csv: Path
+    summary: RunSummary | None = None
 
     def as_dict(self) -> dict[str, Any]:
         d = self.result.as_dict()
-        return {"combo": self.combo, **{k: d[k] for k in _KEYS}}
+        out = {"combo": self.combo, **{k: d[k] for k in _KEYS}}
+        if self.summary is not None:
+            out["stage_seconds_per_image"] = self.summary.mean_stage_seconds()
+            out["images_skipped"] = len(self.summary.skipped)
+        return out
 
 
 @dataclass
@@ -48,6 +57,12 @@ class Comparison:
 
     datasets: dict[str, dict[str, MethodScores]] = field(default_factory=dict)
     n_images: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_skipped(self) -> int:
+        """Images skipped by the runs of this comparison, over all datasets and both methods."""
+        return sum(len(m.summary.skipped) for methods in self.datasets.values() for m in methods.values()
+                   if m.summary is not None)
 
     def average(self, method: str) -> EvalResult:
         return core_average({name: m[method].result for name, m in self.datasets.items()})
@@ -100,34 +115,59 @@ def compare(
     hybrid_overrides: dict[str, dict[str, Any]] | None = None,
     progress: bool = True,
     executor: Executor | None = None,
+    fresh: bool = False,
+    echo: Callable[[str], None] | None = None,
 ) -> Comparison:
     """Run and evaluate baseline and hybrid on each dataset's first ``limit`` test images.
 
-    ``executor`` (default: this process) runs both methods, so their times per
-    image are measured alike.
+    Every pipeline (both methods, every dataset) is built first, so that a bad
+    parameter or a dataset without a detector stops before any work. ``executor``
+    (default: this process) runs both methods, so their times per image are
+    measured alike. ``echo`` gets one line per dataset naming the hybrid and
+    where it came from. ``fresh`` starts every results file over.
+
+    Raises:
+        PosekitError: a limit < 1, a dataset whose registry entry names no detector, a bad parameter.
     """
+    if limit is not None and limit < 1:
+        raise PosekitError(f"limit {limit}: give a number of images >= 1 (or none for all)")
     out_dir = Path(out_dir)
-    comp = Comparison()
-    for root in roots:
-        dataset = BopDataset(root)
+    datasets = [BopDataset(root) for root in roots]
+    planned = []
+    for dataset in datasets:
         keys = dataset.split(split).target_keys()[:limit]
-        combos = {"baseline": (BASELINE, baseline_overrides), "hybrid": (registry.combination_for(dataset.name),
-                                                                         hybrid_overrides)}
+        combos = {"baseline": (BASELINE, baseline_overrides),
+                  "hybrid": (registry.combination_for(dataset.name), hybrid_overrides)}
+        pipelines = {}
+        for method, (combo, overrides) in combos.items():
+            try:
+                pipelines[method] = Pipeline(combo, overrides)
+            except NoDetectorError:
+                raise PosekitError(f"no hybrid for dataset {dataset.name!r}: {registry.source_of(dataset.name)}; "
+                                   f"choose one with `posekit select --dataset {dataset.root}`, or write its entry "
+                                   f"in {registry.path} (detector = \"oracle\" runs on the ground-truth masks)"
+                                   ) from None
+        if echo is not None:
+            hybrid = pipelines["hybrid"]
+            where = registry.source_of(dataset.name) if registry.exists else "posekit's defaults"
+            note = "; oracle gives the ground-truth masks" if hybrid.combination.detector == "oracle" else ""
+            echo(f"{dataset.name}: hybrid {hybrid.label} (from {where}{note}), baseline {pipelines['baseline'].label}")
+        planned.append((dataset, keys, pipelines))
+    comp = Comparison()
+    for dataset, keys, pipelines in planned:
         comp.datasets[dataset.name] = {}
         comp.n_images[dataset.name] = len(keys)
-        for method, (combo, overrides) in combos.items():
-            pipeline = Pipeline(combo, overrides)
-            csv = out_dir / results_filename(pipeline.label, dataset.name, split)
-            run_split(dataset, split, pipeline, csv, keys=keys, progress=progress, executor=executor)
+        for method, pipeline in pipelines.items():
+            csv = out_dir / results_filename(pipeline.method, dataset.name, split)
+            summary = run_split(dataset, split, pipeline, csv, keys=keys, progress=progress, executor=executor,
+                                fresh=fresh)
             result = evaluate(dataset, split, read_results(csv), progress=progress, keys=keys)
-            comp.datasets[dataset.name][method] = MethodScores(pipeline.label, result, csv)
+            comp.datasets[dataset.name][method] = MethodScores(pipeline.label, result, csv, summary)
     return comp
 
 
 def write_json(comp: Comparison, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(comp.as_dict(), indent=2) + "\n", encoding="utf-8")
+    atomic_write_text(path, json.dumps(comp.as_dict(), indent=2) + "\n")
 
 
 def plot_ar_vs_time(comp: Comparison, path: str | Path) -> Path:

@@ -101,6 +101,9 @@ class DetectionRecord:
         rle: compressed COCO RLE (``counts`` bytes) of the mask.
         size: (H, W) of the mask.
         source: "FILE: entry N", where it came from (for error messages).
+
+    An entry whose segmentation could not be parsed keeps the reason in
+    ``rle["error"]``; :meth:`decode` raises it.
     """
 
     obj_id: int
@@ -116,10 +119,15 @@ class DetectionRecord:
         Raises:
             DatasetError: the RLE does not decode (naming :attr:`source`).
         """
+        if "error" in self.rle:  # found unusable when the file was read: this entry alone is bad
+            raise DatasetError(f"{self.source}: bad segmentation: {self.rle['error']}")
         try:
             mask = _mask_api().decode(dict(self.rle)).astype(bool)
-        except ValueError as exc:
+        except (ValueError, RuntimeError) as exc:  # the RLE library raises both for corrupt counts
             raise DatasetError(f"{self.source}: bad segmentation: {exc}") from None
+        if mask.shape != tuple(self.size):
+            raise DatasetError(f"{self.source}: bad segmentation: decodes to {mask.shape[1]}x{mask.shape[0]}, "
+                               f"its size says {self.size[1]}x{self.size[0]}")
         return Detection(self.obj_id, self.score, mask, self.bbox_xywh)
 
 
@@ -170,7 +178,11 @@ def _record(entry: Any, score_tolerance: float, source: str) -> tuple[tuple[int,
         raise ValueError(f"bbox must be [x, y, w, h] with w, h >= 0, got {entry['bbox']}")
     if size is None or len(size) != 2 or min(size) <= 0:
         raise ValueError("segmentation must be an RLE with 'size' [h, w] (positive) and 'counts'")
-    rle = _compressed(segm, size)
+    try:
+        rle = _compressed(segm, size)
+    except (ValueError, RuntimeError) as exc:
+        # a bad mask is this detection's problem, not the file's: it is dropped when its image is run
+        rle = {"size": list(size), "error": str(exc)}
     time = float(entry.get("time", -1.0))
     score = min(max(score, 0.0), 1.0)
     rec = DetectionRecord(int(entry["category_id"]), score, bbox, rle, size, source)  # type: ignore[arg-type]

@@ -1,34 +1,79 @@
-"""Where :func:`posekit.pipeline.run_split` processes its images.
+"""Where work runs: here, over local processes, or over a Ray cluster.
 
-An executor takes a split, a pipeline and the images to do, and yields one
-:class:`~posekit.pipeline.ImageResult` per image, in any order, as images
-finish; ``run_split`` journals each result as it comes and sorts the final
-file, so every executor writes the same rows.
+Two levels, the second built on the first.
 
-* :class:`LocalExecutor`: here, one image after the other.
-* :class:`ProcessExecutor`: over N processes of this machine, one CPU thread
-  each (on a small machine this beats one process with N threads: the torch
-  stages of one image do not keep several cores busy).
-* :class:`RayExecutor`: spread over a Ray cluster (``pip install posekit[ray]``).
-  One actor per worker holds a pipeline built from the same combination; the
-  object models and what the plugins' ``setup`` built (PPF tables, through
-  :meth:`~posekit.interfaces.Plugin.export_state`) are put in the object store
-  once and installed in every worker, which reads its frames itself from the
-  dataset folder (a filesystem all nodes share). A task lost with its worker
-  (the process died, the node went away) is resubmitted to a fresh worker up to
-  ``max_attempts`` times; a plugin that raises on an image is that image's
-  :class:`~posekit.pipeline.Skipped`, as with the local executor, not a retry.
+**Any task function** (:meth:`Executor.map`): run ``fn(state, task)`` for every
+task, where ``state`` is what ``init(*init_args)`` returned once in the worker
+that runs it (per-worker initial state: imported modules, a model set up,
+thread limits), and yield one :class:`TaskOutcome` per task, in the order they
+finish::
 
-Ray is imported only inside :class:`RayExecutor`'s methods.
+    from posekit.executors import ProcessExecutor
+
+    def start(dataset_root):              # once per worker process
+        return {"dataset": BopDataset(dataset_root)}
+
+    def train_one(state, candidate):      # once per task, in some worker
+        return train(state["dataset"], candidate)
+
+    executor = ProcessExecutor(workers=2, threads=1)
+    for outcome in executor.map(train_one, candidates, init=start, init_args=(root,)):
+        print(outcome.index, outcome.result())  # result() re-raises the task's error
+
+Rules of the API:
+
+* ``fn`` and ``init`` must be picklable (module-level functions or classes) and
+  so must tasks, ``init_args`` and results, for :class:`ProcessExecutor` and
+  :class:`RayExecutor`; :class:`LocalExecutor` runs them here as they are.
+* ``init_args`` may be a zero-argument callable returning the tuple: the
+  executor calls it on the driver *after* launching its workers, so that the
+  driver's own preparation (a pipeline's setup) overlaps the workers' start.
+  ``preload`` names modules each worker imports as soon as it starts (torch,
+  a plugin's module), for the same reason.
+* An exception raised by ``fn`` is that task's :attr:`TaskOutcome.error` (the
+  others go on); it is not retried.
+* A task whose worker is lost (the process died: killed, out of memory; the
+  node went away) is resubmitted to a fresh worker up to ``max_attempts``
+  times in all; after that its outcome has :attr:`TaskOutcome.lost` set, and
+  :meth:`TaskOutcome.result` raises :class:`WorkerLost`. :attr:`Executor.retried`
+  counts the resubmissions.
+* An ``init`` that raises is an :class:`ExecutorError` from ``map`` for the
+  Ray executor (no worker can start); in a process pool it breaks the pool
+  and the tasks end as lost after their tries.
+* Closing the iterator (or leaving the loop) stops the workers.
+* :attr:`Executor.startup_seconds`: seconds of the last ``map`` before the
+  first task could run (``init_args``' callable, starting workers).
+
+**Images of a split** (:meth:`Executor.run`, what
+:func:`posekit.runner.run_split` uses): the task function is
+:func:`posekit.pipeline.process_image`, the per-worker state a pipeline set up
+on the split. Distributed executors set the pipeline up once on the driver and
+ship the object models and the plugins'
+:meth:`~posekit.interfaces.Plugin.export_state` (PPF tables) to every worker,
+which reads its own frames from the dataset folder (a filesystem all nodes
+share). A plugin that raises on an image is that image's
+:class:`~posekit.pipeline.Skipped`, not a retry.
+
+* :class:`LocalExecutor`: here, one task after the other, in task order.
+* :class:`ProcessExecutor`: over N processes of this machine, ``threads`` CPU
+  threads each (on a small machine this beats one process with N threads: the
+  torch stages of one image do not keep several cores busy).
+* :class:`RayExecutor`: over a Ray cluster (``pip install posekit[ray]``), one
+  actor of 1 CPU per worker. Ray is imported only inside its methods.
+
+This module depends on the worker side of a run (:mod:`posekit.pipeline`) only.
 """
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import os
 import sys
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from .datasets import BopDataset
@@ -39,9 +84,10 @@ if TYPE_CHECKING:  # pragma: no cover
     from .pipeline import ImageResult, Pipeline
     from .types import ObjectModel
 
-__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "RayExecutor", "ExecutorError", "make_executor"]
+__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "RayExecutor", "ExecutorError", "TaskOutcome",
+           "WorkerLost", "make_executor", "PipelineWorker", "worker_spec"]
 
-#: One task: an image key and its target obj_ids (empty: every object).
+#: One image task: an image key and its target obj_ids (empty: every object).
 Task = tuple[tuple[int, int], Sequence[int]]
 
 
@@ -49,38 +95,106 @@ class ExecutorError(PosekitError):
     """An executor cannot start (Ray missing, cluster unreachable, workers failing to start)."""
 
 
-class Executor(ABC):
-    """Processes images of a split with a pipeline; results in any order."""
+class WorkerLost(RuntimeError):
+    """A task's worker died more often than the executor retries it."""
 
-    #: Short name for summaries ("local", "ray").
+
+@dataclass
+class TaskOutcome:
+    """What became of one task of :meth:`Executor.map`.
+
+    Attributes:
+        index: the task's position in the ``tasks`` given to ``map``.
+        task: the task itself.
+        value: what ``fn`` returned (None on error or loss).
+        error: the exception ``fn`` raised, or None.
+        lost: why the task was given up after its worker died ``attempts`` times ("" if not).
+        attempts: how many times the task was started.
+    """
+
+    index: int
+    task: Any
+    value: Any = None
+    error: BaseException | None = None
+    lost: str = ""
+    attempts: int = 1
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and not self.lost
+
+    def result(self) -> Any:
+        """``value``; raises ``error``, or :class:`WorkerLost` for a lost task."""
+        if self.error is not None:
+            raise self.error
+        if self.lost:
+            raise WorkerLost(f"task {self.index} {self.lost}")
+        return self.value
+
+
+def _resolve_args(init_args: tuple | Callable[[], tuple]) -> tuple:
+    return tuple(init_args() if callable(init_args) else init_args)
+
+
+def _preload(modules: Sequence[str]) -> None:
+    for name in modules:
+        importlib.import_module(name)
+
+
+def _limit_threads(threads: int) -> None:
+    """One worker's CPU threads (set before torch or numpy start their pools)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    if "torch" in sys.modules or importlib.util.find_spec("torch") is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+class Executor(ABC):
+    """Runs tasks (:meth:`map`) or the images of a split (:meth:`run`); results as they finish."""
+
+    #: Short name for summaries ("local", "processes", "ray").
     name: str = ""
+    #: Whether tasks run in this process (no pickling, nothing shipped).
+    in_process: bool = False
+    #: Tries per task before a task lost with its worker is given up (distributed executors).
+    max_attempts: int = 1
 
     def __init__(self) -> None:
         #: Tasks resubmitted after a worker failure (over all runs of this executor).
         self.retried = 0
-        #: Seconds of the last run spent before the first image (setup, starting workers).
+        #: Seconds of the last map/run spent before the first task could run.
         self.startup_seconds = 0.0
 
-    #: Tries per image before a task lost with its worker is reported (distributed executors).
-    max_attempts: int = 1
-
-    def _lost(self, task: Task, attempts: dict, error: str, requeue) -> ImageResult | None:
-        """A task lost with its worker: requeue it, or after ``max_attempts`` tries its Skipped result."""
-        from .pipeline import ImageResult, Skipped
-
-        key = tuple(task[0])
-        attempts[key] = attempts.get(key, 0) + 1
-        if attempts[key] < self.max_attempts:
-            self.retried += 1
-            requeue(task)
-            return None
-        msg = f"lost {attempts[key]} times with its worker; last: {error}"
-        return ImageResult(key, skipped=Skipped(key, "worker", msg, reason="worker lost"))
-
     @abstractmethod
+    def map(self, fn: Callable[[Any, Any], Any], tasks: Sequence[Any], *, init: Callable[..., Any] | None = None,
+            init_args: tuple | Callable[[], tuple] = (), preload: Sequence[str] = ()) -> Iterator[TaskOutcome]:
+        """Yield one :class:`TaskOutcome` per task of ``fn(state, task)``, as each finishes.
+
+        Args:
+            fn: the task function; ``state`` is ``init(*init_args)`` of its worker (None without ``init``).
+            tasks: the tasks.
+            init: builds a worker's state, once per worker.
+            init_args: its arguments, or a callable returning them, called on the driver once
+                the workers are launched.
+            preload: modules each worker imports when it starts.
+        """
+
+    def _give_up_or_retry(self, index: int, attempts: dict[int, int], error: str,
+                          requeue: Callable[[int], None]) -> str | None:
+        """Task ``index`` lost with its worker: requeue it (None), or after ``max_attempts`` tries why it is lost."""
+        attempts[index] = attempts.get(index, 0) + 1
+        if attempts[index] < self.max_attempts:
+            self.retried += 1
+            requeue(index)
+            return None
+        return f"lost {attempts[index]} times with its worker; last: {error}"
+
+    # -- images of a split ---------------------------------------------------------------
     def run(self, split: BopSplit, pipeline: Pipeline, tasks: Sequence[Task], *,
             keep_hyps: bool = False) -> Iterator[ImageResult]:
-        """Yield one result per task as each finishes.
+        """Yield one :class:`~posekit.pipeline.ImageResult` per image task, as each finishes.
 
         Args:
             split: the split the keys belong to.
@@ -88,21 +202,81 @@ class Executor(ABC):
             tasks: (key, target obj_ids) per image.
             keep_hyps: results carry their hypotheses (for ``on_image``).
         """
+        from .pipeline import ImageResult, Skipped
+
+        image_tasks = [(tuple(k), list(o), keep_hyps) for k, o in tasks]
+        if self.in_process:
+            init, init_args, preload = _LocalImages, (split, pipeline), ()
+        else:
+            spec = worker_spec(split, pipeline)
+
+            def init_args() -> tuple:  # on the driver, while the workers start
+                pipeline.setup(split)
+                return spec, {"models": split.models,
+                              "states": {k: p.export_state() for k, p in pipeline.plugins.items()}}
+
+            init, preload = PipelineWorker, _plugin_modules(pipeline)
+        outcomes = self.map(_image_task, image_tasks, init=init, init_args=init_args, preload=preload)
+        try:
+            for out in outcomes:
+                key = image_tasks[out.index][0]
+                if out.ok:
+                    yield out.value
+                elif out.lost:
+                    yield ImageResult(key, skipped=Skipped(key, "worker", out.lost, reason="worker lost"))
+                else:
+                    err = out.error
+                    if isinstance(err, (KeyboardInterrupt, MemoryError)):
+                        raise err
+                    yield ImageResult(key, skipped=Skipped(key, "worker", f"{type(err).__name__}: {err}",
+                                                           reason="worker error"))
+        finally:
+            outcomes.close()
+
+
+def _plugin_modules(pipeline: Pipeline) -> tuple[str, ...]:
+    """The modules of the pipeline's plugin classes (workers import them early)."""
+    return tuple(sorted({type(p).__module__ for p in pipeline.plugins.values()}))
+
+
+class _LocalImages:
+    """The local executor's per-"worker" state: the driver's own pipeline, set up here."""
+
+    def __init__(self, split: BopSplit, pipeline: Pipeline) -> None:
+        pipeline.setup(split)
+        self.split, self.pipeline = split, pipeline
+
+    def process(self, key: tuple[int, int], obj_ids: Sequence[int], keep_hyps: bool) -> ImageResult:
+        from .pipeline import process_image
+
+        return process_image(self.split, self.pipeline, key, obj_ids, keep_hyps=keep_hyps)
+
+
+def _image_task(state: Any, task: tuple) -> ImageResult:
+    key, obj_ids, keep_hyps = task
+    return state.process(tuple(key), obj_ids, keep_hyps)
 
 
 class LocalExecutor(Executor):
-    """In this process, one image after the other, in task order."""
+    """In this process, one task after the other, in task order."""
 
     name = "local"
+    in_process = True
 
-    def run(self, split, pipeline, tasks, *, keep_hyps=False):
-        from .pipeline import process_image
-
+    def map(self, fn, tasks, *, init=None, init_args=(), preload=()):
         t0 = time.perf_counter()
-        pipeline.setup(split)
+        _preload(preload)
+        state = init(*_resolve_args(init_args)) if init is not None else None
         self.startup_seconds = time.perf_counter() - t0
-        for key, obj_ids in tasks:
-            yield process_image(split, pipeline, key, obj_ids, keep_hyps=keep_hyps)
+        for index, task in enumerate(tasks):
+            try:
+                value = fn(state, task)
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # noqa: BLE001 - the task's outcome, as in a worker
+                yield TaskOutcome(index, task, error=exc)
+                continue
+            yield TaskOutcome(index, task, value=value)
 
 
 class _ShippedDataset(BopDataset):
@@ -119,16 +293,15 @@ class _ShippedDataset(BopDataset):
 class PipelineWorker:
     """The state of one distributed worker: a pipeline set up on the split.
 
-    Built from plain values, so that a Ray actor (or any other process) can
-    make one. ``spec``: the dataset folder and split name, the combination and
-    its overrides, the driver's ``sys.path`` (plugins it found) and POSEKIT_*
-    settings. Building it imports the plugins (torch...), which overlaps with
-    the driver's own setup; :meth:`install` then takes ``shipped`` =
-    {"models": {obj_id: ObjectModel}, "states": {kind: export_state()}} from the
-    driver and sets the pipeline up without rebuilding what was shipped.
+    Built from plain values, so that any process can make one. ``spec``
+    (:func:`worker_spec`): the dataset folder and split name, the combination
+    and its overrides, the driver's ``sys.path`` (plugins it found) and
+    POSEKIT_* settings. ``shipped`` = {"models": {obj_id: ObjectModel},
+    "states": {kind: export_state()}} from the driver: the pipeline is set up
+    without rebuilding what was shipped.
     """
 
-    def __init__(self, spec: dict[str, Any]) -> None:
+    def __init__(self, spec: dict[str, Any], shipped: dict[str, Any]) -> None:
         for path in reversed(spec.get("sys_path", [])):
             if path not in sys.path:
                 sys.path.insert(0, path)
@@ -137,108 +310,17 @@ class PipelineWorker:
 
         self.spec = spec
         self.pipeline = Pipeline(spec["combination"], spec["overrides"])
-        self.split: BopSplit | None = None
-
-    def install(self, shipped: dict[str, Any]) -> int:
-        """Install the driver's models and plugin states, set up; returns the worker's process id."""
-        self.split = _ShippedDataset(self.spec["root"], shipped["models"]).split(self.spec["split"])
+        self.split = _ShippedDataset(spec["root"], shipped["models"]).split(spec["split"])
         for kind, plugin in self.pipeline.plugins.items():
             state = shipped["states"].get(kind)
             if state is not None:
                 plugin.import_state(state)
         self.pipeline.setup(self.split)
-        return os.getpid()
-
-    def ready(self) -> int:
-        """The worker's process id (it answers once its earlier calls are done)."""
-        return os.getpid()
 
     def process(self, key: tuple[int, int], obj_ids: Sequence[int], keep_hyps: bool) -> ImageResult:
         from .pipeline import process_image
 
-        if self.split is None:
-            raise RuntimeError("worker not set up: its install() failed")
         return process_image(self.split, self.pipeline, tuple(key), obj_ids, keep_hyps=keep_hyps)
-
-
-_WORKER: PipelineWorker | None = None
-
-
-def _process_init(spec: dict[str, Any], shipped: dict[str, Any], threads: int) -> None:
-    """Initialiser of a :class:`ProcessExecutor` worker: thread limits first, then the pipeline."""
-    global _WORKER
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(threads)
-    import torch
-
-    torch.set_num_threads(threads)
-    _WORKER = PipelineWorker(spec)
-    _WORKER.install(shipped)
-
-
-def _process_task(key: tuple[int, int], obj_ids: Sequence[int], keep_hyps: bool) -> ImageResult:
-    assert _WORKER is not None, "worker not initialised"
-    return _WORKER.process(key, obj_ids, keep_hyps)
-
-
-class ProcessExecutor(Executor):
-    """Images spread over ``workers`` processes of this machine (``threads`` CPU threads each).
-
-    The driver sets the pipeline up once and hands the object models and the
-    plugins' :meth:`~posekit.interfaces.Plugin.export_state` to every worker
-    when it starts. A worker that dies (killed, out of memory) breaks the pool:
-    a fresh pool takes the unfinished images, each up to ``max_attempts`` tries.
-    """
-
-    name = "processes"
-
-    def __init__(self, workers: int | None = None, threads: int = 1, max_attempts: int = 3) -> None:
-        super().__init__()
-        if workers is not None and workers < 1:
-            raise ExecutorError(f"--workers must be at least 1, got {workers}")
-        self.workers = workers or os.cpu_count() or 1
-        self.threads, self.max_attempts = max(1, int(threads)), max(1, int(max_attempts))
-
-    def _pool(self, spec, shipped, n: int):
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_process_init, initargs=(spec, shipped, self.threads))
-
-    def run(self, split, pipeline, tasks, *, keep_hyps=False):
-        from concurrent.futures import FIRST_COMPLETED, wait
-        from concurrent.futures.process import BrokenProcessPool
-
-        t0 = time.perf_counter()
-        pipeline.setup(split)
-        spec = worker_spec(split, pipeline)
-        shipped = {"models": split.models, "states": {k: p.export_state() for k, p in pipeline.plugins.items()}}
-        n = max(1, min(self.workers, len(tasks)))
-        queue, attempts = deque(tasks), {}
-        pool = self._pool(spec, shipped, n)
-        self.startup_seconds = time.perf_counter() - t0
-        try:
-            while queue:
-                running = {pool.submit(_process_task, tuple(k), list(o), keep_hyps): (k, o) for k, o in queue}
-                queue.clear()
-                broken = False
-                while running:
-                    done, _ = wait(running, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        task = running.pop(fut)
-                        try:
-                            yield fut.result()
-                        except BrokenProcessPool as exc:
-                            broken = True
-                            lost = self._lost(task, attempts, str(exc), queue.append)
-                            if lost is not None:
-                                yield lost
-                if broken:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    pool = self._pool(spec, shipped, n)
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def worker_spec(split: BopSplit, pipeline: Pipeline) -> dict[str, Any]:
@@ -253,17 +335,126 @@ def _posekit_env() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if k.startswith("POSEKIT_")}
 
 
+# -- local processes ----------------------------------------------------------------------
+_STATE: Any = None
+
+
+def _process_init(threads: int, sys_path: list[str], preload: Sequence[str], init: Callable | None,
+                  init_args: tuple) -> None:
+    """Initialiser of a :class:`ProcessExecutor` worker: thread limits first, then the state."""
+    global _STATE
+    for path in reversed(sys_path):
+        if path not in sys.path:
+            sys.path.insert(0, path)
+    _limit_threads(threads)
+    _preload(preload)
+    _STATE = init(*init_args) if init is not None else None
+
+
+def _process_call(fn: Callable, task: Any) -> Any:
+    return fn(_STATE, task)
+
+
+class ProcessExecutor(Executor):
+    """Tasks spread over ``workers`` processes of this machine (``threads`` CPU threads each).
+
+    A worker that dies (killed, out of memory) breaks the pool: a fresh pool
+    takes the unfinished tasks, each up to ``max_attempts`` tries in all.
+    """
+
+    name = "processes"
+
+    def __init__(self, workers: int | None = None, threads: int = 1, max_attempts: int = 3) -> None:
+        super().__init__()
+        if workers is not None and workers < 1:
+            raise ExecutorError(f"--workers must be at least 1, got {workers}")
+        self.workers = workers or os.cpu_count() or 1
+        self.threads, self.max_attempts = max(1, int(threads)), max(1, int(max_attempts))
+
+    def _pool(self, n: int, initargs: tuple):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_process_init, initargs=initargs)
+
+    def map(self, fn, tasks, *, init=None, init_args=(), preload=()):
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        tasks = list(tasks)
+        if not tasks:
+            return
+        t0 = time.perf_counter()
+        initargs = (self.threads, [p for p in sys.path if p], tuple(preload), init, _resolve_args(init_args))
+        n = max(1, min(self.workers, len(tasks)))
+        queue, attempts = deque(range(len(tasks))), {}
+        pool = self._pool(n, initargs)
+        self.startup_seconds = time.perf_counter() - t0
+        try:
+            while queue:
+                running = {pool.submit(_process_call, fn, tasks[i]): i for i in queue}
+                queue.clear()
+                broken = False
+                while running:
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        index = running.pop(fut)
+                        tries = attempts.get(index, 0) + 1
+                        try:
+                            value = fut.result()
+                        except BrokenProcessPool as exc:
+                            broken = True
+                            lost = self._give_up_or_retry(index, attempts, str(exc), queue.append)
+                            if lost is not None:
+                                yield TaskOutcome(index, tasks[index], lost=lost, attempts=tries)
+                        except Exception as exc:  # noqa: BLE001 - the task raised: its outcome
+                            yield TaskOutcome(index, tasks[index], error=exc, attempts=tries)
+                        else:
+                            yield TaskOutcome(index, tasks[index], value=value, attempts=tries)
+                if broken:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    pool = self._pool(n, initargs)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+# -- Ray ------------------------------------------------------------------------------------
+class _RayWorker:
+    """A Ray actor's body: preloads modules when created, builds its state on :meth:`start`."""
+
+    def __init__(self, sys_path: list[str], env: dict[str, str], preload: Sequence[str]) -> None:
+        for path in reversed(sys_path):
+            if path not in sys.path:
+                sys.path.insert(0, path)
+        os.environ.update(env)
+        _preload(preload)
+        self.state: Any = None
+
+    def start(self, init: Callable | None, init_args: tuple) -> int:
+        """Build the state; returns the worker's process id."""
+        self.state = init(*init_args) if init is not None else None
+        return os.getpid()
+
+    def ready(self) -> int:
+        """The worker's process id (it answers once its earlier calls are done)."""
+        return os.getpid()
+
+    def call(self, fn: Callable, task: Any) -> Any:
+        return fn(self.state, task)
+
+
 class RayExecutor(Executor):
-    """Images spread over a Ray cluster; one actor (1 CPU) per worker.
+    """Tasks spread over a Ray cluster; one actor (1 CPU) per worker.
 
     Args:
         address: the cluster (``ray://host:10001``, ``host:6379``, ``auto``);
             None connects to the Ray this process already started, else starts a
             local one (as many CPUs as this machine, or ``workers``).
         workers: how many actors (default, and at most: the cluster's CPUs; at
-            most one per image).
-        max_attempts: tries per image before it is reported as lost
-            (stage "worker"); each failure replaces the worker it ran on.
+            most one per task).
+        max_attempts: tries per task before it is given up as lost; each
+            failure replaces the worker it ran on.
     """
 
     name = "ray"
@@ -298,41 +489,37 @@ class RayExecutor(Executor):
             self._started_ray = True
         return ray
 
-    def _new_actor(self, ray, spec: dict[str, Any], shipped_ref: Any = None) -> Any:
-        """A worker actor (1 CPU), installed with ``shipped_ref`` when given.
+    def _new_actor(self, ray, boot: tuple, start: tuple | None = None) -> Any:
+        """A worker actor (1 CPU), started with ``start`` = (init, init_args ref) when given.
 
         Ray does not restart it: a dead one is replaced by :meth:`_replace`.
         """
         if self._actor_cls is None:
-            self._actor_cls = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(PipelineWorker)
-        actor = self._actor_cls.remote(spec)
-        if shipped_ref is not None:
-            actor.install.remote(shipped_ref)  # runs before any task submitted after it
+            self._actor_cls = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_RayWorker)
+        actor = self._actor_cls.remote(*boot)
+        if start is not None:
+            actor.start.remote(*start)  # runs before any task submitted after it
         return actor
 
-    def _install(self, ray, shipped_ref: Any) -> None:
-        """Install the shipped state in every actor; ExecutorError when one cannot start."""
-        try:
-            ray.get([a.install.remote(shipped_ref) for a in self.actors])
-        except ray.exceptions.RayError as exc:
-            raise ExecutorError(f"ray workers failed to set up the pipeline: {_short(exc)}") from None
-
     # -- running -----------------------------------------------------------------
-    def run(self, split, pipeline, tasks, *, keep_hyps=False):
+    def map(self, fn, tasks, *, init=None, init_args=(), preload=()):
+        tasks = list(tasks)
+        if not tasks:
+            return
         t0 = time.perf_counter()
         ray = self._ray()
-        spec = worker_spec(split, pipeline)
+        boot = ([p for p in sys.path if p], _posekit_env(), tuple(preload))
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
         n = min(self.workers or cpus, cpus, len(tasks)) or 1  # more 1-CPU actors than CPUs would never start
-        self.actors = [self._new_actor(ray, spec) for _ in range(n)]  # they import while the driver sets up
+        self.actors = [self._new_actor(ray, boot) for _ in range(n)]  # they import while the driver prepares
         try:
-            pipeline.setup(split)  # once, here: what it builds goes to every worker
-            shipped = {"models": split.models,
-                       "states": {k: p.export_state() for k, p in pipeline.plugins.items()}}
-            shipped_ref = ray.put(shipped)
-            self._install(ray, shipped_ref)
+            start = (init, ray.put(_resolve_args(init_args)))
+            try:
+                ray.get([a.start.remote(*start) for a in self.actors])
+            except ray.exceptions.RayError as exc:
+                raise ExecutorError(f"ray workers failed to set up: {_short(exc)}") from None
             self.startup_seconds = time.perf_counter() - t0
-            yield from self._schedule(ray, spec, shipped_ref, tasks, keep_hyps)
+            yield from self._schedule(ray, boot, start, fn, tasks)
         finally:
             for actor in self.actors:
                 ray.kill(actor, no_restart=True)
@@ -341,38 +528,45 @@ class RayExecutor(Executor):
                 ray.shutdown()
                 self._started_ray = False
 
-    def _schedule(self, ray, spec, shipped_ref, tasks: Sequence[Task], keep_hyps: bool) -> Iterator[ImageResult]:
-        """One task per actor at a time; results as they complete; lost tasks resubmitted."""
-        queue = deque(tasks)
-        attempts: dict[tuple[int, int], int] = {}
-        running: dict[Any, tuple[Task, int]] = {}  # object ref -> (task, actor slot)
+    def _schedule(self, ray, boot, start, fn, tasks: list[Any]) -> Iterator[TaskOutcome]:
+        """One task per actor at a time; outcomes as they complete; lost tasks resubmitted."""
+        queue = deque(range(len(tasks)))
+        attempts: dict[int, int] = {}
+        running: dict[Any, tuple[int, int]] = {}  # object ref -> (task index, actor slot)
         idle = list(range(len(self.actors)))
+        fn_ref = ray.put(fn)
         while queue or running:
             while queue and idle:
                 slot = idle.pop()
-                task = queue.popleft()
-                running[self.actors[slot].process.remote(task[0], list(task[1]), keep_hyps)] = (task, slot)
+                index = queue.popleft()
+                running[self.actors[slot].call.remote(fn_ref, tasks[index])] = (index, slot)
             (ref,), _ = ray.wait(list(running), num_returns=1)
-            task, slot = running.pop(ref)
+            index, slot = running.pop(ref)
+            tries = attempts.get(index, 0) + 1
             try:
-                result = ray.get(ref)
-            except ray.exceptions.RayError as exc:
-                self._replace(ray, slot, spec, shipped_ref)
-                lost = self._lost(task, attempts, _short(exc), queue.appendleft)
-                if lost is not None:
-                    yield lost
+                value = ray.get(ref)
+            except ray.exceptions.RayTaskError as exc:  # the task raised; its worker is fine
                 idle.append(slot)
+                cause = exc.cause if isinstance(getattr(exc, "cause", None), BaseException) else exc
+                yield TaskOutcome(index, tasks[index], error=cause, attempts=tries)
+                continue
+            except ray.exceptions.RayError as exc:  # the worker died (actor or node lost)
+                self._replace(ray, slot, boot, start)
+                lost = self._give_up_or_retry(index, attempts, _short(exc), queue.appendleft)
+                idle.append(slot)
+                if lost is not None:
+                    yield TaskOutcome(index, tasks[index], lost=lost, attempts=tries)
                 continue
             idle.append(slot)
-            yield result
+            yield TaskOutcome(index, tasks[index], value=value, attempts=tries)
 
-    def _replace(self, ray, slot: int, spec, shipped_ref) -> None:
+    def _replace(self, ray, slot: int, boot, start) -> None:
         """A fresh actor in ``slot`` (the old one died or misbehaved)."""
         try:
             ray.kill(self.actors[slot], no_restart=True)
         except Exception:  # noqa: BLE001 - already gone
             pass
-        self.actors[slot] = self._new_actor(ray, spec, shipped_ref)
+        self.actors[slot] = self._new_actor(ray, boot, start)
 
 
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
@@ -406,7 +600,7 @@ def _short(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}"
 
 
-def make_executor(name: str, address: str | None = None, workers: int | None = None) -> Executor:
+def make_executor(name: str, address: str | None = None, workers: int | None = None, threads: int = 1) -> Executor:
     """The executor called ``name`` ("local", "processes" or "ray")."""
     if name == "local":
         if address is not None or workers is not None:
@@ -415,7 +609,7 @@ def make_executor(name: str, address: str | None = None, workers: int | None = N
     if name == "processes":
         if address is not None:
             raise ExecutorError("--address goes with --executor ray")
-        return ProcessExecutor(workers=workers)
+        return ProcessExecutor(workers=workers, threads=threads)
     if name == "ray":
         return RayExecutor(address=address, workers=workers)
     raise ExecutorError(f"unknown executor {name!r}; use local, processes or ray")

@@ -1,42 +1,48 @@
-"""Running a combination (detector, pose estimator, verifier) over a dataset split.
+"""The worker side of a run: a combination of plugins applied to one image.
 
-Results are journalled per image: each finished image's rows are appended to
-``OUT.partial`` in one write, followed by a line ``#done scene_id im_id``; a
-rerun keeps the complete blocks, drops a torn tail, and goes on with the
-images not yet done. When the split is finished the journal becomes the
-results CSV in one atomic rename, rows in file order. A frame that cannot be
-read (missing or corrupt file, no valid depth pixel) or a plugin that raises
-or returns garbage on one image is reported and skipped; a detection with a
-mask of the wrong size, an unknown obj_id or an empty mask is dropped and
-reported. The run goes on, and the summary counts what was skipped and why.
-Images are processed by an executor (:mod:`posekit.executors`): here, or
-spread over a Ray cluster; the journal and the final file are the same.
+:class:`Pipeline` builds the detector (when the pose estimator wants
+detections), the pose estimator and the verifier of a
+:class:`~posekit.registry.Combination`, checking every parameter against the
+plugins' typed declarations, so that a bad value is an error before any work.
+:func:`process_image` reads and processes one image and never raises for a bad
+one: a frame that cannot be read (missing or corrupt file, no valid depth
+pixel) or a plugin that raises or returns garbage is that image's
+:class:`Skipped`; a detection with a mask of the wrong size, an unknown obj_id
+or an empty mask is dropped and reported in :attr:`ImageResult.dropped`. Each
+result carries the seconds of each stage (read, detector, pose, verifier).
+
+This module is what a worker process needs; the driver side (journal, resume,
+lock, summary: :mod:`posekit.runner`, :mod:`posekit.journal`) and the
+executors (:mod:`posekit.executors`) build on it, never the other way round.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import time
-from collections import Counter, defaultdict
-from collections.abc import Callable, Collection, Iterable, Sequence
+from collections import defaultdict
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from .datasets import BopDataset, BopSplit
-from .errors import PosekitError
+from .datasets import BopSplit
+from .errors import PluginError, PosekitError
 from .interfaces import Detector, PoseEstimator, SymmetryResolver
-from .manager import get_plugin
+from .manager import get_plugin, get_record
 from .registry import Combination
-from .results import ResultRow, format_row, parse_row, read_results, write_results
+from .results import ResultRow
 from .types import Detection, Frame, PoseHypothesis
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .executors import Executor
+__all__ = ["Pipeline", "NoDetectorError", "Skipped", "ImageResult", "StageError", "process_image", "image_targets",
+           "STAGES"]
 
-__all__ = ["Pipeline", "RunSummary", "run_split", "image_targets", "ResultsJournal", "Skipped", "ImageResult",
-           "process_image"]
+#: The timed stages of one image, in order.
+STAGES = ("read", "detector", "pose", "verifier")
 
-DONE_MARK = "#done"
+
+class NoDetectorError(PluginError):
+    """The pose estimator wants detections and the combination names no detector."""
 
 
 def _reason_of(error: str) -> str:
@@ -73,53 +79,6 @@ class Skipped:
 
 
 @dataclass
-class RunSummary:
-    """What a run did."""
-
-    out: Path
-    n_images: int = 0  # images processed in this run
-    n_resumed: int = 0  # images already done by an earlier run
-    n_rows: int = 0
-    seconds: float = 0.0  # sum of per-image times of this run
-    skipped: list[Skipped] = field(default_factory=list)  # images not processed
-    dropped: list[Skipped] = field(default_factory=list)  # bad detections left out of processed images
-    retried: int = 0  # tasks resubmitted after a worker failure (distributed executors)
-    executor: str = "local"
-    wall_seconds: float = 0.0  # wall-clock time of the processing loop, setup included
-    startup_seconds: float = 0.0  # of which before the first image (setup, starting workers)
-
-    def skipped_by_reason(self) -> Counter:
-        return Counter(f"{s.stage}: {s.reason}" for s in self.skipped)
-
-    def dropped_by_reason(self) -> Counter:
-        return Counter(f"{s.stage}: {s.reason}" for s in self.dropped)
-
-    def lines(self) -> list[str]:
-        out = [f"{self.n_images} images processed, {self.n_resumed} already done, {self.n_rows} rows -> {self.out}"]
-        if self.n_images:
-            out.append(f"mean time per image {self.seconds / self.n_images:.3f} s")
-        if self.wall_seconds > 0:
-            done = self.n_images + len(self.skipped)
-            line = (f"{done} images in {self.wall_seconds:.1f} s wall clock ({done / self.wall_seconds:.2f} images/s, "
-                    f"{self.executor} executor")
-            steady = self.wall_seconds - self.startup_seconds
-            if self.startup_seconds > 0 and steady > 0:
-                line += f"; {self.startup_seconds:.1f} s setting up, then {done / steady:.2f} images/s"
-            out.append(line + ")")
-        if self.retried:
-            out.append(f"{self.retried} tasks retried after worker failures ({self.executor} executor)")
-        if self.skipped:
-            out.append(f"{len(self.skipped)} images skipped:")
-            out += [f"  {n} x {reason}" for reason, n in self.skipped_by_reason().most_common()]
-            out += [f"  scene {s.key[0]} image {s.key[1]} ({s.stage}): {s.error}" for s in self.skipped[:20]]
-        if self.dropped:
-            out.append(f"{len(self.dropped)} detections dropped:")
-            out += [f"  {n} x {reason}" for reason, n in self.dropped_by_reason().most_common()]
-            out += [f"  scene {s.key[0]} image {s.key[1]} ({s.stage}): {s.error}" for s in self.dropped[:20]]
-        return out
-
-
-@dataclass
 class ImageResult:
     """What processing one image gave: its rows, or why it was skipped.
 
@@ -129,7 +88,9 @@ class ImageResult:
         skipped: why the image was not processed, or None.
         dropped: detections left out (bad mask size, unknown object, empty mask).
         hyps: the hypotheses (only when asked for, for ``on_image``).
-        seconds: processing time of the image.
+        seconds: processing time of the image (detector, pose and verifier; the
+            ``time`` of its rows).
+        stage_seconds: seconds per stage of :data:`STAGES` that ran, reading the frame included.
     """
 
     key: tuple[int, int]
@@ -138,10 +99,22 @@ class ImageResult:
     dropped: list[Skipped] = field(default_factory=list)
     hyps: list[PoseHypothesis] | None = None
     seconds: float = 0.0
+    stage_seconds: dict[str, float] = field(default_factory=dict)
 
 
 class Pipeline:
-    """A detector (optional), a pose estimator and a verifier, built from a combination."""
+    """A detector (optional), a pose estimator and a verifier, built from a combination.
+
+    Building it builds every plugin, so that each parameter (the combination's
+    and ``overrides``) is parsed and checked against its typed declaration here,
+    before any setup or image.
+
+    Raises:
+        NoDetectorError: the pose estimator wants detections and the combination
+            names no detector (``combination.detector == ""``).
+        PluginError: an unknown plugin, a bad parameter, or detector parameters
+            for a pose estimator that uses no detector.
+    """
 
     def __init__(self, combination: Combination, overrides: dict[str, dict[str, Any]] | None = None) -> None:
         self.combination = combination
@@ -153,22 +126,51 @@ class Pipeline:
         self.pose: PoseEstimator = get_plugin("pose", combination.pose, **params["pose"])
         self.detector: Detector | None = None
         if getattr(self.pose, "wants_detections", True):
+            if not combination.detector:
+                raise NoDetectorError(f"pose plugin {combination.pose!r} needs detections and no detector is "
+                                      "named; give one (--detector NAME, `posekit plugins --kind detector`)")
             detector_params = dict(params["detector"])
             if combination.trainset is not None and "trainset" not in detector_params:
-                from .manager import get_record
-
                 if "trainset" in get_record("detector", combination.detector).defaults:
                     detector_params["trainset"] = combination.trainset
             self.detector = get_plugin("detector", combination.detector, **detector_params)
+        elif self.overrides.get("detector"):
+            keys = ", ".join(f"detector.{k}" for k in self.overrides["detector"])
+            raise PluginError(f"{keys} given, but pose plugin {combination.pose!r} uses no detector "
+                              "(it votes over the whole scene)")
         self.verifier: SymmetryResolver = get_plugin("verifier", combination.verifier, **params["verifier"])
 
     @property
     def label(self) -> str:
-        """Method name for results files (no underscores)."""
+        """Method name for results files (no underscores): the plugins, ``+``-joined."""
         if self.detector is None:
             parts = [self.combination.pose] + ([self.combination.verifier] if self.combination.verifier != "none" else [])
             return "+".join(parts).replace("_", "-")
         return self.combination.label().replace("_", "-")
+
+    def resolved_params(self) -> dict[str, dict[str, Any]]:
+        """Every parameter of every plugin that runs, defaults included, by kind."""
+        return {kind: dict(plugin.params) for kind, plugin in self.plugins.items()}
+
+    def changed_params(self) -> dict[str, dict[str, Any]]:
+        """The parameters whose value is not the plugin's default, by kind (kinds without any left out)."""
+        out: dict[str, dict[str, Any]] = {}
+        for kind, plugin in self.plugins.items():
+            defaults = get_record(kind, self.combination.plugin(kind)).defaults
+            changed = {k: v for k, v in plugin.params.items() if k not in defaults or defaults[k] != v}
+            if changed:
+                out[kind] = changed
+        return out
+
+    @property
+    def method(self) -> str:
+        """:attr:`label`, plus ``-p`` and a short digest of :meth:`changed_params` when any differ from the
+        defaults: runs with other parameters get other default file names."""
+        changed = self.changed_params()
+        if not changed:
+            return self.label
+        text = json.dumps(changed, sort_keys=True, default=str)
+        return f"{self.label}-p{hashlib.sha256(text.encode()).hexdigest()[:6]}"
 
     def setup(self, split: BopSplit) -> None:
         for plugin in (self.detector, self.pose, self.verifier):
@@ -211,7 +213,10 @@ class Pipeline:
         if self.detector is not None:
             t0 = time.perf_counter()
             detections = _stage("detector", self.detector.detect, frame)
-            detections, dropped = _valid_detections(detections, frame, models, set(known or models))
+            # a detector may leave out entries it cannot use itself (precomputed: a bad RLE), saying why
+            dropped = list(getattr(self.detector, "dropped", None) or [])
+            detections, invalid = _valid_detections(detections, frame, models, set(known or models))
+            dropped += invalid
             times["detector"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         hyps = _checked("pose", _stage("pose", self.pose.estimate, frame, detections, models))
@@ -275,71 +280,15 @@ def _stage(name: str, fn: Callable, *args):
 
 
 def image_targets(split: BopSplit) -> dict[tuple[int, int], list[int]]:
-    """Target object ids per image, in the split's file order."""
+    """Target object ids per image, in file order (scene, then image).
+
+    Every target image is there, also one that scene_camera.json lacks: reading
+    it fails, and the run reports it as skipped, instead of never seeing it.
+    """
     targets: dict[tuple[int, int], list[int]] = defaultdict(list)
     for t in split.targets():
         targets[(t.scene_id, t.im_id)].append(t.obj_id)
-    order = {k: i for i, k in enumerate(split.image_keys())}
-    return dict(sorted(targets.items(), key=lambda kv: order.get(kv[0], len(order))))
-
-
-class ResultsJournal:
-    """Append-only per-image journal next to the results file (``OUT.partial``)."""
-
-    def __init__(self, out: Path) -> None:
-        self.out = Path(out)
-        self.path = self.out.with_name(self.out.name + ".partial")
-
-    def recover(self) -> tuple[list[ResultRow], set[tuple[int, int]]]:
-        """Rows and image keys of complete blocks; a torn tail is cut off the file."""
-        done: set[tuple[int, int]] = set()
-        rows: list[ResultRow] = []
-        if not self.path.exists():
-            return rows, done
-        data = self.path.read_bytes()
-        good_end, block = 0, []
-        pos = 0
-        for raw in data.splitlines(keepends=True):
-            pos += len(raw)
-            if not raw.endswith(b"\n"):
-                break  # torn last line
-            line = raw.decode("utf-8", errors="replace").strip()
-            if line.startswith(DONE_MARK):
-                key = _done_key(line)
-                if key is None:
-                    break  # a damaged mark: redo from here
-                done.add(key)
-                rows += block
-                block = []
-                good_end = pos
-            elif line:
-                try:
-                    block.append(parse_row(line))
-                except (PosekitError, ValueError):
-                    break  # a damaged block: redo it
-        if good_end != len(data):
-            with open(self.path, "r+b") as fh:
-                fh.truncate(good_end)
-        return rows, done
-
-    def append(self, key: tuple[int, int], rows: Sequence[ResultRow]) -> None:
-        text = "".join(format_row(r) + "\n" for r in rows) + f"{DONE_MARK} {key[0]} {key[1]}\n"
-        with open(self.path, "a", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    def finish(self, rows: Iterable[ResultRow]) -> None:
-        write_results(self.out, rows)
-        self.path.unlink(missing_ok=True)
-
-
-def _done_key(line: str) -> tuple[int, int] | None:
-    """(scene_id, im_id) of a ``#done SID IM`` line, None when it is malformed."""
-    parts = line.split()
-    if len(parts) != 3 or parts[0] != DONE_MARK or not (parts[1].isdigit() and parts[2].isdigit()):
-        return None
-    return int(parts[1]), int(parts[2])
+    return dict(sorted(targets.items()))
 
 
 def _read_frame(split: BopSplit, key: tuple[int, int]) -> Frame | Skipped:
@@ -380,102 +329,17 @@ def process_image(
     """
     models_all = split.models
     models = {o: models_all[o] for o in (obj_ids or sorted(models_all)) if o in models_all}
+    t0 = time.perf_counter()
     frame = _read_frame(split, key)
+    read = time.perf_counter() - t0
     if isinstance(frame, Skipped):
-        return ImageResult(key, skipped=frame)
+        return ImageResult(key, skipped=frame, stage_seconds={"read": read})
     t0 = time.perf_counter()
     try:
-        hyps, _, dropped = pipeline.run_image(frame, models, known=models_all)
+        hyps, times, dropped = pipeline.run_image(frame, models, known=models_all)
     except StageError as exc:
-        return ImageResult(key, skipped=Skipped(key, exc.stage, str(exc)))
+        return ImageResult(key, skipped=Skipped(key, exc.stage, str(exc)), stage_seconds={"read": read})
     elapsed = time.perf_counter() - t0
     rows = [ResultRow(key[0], key[1], h.obj_id, h.score, h.pose.R, h.pose.t, elapsed) for h in hyps]
     return ImageResult(key, rows, None, [Skipped(key, "detector", msg, reason) for reason, msg in dropped],
-                       hyps if keep_hyps else None, elapsed)
-
-
-def _resume_state(out: Path, journal: ResultsJournal) -> tuple[list[ResultRow], set[tuple[int, int]]]:
-    """Rows and done keys of an earlier run: the finished results file and the journal."""
-    rows, done = journal.recover()
-    if out.exists():
-        previous = read_results(out)
-        have = {(p.scene_id, p.im_id) for p in previous}
-        done |= have
-        rows = previous + [r for r in rows if (r.scene_id, r.im_id) not in have]
-    return rows, done
-
-
-def run_split(
-    dataset: BopDataset,
-    split_name: str,
-    pipeline: Pipeline,
-    out: str | os.PathLike[str],
-    *,
-    limit: int | None = None,
-    keys: Sequence[tuple[int, int]] | None = None,
-    progress: bool = True,
-    on_image: Callable[[tuple[int, int], list[PoseHypothesis]], None] | None = None,
-    executor: Executor | None = None,
-) -> RunSummary:
-    """Run ``pipeline`` on the split's target images, writing BOP results to ``out``.
-
-    Resumable: images already in ``out`` or in its journal are skipped. ``limit``
-    keeps the first N target images (file order); ``keys`` gives them explicitly.
-    ``executor`` says where images are processed (default: here, one after the
-    other, :class:`posekit.executors.LocalExecutor`); any executor gives the same
-    file, rows sorted by the split's file order.
-    """
-    from tqdm import tqdm
-
-    from .executors import LocalExecutor
-
-    executor = executor if executor is not None else LocalExecutor()
-    split = dataset.split(split_name)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    targets = image_targets(split)
-    todo = list(keys) if keys is not None else list(targets)
-    if limit is not None:
-        todo = todo[:limit]
-    journal = ResultsJournal(out)
-    rows, done = _resume_state(out, journal)
-    summary = RunSummary(out=out, n_resumed=sum(1 for k in todo if k in done), executor=executor.name)
-    remaining = [k for k in todo if k not in done]
-    bar = tqdm(total=len(remaining), desc=f"{pipeline.label} on {dataset.name}/{split_name}", unit="img",
-               disable=not progress)
-    t_start = time.perf_counter()
-    if remaining:
-        tasks = [(k, list(targets.get(k, []))) for k in remaining]
-        results = executor.run(split, pipeline, tasks, keep_hyps=on_image is not None)
-        try:
-            for result in results:
-                if result.skipped is None or result.skipped.stage != "worker":
-                    journal.append(result.key, result.rows)  # a lost image is not done: a rerun retries it
-                _account(summary, result)
-                rows += result.rows
-                if on_image is not None and result.skipped is None:
-                    on_image(result.key, result.hyps or [])
-                bar.update(1)
-                if summary.n_images:
-                    bar.set_postfix(s_per_img=f"{summary.seconds / summary.n_images:.2f}")
-        finally:
-            results.close()  # stops a distributed executor's workers even when interrupted
-            summary.retried = executor.retried
-            summary.startup_seconds = executor.startup_seconds
-            bar.close()
-        summary.wall_seconds = time.perf_counter() - t_start
-    order = {k: i for i, k in enumerate(split.image_keys())}
-    rows.sort(key=lambda r: (order.get((r.scene_id, r.im_id), len(order)), -r.score))
-    journal.finish(rows)
-    return summary
-
-
-def _account(summary: RunSummary, result: ImageResult) -> None:
-    """Add one image's outcome to the summary."""
-    summary.dropped += result.dropped
-    if result.skipped is not None:
-        summary.skipped.append(result.skipped)
-        return
-    summary.n_images += 1
-    summary.n_rows += len(result.rows)
-    summary.seconds += result.seconds
+                       hyps if keep_hyps else None, elapsed, {"read": read, **times})

@@ -322,6 +322,11 @@ class Registry:
         entry = self.entry(dataset)
         return entry.combination if entry is not None else self.defaults()
 
+    @property
+    def has_defaults(self) -> bool:
+        """Whether the file has a [defaults] table."""
+        return "defaults" in self._doc
+
     def source_of(self, dataset: str) -> str:
         """Where :meth:`combination_for` takes the dataset's combination from, in words."""
         if not self.exists:

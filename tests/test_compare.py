@@ -8,9 +8,11 @@ from posekit.cli import cli
 
 def test_compare_cli_table_json_plot(tiny_lmo, tmp_path):
     out = tmp_path / "cmp"
+    registry = tmp_path / "registry.toml"
+    registry.write_text('[defaults]\ndetector = "oracle"\n')
     res = CliRunner().invoke(cli, [
-        "compare", "--dataset", str(tiny_lmo), "--limit", "2", "--out", str(out), "--json", str(out / "c.json"),
-        "--plot", str(out / "ar.png"), "--registry", str(tmp_path / "none.toml"),
+        "compare", "--dataset", str(tiny_lmo), "--limit", "2", "--out-dir", str(out), "--json", str(out / "c.json"),
+        "--plot", str(out / "ar.png"), "--registry", str(registry),
         "--baseline-param", "pose.ref_stride=20", "--overlays", "1", "--quiet",
     ], catch_exceptions=False)
     assert res.exit_code == 0, res.output
@@ -19,13 +21,17 @@ def test_compare_cli_table_json_plot(tiny_lmo, tmp_path):
     entry = data["datasets"]["lmo-like"]
     assert entry["n_images"] == 2
     for method in ("baseline", "hybrid"):
-        assert set(entry[method]) == {"combo", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "time_per_image"}
+        assert set(entry[method]) == {"combo", "ar", "ar_vsd", "ar_mssd", "ar_mspd", "time_per_image",
+                                      "stage_seconds_per_image", "images_skipped"}
+        stages = entry[method]["stage_seconds_per_image"]
+        assert set(stages) == ({"read", "pose", "verifier"} | ({"detector"} if method == "hybrid" else set()))
+        assert entry[method]["images_skipped"] == 0
         assert 0.0 <= entry[method]["ar"] <= 1.0 and entry[method]["time_per_image"] > 0
         assert data["average"][method]["ar"] == entry[method]["ar"]  # one dataset: average = it
     assert entry["baseline"]["combo"] == "ppf-full" and entry["hybrid"]["combo"] == "oracle+ppf-masked"
     # Both ran on exactly the same two images.
     for method in ("baseline", "hybrid"):
-        csv = next(out.glob(f"{entry[method]['combo']}_lmo-like-test.csv"))
+        csv = next(out.glob(f"{entry[method]['combo']}*_lmo-like-test.csv"))
         keys = {tuple(map(int, line.split(",")[:2])) for line in csv.read_text().splitlines()[1:]}
         assert len(keys) <= 2
     assert (out / "ar.png").stat().st_size > 10_000

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from posekit.datasets import BopDataset
 from posekit.detections_io import read_detections
 from posekit.errors import PosekitError
-from posekit.pipeline import ResultsJournal
+from posekit.journal import ResultsJournal
 from posekit.registry import Registry
 from posekit.results import HEADER, ResultRow, format_row, read_results
 
@@ -213,3 +213,89 @@ def test_detections_reader_raises_only_posekit_errors(tmp_path_factory, doc):
         assert str(path) in str(exc)
         return
     assert all(d.mask.ndim == 2 for ds in dets.values() for d in ds)
+
+
+# -- the journal header: whatever the first line, a resume passes only with the same provenance ------------
+PROV = {"posekit_version": "0.1.0", "dataset": "/data/lmo", "split": "test", "detector": "oracle",
+        "pose": "ppf-masked", "verifier": "none",
+        "params": {"detector": {"min_visib_fract": 0.0}, "pose": {"icp": True, "sample_step": 0.05}, "verifier": {}}}
+
+
+@FUZZ
+@given(st.one_of(mutated(PROV).map(lambda d: "#posekit-run " + json.dumps(d)),
+                 st.text(max_size=120).map(lambda t: "#posekit-run " + t),
+                 st.text(max_size=120), st.binary(max_size=120).map(lambda b: b.decode("latin-1"))))
+def test_journal_header_is_checked_or_refused_naming_the_file(tmp_path_factory, first):
+    from posekit.journal import ResumeError
+
+    out = tmp_path_factory.mktemp("header") / "r.csv"
+    journal = ResultsJournal(out)
+    first = first.replace("\n", " ").replace("\r", " ")
+    journal.path.write_bytes(first.encode("utf-8", errors="surrogatepass") + b"\n")
+    journal.append((1, 0), [_row(1, 0, 1, 0.9, [1, 2, 3])])
+    try:
+        journal.check_resumable(PROV)
+    except ResumeError as exc:
+        assert str(journal.path) in str(exc) and "\n" not in str(exc)
+        return
+    assert json.loads(first.split(" ", 1)[1]) == PROV  # passes only with exactly this provenance
+    rows, done = journal.recover()
+    assert done == {(1, 0)} and len(rows) == 1
+
+
+# -- --param values through the CLI: parsed by the declaration, or one line naming the parameter ------------
+PARAM_KEYS = ["pose.icp", "pose.sample_step", "pose.ref_stride", "pose.device", "pose.min_score",
+              "detector.min_visib_fract"]
+param_values = st.one_of(st.text(max_size=12), st.integers(-10**6, 10**6).map(str),
+                         st.floats(allow_nan=True, allow_infinity=True).map(repr),
+                         st.sampled_from(["true", "False", "maybe", "0", "1", "-1", "1e999", "nan", "cpu", "cuda:0",
+                                          "cuda:x", '"0.5"', " 0.2 ", "", "0x10", "1_000"]))
+
+
+@pytest.fixture(scope="module")
+def empty_registry_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("reg") / "registry.toml"
+    path.write_text("")
+    return path
+
+
+@FUZZ
+@given(st.sampled_from(PARAM_KEYS), param_values)
+def test_param_values_through_the_cli(tiny_lmo, empty_registry_file, capsys, key, value):
+    from posekit.cli import main
+    from posekit.manager import get_record
+    from posekit.runner import RunSummary
+
+    if "\x00" in value:
+        value = value.replace("\x00", "")
+    seen = {}
+
+    def stub(dataset, split, pipeline, out, **kwargs):
+        seen["pipeline"] = pipeline
+        return RunSummary(out=Path(out))
+
+    kind, name = key.split(".")
+    argv = ["run", "--dataset", str(tiny_lmo), "--registry", str(empty_registry_file), "--detector", "oracle",
+            "--pose", "ppf-masked", "--param", f"{key}={value}", "--out", str(tiny_lmo.parent / "never.csv")]
+    capsys.readouterr()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("posekit.runner.run_split", stub)
+        try:
+            main(argv)
+            code = 0
+        except SystemExit as exc:
+            code = exc.code
+    err = capsys.readouterr().err
+    spec = get_record(kind, {"pose": "ppf-masked", "detector": "oracle"}[kind]).params[name]
+    try:
+        expected = spec.parse(value)
+    except PosekitError:
+        expected = None
+    if expected is None:
+        assert code == 2 and "Traceback" not in err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert lines[-1].startswith("error: ") and f"parameter {name}=" in lines[-1]
+        return
+    assert code == 0, err
+    got = seen["pipeline"].plugins[kind].params[name]
+    assert got == expected and type(got) is type(expected)

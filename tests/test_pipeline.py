@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 from posekit.datasets import BopDataset
-from posekit.pipeline import Pipeline, ResultsJournal, run_split
+from posekit.journal import ResultsJournal, provenance
+from posekit.pipeline import Pipeline
+from posekit.runner import run_split
 from posekit.registry import Combination
 from posekit.results import read_results
+from tests.test_robustness import empty_registry
 
 ORACLE = Combination("oracle", "ppf-masked", "none")
 
@@ -55,6 +58,7 @@ def test_torn_journal_tail_is_redone(tiny_lmo, tmp_path):
     run_split(ds, "test", Pipeline(ORACLE), tmp_path / "ref.csv", progress=False)
     ref = read_results(tmp_path / "ref.csv")
     first_key = (ref[0].scene_id, ref[0].im_id)
+    journal.start(provenance(ds, "test", Pipeline(ORACLE)))
     journal.append(first_key, [r for r in ref if (r.scene_id, r.im_id) == first_key])
     with open(journal.path, "a") as fh:
         fh.write("1,1,2,0.5,1 0 0 0 1 0 0 0 1,0 0")  # a killed write: no newline, no done mark
@@ -102,7 +106,7 @@ def test_a_plugin_that_raises_skips_the_image(tiny_lmo, tmp_path, monkeypatch):
 def test_sigkill_then_resume_gives_the_uninterrupted_file(tiny_lmo, tmp_path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "posekit.cli", "run", "--dataset", str(tiny_lmo), "--detector", "oracle",
-           "--pose", "ppf-masked", "--registry", str(tmp_path / "none.toml"), "--quiet"]
+           "--pose", "ppf-masked", "--registry", empty_registry(tmp_path), "--quiet"]
     ref = tmp_path / "ref.csv"
     subprocess.run(cmd + ["--out", str(ref)], check=True, env=env, capture_output=True)
     out = tmp_path / "killed.csv"

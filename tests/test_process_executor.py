@@ -1,11 +1,14 @@
 """The process executor: N local processes give the local file; a dying worker process is retried."""
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from posekit.datasets import BopDataset
 from posekit.executors import ExecutorError, ProcessExecutor, make_executor
-from posekit.pipeline import Pipeline, run_split
+from posekit.pipeline import Pipeline
+from posekit.runner import run_split
 from tests.test_ray import PPF, check_state_shipped_to_two_workers, counting, log_lines, same_rows
 from tests.test_robustness import expected_rows, got_rows, install_fakes
 
@@ -49,3 +52,50 @@ def test_make_executor_names():
         make_executor("processes", address="auto")
     with pytest.raises(ExecutorError, match="at least 1"):
         ProcessExecutor(workers=0)
+
+
+# -- any task function: Executor.map -------------------------------------------------------------------
+from posekit.executors import LocalExecutor, TaskOutcome, WorkerLost  # noqa: E402
+from tests import _executor_tasks as tasks_mod  # noqa: E402
+
+
+def _tasks(tmp_path):
+    return [("add", 1, ""), ("raise", 2, ""), ("die", 3, str(tmp_path / "died")), ("add", 4, "")]
+
+
+def _check_outcomes(outcomes: list[TaskOutcome], n: int) -> None:
+    by = {o.index: o for o in outcomes}
+    assert sorted(by) == list(range(n))
+    assert by[0].result()[0] == 101 and by[3].result()[0] == 104
+    assert isinstance(by[1].error, ValueError) and "bad task 2" in str(by[1].error)
+    with pytest.raises(ValueError, match="bad task 2"):
+        by[1].result()
+
+
+def test_map_runs_tasks_with_per_worker_state_in_processes(tmp_path):
+    executor = ProcessExecutor(workers=2)
+    outcomes = list(executor.map(tasks_mod.add, _tasks(tmp_path), init=tasks_mod.start, init_args=(100,)))
+    _check_outcomes(outcomes, 4)
+    by = {o.index: o for o in outcomes}
+    assert by[2].result()[0] == 103 and by[2].attempts == 2 and executor.retried >= 1  # lost once, retried
+    pids = {o.value[1] for o in outcomes if o.ok}
+    assert os.getpid() not in pids
+
+
+def test_map_gives_up_a_task_that_always_kills_its_worker(tmp_path):
+    executor = ProcessExecutor(workers=1, max_attempts=2)
+    outcomes = list(executor.map(tasks_mod.add, [("always-die", 0, ""), ("add", 1, "")], init=tasks_mod.start,
+                                 init_args=lambda: (10,)))
+    by = {o.index: o for o in outcomes}
+    assert by[1].result()[0] == 11
+    assert by[0].lost.startswith("lost 2 times with its worker") and by[0].attempts == 2
+    with pytest.raises(WorkerLost, match="task 0 lost 2 times"):
+        by[0].result()
+
+
+def test_map_runs_here_with_the_local_executor(tmp_path):
+    tasks = [t for t in _tasks(tmp_path) if t[0] != "die"] + [("add", 5, "")]
+    outcomes = list(LocalExecutor().map(tasks_mod.add, tasks, init=tasks_mod.start, init_args=(100,)))
+    assert [o.index for o in outcomes] == [0, 1, 2, 3]
+    assert outcomes[0].value[1] == os.getpid() and [o.value[2] for o in outcomes if o.ok] == [1, 3, 4]
+    assert isinstance(outcomes[1].error, ValueError)

@@ -16,10 +16,11 @@ import pytest
 
 from posekit.datasets import BopDataset
 from posekit.executors import ExecutorError, LocalExecutor, RayExecutor, make_executor
-from posekit.pipeline import Pipeline, run_split
+from posekit.pipeline import Pipeline
+from posekit.runner import run_split
 from posekit.registry import Combination
 from posekit.results import read_results
-from tests.test_robustness import expected_rows, fake_combo, got_rows, install_fakes
+from tests.test_robustness import empty_registry, expected_rows, fake_combo, got_rows, install_fakes
 
 ray = pytest.importorskip("ray")
 
@@ -38,7 +39,7 @@ def test_an_unreachable_cluster_is_an_error_naming_it(tiny_lmo, tmp_path, capsys
     if ray.is_initialized():
         pytest.skip("this process is connected to a Ray already")
     with pytest.raises(SystemExit) as exc:
-        cli_main(["run", "--dataset", str(tiny_lmo), "--registry", str(tmp_path / "none.toml"), "--executor", "ray",
+        cli_main(["run", "--dataset", str(tiny_lmo), "--registry", empty_registry(tmp_path), "--executor", "ray",
                   "--address", f"127.0.0.1:{port}", "--out", str(tmp_path / "o.csv"), "--quiet"])
     assert exc.value.code == 2
     assert f"error: cannot reach the Ray cluster at 127.0.0.1:{port}" in capsys.readouterr().err
@@ -185,7 +186,7 @@ def test_a_worker_killed_from_outside_mid_run_is_replaced(ray_cluster, fakes, ti
 def test_workers_that_cannot_set_up_stop_the_run_with_an_error(ray_cluster, fakes, tiny_lmo, tmp_path):
     ds = BopDataset(tiny_lmo)
     out = tmp_path / "ray.csv"
-    with pytest.raises(ExecutorError, match="ray workers failed to set up the pipeline: .*cannot install"):
+    with pytest.raises(ExecutorError, match="ray workers failed to set up: .*cannot install"):
         run_split(ds, "test", Pipeline(counting(tmp_path / "c.log", fail_import=True)), out, progress=False,
                   executor=RayExecutor(workers=2))
     assert not out.exists()
@@ -197,7 +198,7 @@ def test_cli_executor_ray_connects_to_a_cluster(ray_cluster, tiny_lmo, tmp_path)
     run_split(BopDataset(tiny_lmo), "test", Pipeline(PPF), ref, progress=False)
     out = tmp_path / "cli.csv"
     cmd = [sys.executable, "-m", "posekit.cli", "run", "--dataset", str(tiny_lmo), "--registry",
-           str(tmp_path / "none.toml"), "--detector", "oracle", "--pose", "ppf-masked", "--param",
+           empty_registry(tmp_path), "--detector", "oracle", "--pose", "ppf-masked", "--param",
            "pose.ref_stride=8", "--param", "pose.icp_iterations=6", "--executor", "ray", "--address",
            ray_cluster.address_info["address"], "--workers", "2", "--out", str(out), "--quiet"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -216,7 +217,7 @@ def test_driver_sigkilled_mid_run_resumes_to_the_same_file(ray_cluster, tiny_lmo
     out = tmp_path / "killed.csv"
     journal = tmp_path / "killed.csv.partial"
     cmd = [sys.executable, "-m", "posekit.cli", "run", "--dataset", str(tiny_lmo), "--registry",
-           str(tmp_path / "none.toml"), "--detector", "oracle", "--pose", "ppf-masked", "--param",
+           empty_registry(tmp_path), "--detector", "oracle", "--pose", "ppf-masked", "--param",
            "pose.ref_stride=8", "--param", "pose.icp_iterations=6", "--executor", "ray", "--address",
            ray_cluster.address_info["address"], "--workers", "2", "--out", str(out), "--quiet"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -240,3 +241,15 @@ def test_executor_choice_and_its_errors():
         make_executor("local", workers=2)
     with pytest.raises(ExecutorError, match="at least 1"):
         RayExecutor(workers=0)
+
+
+def test_map_runs_any_task_function_with_per_worker_state(ray_cluster, tmp_path):
+    from tests import _executor_tasks as tasks_mod
+
+    executor = RayExecutor(workers=2)
+    tasks = [("add", 1, ""), ("raise", 2, ""), ("die", 3, str(tmp_path / "died")), ("add", 4, "")]
+    by = {o.index: o for o in executor.map(tasks_mod.add, tasks, init=tasks_mod.start, init_args=(100,))}
+    assert sorted(by) == [0, 1, 2, 3]
+    assert [by[i].result()[0] for i in (0, 2, 3)] == [101, 103, 104]
+    assert isinstance(by[1].error, ValueError) and "bad task 2" in str(by[1].error)
+    assert by[2].attempts == 2 and executor.retried >= 1 and os.getpid() not in {by[0].value[1], by[3].value[1]}

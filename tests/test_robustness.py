@@ -18,7 +18,9 @@ import pytest
 from posekit.cli import main as cli_main
 from posekit.datasets import BopDataset
 from posekit.errors import DatasetError, PosekitError, RegistryError, ResultsError
-from posekit.pipeline import Pipeline, ResultsJournal, run_split
+from posekit.journal import ResultsJournal, provenance
+from posekit.pipeline import Pipeline
+from posekit.runner import run_split
 from posekit.registry import Combination, Registry
 from posekit.results import read_results
 from tests.conftest import write_dist
@@ -126,6 +128,13 @@ class CountingPose(PoseEstimator):
 def install_fakes(site) -> None:
     """Register the ``faulty`` detector and ``counting`` pose estimator under ``site``."""
     write_dist(site, "posekit-fakes", {"fakes": "fake_plugins"}, {"fake_plugins": REGISTRATION, "fake_impl": IMPL})
+
+
+def empty_registry(folder) -> str:
+    """An existing, empty registry file in ``folder`` (so that no ./registry.toml is read)."""
+    path = folder / "empty-registry.toml"
+    path.write_text("")
+    return str(path)
 
 
 def fake_combo(**detector) -> Combination:
@@ -313,8 +322,8 @@ def _break_json(path):
 def test_malformed_dataset_json_names_file_and_line(lmo_copy, tmp_path, capsys, relpath):
     path = lmo_copy / relpath
     _break_json(path)
-    err = _cli_error(capsys, ["run", "--dataset", str(lmo_copy), "--registry", str(tmp_path / "none.toml"),
-                              "--out", str(tmp_path / "o.csv"), "--quiet"])
+    err = _cli_error(capsys, ["run", "--dataset", str(lmo_copy), "--registry", empty_registry(tmp_path),
+                              "--detector", "oracle", "--out", str(tmp_path / "o.csv"), "--quiet"])
     assert f"{path}, line 3, column" in err and "malformed JSON" in err
 
 
@@ -345,15 +354,16 @@ def test_malformed_results_csv_names_file_and_line(fakes, tiny_lmo, tmp_path, ca
     out.write_text("\n".join(lines) + "\n")
     with pytest.raises(ResultsError, match=r"line 3: expected 7 comma-separated fields"):
         read_results(out)
-    err = _cli_error(capsys, ["run", "--dataset", str(tiny_lmo), "--registry", str(tmp_path / "none.toml"),
-                              "--out", str(out), "--quiet"])  # resuming from a damaged results file
+    err = _cli_error(capsys, ["run", "--dataset", str(tiny_lmo), "--registry", empty_registry(tmp_path),
+                              "--detector", "faulty", "--pose", "counting", "--out", str(out),
+                              "--quiet"])  # resuming from a damaged results file
     assert f"{out}, line 3" in err
 
 
 def test_malformed_detections_json_names_file_and_line(tiny_lmo, tmp_path, capsys):
     dets = tmp_path / "dets.json"
     dets.write_text('[\n {"scene_id": 1, "image_id": 0,\n  "category_id": 1 "score": 0.5}\n]\n')
-    err = _cli_error(capsys, ["run", "--dataset", str(tiny_lmo), "--registry", str(tmp_path / "none.toml"),
+    err = _cli_error(capsys, ["run", "--dataset", str(tiny_lmo), "--registry", empty_registry(tmp_path),
                               "--detector", "precomputed", "--param", f"detector.path=\"{dets}\"",
                               "--out", str(tmp_path / "o.csv"), "--quiet"])
     assert f"{dets}, line 3, column" in err
@@ -391,6 +401,7 @@ def _journal_of_full_run(fakes_site, tiny_lmo, tmp_path):
     ref = tmp_path / "ref.csv"
     run_split(ds, "test", Pipeline(fake_combo()), ref, progress=False)
     journal = ResultsJournal(tmp_path / "j.csv")
+    journal.start(provenance(ds, "test", Pipeline(fake_combo())))
     rows = read_results(ref)
     for key in ds.split("test").target_keys():
         journal.append(key, [r for r in rows if r.key == key])
@@ -416,6 +427,7 @@ def test_killed_between_final_rename_and_journal_removal(fakes, tiny_lmo, tmp_pa
     ds, ref, full = _journal_of_full_run(fakes, tiny_lmo, tmp_path)
     out = tmp_path / "o.csv"
     shutil.copy(ref, out)
+    shutil.copy(ResultsJournal(ref).record_path, ResultsJournal(out).record_path)
     ResultsJournal(out).path.write_bytes(full)
     summary = run_split(ds, "test", Pipeline(fake_combo()), out, progress=False)
     assert summary.n_resumed == 3 and summary.n_images == 0 and got_rows(out) == got_rows(ref)

@@ -146,7 +146,7 @@ def _models_folder(tmp_path):
 def test_command_prints_each_object_and_writes_json(tmp_path):
     root = _models_folder(tmp_path)
     out = tmp_path / "found.json"
-    res = CliRunner().invoke(cli, ["symmetries", "--models", str(root), "--json", str(out), "--quiet"],
+    res = CliRunner().invoke(cli, ["symmetries", "--dataset", str(root), "--json", str(out), "--quiet"],
                              catch_exceptions=False)
     assert res.exit_code == 0, res.output
     rows = {line.split()[0]: line for line in res.output.splitlines() if line[:1].isdigit()}
@@ -174,6 +174,8 @@ def test_command_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(PosekitError, match="no obj_NNNNNN.ply"):
         CliRunner().invoke(cli, ["symmetries", "--models", str(tmp_path / "empty")], catch_exceptions=False)
+    with pytest.raises(PosekitError, match="exactly one of --dataset DIR or --models DIR"):
+        CliRunner().invoke(cli, ["symmetries"], catch_exceptions=False)
     with pytest.raises(PosekitError, match="--tolerance"):
         CliRunner().invoke(cli, ["symmetries", "--models", str(tmp_path / "empty"), "--tolerance", "2"],
                            catch_exceptions=False)

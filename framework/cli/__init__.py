@@ -89,8 +89,11 @@ def _usage_line(exc: click.UsageError) -> str:
 def main(argv: list[str] | None = None) -> None:
     """Entry point: errors print one line and exit with the documented code, without a traceback."""
     warnings.filterwarnings("default", category=RuntimeWarning, module="posekit")
+    if not _is_terminal(sys.stderr):
+        os.environ.setdefault("TQDM_DISABLE", "1")  # also the bars plugins draw themselves: no \r in logs
     try:
-        cli.main(args=argv, prog_name="posekit", standalone_mode=False)
+        # not standalone, click returns (not raises) the code of ctx.exit / click.exceptions.Exit
+        code = cli.main(args=argv, prog_name="posekit", standalone_mode=False)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
     except click.UsageError as exc:
@@ -117,3 +120,12 @@ def main(argv: list[str] | None = None) -> None:
         click.echo(f"error: internal error: {type(exc).__name__}: {first} "
                    "(POSEKIT_TRACEBACK=1 shows the traceback; please report it)", err=True)
         sys.exit(EXIT_INTERNAL)
+    if isinstance(code, int) and not isinstance(code, bool):
+        sys.exit(code)
+
+
+def _is_terminal(stream) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False

@@ -53,7 +53,7 @@ __all__ = [
     "PLUGIN_KINDS", "DeviceType", "posekit_command", "help_epilog", "dataset_option", "split_option",
     "limit_option", "seed_option", "quiet_option", "out_option", "out_dir_option", "param_option",
     "device_option", "store_option", "registry_option", "registry_path", "parse_params",
-    "combination_options", "executor_options", "build_pipeline", "check_out_file", "check_out_dir",
+    "combination_options", "executor_options", "choose_pipeline", "build_pipeline", "check_out_file", "check_out_dir",
     "removing_new_dirs", "show_progress", "progress", "exit_for_skipped",
 ]
 
@@ -293,14 +293,20 @@ def executor_options(f: Callable) -> Callable:
     return f
 
 
-def build_pipeline(dataset_name: str, registry: str | os.PathLike[str] | None, detector, pose, verifier, params,
-                   device, *, echo: Callable[[str], None] | None = None):
-    """The pipeline of registry.toml's combination for the dataset, with the command line's overrides.
+def choose_pipeline(dataset_name: str, registry: str | os.PathLike[str] | None, detector: str | None,
+                    pose: str | None, verifier: str | None, params: Iterable[str], device: str | None):
+    """The pipeline of registry.toml's combination for the dataset with the command line's overrides,
+    and one line saying which combination it is and where each part came from.
 
-    Every plugin is built here, so a bad parameter is an error before any work starts.
+    Every plugin is built here, so that a bad parameter is an error before any work starts.
+
+    Raises:
+        PosekitError: a named registry that does not exist; no detector named anywhere (the
+            ground-truth ``oracle`` is never a silent default); a --detector or detector
+            parameters that the pose estimator would not use; any bad plugin or parameter.
     """
     from ..manager import get_record
-    from ..pipeline import Pipeline
+    from ..pipeline import NoDetectorError, Pipeline
     from ..registry import Registry
 
     path = registry_path(registry)
@@ -309,9 +315,42 @@ def build_pipeline(dataset_name: str, registry: str | os.PathLike[str] | None, d
     overrides = parse_params(params)
     if device is not None:
         for kind in PLUGIN_KINDS:
-            if "device" in get_record(kind, combo.plugin(kind)).defaults:
+            name = combo.plugin(kind)
+            if name and "device" in get_record(kind, name).defaults:
                 overrides[kind].setdefault("device", device)
-    return Pipeline(combo, overrides)
+    try:
+        pipeline = Pipeline(combo, overrides)
+    except NoDetectorError:
+        raise PosekitError(
+            f"no detector for dataset {dataset_name!r}: {reg.source_of(dataset_name)}; choose one with "
+            f"`posekit select --dataset DIR --registry {path}`, or name one with --detector NAME "
+            "(`posekit plugins --kind detector`; --detector oracle runs on the ground-truth masks)") from None
+    if pipeline.detector is None and detector is not None:
+        raise PosekitError(f"--detector {detector} is not used: pose plugin {combo.pose!r} votes over the whole "
+                           "scene without detections; leave --detector out, or use --pose ppf-masked")
+    given = {"detector": detector, "pose": pose, "verifier": verifier}
+    kinds = [k for k in PLUGIN_KINDS if k in pipeline.plugins]
+    from_cli = [k for k in kinds if given[k] is not None]
+    from_reg = [k for k in kinds if given[k] is None]
+    own = reg.exists and (reg.entry(dataset_name) is not None or reg.has_defaults)
+    where = reg.source_of(dataset_name) if own else f"posekit's defaults ({reg.source_of(dataset_name)})"
+    parts = []
+    if from_cli:
+        parts.append(", ".join(from_cli) + " from the command line")
+    if from_reg:
+        parts.append(", ".join(from_reg) + f" from {where}")
+    note = ""
+    if pipeline.detector is None:
+        note = f"; {combo.pose} votes over the whole scene, no detector"
+    elif combo.detector == "oracle":
+        note = "; oracle gives the ground-truth masks"
+    return pipeline, f"combination: {pipeline.label} ({'; '.join(parts)}{note})"
+
+
+def build_pipeline(dataset_name: str, registry: str | os.PathLike[str] | None, detector, pose, verifier, params,
+                   device):
+    """:func:`choose_pipeline`'s pipeline alone."""
+    return choose_pipeline(dataset_name, registry, detector, pose, verifier, params, device)[0]
 
 
 # -- output paths -------------------------------------------------------------------------
@@ -404,13 +443,18 @@ def removing_new_dirs(*paths: str | os.PathLike[str] | None) -> Iterator[None]:
 
 # -- progress and exit codes ----------------------------------------------------------------
 def show_progress(quiet: bool = False) -> bool:
-    """Whether to draw progress bars: not ``--quiet``, and stderr is a terminal (no ``\\r`` in logs)."""
-    if quiet:
-        return False
+    """Whether to draw progress bars: not ``--quiet``, and stderr is a terminal (no ``\\r`` in logs).
+
+    When not, the bars that plugins draw without asking (tqdm's defaults) are turned
+    off too, in this process and the workers it starts (``TQDM_DISABLE=1``).
+    """
     try:
-        return sys.stderr.isatty()
+        show = not quiet and sys.stderr.isatty()
     except (AttributeError, ValueError):
-        return False
+        show = False
+    if not show:
+        os.environ["TQDM_DISABLE"] = "1"
+    return show
 
 
 def progress(iterable: Iterable | None = None, *, quiet: bool = False, **kwargs: Any):

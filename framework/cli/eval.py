@@ -6,8 +6,18 @@ from pathlib import Path
 
 import click
 
+from ._common import (
+    check_out_file,
+    dataset_option,
+    limit_option,
+    posekit_command,
+    quiet_option,
+    show_progress,
+    split_option,
+)
 
-def format_table(name: str, result, per_object: bool = False) -> str:
+
+def format_table(name: str, result, per_object: bool = False, coverage: str = "") -> str:
     """The scores as a small aligned text table."""
     time = "unknown" if result.time_per_image < 0 else f"{result.time_per_image:.3f} s"
     lines = [
@@ -20,43 +30,67 @@ def format_table(name: str, result, per_object: bool = False) -> str:
         f"{'targets':<14} {result.n_targets}",
         f"{'estimates':<14} {result.n_estimates}",
     ]
+    if coverage:
+        lines.append(f"{'images':<14} {coverage}")
     if per_object:
         lines += [f"{'AR obj ' + str(obj):<14} {ar:.4f}" for obj, ar in sorted(result.per_object.items())]
     return "\n".join(lines)
 
 
-@click.command("eval")
-@click.option("--dataset", "dataset_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="BOP dataset folder (with models/ and the split).")
-@click.option("--split", default="test", show_default=True, help="Split to evaluate on.")
-@click.option("--results", "results_csv", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Results CSV (scene_id,im_id,obj_id,score,R,t,time).")
-@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Also write the scores as JSON here.")
+@posekit_command(
+    "eval",
+    examples=[
+        "posekit eval --dataset data/lmo-like --results results/oracle+ppf-masked_lmo-like-test.csv",
+        "posekit eval --dataset data/lmo-like --results r.csv --limit 5 --json scores.json --per-object",
+    ],
+)
+@dataset_option(help="BOP dataset folder (models/ or models_eval/, and the split).")
+@split_option(help="Split to evaluate on.")
+@click.option("--results", "results_csv", required=True, metavar="FILE",
+              type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Results CSV to score (BOP format: scene_id,im_id,obj_id,score,R,t,time).")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), metavar="FILE",
+              help="JSON file to write the scores to (ar, ar_vsd, ar_mssd, ar_mspd, time_per_image, n_targets, "
+                   "n_estimates).")
 @click.option("--per-object", is_flag=True, help="Also print AR per object.")
-@click.option("--limit", type=int, default=None,
-              help="Only the first N target images (file order), as `posekit run --limit N` ran.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def command(dataset_dir: Path, split: str, results_csv: Path, json_out: Path | None,
+@limit_option(help="Score the first N target images (file order), as `posekit run --limit N` ran; N >= 1.")
+@quiet_option()
+def command(dataset: Path, split: str, results_csv: Path, json_out: Path | None,
             per_object: bool, limit: int | None, quiet: bool) -> None:
-    """Evaluate a results CSV on a dataset split exactly as the BOP Challenge (2019+) does."""
+    """Evaluate a results CSV on a dataset split exactly as the BOP Challenge (2019+) does.
+
+    Refused (exit code 2): an empty results file, rows naming objects or scenes
+    the dataset does not have. Warned about: results that cover only some of
+    the target images (the others count as misses), rows of non-target images.
+    The evaluation models are models_eval/ (with its models_info.json) when the
+    dataset has it, else models/.
+    """
     from ..datasets import BopDataset
     from ..errors import ResultsError
     from ..metrics import evaluate
-    from ..results import parse_results_filename, read_results
+    from ..metrics.evaluate import check_results
+    from ..results import read_results
 
-    dataset = BopDataset(dataset_dir)
-    rows = read_results(results_csv)
-    try:
-        _, ds_name, _ = parse_results_filename(results_csv)
-        if ds_name != dataset.name:
-            click.echo(f"warning: {results_csv.name} names dataset {ds_name!r}, evaluating on {dataset.name!r}",
-                       err=True)
-    except ResultsError:
-        pass  # a free-form name is fine for posekit; BOP's server needs METHOD_DATASET-SPLIT.csv
-    keys = None if limit is None else dataset.split(split).target_keys()[:limit]
-    result = evaluate(dataset, split, rows, progress=not quiet, keys=keys)
-    click.echo(format_table(f"{dataset.name} ({split})", result, per_object))
     if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(result.as_dict(), indent=2) + "\n", encoding="utf-8")
+        check_out_file(json_out, "JSON file")
+    ds = BopDataset(dataset)
+    sp = ds.split(split)
+    rows = read_results(results_csv)
+    _, sep, named = results_csv.stem.partition("_")  # METHOD_DATASET-SPLIT; names may hold '-' (lmo-like)
+    if sep and named != f"{ds.name}-{split}" and not named.startswith(f"{ds.name}-{split}-"):
+        click.echo(f"warning: {results_csv.name} names {named!r}, evaluating on dataset {ds.name!r} split "
+                   f"{split!r}", err=True)
+    keys = None if limit is None else sp.target_keys()[:limit]
+    check = check_results(sp, rows, ds.obj_ids, keys)
+    problems = check.errors()
+    if problems:
+        raise ResultsError(f"{results_csv}: {problems[0]}")
+    for warning in check.warnings():
+        click.echo(f"warning: {results_csv}: {warning}", err=True)
+    result = evaluate(ds, split, rows, progress=show_progress(quiet), keys=keys)
+    coverage = f"{check.images_with_results} of {check.images} target images have results"
+    click.echo(format_table(f"{ds.name} ({split})", result, per_object, coverage))
+    if json_out is not None:
+        from ..results import atomic_write_text
+
+        atomic_write_text(json_out, json.dumps(result.as_dict(), indent=2) + "\n")

@@ -4,20 +4,20 @@ from __future__ import annotations
 import click
 
 from ..hookspecs import PLUGIN_KINDS
+from ._common import posekit_command
 
 
-@click.command("plugins")
-@click.option("--kind", type=click.Choice(PLUGIN_KINDS), help="Only plugins of this kind.")
+@posekit_command(
+    "plugins",
+    examples=["posekit plugins", "posekit plugins --kind pose --params",
+              "POSEKIT_DISABLE_PLUGIN_AUTOLOAD=1 posekit plugins   # the built-in ones only"],
+    env=["POSEKIT_DISABLE_PLUGIN_AUTOLOAD"],
+)
+@click.option("--kind", type=click.Choice(PLUGIN_KINDS), show_default="all", help="Only plugins of this kind.")
 @click.option("--params", "show_params", is_flag=True,
               help="Also print each plugin's parameters: name, type, default, allowed values, meaning.")
 def command(kind: str | None, show_params: bool) -> None:
-    """List plugins: kind, name, distribution, summary.
-
-    \b
-    Examples:
-      posekit plugins
-      posekit plugins --kind pose --params
-    """
+    """List plugins: kind, name, distribution, summary (and parameters)."""
     from ..manager import plugin_table
 
     table = plugin_table()

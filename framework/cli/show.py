@@ -5,6 +5,8 @@ from pathlib import Path
 
 import click
 
+from ._common import check_out_file, dataset_option, out_option, posekit_command, removing_new_dirs, split_option
+
 
 def render_overview(dataset_dir: Path, split: str, scene: int | None, image: int | None):
     """(picture (H, W, 3) uint8, (scene_id, im_id)) for one image of a BOP split.
@@ -45,21 +47,40 @@ def render_overview(dataset_dir: Path, split: str, scene: int | None, image: int
     return viz.tile(panels, 2, labels), (scene, image)
 
 
-@click.command("show")
-@click.argument("dataset", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option("--split", default="test", show_default=True, help="split folder (test, val, train_pbr, ...)")
-@click.option("--scene", type=int, default=None, help="scene id (default: the first)")
-@click.option("--image", type=int, default=None, help="image id (default: the scene's first)")
-@click.option("--out", "out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="PNG to write (default: show_DATASET_SPLIT_SCENE_IMAGE.png here)")
+@posekit_command(
+    "show",
+    examples=[
+        "posekit show --dataset data/lmo-like                      # the test split's first image",
+        "posekit show --dataset data/lmo-like --split val --scene 1 --image 3 --out pic.png",
+    ],
+)
+@dataset_option()
+@split_option()
+@click.option("--scene", type=int, default=None, metavar="ID", show_default="the split's first",
+              help="Scene id.")
+@click.option("--image", type=int, default=None, metavar="ID", show_default="the scene's first", help="Image id.")
+@out_option(help="PNG file to write the picture to.", default=None)
 def command(dataset: Path, split: str, scene: int | None, image: int | None, out: Path | None) -> None:
-    """Write a picture of one image of DATASET: RGB, depth, visible masks and GT pose outlines."""
+    """Write a picture of one dataset image: RGB, depth, visible masks and GT pose outlines.
+
+    The default --out is show_DATASET_SPLIT_SCENE_IMAGE.png in the current folder.
+    """
     import cv2
 
+    from ..errors import PosekitError
+
+    if out is not None:
+        check_out_file(out, "picture")
+        if out.suffix.lower() != ".png":
+            raise PosekitError(f"--out {out}: give a .png file name")
     picture, (scene, image) = render_overview(dataset, split, scene, image)
     if out is None:
         out = Path(f"show_{dataset.resolve().name}_{split}_{scene:06d}_{image:06d}.png")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), picture[:, :, ::-1]):
-        raise click.ClickException(f"{out}: cannot write the picture (is the extension .png?)")
+        check_out_file(out, "picture")
+    with removing_new_dirs(out):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        ok, data = cv2.imencode(".png", picture[:, :, ::-1])
+        if not ok:
+            raise PosekitError(f"{out}: cannot encode the picture as PNG")
+        out.write_bytes(data.tobytes())
     click.echo(str(out))

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from ._common import check_out_file, dataset_option, posekit_command, progress, quiet_option
+
 
 def _models_folder(path: Path) -> Path:
     """A models/ folder itself, or the models/ of a dataset root."""
@@ -36,42 +38,51 @@ def _given(folder: Path) -> tuple[str, dict[int, dict]]:
     return "", {}
 
 
-@click.command("symmetries")
-@click.option("--models", "models_dir", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
-              help="BOP models/ folder (or a dataset root).")
-@click.option("--tolerance", type=float, default=0.01, show_default=True,
-              help="accepted surface distance after the rotation, times the diameter")
-@click.option("--samples", type=int, default=2000, show_default=True, help="surface samples tested per mesh")
-@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="also write them in models_info form (e.g. as models/models_symmetries_geometric.json); "
-                   "'-' prints the JSON")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def command(models_dir: Path, tolerance: float, samples: int, json_out: Path | None, quiet: bool) -> None:
+@posekit_command(
+    "symmetries",
+    examples=[
+        "posekit symmetries --dataset data/ycbv-like",
+        "posekit symmetries --models ~/bop/ycbv/models --json -        # a bare models/ folder",
+        "posekit symmetries --dataset data/ycbv-like --json data/ycbv-like/models/models_symmetries_geometric.json",
+    ],
+)
+@dataset_option(required=False, help="BOP dataset folder: the meshes of its models/.")
+@click.option("--models", "models_dir", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              metavar="DIR", help="Instead of --dataset: a bare BOP models/ folder (obj_NNNNNN.ply, models_info.json).")
+@click.option("--tolerance", type=float, default=0.01,
+              help="Accepted surface distance after the rotation, times the diameter.")
+@click.option("--samples", type=click.IntRange(min=10), default=2000, metavar="N", help="Surface samples tested per mesh.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None, metavar="FILE",
+              help="JSON file to also write them to, in models_info form (e.g. "
+                   "models/models_symmetries_geometric.json); '-' prints the JSON.")
+@quiet_option()
+def command(dataset: Path | None, models_dir: Path | None, tolerance: float, samples: int, json_out: Path | None,
+            quiet: bool) -> None:
     """Find each mesh's rotational symmetries from its shape alone and print them per object.
 
-    \b
-    posekit symmetries --models data/ycbv-like
-    posekit symmetries --models data/ycbv-like/models --json -
     The 'declared' column compares with models_symmetries_geometric.json
     (or models_info.json) when the folder has one.
     """
-    from tqdm import tqdm
-
     from ..datasets.bop import load_json
     from ..datasets.ply import read_mesh
+    from ..results import atomic_write_text
     from ..errors import PosekitError
     from ..symmetry_detect import find_symmetries, mesh_diameter, same_symmetries
 
+    if (dataset is None) == (models_dir is None):
+        raise PosekitError("give exactly one of --dataset DIR or --models DIR")
     if not 0 < tolerance < 1:
         raise PosekitError(f"--tolerance {tolerance}: give a fraction of the diameter in (0, 1), e.g. 0.01")
-    folder = _models_folder(models_dir)
+    if json_out is not None and str(json_out) != "-":
+        check_out_file(json_out, "JSON file")
+    folder = dataset / "models" if dataset is not None else _models_folder(models_dir)
     files = _mesh_files(folder)
     info = {int(k): v for k, v in load_json(folder / "models_info.json").items()} \
         if (folder / "models_info.json").is_file() else {}
     source, given = _given(folder)
     found: dict[int, dict] = {}
     rows = []
-    for obj_id, path in tqdm(files.items(), desc="symmetries", unit="obj", disable=quiet):
+    for obj_id, path in progress(files.items(), quiet=quiet, desc="symmetries", unit="obj"):
         mesh = read_mesh(path)
         diameter = float(info.get(obj_id, {}).get("diameter") or mesh_diameter(mesh.vertices))
         result = find_symmetries(mesh.vertices, mesh.faces, diameter=diameter, tolerance=tolerance,
@@ -91,5 +102,5 @@ def command(models_dir: Path, tolerance: float, samples: int, json_out: Path | N
         if str(json_out) == "-":
             click.echo(text)
         else:
-            json_out.write_text(text + "\n", encoding="utf-8")
+            atomic_write_text(json_out, text + "\n")
             click.echo(f"wrote {json_out}", err=True)

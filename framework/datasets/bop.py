@@ -231,9 +231,13 @@ class BopSplit:
         return out
 
     def target_keys(self) -> list[tuple[int, int]]:
-        """The images that have targets, in file order."""
-        wanted = {(t.scene_id, t.im_id) for t in self.targets()}
-        return [k for k in self.image_keys() if k in wanted]
+        """The images that have targets, in file order (scene, then image).
+
+        Every target image is there, also one that its scene_camera.json lacks (or
+        whose scene folder is missing): reading it fails with a DatasetError that
+        says so, and a run reports it as skipped instead of never seeing it.
+        """
+        return sorted({(t.scene_id, t.im_id) for t in self.targets()})
 
     def _image_size(self, scene_id: int, im_id: int) -> tuple[int, int]:
         cam = self.dataset.default_camera
@@ -250,6 +254,9 @@ class BopSplit:
     def camera(self, scene_id: int, im_id: int) -> tuple[CameraIntrinsics, float]:
         """Intrinsics and depth_scale (mm per depth unit) of one image."""
         scene = self._scene(scene_id)
+        if int(im_id) not in scene.camera_json:
+            raise DatasetError(f"{scene.path / 'scene_camera.json'}: no camera entry: image {im_id} is not in "
+                               "scene_camera.json")
         try:
             entry = scene.camera_json[int(im_id)]
             K = entry["cam_K"]
@@ -373,7 +380,13 @@ class BopDataset:
 
     @functools.cached_property
     def models_info(self) -> dict[int, dict[str, Any]]:
-        path = self.root / "models" / "models_info.json"
+        """models/models_info.json: diameter and symmetries per obj_id."""
+        return self._models_info("models")
+
+    @functools.cache
+    def _models_info(self, folder: str) -> dict[int, dict[str, Any]]:
+        """``folder``/models_info.json, read and checked once."""
+        path = self.root / folder / "models_info.json"
         info = _int_keyed(path, load_json(path), "object")
         for obj_id, entry in info.items():
             if not isinstance(entry, dict):
@@ -404,24 +417,28 @@ class BopDataset:
             raise DatasetError(f"{files[0]}: needs fx, fy, cx, cy, width, height ({exc})") from None
 
     def _load_models(self, folder: str) -> dict[int, ObjectModel]:
+        """The meshes of ``folder``, with diameters and symmetries from its own models_info.json
+        when it has one (models_eval/ does in BOP: the evaluation uses it), else models/'s."""
         from .ply import read_mesh
 
         models = {}
         geo = self.geometric_symmetry_info
-        for obj_id, info in self.models_info.items():
+        info_folder = folder if (self.root / folder / "models_info.json").is_file() else "models"
+        info_path = self.root / info_folder / "models_info.json"
+        for obj_id, info in self._models_info(info_folder).items():
             path = self.root / folder / f"obj_{obj_id:06d}.ply"
             mesh = read_mesh(path)
             if "diameter" not in info:
-                raise DatasetError(f"{self.root / 'models' / 'models_info.json'}: object {obj_id} has no diameter")
+                raise DatasetError(f"{info_path}: object {obj_id} has no diameter")
             try:
                 syms = symmetry_transforms(info, BOP_EVAL_STEP)
                 geo_syms = symmetry_transforms(geo[obj_id], GEOMETRIC_STEP) if geo and obj_id in geo else None
             except _ENTRY_ERRORS as exc:
-                raise DatasetError(f"{self.root / 'models'}: bad symmetries of object {obj_id}: {exc}") from None
+                raise DatasetError(f"{info_path}: bad symmetries of object {obj_id}: {exc}") from None
             try:
                 models[obj_id] = ObjectModel(obj_id, mesh, float(info["diameter"]), syms, geo_syms)
             except _ENTRY_ERRORS as exc:
-                raise DatasetError(f"{self.root / 'models' / 'models_info.json'}: object {obj_id}: {exc}") from None
+                raise DatasetError(f"{info_path}: object {obj_id}: {exc}") from None
         return models
 
     @functools.cache

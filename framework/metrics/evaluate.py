@@ -32,7 +32,8 @@ from .pose_errors import mspd_matrix, mssd_matrix
 from .recall import MSPD_THRESHOLDS, MSSD_THRESHOLDS, VSD_TAUS, RecallCounter
 from .vsd import VsdRenderer, vsd_delta
 
-__all__ = ["EvalResult", "evaluate", "evaluate_rows", "core_average", "MIN_VISIB_FRACT", "time_per_image"]
+__all__ = ["EvalResult", "evaluate", "evaluate_rows", "core_average", "MIN_VISIB_FRACT", "time_per_image",
+           "ResultsCheck", "check_results"]
 
 #: GT instances less visible than this are not targets (BOP's visib_gt_min).
 MIN_VISIB_FRACT = 0.1
@@ -74,6 +75,80 @@ def time_per_image(rows: Sequence[ResultRow]) -> float:
             return -1.0
         times.setdefault(row.key, row.time)
     return float(np.mean(list(times.values()))) if times else -1.0
+
+
+def _ids(counts: Mapping[int, int]) -> str:
+    shown = ", ".join(f"{k} ({n} row{'s' if n != 1 else ''})" for k, n in sorted(counts.items())[:5])
+    return shown + (", ..." if len(counts) > 5 else "")
+
+
+@dataclass(frozen=True)
+class ResultsCheck:
+    """What a results file covers of a split's targets, and what of it the evaluation ignores.
+
+    Attributes:
+        n_rows: rows in the file.
+        unknown_objects: obj_id -> rows, for ids that are no object of the dataset.
+        unknown_scenes: scene_id -> rows, for scenes the split does not have.
+        rows_not_targets: rows of images of the split's scenes that are not target images.
+        images_with_results: target images (of those evaluated) that have at least one row.
+        images: target images evaluated (all, or the first ``--limit``).
+    """
+
+    n_rows: int
+    unknown_objects: dict[int, int]
+    unknown_scenes: dict[int, int]
+    rows_not_targets: int
+    images_with_results: int
+    images: int
+
+    def errors(self) -> list[str]:
+        """Problems that make the scores meaningless: no rows, another dataset's objects or scenes."""
+        out = []
+        if self.n_rows == 0:
+            out.append("no result rows: nothing to evaluate (an empty file would score AR 0)")
+        if self.unknown_objects:
+            out.append(f"rows name objects the dataset does not have: obj_id {_ids(self.unknown_objects)}; "
+                       "results of another dataset?")
+        if self.unknown_scenes:
+            out.append(f"rows name scenes the split does not have: scene_id {_ids(self.unknown_scenes)}; "
+                       "results of another dataset or split?")
+        return out
+
+    def warnings(self) -> list[str]:
+        """What the scores depend on that the user may not expect."""
+        out = []
+        if self.rows_not_targets:
+            out.append(f"{self.rows_not_targets} row{'s' if self.rows_not_targets != 1 else ''} of images that are "
+                       "not test targets are ignored (they do not count in the time per image either)")
+        missing = self.images - self.images_with_results
+        if self.n_rows and missing > 0:
+            out.append(f"the results cover {self.images_with_results} of {self.images} target images: the other "
+                       f"{missing} count as misses (--limit N scores the first N, as `posekit run --limit N` ran)")
+        return out
+
+
+def check_results(split: BopSplit, rows: Sequence[ResultRow], object_ids: Collection[int],
+                  keys: Collection[tuple[int, int]] | None = None) -> ResultsCheck:
+    """Check ``rows`` against ``split``'s target images (those of ``keys`` when given) and objects."""
+    target_keys = set(split.target_keys())
+    evaluated = target_keys if keys is None else target_keys & set(keys)
+    scenes = set(split.scene_ids)
+    objects = set(object_ids)
+    unknown_objects: dict[int, int] = {}
+    unknown_scenes: dict[int, int] = {}
+    not_targets = 0
+    covered = set()
+    for row in rows:
+        if row.obj_id not in objects:
+            unknown_objects[row.obj_id] = unknown_objects.get(row.obj_id, 0) + 1
+        if row.scene_id not in scenes:
+            unknown_scenes[row.scene_id] = unknown_scenes.get(row.scene_id, 0) + 1
+        elif row.key not in target_keys:
+            not_targets += 1
+        elif row.key in evaluated:
+            covered.add(row.key)
+    return ResultsCheck(len(rows), unknown_objects, unknown_scenes, not_targets, len(covered), len(evaluated))
 
 
 def _visible(inst: GtInstance) -> bool:
@@ -203,11 +278,14 @@ def evaluate(dataset: BopDataset, split: str, rows: Sequence[ResultRow], *, prog
     """BOP 19 scores of ``rows`` on ``dataset``'s ``split`` (uses ``dataset.models_eval()``).
 
     ``keys`` evaluates only those (scene_id, im_id) images (e.g. a run with ``--limit``).
+    The time per image is the mean over the evaluated target images that have rows:
+    rows of other images (not targets, or left out by ``keys``) do not change it.
 
     Raises:
         DatasetError: the split has no targets (no GT), or a target object has no model.
     """
     sp = dataset.split(split)
+    evaluated = set(sp.target_keys()) if keys is None else set(sp.target_keys()) & set(keys)
     counter, n_est = evaluate_rows(sp, rows, dataset.models_eval(), delta=vsd_delta(dataset.name), progress=progress,
                                    keys=keys)
     if counter.n_targets == 0:
@@ -221,7 +299,7 @@ def evaluate(dataset: BopDataset, split: str, rows: Sequence[ResultRow], *, prog
     return EvalResult(
         ar=float(np.mean([ars["vsd"], ars["mssd"], ars["mspd"]])),
         ar_vsd=ars["vsd"], ar_mssd=ars["mssd"], ar_mspd=ars["mspd"],
-        time_per_image=time_per_image(rows),
+        time_per_image=time_per_image([r for r in rows if r.key in evaluated]),
         n_targets=counter.n_targets, n_estimates=n_est, per_object=per_object,
     )
 

@@ -74,18 +74,26 @@ class PrecomputedDetector(Detector):
     def detect(self, frame: Frame) -> list[Detection]:
         """The file's detections of ``frame``'s image (empty if it has none), masks at the frame's size.
 
-        Raises:
-            DatasetError: a mask of another size than the frame, or one that does not decode.
+        A detection whose mask has another size than the frame, or whose RLE does
+        not decode, is left out and listed in :attr:`dropped` as (reason, message)
+        naming the file and entry; the image's other detections are kept.
         """
         if self._records is None:
             self._load(self.resolve_path())
         size = (frame.camera.height, frame.camera.width)
+        #: (reason, message) per detection of the last frame that was left out (the pipeline counts them).
+        self.dropped: list[tuple[str, str]] = []
         out = []
         for rec in self._records.get(frame.key, []):
             if rec.score < float(self.params["min_score"]):
                 continue
             if tuple(rec.size) != size:
-                raise DatasetError(f"{rec.source}: mask is {rec.size[1]}x{rec.size[0]}, but image "
-                                   f"{frame.key} is {size[1]}x{size[0]}: detections of another dataset?")
-            out.append(rec.decode())
+                self.dropped.append(("mask of wrong size", f"{rec.source} (obj_id {rec.obj_id}): mask is "
+                                     f"{rec.size[1]}x{rec.size[0]}, but image {frame.key} is {size[1]}x{size[0]}: "
+                                     "detections of another dataset?"))
+                continue
+            try:
+                out.append(rec.decode())
+            except DatasetError as exc:
+                self.dropped.append(("bad segmentation", f"{exc} (obj_id {rec.obj_id})"))
         return out

@@ -20,7 +20,7 @@ def run(argv):
 
 def test_synth_writes_a_dataset_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "tless-like"
-    argv = ["synth", "--profile", "tless-like", "--out", str(out), "--sizes", "train_pbr=0x1,val=0x1,test=1x1",
+    argv = ["synth", "--profile", "tless-like", "--out-dir", str(out), "--sizes", "train_pbr=0x1,val=0x1,test=1x1",
             "--width", "160", "--height", "120", "--seed", "4"]
     assert run(argv) == 0
     assert "test 1 images" in capsys.readouterr().out
@@ -33,9 +33,9 @@ def test_synth_writes_a_dataset_and_refuses_to_overwrite(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["synth", "--out", "x"], "exactly one of --profile"),
-    (["synth", "--profile", "tless-like", "--out", "x", "--sizes", "test=abc"], "SPLIT=SCENESxIMAGES"),
-    (["synth", "--profile", "tless-like", "--out", "x", "--sizes", "bogus=1x1"], "unknown split 'bogus'"),
+    (["synth", "--out-dir", "x"], "exactly one of --profile"),
+    (["synth", "--profile", "tless-like", "--out-dir", "x", "--sizes", "test=abc"], "SPLIT=SCENESxIMAGES"),
+    (["synth", "--profile", "tless-like", "--out-dir", "x", "--sizes", "bogus=1x1"], "unknown split 'bogus'"),
 ])
 def test_synth_argument_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -46,7 +46,7 @@ def test_synth_argument_errors(argv, message, capsys, tmp_path, monkeypatch):
 def test_show_writes_the_four_panel_picture(tiny_datasets, tmp_path, capsys):
     root = tiny_datasets("ycbv-like")
     png = tmp_path / "pic.png"
-    assert run(["show", str(root), "--split", "test", "--scene", "1", "--image", "1", "--out", str(png)]) == 0
+    assert run(["show", "--dataset", str(root), "--split", "test", "--scene", "1", "--image", "1", "--out", str(png)]) == 0
     assert capsys.readouterr().out.strip() == str(png)
     img = cv2.imread(str(png))
     w, h = TINY_SIZE
@@ -54,5 +54,5 @@ def test_show_writes_the_four_panel_picture(tiny_datasets, tmp_path, capsys):
     # The top-left panel is the RGB image itself (below its label strip).
     rgb = cv2.imread(str(root / "test" / "000001" / "rgb" / "000001.png"))
     assert (img[30:h, 0:w] == rgb[30:h]).all()
-    assert run(["show", str(root), "--split", "test", "--scene", "1", "--image", "7", "--out", str(png)]) == 2
+    assert run(["show", "--dataset", str(root), "--split", "test", "--scene", "1", "--image", "7", "--out", str(png)]) == 2
     assert "has no image 7" in capsys.readouterr().err

@@ -1,0 +1,23 @@
+"""Task functions for the executor tests (a small module: spawned workers import it quickly)."""
+from __future__ import annotations
+
+import os
+
+
+def start(offset):
+    """Per-worker state: the offset and the worker's process id."""
+    return {"offset": offset, "pid": os.getpid(), "calls": 0}
+
+
+def add(state, task):
+    """``task`` = (what, value, marker): add the offset, raise, or kill the worker once (marker file)."""
+    what, value, marker = task
+    state["calls"] += 1
+    if what == "raise":
+        raise ValueError(f"bad task {value}")
+    if what == "die" and not os.path.exists(marker):
+        open(marker, "w").close()
+        os._exit(3)
+    if what == "always-die":
+        os._exit(3)
+    return value + state["offset"], state["pid"], state["calls"]
