@@ -1,11 +1,14 @@
 """``posekit compare``: the selected hybrid against the full-scene baseline (the paper's Table 2)."""
 from __future__ import annotations
 
+import shlex
+import sys
 from pathlib import Path
 
 import click
 
 from ._common import (
+    EXIT_INTERRUPTED,
     check_out_dir,
     check_out_file,
     dataset_option,
@@ -60,6 +63,7 @@ def command(dataset, split, limit, out_dir, json_out, plot_out, overlays, regist
     from ..compare import compare, plot_ar_vs_time, pose_overlays, write_json
     from ..executors import make_executor
     from ..registry import Registry
+    from ..runner import RunInterrupted
     from ._common import parse_params, registry_named, registry_path
 
     check_out_dir(out_dir, "results folder")
@@ -70,10 +74,17 @@ def command(dataset, split, limit, out_dir, json_out, plot_out, overlays, regist
     executor = make_executor(executor_name, address=address, workers=workers)
     progress = show_progress(quiet)
     with removing_new_dirs(out_dir, json_out, plot_out):
-        comp = compare(dataset, out_dir, registry=reg, split=split, limit=limit,
-                       baseline_overrides=parse_params(baseline_params, kinds=("pose",), flag="--baseline-param"),
-                       hybrid_overrides=parse_params(params), progress=progress, executor=executor, fresh=fresh,
-                       echo=lambda m: click.echo(m, err=True))
+        try:
+            comp = compare(dataset, out_dir, registry=reg, split=split, limit=limit,
+                           baseline_overrides=parse_params(baseline_params, kinds=("pose",),
+                                                           flag="--baseline-param"),
+                           hybrid_overrides=parse_params(params), progress=progress, executor=executor,
+                           fresh=fresh, echo=lambda m: click.echo(m, err=True))
+        except RunInterrupted as stop:
+            args = shlex.join(["posekit", *[a for a in sys.argv[1:] if a != "--fresh"]])
+            click.echo(f"interrupted: {stop.saved} image{'s' if stop.saved != 1 else ''} of {stop.summary.out.name} "
+                       f"saved by this run (in {stop.journal}); resume with: {args}", err=True)
+            raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
         click.echo(comp.table())
         if json_out:
             write_json(comp, json_out)
