@@ -58,3 +58,11 @@ def _isolated_caches(tmp_path_factory, monkeypatch):
     base = tmp_path_factory.getbasetemp()
     monkeypatch.setenv("POSEKIT_CACHE", str(base / "cache"))
     monkeypatch.setenv("POSEKIT_STORE", str(base / "store"))
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory):
+    """The training tests' tiny dataset (two boxes, 128 x 96 images), made once per session."""
+    from tests.training.fixtures import tiny_dataset
+
+    return tiny_dataset(tmp_path_factory.getbasetemp())

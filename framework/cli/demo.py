@@ -1,12 +1,15 @@
 """``posekit demo``: the main job on embedded synthetic data (what ``make demo`` runs).
 
 1. ``posekit synth --quick`` for each profile (LM-O-, T-LESS-, IC-BIN-, YCB-V-like);
-2. ``posekit select --quick --race 1``: race Mask R-CNN and RetinaMask per dataset (both train
-   1 epoch and are scored on validation), then train the leader on to 6 epochs;
-3. ``posekit compare``: the selected hybrid against full-scene PPF voting on the same test images;
-4. print the table and the pictures' paths.
+2. ``posekit select --quick --race 1 --keep 1``: every installed trainable detector (Mask
+   R-CNN, RetinaMask, a third party's) trains 1 epoch per dataset and is scored on
+   validation; each dataset's leader trains on to 6 epochs, and its combinations with
+   ppf-masked x {none, featurepoint} are scored by AR and time per image on the first
+   validation images;
+3. ``posekit compare``: the selected hybrid against full-scene PPF voting on the same test images,
+   and the table and the pictures' paths.
 
-Everything goes under ``--out`` (data, model store, caches, registry, results), so
+Everything goes under ``--out-dir`` (data, model store, caches, registry, results), so
 a rerun reuses what is done. No network is needed.
 """
 from __future__ import annotations
@@ -18,9 +21,9 @@ from pathlib import Path
 
 import click
 
+from ._common import out_dir_option, posekit_command, quiet_option, seed_option, show_progress
+
 PROFILES = ("lmo-like", "tless-like", "icbin-like", "ycbv-like")
-
-
 _START = time.perf_counter()
 
 
@@ -29,31 +32,40 @@ def _step(title: str) -> None:
     click.echo(f"\n== [{minutes}:{seconds:02d}] {title}", err=True)
 
 
-@click.command("demo")
-@click.option("--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False),
-              help="Folder for everything the demo writes.")
-@click.option("--profiles", default=",".join(PROFILES), show_default=True, help="Synthetic profiles to run.")
-@click.option("--images", type=int, default=2, show_default=True,
+def _csv(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+@posekit_command("demo", examples=["posekit demo", "posekit demo --out-dir /tmp/demo --profiles lmo-like --images 1"],
+                 env=["POSEKIT_STORE", "POSEKIT_CACHE", "POSEKIT_DISABLE_PLUGIN_AUTOLOAD"])
+@out_dir_option(default="demo-out", help="Folder for everything the demo writes (data, models, caches, results).")
+@click.option("--profiles", default=",".join(PROFILES), help="Synthetic profiles to run.")
+@click.option("--images", type=click.IntRange(min=1), default=2,
               help="Test images per dataset on which baseline and hybrid are compared.")
-@click.option("--detectors", default="maskrcnn,retinamask", show_default=True, help="Candidates for selection.")
-@click.option("--trainsets", default="cutpaste+pbr", show_default=True,
+@click.option("--detectors", default="", metavar="A,B,...", show_default="every installed trainable detector",
+              help="Trainable detectors raced on each dataset.")
+@click.option("--trainsets", default="cutpaste+pbr",
               help="Training sets for selection (the full experiment uses cutpaste,cutpaste+pbr).")
-@click.option("--train-images", type=int, default=150, show_default=True,
+@click.option("--train-images", type=click.IntRange(min=10), default=150,
               help="Cut-and-paste images per detector candidate (the quick setting has 300).")
-@click.option("--train-epochs", type=int, default=6, show_default=True,
+@click.option("--train-epochs", type=click.IntRange(min=1), default=6,
               help="Epochs of the selected detector (the race's winner).")
-@click.option("--race", "race", type=int, default=1, show_default=True,
+@click.option("--race", "race", type=click.IntRange(min=0), default=1,
               help="Epochs every candidate trains before the choice (0: train every candidate to the end).")
-@click.option("--baseline-stride", type=int, default=10, show_default=True,
+@click.option("--val-images", type=click.IntRange(min=1), default=3,
+              help="Validation images on which each dataset's combinations are scored by AR and time.")
+@click.option("--baseline-stride", type=click.IntRange(min=1), default=10,
               help="ppf-full's reference-point stride in the demo (the full experiment uses its default, 5).")
-@click.option("--seed", type=int, default=0, show_default=True)
-def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, race, baseline_stride,
-            seed) -> None:
-    """Synthetic data -> detector selection -> hybrid vs full-scene baseline, in about 15 minutes on 2 cores."""
+@seed_option()
+@quiet_option()
+def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, race, val_images,
+            baseline_stride, seed, quiet) -> None:
+    """Synthetic data -> selection -> hybrid vs full-scene baseline, in about 15 minutes on 2 cores."""
     from ..compare import compare, plot_ar_vs_time, pose_overlays, write_json
-    from ..registry import Registry
     from ..executors import ProcessExecutor
-    from ..select import select, train_candidates
+    from ..manager import list_trainable
+    from ..registry import Registry
+    from ..selection import select
     from ..synth import generate
 
     global _START
@@ -68,36 +80,33 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
         if template.is_file():
             shutil.copyfile(template, registry_file)
     roots = []
-    names = [p.strip() for p in profiles.split(",") if p.strip()]
-    _step(f"1/4 synthetic data ({', '.join(names)}, quick size)")
+    names = _csv(profiles)
+    _step(f"1/3 synthetic data ({', '.join(names)}, quick size)")
     for name in names:
         root = out / "data" / name
         if (root / "posekit_synth.json").exists() and (root / "test_targets_bop19.json").exists():
             click.echo(f"{name}: already generated, reusing {root}", err=True)
         else:
-            generate(name, root, seed=seed, quick=True, progress=True, workers=2)
+            generate(name, root, seed=seed, quick=True, progress=show_progress(quiet), workers=2)
         roots.append(root)
-    overrides = {k: v for k, v in (("images", train_images), ("epochs", train_epochs)) if v is not None}
-    dets = [d for d in detectors.split(",") if d]
-    tsets = [t for t in trainsets.split(",") if t]
+    dets = _csv(detectors) or [r.name for r in list_trainable()]
+    tsets = _csv(trainsets)
     race_epochs = race if race and race < train_epochs else None
-    how = (f"race: all train {race_epochs} epoch{'s' if race_epochs != 1 else ''}, each dataset's leader on to {train_epochs}" if race_epochs
-           else f"{train_epochs} epochs each")
-    _step(f"2/4 detector training ({len(dets) * len(tsets) * len(roots)} candidates, 2 at a time, quick setting; "
-          f"{how})")
-    train_candidates(roots, detectors=dets, trainsets=tsets, setting="quick", jobs=2,
-                     train_overrides=overrides or None, echo=lambda m: click.echo(m, err=True),
-                     race_epochs=race_epochs)
-    _step("3/4 detector selection (mask mAP@0.5 on each dataset's val split)")
-    for root in roots:
-        result = select(root, registry_file, detectors=dets, trainsets=tsets, setting="quick", progress=True,
-                        echo=lambda m: click.echo(m, err=True), train_overrides=overrides or None,
-                        race_epochs=race_epochs)
+    how = (f"race: all train {race_epochs} epoch{'s' if race_epochs != 1 else ''}, each dataset's leader on to "
+           f"{train_epochs}" if race_epochs else f"{train_epochs} epochs each")
+    _step(f"2/3 selection: {', '.join(dets)} x {', '.join(tsets)} on {len(roots)} datasets, 2 at a time, quick "
+          f"setting ({how}); the leader's ppf-masked x none/featurepoint scored on {val_images} val images")
+    selections = select(roots, registry_file, detectors=dets, trainsets=tsets, poses=["ppf-masked"],
+                        verifiers=["none", "featurepoint"], setting="quick",
+                        train_overrides={"images": train_images, "epochs": train_epochs}, keep=1,
+                        race_epochs=race_epochs, val_images=val_images, executor=ProcessExecutor(workers=2),
+                        work_dir=out / "results" / "select", quiet=quiet, echo=lambda m: click.echo(m, err=True))
+    for result in selections:
         for line in result.lines():
             click.echo(line, err=True)
-    _step(f"4/4 hybrid vs full-scene baseline on the first {images} test images of each dataset")
+    _step(f"3/3 hybrid vs full-scene baseline on the first {images} test images of each dataset")
     comp = compare(roots, out / "results", registry=Registry.load(registry_file), limit=images,
-                   baseline_overrides={"pose": {"ref_stride": baseline_stride}}, progress=True,
+                   baseline_overrides={"pose": {"ref_stride": baseline_stride}}, progress=show_progress(quiet),
                    executor=ProcessExecutor(workers=2))
     json_path = out / "comparison.json"
     write_json(comp, json_path)
@@ -112,7 +121,7 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
         click.echo(f"overlay:  {path}")
     click.echo(
         "\nThe full-size experiment (larger data, full training, all candidates, the baseline's own defaults):\n"
-        "  posekit synth --profile lmo-like --out data/lmo-like          # and the other profiles\n"
-        "  posekit select --dataset data/lmo-like                        # maskrcnn, retinamask x cutpaste, cutpaste+pbr\n"
+        "  posekit synth --profile lmo-like --out-dir data/lmo-like        # and the other profiles\n"
+        "  posekit select --dataset data/lmo-like --max-time 1.0          # every trainable detector x training set\n"
         "  posekit compare --dataset data/lmo-like [--dataset ...] --json cmp.json --plot cmp.png"
     )

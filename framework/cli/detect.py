@@ -69,7 +69,8 @@ def command(dataset: Path, split: str, detector: str, model_dir: Path | None, tr
         if value is None:
             continue
         if key not in record.defaults:
-            raise click.UsageError(f"detector {detector!r} has no parameter {key!r} (given as --{key.replace('_', '-')})")
+            flag = "--" + key.replace("_", "-")
+            raise click.UsageError(f"detector {detector!r} has no parameter {key!r} (given as {flag})")
         options[key] = value
     plugin = get_plugin("detector", detector, **options)
     plugin.setup(bop_split)

@@ -1,51 +1,88 @@
-"""``posekit select``: choose the detector and training set per dataset; write registry.toml."""
+"""``posekit select``: choose a detector x pose x verifier per dataset on validation; write registry.toml."""
 from __future__ import annotations
 
 import click
 
+from ._common import (dataset_option, device_option, executor_options, param_option, parse_params, posekit_command,
+                      quiet_option, registry_option, registry_path, store_option)
 
-def _csv(value: str) -> list[str]:
-    return [v.strip() for v in value.split(",") if v.strip()]
+_EXAMPLES = [
+    "posekit select --dataset data/lmo-like --quick",
+    "posekit select --dataset data/lmo-like --poses ppf-masked --verifiers none,featurepoint --max-time 1.0",
+    "posekit select --dataset data/lmo-like --dataset data/ycbv-like --quick --race 1 --keep 1 "
+    "--executor processes --workers 2",
+    "posekit select --dataset data/lmo --detectors maskrcnn,precomputed "
+    "--param detector.path=dets/{dataset}_{split}.json",
+]
 
 
-@click.command("select")
-@click.option("--dataset", "datasets", multiple=True, required=True, type=click.Path(file_okay=False),
-              help="BOP dataset folder (repeatable).")
-@click.option("--detectors", default="maskrcnn,retinamask", show_default=True, help="Candidate detectors.")
-@click.option("--trainsets", default="cutpaste,cutpaste+pbr", show_default=True, help="Candidate training sets.")
+def _csv(value: str | None) -> list[str] | None:
+    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
+
+
+@posekit_command("select", examples=_EXAMPLES,
+                 env=["POSEKIT_REGISTRY", "POSEKIT_STORE", "POSEKIT_CACHE", "POSEKIT_DISABLE_PLUGIN_AUTOLOAD"])
+@dataset_option(multiple=True)
+@click.option("--detectors", default=None, metavar="A,B,...",
+              show_default="every trainable detector, and every other one that can run on the dataset",
+              help="Candidate detector plugins (trainable ones are trained per training set).")
+@click.option("--trainsets", default="cutpaste,cutpaste+pbr", metavar="A,B",
+              help="Training sets of the trainable detectors.")
+@click.option("--poses", default="ppf-masked", metavar="A,B,...", help="Candidate pose plugins.")
+@click.option("--verifiers", default="none,featurepoint", metavar="A,B,...", help="Candidate verifiers.")
+@param_option(kinds=("detector", "pose", "verifier", "train"),
+              help="A parameter of every candidate plugin of KIND that has KEY (e.g. detector.score_threshold=0.1, "
+                   "detector.path=dets/{dataset}_{split}.json), or train.KEY=VALUE, a training setting (repeatable).")
 @click.option("--quick", is_flag=True, help="Quick training (minutes on a CPU) instead of the full setting.")
-@click.option("--by", type=click.Choice(["map", "ar"]), default="map", show_default=True,
-              help="Score candidates by mask mAP@0.5, or by the AR of the whole combination, on validation.")
-@click.option("--registry", default=None, help="registry.toml to update (default ./registry.toml).")
-@click.option("--retrain", is_flag=True, help="Train even when the model store has the candidate.")
-@click.option("--store", default=None, help="Model store folder (default $POSEKIT_STORE or ~/.cache/posekit/models).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
-@click.option("--images", type=int, default=None, help="Override the number of cut-and-paste training images.")
-@click.option("--epochs", type=int, default=None, help="Override the number of training epochs.")
-@click.option("--jobs", type=int, default=1, show_default=True,
-              help="Train this many candidates side by side, one process and one CPU thread each "
-                   "(on a small machine 2 one-thread trainings beat one with 2 threads).")
-@click.option("--race", "race", type=int, default=None, metavar="EPOCHS",
-              help="Race the candidates: all train EPOCHS epochs and are scored on validation, then only each "
-                   "dataset's leader trains to the end (saves most of the losers' training time).")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
-def command(datasets, detectors, trainsets, quick, by, registry, retrain, store, device, images, epochs,
-            jobs, race, quiet) -> None:
-    """Train (or reuse) every detector x training set, score on validation, write the best to registry.toml."""
-    from ..select import select, train_candidates
-    from ._common import registry_path
+@click.option("--keep", type=click.IntRange(min=1), default=2, metavar="N",
+              help="Detectors, by validation mask mAP@0.5, whose combinations are scored by AR.")
+@click.option("--max-time", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",
+              show_default="no limit", help="Choose the best AR among the combinations under S seconds per image.")
+@click.option("--val-images", type=click.IntRange(min=1), default=None, metavar="N", show_default="all",
+              help="Score the combinations on the first N validation images.")
+@click.option("--race", "race", type=click.IntRange(min=1), default=None, metavar="EPOCHS",
+              help="Race the trainable candidates: all train EPOCHS epochs and are scored on validation, only the "
+                   "--keep best train on to the end (saves most of the others' training time).")
+@click.option("--images", type=click.IntRange(min=10), default=None, metavar="N", show_default="the setting's",
+              help="Cut-and-paste training images per candidate.")
+@click.option("--epochs", type=click.IntRange(min=1), default=None, metavar="N", show_default="the setting's",
+              help="Training epochs per candidate.")
+@registry_option(help="registry.toml to update (created when missing; pinned entries are left alone).")
+@click.option("--retrain", is_flag=True, help="Train every candidate again, even when the model store has it.")
+@store_option()
+@device_option(help="Torch device of the training (with --executor ray, one GPU per task on cuda).")
+@executor_options
+@click.option("--work-dir", default="results/select", show_default=True, metavar="DIR",
+              type=click.Path(file_okay=False), help="Folder for each combination's validation results CSV.")
+@quiet_option()
+def command(dataset, detectors, trainsets, poses, verifiers, params, quick, keep, max_time, val_images, race, images,
+            epochs, registry, retrain, store, device, executor_name, address, workers, work_dir, quiet) -> None:
+    """Train and score candidates on validation; write the best combination per dataset to registry.toml.
 
-    overrides = {k: v for k, v in (("images", images), ("epochs", epochs)) if v is not None}
-    setting = "quick" if quick else "full"
-    if jobs > 1:
-        train_candidates(datasets, detectors=_csv(detectors), trainsets=_csv(trainsets), setting=setting, jobs=jobs,
-                         retrain=retrain, store=store, device=device, train_overrides=overrides,
-                         progress=not quiet, echo=lambda m: click.echo(m, err=True), race_epochs=race)
-        retrain = False
-    for root in datasets:
-        result = select(root, registry_path(registry), detectors=_csv(detectors), trainsets=_csv(trainsets),
-                        setting=setting, by=by, retrain=retrain, store=store, device=device,
-                        progress=not quiet, echo=lambda m: click.echo(m, err=True), train_overrides=overrides,
-                        race_epochs=race)
+    Every trainable detector x training set is trained (or taken from the model
+    store), the other installed detectors that can run on the dataset are added,
+    all are scored by mask mAP@0.5 on the validation split and pruned to the
+    --keep best; each survivor's combinations with --poses x --verifiers are
+    scored by AR and time per image on validation, and the best (under
+    --max-time) goes to registry.toml with every combination's scores. One task
+    per candidate runs on --executor (processes: one CPU thread each).
+    """
+    from ..executors import make_executor
+    from ..selection import select
+    from ..training.config import parse_train_params
+    from ._common import check_out_file
+
+    reg = registry_path(registry)
+    check_out_file(reg, "registry")
+    given = parse_params(params, kinds=("detector", "pose", "verifier", "train"))
+    overrides = parse_train_params(given.pop("train"))
+    overrides.update({k: v for k, v in (("images", images), ("epochs", epochs)) if v is not None})
+    executor = make_executor(executor_name, address=address, workers=workers)
+    results = select(dataset, reg, detectors=_csv(detectors), trainsets=_csv(trainsets), poses=_csv(poses),
+                     verifiers=_csv(verifiers), params=given, setting="quick" if quick else "full",
+                     train_overrides=overrides, keep=keep, max_time=max_time, race_epochs=race, val_images=val_images,
+                     retrain=retrain, store=store, device=device, executor=executor, work_dir=work_dir, quiet=quiet,
+                     echo=lambda m: click.echo(m, err=True))
+    for result in results:
         for line in result.lines():
             click.echo(line)

@@ -1,12 +1,17 @@
-"""Training, export and storage of posekit's learned detectors.
+"""What every trainable detector shares: training data, the training loop, export, runtimes, the model store.
 
-``posekit.training`` holds what the ``maskrcnn`` and ``retinamask`` detector
-plugins need beyond inference: the cut-and-paste training data
-(:mod:`~posekit.training.cutpaste`), the model definitions
-(:mod:`~posekit.training.models`), the training loop
-(:mod:`~posekit.training.train`), ONNX export and the two runtimes
-(:mod:`~posekit.training.export`, :mod:`~posekit.training.runtime`), and the
-model store (:mod:`~posekit.training.store`).
+An architecture (Mask R-CNN, RetinaMask, a third party's) lives in its detector
+plugin's package and is known here only through the
+:class:`~posekit.hookspecs.Trainable` capability on its record
+(:func:`posekit.manager.list_trainable`): :mod:`~posekit.training.models` builds
+it from a :class:`~posekit.training.models.ModelSpec`. Shared here: the
+cut-and-paste training data (:mod:`~posekit.training.cutpaste`,
+:mod:`~posekit.training.data`, :mod:`~posekit.training.augment`), the backbones
+(:mod:`~posekit.training.backbones`), FPN levels and anchors
+(:mod:`~posekit.training.anchors`), the settings (:mod:`~posekit.training.config`),
+the training loop (:mod:`~posekit.training.train`), ONNX export and the two
+runtimes (:mod:`~posekit.training.export`, :mod:`~posekit.training.runtime`),
+and the model store (:mod:`~posekit.training.store`).
 
 Importing this package is light; torch loads with the modules that need it.
 """

@@ -161,14 +161,15 @@ class TrainConfig:
         if setting == "quick":
             # A few hundred steps from scratch: AdamW reaches about twice the mAP of SGD there
             # (measured on lmo-like: 0.33 vs 0.15 after 900 images), batches of 2 give more steps.
-            base = cls(detector, trainset, "quick", backbone="tiny", input_size=(320, 240), images=300,
+            base = cls(detector, trainset, "quick", backbone=_default_backbone(detector, "tiny"),
+                       input_size=(320, 240), images=300,
                        epochs=3, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, norm="bn", warmup_iters=50,
                        fpn_channels=64, light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300,
                        rpn_post_nms_test=300, crops_per_object=60, pbr_images=300, scene_backgrounds=60,
                        distractors=16, device=device)
         elif setting == "full":
             backbone = "resnet50" if device.startswith("cuda") else "resnet18"
-            base = cls(detector, trainset, "full", backbone=backbone, device=device)
+            base = cls(detector, trainset, "full", backbone=_default_backbone(detector, backbone), device=device)
         else:
             raise TrainingError(f"unknown training setting {setting!r}; use quick or full")
         overrides = {k: v for k, v in overrides.items() if v is not None}
@@ -192,9 +193,6 @@ class TrainConfig:
 
     def digest(self) -> str:
         """A short hash of the settings that change the result (not device or threads)."""
-        own = _trainable(detector)
-        if own is not None and own.backbones:  # an architecture that brings its own backbones
-            base = replace(base, backbone=own.backbones[0])
         data = {k: v for k, v in self.to_dict().items() if k not in ("device", "threads")}
         return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -216,16 +214,6 @@ class TrainConfig:
         return checkpoint_norm(self.weights) or "frozen_bn"
 
 
-def lr_at(it: int, total: int, config: TrainConfig) -> float:
-    """Learning rate at step ``it`` of ``total``: linear warmup from lr / 100, then cosine decay to lr / 100.
-
-    The warmup lasts ``config.warmup_iters`` steps, at most a quarter of the run.
-    """
-    warm = min(config.warmup_iters, max(total // 4, 1))
-    if it < warm:
-        return config.lr * (0.01 + 0.99 * it / warm)
-    frac = (it - warm) / max(total - warm, 1)
-    return config.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 #: Fields a ``--param train.KEY=VALUE`` cannot set (they have options and meanings of their own).
 _NOT_PARAMS = ("detector", "trainset", "setting")
 
@@ -285,9 +273,25 @@ def _trainable(detector: str):
     return next((r.trainable for r in list_trainable() if r.name == detector), None)
 
 
+def _default_backbone(detector: str, preset: str) -> str:
+    """The preset's backbone, or the first of the architecture's own when it brings its own backbones."""
+    own = _trainable(detector)
+    return own.backbones[0] if own is not None and own.backbones else preset
+
+
 def _trainable_names() -> list[str]:
     from ..manager import list_trainable
 
     return [r.name for r in list_trainable()]
 
 
+def lr_at(it: int, total: int, config: TrainConfig) -> float:
+    """Learning rate at step ``it`` of ``total``: linear warmup from lr / 100, then cosine decay to lr / 100.
+
+    The warmup lasts ``config.warmup_iters`` steps, at most a quarter of the run.
+    """
+    warm = min(config.warmup_iters, max(total // 4, 1))
+    if it < warm:
+        return config.lr * (0.01 + 0.99 * it / warm)
+    frac = (it - warm) / max(total - warm, 1)
+    return config.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor, nn
 from torchvision.models.detection.image_list import ImageList
 
+from ..fileio import atomic_write
 from .models import Architecture, ModelSpec, architecture
 
 __all__ = ["InferenceGraph", "export_onnx", "OUTPUT_NAMES", "OPSET"]
@@ -56,16 +57,15 @@ class InferenceGraph(nn.Module):
 
 def export_onnx(model: nn.Module, spec: ModelSpec, path: str | Path) -> Path:
     """Export ``model``'s inference graph to ``path`` (TorchScript exporter, opset :data:`OPSET`)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     graph = InferenceGraph(model, spec).eval()
     w, h = spec.input_size
     example = torch.rand(1, spec.in_channels, h, w, generator=torch.Generator().manual_seed(0))
-    tmp = path.with_name(path.name + ".tmp")
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # tracer warnings about data-dependent shapes are expected here
-        torch.onnx.export(graph, (example,), str(tmp), dynamo=False, opset_version=OPSET,
-                          input_names=["image"], output_names=list(OUTPUT_NAMES),
-                          dynamic_axes={name: {0: "detections"} for name in OUTPUT_NAMES})
-    tmp.replace(path)
-    return path
+
+    def write(fh) -> None:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")  # tracer warnings about data-dependent shapes are expected here
+            torch.onnx.export(graph, (example,), fh, dynamo=False, opset_version=OPSET,
+                              input_names=["image"], output_names=list(OUTPUT_NAMES),
+                              dynamic_axes={name: {0: "detections"} for name in OUTPUT_NAMES})
+
+    return atomic_write(path, write, binary=True)

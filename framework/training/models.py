@@ -85,7 +85,8 @@ class ModelSpec:
         trainable = _trainable(self.detector)  # PluginError naming the trainable detectors
         allowed = trainable.backbones or tuple(BACKBONES)
         if self.backbone not in allowed:
-            raise PluginError(f"unknown backbone {self.backbone!r} for {self.detector}; use one of {', '.join(allowed)}")
+            raise PluginError(f"unknown backbone {self.backbone!r} for {self.detector}; "
+                              f"use one of {', '.join(allowed)}")
         if self.in_channels not in (1, 3):
             raise PluginError(f"in_channels must be 1 or 3, got {self.in_channels}")
         if self.norm not in ("gn", "bn", "frozen_bn"):

@@ -16,13 +16,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ..errors import PluginError
+from ..fileio import atomic_write
 
 __all__ = ["STORE_ENV", "MODEL_FILES", "store_root", "ModelStore", "StoreEntry", "load_meta", "write_meta"]
 
@@ -65,14 +65,7 @@ def load_meta(model_dir: str | os.PathLike[str]) -> dict[str, Any]:
 
 def write_meta(model_dir: str | os.PathLike[str], meta: Mapping[str, Any]) -> Path:
     """Write meta.json atomically."""
-    folder = Path(model_dir)
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".meta.", suffix=".tmp", dir=folder)
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        json.dump(dict(meta), fh, indent=2)
-        fh.write("\n")
-    os.replace(tmp, folder / META_FILE)
-    return folder / META_FILE
+    return atomic_write(Path(model_dir) / META_FILE, json.dumps(dict(meta), indent=2) + "\n")
 
 
 @dataclass(frozen=True)
@@ -168,7 +161,6 @@ class ModelStore:
             return StoreEntry(dest, meta)
         dest.mkdir(parents=True, exist_ok=True)
         for name in (WEIGHTS_FILE, ONNX_FILE, META_FILE):  # meta last: an entry is complete once it exists
-            tmp = dest / f".{name}.tmp"
-            shutil.copyfile(src / name, tmp)
-            os.replace(tmp, dest / name)
+            with open(src / name, "rb") as fh:
+                atomic_write(dest / name, lambda out, fh=fh: shutil.copyfileobj(fh, out), binary=True)
         return StoreEntry(dest, load_meta(dest))

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import datetime
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 
 from ..errors import TrainingError
+from ..fileio import atomic_write
 from ..manager import get_trainable
 from ..types import Detection, bbox_from_mask
 from .anchors import box_sizes, plan_anchors
@@ -83,9 +83,8 @@ def to_tensors(sample: Sample, class_of: dict[int, int], in_channels: int, devic
 
 def save_weights(path: Path, model: torch.nn.Module, spec: ModelSpec) -> None:
     """weights.pt: the spec and the CPU state dict (written atomically)."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"spec": spec.to_dict(), "state_dict": {k: v.cpu() for k, v in model.state_dict().items()}}, tmp)
-    os.replace(tmp, path)
+    state = {"spec": spec.to_dict(), "state_dict": {k: v.cpu() for k, v in model.state_dict().items()}}
+    atomic_write(path, lambda fh: torch.save(state, fh), binary=True)
 
 
 def load_weights(path: str | Path, device: str = "cpu") -> tuple[torch.nn.Module, ModelSpec]:
@@ -188,10 +187,9 @@ def _resume(out: Path, config: TrainConfig, model, optimizer, run: _Run, echo: C
 
 
 def _save_checkpoint(out: Path, config: TrainConfig, model, optimizer, run: _Run) -> None:
-    tmp = out / (CHECKPOINT_FILE + ".tmp")
-    torch.save({"digest": config.digest(), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "run": run.state()}, tmp)
-    os.replace(tmp, out / CHECKPOINT_FILE)
+    state = {"digest": config.digest(), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+             "run": run.state()}
+    atomic_write(out / CHECKPOINT_FILE, lambda fh: torch.save(state, fh), binary=True)
 
 
 def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainConfig, run: _Run,

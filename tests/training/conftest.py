@@ -1,14 +1,9 @@
-"""Fixtures of the training tests: the session's tiny dataset and tiny trained detectors."""
+"""Fixtures of the training tests: tiny trained detectors (the tiny dataset, ``tiny_root``, is tests/conftest.py's)."""
 from __future__ import annotations
 
 import pytest
 
-from .fixtures import tiny_dataset, trained_model
-
-
-@pytest.fixture(scope="session")
-def tiny_root(tmp_path_factory):
-    return tiny_dataset(tmp_path_factory.getbasetemp())
+from .fixtures import trained_model
 
 
 @pytest.fixture(scope="session", params=["maskrcnn", "retinamask"])

@@ -1,0 +1,60 @@
+"""Pruning by mask mAP@0.5, and the race's records.
+
+Selection prunes the detector candidates of a dataset by validation mask
+mAP@0.5 (cheap: one detection pass) before the costly combination scoring:
+the ``keep`` best go on. With ``race_epochs`` (``posekit select --race N``)
+the cut comes earlier, a successive halving with one cut: every candidate
+trains only the first N epochs of the same schedule and is scored at that
+equal budget, and only the survivors train on to the end. The losers'
+remaining epochs, most of the training time, are saved. Each raced
+candidate's score is kept in its model folder's ``race.json`` (with the
+settings' digest), so a rerun with the same settings does not race again.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .candidates import DetectorCandidate
+
+__all__ = ["RACE_FILE", "race_record", "write_race_record", "prune"]
+
+RACE_FILE = "race.json"
+
+
+def race_record(folder: Path, digest: str, epochs: int) -> dict[str, Any] | None:
+    """The candidate's race score in ``folder`` when it was raced with these settings for ``epochs``."""
+    try:
+        rec = json.loads((folder / RACE_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and rec.get("digest") == digest and rec.get("epochs") == epochs else None
+
+
+def write_race_record(folder: Path, digest: str, epochs: int, map50: float, box_map50: float,
+                      scored_on: str) -> None:
+    """Record a race score in ``folder`` (atomically)."""
+    from ..fileio import atomic_write
+
+    atomic_write(folder / RACE_FILE, json.dumps({
+        "digest": digest, "epochs": epochs, "map50": round(map50, 6), "box_map50": round(box_map50, 6),
+        "scored_on": scored_on, "date": datetime.datetime.now().isoformat(timespec="seconds")}, indent=2) + "\n")
+
+
+def prune(candidates: Sequence[DetectorCandidate], keep: int) -> list[DetectorCandidate]:
+    """The ``keep`` scored candidates of best (mask, box) mAP@0.5; the others get their ``pruned`` reason.
+
+    Ties keep the earlier candidate (the order of ``--detectors`` and ``--trainsets``).
+    """
+    scored = [c for c in candidates if not c.skipped]
+    ranked = sorted(scored, key=lambda c: c.rank_key, reverse=True)  # stable: ties keep their order
+    survivors = ranked[:keep]
+    if survivors:
+        cut = survivors[-1]
+        for c in ranked[keep:]:
+            c.pruned = (f"mask mAP@0.5 {c.map50:.3f} below the {keep} best (cut at {cut.label}: "
+                        f"{cut.map50:.3f})")
+    return survivors

@@ -1,0 +1,70 @@
+"""Pruning by mAP, the race's records, and a real race of two detectors in two worker processes."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from posekit.selection.candidates import DetectorCandidate
+from posekit.selection.race import prune, race_record, write_race_record
+
+TINY = dict(backbone="tiny", input_size=(128, 96), images=16, epochs=2, patience=5, batch_size=4, lr=0.01,
+            warmup_iters=2, fpn_channels=32, light_heads=True, box_batch=32, mask_batch=8, rpn_post_nms_train=100,
+            rpn_post_nms_test=100, crops_per_object=4, crops="train_pbr", max_objects=4, scene_backgrounds=3,
+            distractors=3, score_floor=0.0)
+
+
+def _cand(det, ts, m, b, skipped=""):
+    return DetectorCandidate("r", "d", det, ts, map50=m, box_map50=b, skipped=skipped)
+
+
+def test_prune_keeps_the_best_by_mask_then_box_map():
+    cands = [_cand("a", "x", 0.5, 0.4), _cand("b", "x", 0.7, 0.1), _cand("c", "x", 0.5, 0.6),
+             _cand("d", "x", 0.9, 0.9, skipped="no model")]
+    survivors = prune(cands, 2)
+    assert [c.detector for c in survivors] == ["b", "c"]
+    assert cands[0].pruned == "mask mAP@0.5 0.500 below the 2 best (cut at c/x: 0.500)"
+    assert not cands[1].pruned and not cands[2].pruned and not cands[3].pruned  # skipped ones are not pruned
+    assert [c.detector for c in prune(cands, 10)] == ["b", "c", "a"]
+    # Ties keep the order of the candidates.
+    assert [c.detector for c in prune([_cand("a", "x", 0.5, 0.5), _cand("b", "x", 0.5, 0.5)], 1)] == ["a"]
+
+
+def test_race_records_match_digest_and_epochs(tmp_path):
+    write_race_record(tmp_path, "abc", 1, 0.4123456789, 0.3, "val split")
+    rec = race_record(tmp_path, "abc", 1)
+    assert rec["map50"] == 0.412346 and rec["scored_on"] == "val split"
+    assert race_record(tmp_path, "abc", 2) is None and race_record(tmp_path, "other", 1) is None
+    (tmp_path / "race.json").write_text("{not json")
+    assert race_record(tmp_path, "abc", 1) is None
+
+
+@pytest.mark.slow
+def test_a_real_race_in_two_processes_finishes_only_the_leader(tiny_root, tmp_path):
+    from posekit.executors import ProcessExecutor
+    from posekit.selection import select
+
+    store, reg = tmp_path / "store", tmp_path / "registry.toml"
+    messages = []
+    (sel,) = select([tiny_root], reg, detectors=["maskrcnn", "retinamask"], trainsets=["cutpaste"],
+                    verifiers=["none"], setting="quick", train_overrides=TINY, keep=1, race_epochs=1, val_images=1,
+                    store=store, executor=ProcessExecutor(workers=2), work_dir=tmp_path / "sel", quiet=True,
+                    echo=messages.append)
+    folders = {d: store / "tiny" / d / "cutpaste" for d in ("maskrcnn", "retinamask")}
+    races = {d: json.loads((f / "race.json").read_text()) for d, f in folders.items()}
+    metas = {d: json.loads((f / "meta.json").read_text()) for d, f in folders.items()}
+    assert all(r["epochs"] == 1 and 0.0 <= r["map50"] <= 1.0 and r["scored_on"] == "val split" for r in races.values())
+    leader = max(races, key=lambda d: (races[d]["map50"], races[d]["box_map50"]))
+    loser = ({"maskrcnn", "retinamask"} - {leader}).pop()
+    assert metas[leader]["complete"] is True and metas[leader]["epochs_run"] == 2
+    assert metas[loser]["complete"] is False and metas[loser]["epochs_run"] == 1
+    assert sel.winner.candidate.detector == leader and len(sel.combos) == 1
+    cand = {c.detector: c for c in sel.detectors}
+    assert cand[loser].pruned and cand[leader].final_map50 is not None
+    assert cand[leader].map50 == pytest.approx(races[leader]["map50"], abs=1e-6)  # the race's score is kept
+    # The loser's race score, written in its worker, is its partial model scored again here.
+    from posekit.datasets import BopDataset
+    from posekit.selection.scoring import score_detector
+
+    mask, box = score_detector(BopDataset(tiny_root), "val", loser, {"model": str(folders[loser])})
+    assert (mask, box) == pytest.approx((races[loser]["map50"], races[loser]["box_map50"]), abs=1e-5)

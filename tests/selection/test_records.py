@@ -1,0 +1,54 @@
+"""The choice among scored combinations and the registry entry written."""
+from __future__ import annotations
+
+import pytest
+
+from posekit.registry import Registry
+from posekit.selection.candidates import ComboScore, DetectorCandidate
+from posekit.selection.records import Selection, candidate_records, choose, write_selection
+
+
+def _combo(det, verifier, ar, seconds, images=4):
+    cand = DetectorCandidate("r", "lmo", det, "cutpaste", map50=0.5, box_map50=0.4, scored_on="val split")
+    return ComboScore(cand, "ppf-masked", verifier, ar, ar, ar, ar, seconds, {"detector": 0.1, "pose": seconds - 0.1,
+                                                                               "verifier": 0.0}, images)
+
+
+def test_choose_best_ar_faster_on_ties_and_under_a_budget():
+    a, b, c = _combo("x", "none", 0.6, 0.8), _combo("x", "featurepoint", 0.6, 1.2), _combo("y", "none", 0.7, 2.0)
+    assert choose([a, b, c])[0] is c
+    assert choose([a, b])[0] is a  # equal AR: the faster
+    win, why = choose([a, b, c], max_time=1.0)
+    assert win is a and why.startswith("best AR on 4 validation images among the 1 of 3 combinations under 1 s")
+    win, why = choose([a, b, c], max_time=0.5)
+    assert win is a and "no combination under 0.5 s per image" in why and "the fastest" in why
+    assert choose([_combo("x", "none", 0.9, 0.1, images=0)]) == (None, "no combination could be scored on validation")
+
+
+def test_registry_entry_has_every_combination_and_the_pruned(tmp_path):
+    reg_path = tmp_path / "registry.toml"
+    reg_path.write_text("# kept\n")
+    a, b = _combo("maskrcnn", "none", 0.6, 0.8), _combo("maskrcnn", "featurepoint", 0.65, 1.2)
+    pruned = DetectorCandidate("r", "lmo", "retinamask", "cutpaste", map50=0.1, box_map50=0.1, scored_on="val split",
+                               pruned="mask mAP@0.5 0.100 below the 1 best")
+    skipped = DetectorCandidate("r", "lmo", "precomputed", skipped="no file")
+    sel = Selection("lmo", "r", [a.candidate, pruned, skipped], [a, b], b, "best AR",
+                    params={"detector": {"maskrcnn": {"score_threshold": 0.1}}, "pose": {}, "verifier": {}})
+    recs = candidate_records(sel)
+    assert [(r["detector"], r.get("verifier"), r.get("chosen")) for r in recs] == [
+        ("maskrcnn", "none", False), ("maskrcnn", "featurepoint", True), ("retinamask", None, None),
+        ("precomputed", None, None)]
+    assert recs[0]["stage_seconds"] == {"detector": 0.1, "pose": 0.7, "verifier": 0.0}
+    assert recs[2]["pruned"].startswith("mask mAP@0.5 0.100") and recs[3] == {"detector": "precomputed",
+                                                                             "skipped": "no file"}
+    registry = Registry.load(reg_path, check_plugins=False)
+    assert write_selection(registry, sel, {"setting": "quick", "max_time": None})
+    text = reg_path.read_text()
+    assert text.startswith("# kept")
+    entry = Registry.load(reg_path).entry("lmo")
+    combo = entry.combination
+    assert (combo.detector, combo.pose, combo.verifier, combo.trainset) == ("maskrcnn", "ppf-masked", "featurepoint",
+                                                                          "cutpaste")
+    assert combo.params == {"detector": {"score_threshold": 0.1}}
+    assert entry.provenance["selected_by"] == "best AR" and "max_time" not in entry.provenance
+    assert [c["time_per_image"] for c in entry.candidates[:2]] == pytest.approx([0.8, 1.2])

@@ -1,0 +1,213 @@
+"""The candidate loop with training, mAP and combination scoring faked: what is trained, pruned, chosen, written."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from posekit.errors import PosekitError
+from posekit.registry import Registry
+from posekit.selection import select
+from posekit.training.store import write_meta
+
+REG = """# my notes survive
+[defaults]
+detector = "oracle"
+pose = "ppf-masked"
+"""
+#: Final mask mAP@0.5 per (detector, trainset); a race's partial model scores 0.2 less.
+MAP = {("maskrcnn", "cutpaste"): 0.61, ("maskrcnn", "cutpaste+pbr"): 0.72,
+       ("retinamask", "cutpaste"): 0.55, ("retinamask", "cutpaste+pbr"): 0.69}
+#: (AR, seconds per image) per (detector/trainset, verifier) with ppf-masked.
+AR = {("maskrcnn/cutpaste+pbr", "none"): (0.60, 0.8), ("maskrcnn/cutpaste+pbr", "featurepoint"): (0.64, 1.4),
+      ("retinamask/cutpaste+pbr", "none"): (0.62, 1.1), ("retinamask/cutpaste+pbr", "featurepoint"): (0.66, 1.7),
+      ("maskrcnn/cutpaste", "none"): (0.50, 0.7), ("maskrcnn/cutpaste", "featurepoint"): (0.50, 0.9),
+      ("retinamask/cutpaste", "none"): (0.45, 0.9), ("retinamask/cutpaste", "featurepoint"): (0.45, 1.0),
+      ("precomputed", "none"): (0.9, 0.3), ("precomputed", "featurepoint"): (0.9, 0.4)}
+
+
+@pytest.fixture
+def fakes(monkeypatch, tmp_path):
+    """Training writes a store entry at once (honouring stop_after); scoring returns the tables above."""
+    import posekit.selection.loop as loop
+    import posekit.selection.training as jobs
+    import posekit.training as training
+
+    calls = {"train": [], "combos": []}
+
+    def train(dataset, config, out=None, store=None, save_to_store=True, progress=True, echo=print, stop_after=None,
+              resume=True):
+        folder = Path(out)
+        folder.mkdir(parents=True, exist_ok=True)
+        for name in ("weights.pt", "model.onnx"):
+            (folder / name).write_bytes(b"x")
+        write_meta(folder, {"dataset": dataset.name, "detector": config.detector, "trainset": config.trainset,
+                            "obj_ids": dataset.obj_ids, "input_size": [320, 240], "spec": {}, "setting": config.setting,
+                            "val_map50": 0.5, "complete": stop_after is None, "config": config.to_dict()})
+        calls["train"].append((config.detector, config.trainset, stop_after))
+
+    real_score = jobs.score_detector
+
+    def score(dataset, split, detector, params, limit=None):
+        if "model" not in params:  # a non-trainable detector: really scored
+            return real_score(dataset, split, detector, params, limit)
+        meta = json.loads((Path(params["model"]) / "meta.json").read_text())
+        value = MAP[(detector, meta["trainset"])] - (0.0 if meta["complete"] else 0.2)
+        return value, value - 0.01
+
+    def combos(state, job):
+        calls["combos"].append(job.label)
+        return [{"pose": p, "verifier": v, "ar": AR[(job.label, v)][0], "ar_vsd": 0.0, "ar_mssd": 0.0, "ar_mspd": 0.0,
+                 "time_per_image": AR[(job.label, v)][1], "stage_seconds": {"detector": 0.1, "pose": 0.5,
+                                                                             "verifier": AR[(job.label, v)][1] - 0.6},
+                 "images": 4, "skipped": 0, "results": f"{job.label}-{v}.csv"}
+                for p in job.poses for v in job.verifiers]
+
+    monkeypatch.setattr(training, "train_detector", train)
+    monkeypatch.setattr(jobs, "score_detector", score)
+    monkeypatch.setattr(loop, "score_combinations", combos)
+    reg = tmp_path / "registry.toml"
+    reg.write_text(REG)
+    return calls, reg, tmp_path / "store"
+
+
+def run(root, reg, store, **kwargs):
+    kwargs = {"detectors": ["maskrcnn", "retinamask"], "setting": "quick", "echo": lambda m: None, **kwargs}
+    return select([root], reg, store=store, quiet=True, **kwargs)[0]
+
+
+def test_every_combination_scored_and_the_best_ar_written(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    sel = run(tiny_lmo, reg, store)
+    assert sorted(calls["train"]) == sorted((d, t, None) for d, t in MAP)
+    # Pruned to the 2 best by mAP: maskrcnn/cutpaste+pbr (0.72) and retinamask/cutpaste+pbr (0.69).
+    assert sorted(calls["combos"]) == ["maskrcnn/cutpaste+pbr", "retinamask/cutpaste+pbr"]
+    assert sel.winner.label == "retinamask/cutpaste+pbr + ppf-masked + featurepoint" and sel.written
+    text = reg.read_text()
+    assert "# my notes survive" in text
+    entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
+    combo = entry.combination
+    assert (combo.detector, combo.trainset, combo.pose, combo.verifier) == ("retinamask", "cutpaste+pbr",
+                                                                          "ppf-masked", "featurepoint")
+    scored = {(c["detector"], c["trainset"], c["verifier"]): (c["ar"], c["time_per_image"])
+              for c in entry.candidates if "ar" in c}
+    assert scored == {("maskrcnn", "cutpaste+pbr", "none"): (0.60, 0.8),
+                      ("maskrcnn", "cutpaste+pbr", "featurepoint"): (0.64, 1.4),
+                      ("retinamask", "cutpaste+pbr", "none"): (0.62, 1.1),
+                      ("retinamask", "cutpaste+pbr", "featurepoint"): (0.66, 1.7)}
+    pruned = {(c["detector"], c["trainset"]): c["pruned"] for c in entry.candidates if "pruned" in c}
+    assert set(pruned) == {("maskrcnn", "cutpaste"), ("retinamask", "cutpaste")}
+    assert "below the 2 best" in pruned["maskrcnn", "cutpaste"]
+    assert sum(c.get("chosen", False) for c in entry.candidates) == 1
+    assert entry.provenance["selected_by"].startswith("best AR on 4 validation images")
+    assert entry.provenance["keep"] == 2 and entry.provenance["setting"] == "quick"
+
+
+def test_max_time_picks_the_best_ar_under_the_budget(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    sel = run(tiny_lmo, reg, store, max_time=1.2)
+    # Under 1.2 s: maskrcnn+none (0.60, 0.8 s) and retinamask+none (0.62, 1.1 s).
+    assert sel.winner.label == "retinamask/cutpaste+pbr + ppf-masked + none"
+    assert "2 of 4 combinations under 1.2 s" in sel.reason
+    sel = run(tiny_lmo, reg, store, max_time=0.5)
+    assert sel.winner.label == "maskrcnn/cutpaste+pbr + ppf-masked + none" and "the fastest" in sel.reason
+    entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
+    assert entry.provenance["max_time"] == 0.5
+
+
+def test_a_second_selection_reuses_the_store(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    run(tiny_lmo, reg, store)
+    again = run(tiny_lmo, reg, store, keep=1)
+    assert len(calls["train"]) == 4 and not any(c.trained for c in again.detectors)
+    assert calls["combos"][2:] == ["maskrcnn/cutpaste+pbr"]  # keep=1: only the best detector's combinations
+    assert again.winner.label == "maskrcnn/cutpaste+pbr + ppf-masked + featurepoint"
+    run(tiny_lmo, reg, store, keep=1, retrain=True)
+    assert len(calls["train"]) == 8
+
+
+def test_a_race_trains_everyone_briefly_and_only_the_survivors_to_the_end(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    sel = run(tiny_lmo, reg, store, race_epochs=1, keep=1, train_overrides={"epochs": 3})
+    assert sorted(calls["train"][:4]) == sorted((d, t, 1) for d, t in MAP)
+    assert calls["train"][4:] == [("maskrcnn", "cutpaste+pbr", None)]
+    best = next(c for c in sel.detectors if c.label == "maskrcnn/cutpaste+pbr")
+    assert best.race_epochs == 1 and best.map50 == pytest.approx(0.52) and best.final_map50 == pytest.approx(0.72)
+    entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
+    recs = {(c["detector"], c["trainset"]): c for c in entry.candidates}
+    assert {k: v["map50"] for k, v in recs.items()} == pytest.approx({k: v - 0.2 for k, v in MAP.items()})
+    assert recs["maskrcnn", "cutpaste+pbr"]["final_map50"] == pytest.approx(0.72)
+    assert entry.provenance["race_epochs"] == 1
+    for d, t in MAP:
+        race = json.loads((store / "lmo-like" / d / t / "race.json").read_text())
+        assert race["epochs"] == 1 and race["scored_on"] == "val split"
+    # Again: the race is on record and the survivor finished, so nothing trains.
+    run(tiny_lmo, reg, store, race_epochs=1, keep=1, train_overrides={"epochs": 3})
+    assert len(calls["train"]) == 5
+
+
+def test_pinned_entry_is_left_alone(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    pinned = REG + '\n[datasets.lmo-like]\ndetector = "oracle"  # mine\npose = "ppf-masked"\npinned = true\n'
+    reg.write_text(pinned)
+    sel = run(tiny_lmo, reg, store)
+    assert sel.pinned and not calls["train"] and reg.read_text() == pinned
+
+
+def test_parameters_go_to_the_candidates_that_declare_them(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    sel = run(tiny_lmo, reg, store, params={"detector": {"score_threshold": "0.2"}})
+    assert all(c.params == {"score_threshold": 0.2} for c in sel.detectors)
+    entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
+    assert entry.combination.params == {"detector": {"score_threshold": 0.2}}
+    with pytest.raises(PosekitError, match="none of the detector candidates .* has a parameter 'nope'"):
+        run(tiny_lmo, reg, store, params={"detector": {"nope": "1"}})
+    with pytest.raises(PosekitError, match="score_threshold"):
+        run(tiny_lmo, reg, store, params={"detector": {"score_threshold": "2"}})
+
+
+def test_non_trainable_detectors_that_can_run_are_candidates(tiny_lmo, fakes, tmp_path):
+    from posekit.detections_io import write_detections
+    from posekit.datasets import BopDataset
+    from posekit.metrics.detection import split_gt_masks
+    from posekit.types import Detection, bbox_from_mask
+
+    calls, reg, store = fakes
+    # Without a detections file precomputed cannot run: skipped, with the reason.
+    sel = run(tiny_lmo, reg, store, detectors=["maskrcnn", "precomputed"], trainsets=["cutpaste"])
+    pre = next(c for c in sel.detectors if c.detector == "precomputed")
+    assert "set its 'path' parameter" in pre.skipped
+    # With one (here the val split's ground truth), it is scored like any other.
+    split = BopDataset(tiny_lmo).split("val")
+    dets = {k: [Detection(o, 1.0, m, bbox_from_mask(m)) for o, m, ignore in split_gt_masks(split, *k) if not ignore]
+            for k in split.target_keys()}
+    write_detections(tmp_path / "val-dets.json", dets, {k: 0.01 for k in dets})
+    sel = run(tiny_lmo, reg, store, detectors=["maskrcnn", "precomputed"], trainsets=["cutpaste"],
+              params={"detector": {"path": str(tmp_path / "val-dets.json")}})
+    pre = next(c for c in sel.detectors if c.detector == "precomputed")
+    assert not pre.skipped and pre.map50 == pytest.approx(1.0)
+    assert sel.winner.label == "precomputed + ppf-masked + none"
+    entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
+    assert entry.combination.detector == "precomputed" and entry.combination.trainset is None
+    assert entry.combination.params == {"detector": {"path": str(tmp_path / "val-dets.json")}}
+
+
+def test_oracle_is_never_a_candidate(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    with pytest.raises(PosekitError, match="reads the ground truth"):
+        run(tiny_lmo, reg, store, detectors=["oracle"])
+    sel = run(tiny_lmo, reg, store, detectors=None, trainsets=["cutpaste"])
+    assert "oracle" not in {c.detector for c in sel.detectors}
+    assert {"maskrcnn", "retinamask", "precomputed"} <= {c.detector for c in sel.detectors}
+
+
+def test_bad_options_fail_before_any_work(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    with pytest.raises(PosekitError, match="uses no detector"):
+        run(tiny_lmo, reg, store, poses=["ppf-full"])
+    with pytest.raises(PosekitError, match="no verifier plugin named 'nope'"):
+        run(tiny_lmo, reg, store, verifiers=["none", "nope"])
+    with pytest.raises(PosekitError, match="--keep"):
+        run(tiny_lmo, reg, store, keep=0)
+    assert not calls["train"]
