@@ -455,15 +455,19 @@ class RayExecutor(Executor):
             most one per task).
         max_attempts: tries per task before it is given up as lost; each
             failure replaces the worker it ran on.
+        gpus: GPUs each actor asks Ray for (1 for tasks that train on ``cuda``; 0: none),
+            which also caps the actors at the cluster's GPUs / ``gpus``.
     """
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, workers: int | None = None, max_attempts: int = 3) -> None:
+    def __init__(self, address: str | None = None, workers: int | None = None, max_attempts: int = 3,
+                 gpus: float = 0) -> None:
         super().__init__()
         if workers is not None and workers < 1:
             raise ExecutorError(f"--workers must be at least 1, got {workers}")
         self.address, self.workers, self.max_attempts = address, workers, max(1, int(max_attempts))
+        self.gpus = float(gpus)
         self.actors: list[Any] = []  # the live actor handles (tests kill them)
         self._started_ray = False
         self._actor_cls: Any = None
@@ -495,7 +499,8 @@ class RayExecutor(Executor):
         Ray does not restart it: a dead one is replaced by :meth:`_replace`.
         """
         if self._actor_cls is None:
-            self._actor_cls = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_RayWorker)
+            self._actor_cls = ray.remote(num_cpus=1, num_gpus=self.gpus, max_restarts=0,
+                                         max_task_retries=0)(_RayWorker)
         actor = self._actor_cls.remote(*boot)
         if start is not None:
             actor.start.remote(*start)  # runs before any task submitted after it
@@ -511,6 +516,15 @@ class RayExecutor(Executor):
         boot = ([p for p in sys.path if p], _posekit_env(), tuple(preload))
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
         n = min(self.workers or cpus, cpus, len(tasks)) or 1  # more 1-CPU actors than CPUs would never start
+        if self.gpus:
+            fit = int(ray.cluster_resources().get("GPU", 0) // self.gpus)
+            if fit < 1:
+                if self._started_ray:
+                    ray.shutdown()
+                    self._started_ray = False
+                raise ExecutorError(f"the Ray cluster has no GPU for tasks asking {self.gpus:g} each; "
+                                    "use --device cpu or add GPU nodes")
+            n = min(n, fit)
         self.actors = [self._new_actor(ray, boot) for _ in range(n)]  # they import while the driver prepares
         try:
             start = (init, ray.put(_resolve_args(init_args)))
@@ -600,8 +614,9 @@ def _short(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}"
 
 
-def make_executor(name: str, address: str | None = None, workers: int | None = None, threads: int = 1) -> Executor:
-    """The executor called ``name`` ("local", "processes" or "ray")."""
+def make_executor(name: str, address: str | None = None, workers: int | None = None, threads: int = 1,
+                  gpus: float = 0) -> Executor:
+    """The executor called ``name`` ("local", "processes" or "ray"); ``gpus`` per Ray worker."""
     if name == "local":
         if address is not None or workers is not None:
             raise ExecutorError("--address and --workers go with --executor ray or processes")
@@ -611,5 +626,5 @@ def make_executor(name: str, address: str | None = None, workers: int | None = N
             raise ExecutorError("--address goes with --executor ray")
         return ProcessExecutor(workers=workers, threads=threads)
     if name == "ray":
-        return RayExecutor(address=address, workers=workers)
+        return RayExecutor(address=address, workers=workers, gpus=gpus)
     raise ExecutorError(f"unknown executor {name!r}; use local, processes or ray")

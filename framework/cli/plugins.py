@@ -23,7 +23,7 @@ def command(kind: str | None, show_params: bool) -> None:
     table = plugin_table()
     records = table.list(kind)
     rows = [("KIND", "NAME", "DISTRIBUTION", "SUMMARY")]
-    rows += [(r.kind, r.name, r.distribution, r.summary) for r in records]
+    rows += [(r.kind, r.name, r.distribution, r.summary + (" [trainable]" if r.trainable else "")) for r in records]
     widths = [max(len(row[i]) for row in rows) for i in range(3)]
     for row in rows:
         click.echo("  ".join(cell.ljust(w) for cell, w in zip(row[:3], widths)) + "  " + row[3])

@@ -77,7 +77,9 @@ def command(dataset, detectors, trainsets, poses, verifiers, params, quick, keep
     given = parse_params(params, kinds=("detector", "pose", "verifier", "train"))
     overrides = parse_train_params(given.pop("train"))
     overrides.update({k: v for k, v in (("images", images), ("epochs", epochs)) if v is not None})
-    executor = make_executor(executor_name, address=address, workers=workers)
+    # On cuda, each Ray worker asks for one GPU: one training per GPU at a time.
+    executor = make_executor(executor_name, address=address, workers=workers,
+                             gpus=1 if device.startswith("cuda") else 0)
     results = select(dataset, reg, detectors=_csv(detectors), trainsets=_csv(trainsets), poses=_csv(poses),
                      verifiers=_csv(verifiers), params=given, setting="quick" if quick else "full",
                      train_overrides=overrides, keep=keep, max_time=max_time, race_epochs=race, val_images=val_images,

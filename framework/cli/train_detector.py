@@ -13,7 +13,7 @@ _EXAMPLES = [
     "posekit train-detector --dataset data/lmo-like --detector maskrcnn --quick",
     "posekit train-detector --dataset data/lmo-like --detector retinamask --trainset cutpaste+pbr "
     "--out-dir models/lmo-rm --param train.epochs=12",
-    "posekit plugins   # the DETECTOR rows marked trainable can be trained",
+    "posekit plugins --kind detector   # those marked [trainable] can be trained",
 ]
 
 

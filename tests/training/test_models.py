@@ -1,4 +1,4 @@
-"""The networks: specs, RetinaMask's mask sampling, ONNX export (backbones: test_backbones.py)."""
+"""The networks: specs, ONNX export (backbones: test_backbones.py; each architecture: tests/plugins/detectors)."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +8,6 @@ import torch
 from posekit.errors import PluginError
 from posekit.training.export import InferenceGraph, export_onnx
 from posekit.training.models import ModelSpec, build_model
-from posekit.plugins.detectors.retinamask.network import jitter_boxes
 from posekit.training.runtime import paste_masks
 
 SMALL = dict(backbone="tiny", input_size=(96, 64), fpn_channels=16, light_heads=True, box_batch=16, mask_batch=4,
@@ -25,18 +24,6 @@ def test_spec_validation_and_round_trip():
         ModelSpec("maskrcnn", 3, levels=(2, 4))
     with pytest.raises(PluginError, match="backbone"):
         ModelSpec("maskrcnn", 3, backbone="vgg16")
-
-
-def test_jittered_mask_boxes_stay_positive():
-    from torchvision.ops import box_iou
-
-    gt = torch.tensor([[10.0, 10.0, 50.0, 40.0], [0.0, 0.0, 20.0, 62.0]])
-    boxes, idx = jitter_boxes(gt, 5, 0.1, (64, 96), torch.Generator().manual_seed(0))
-    assert boxes.shape == (10, 4) and idx.tolist() == [0, 1] * 5
-    assert torch.equal(boxes[:2], gt)
-    iou = box_iou(boxes, gt)[torch.arange(10), idx]
-    assert (iou > 0.5).all() and not torch.equal(boxes[2:4], gt)
-    assert (boxes[:, 2] <= 96).all() and (boxes[:, 3] <= 64).all() and (boxes >= 0).all()
 
 
 def test_paste_masks_matches_torchvision():

@@ -1,7 +1,7 @@
 """The retinamask detector plugin: contract tests and loading on a tiny trained model."""
 from __future__ import annotations
 
-from .learned import LearnedDetectorTests
+from tests.plugins.detectors.learned import LearnedDetectorTests
 
 
 class TestRetinaMask(LearnedDetectorTests):
