@@ -68,3 +68,28 @@ def test_detect_without_a_trained_model_is_a_clear_error(tiny_root, tmp_path, ca
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "posekit train-detector" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--detector", "oracle"], "detector 'oracle' (from 'posekit') cannot be trained; trainable detectors: maskrcnn"),
+    (["--detector", "yolo"], "no detector plugin named 'yolo'"),
+    (["--detector", "maskrcnn", "--param", "train.nope=1"], "training setting 'nope' does not exist"),
+    (["--detector", "maskrcnn", "--param", "train.epochs=abc"], "training setting epochs='abc' is invalid: "
+                                                                "expected an integer"),
+    (["--detector", "maskrcnn", "--param", "train.epochs=0"], "training setting epochs=0 is invalid: at least 1"),
+    (["--detector", "maskrcnn", "--param", "detector.runtime=torch"], "expected KIND.KEY=VALUE with KIND one of train"),
+])
+def test_train_detector_bad_input_is_one_line_and_exit_2(tiny_root, args, message, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["train-detector", "--dataset", str(tiny_root), *args])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_param_train_sets_any_setting():
+    from posekit.training.config import TrainConfig, parse_train_params
+
+    values = parse_train_params({"input_size": "128x96", "lr": "1e-3", "light_heads": "false", "crops": "'val'"})
+    assert values == {"input_size": (128, 96), "lr": 0.001, "light_heads": False, "crops": "val"}
+    assert TrainConfig.preset("quick", "maskrcnn", **values).setting == "custom"
