@@ -62,7 +62,9 @@ class Selection:
                        f"{c.scored_on}{at}{final}){state}")
         for s in self.combos:
             mark = "*" if s is self.winner else " "
-            out.append(f" {mark} {s.label:<52} AR {s.ar:.3f}  {s.time_per_image:6.2f} s/image  ({s.images} images)")
+            scores = (f"AR {s.ar:.3f}  {s.time_per_image:6.2f} s/image  ({s.images} images)" if s.images
+                      else "not scored (no validation images)")
+            out.append(f" {mark} {s.label:<52} {scores}")
         if self.winner is not None:
             out.append(f"  -> {self.winner.label}: {self.reason}{' (written to registry)' if self.written else ''}")
         return out
@@ -118,9 +120,10 @@ def candidate_records(sel: Selection) -> list[dict[str, Any]]:
     out = []
     for s in sel.combos:
         rec = _detector_fields(s.candidate)
-        rec.update(pose=s.pose, verifier=s.verifier, ar=_rounded(s.ar), ar_vsd=_rounded(s.ar_vsd),
-                   ar_mssd=_rounded(s.ar_mssd), ar_mspd=_rounded(s.ar_mspd),
-                   time_per_image=_rounded(s.time_per_image), val_images=s.images)
+        rec.update(pose=s.pose, verifier=s.verifier)
+        if s.images:
+            rec.update(ar=_rounded(s.ar), ar_vsd=_rounded(s.ar_vsd), ar_mssd=_rounded(s.ar_mssd),
+                       ar_mspd=_rounded(s.ar_mspd), time_per_image=_rounded(s.time_per_image), val_images=s.images)
         if s.stage_seconds:
             rec["stage_seconds"] = {k: _rounded(v) for k, v in s.stage_seconds.items()}
         if s.skipped:

@@ -211,3 +211,20 @@ def test_bad_options_fail_before_any_work(tiny_lmo, fakes):
     with pytest.raises(PosekitError, match="--keep"):
         run(tiny_lmo, reg, store, keep=0)
     assert not calls["train"]
+
+
+def test_without_a_validation_split_the_held_out_map_and_the_symmetry_rule_decide(tmp_path, fakes):
+    from tests.training.scenes import make_dataset
+
+    calls, reg, store = fakes
+    root = make_dataset(tmp_path / "noval", n_objects=1, width=64, height=48, splits={"train_pbr": 2, "test": 1},
+                        per_image=1)
+    sel = run(root, reg, store, trainsets=["cutpaste"])
+    assert not calls["combos"]  # nothing to score combinations on
+    assert sel.winner.label == "maskrcnn/cutpaste + ppf-masked + none"  # equal held-out mAP: the first
+    assert all(c.scored_on == "held-out cut-paste images" for c in sel.detectors)
+    assert "no validation split" in sel.reason and "not scored" in "\n".join(sel.lines())
+    entry = Registry.load(reg, check_plugins=False).entry("noval")
+    assert entry.combination.detector == "maskrcnn" and "no validation split" in entry.provenance["selected_by"]
+    chosen = next(c for c in entry.candidates if c.get("chosen"))
+    assert "ar" not in chosen and chosen["pose"] == "ppf-masked"
