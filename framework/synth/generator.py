@@ -81,9 +81,36 @@ class _Frame:
     instances: list[GtWrite]
 
 
+def _relight(out, scene, poses: Sequence[Pose], renderer, camera: CameraIntrinsics, rng: np.random.Generator):
+    """``out`` with its objects' pixels lit by :func:`~posekit.synth.lighting.shade` (shadows among them too)."""
+    from ..render import RenderOutput, pixel_rays
+    from .lighting import shade
+
+    hit = out.instance >= 0
+    if not hit.any():
+        return out
+    albedo = renderer.render(camera, [(o.key, p) for o, p in zip(scene.objects, poses)], colour=True, lights=(),
+                             ambient=1.0).rgb
+    verts, faces, base = [], [], 0
+    for o, p in zip(scene.objects, poses):
+        verts.append(np.asarray(o.mesh.vertices, np.float64) @ p.R.T + p.t)
+        faces.append(np.asarray(o.mesh.faces) + base)
+        base += len(o.mesh.vertices)
+    points = pixel_rays(camera)[..., 3:][hit] * out.depth[hit][:, None]
+    reach = 0.25 * float(np.median([np.ptp(np.asarray(o.mesh.vertices), axis=0).max() for o in scene.objects]))
+    rgb = np.array(out.rgb)
+    rgb[hit] = shade(albedo[hit].astype(np.float32) / 255.0, points.astype(np.float32), out.normals[hit],
+                     (np.concatenate(verts), np.concatenate(faces)), rng, reach)
+    return RenderOutput(out.depth, out.instance, out.normals, rgb)
+
+
 def _render_image(renderer, silhouettes, scene, profile: Profile, camera: CameraIntrinsics, sensor: DepthSensor,
-                  rng: np.random.Generator) -> _Frame:
-    """Render, add sensor noise, and cut the masks of one camera view of ``scene``."""
+                  rng: np.random.Generator, relight: bool = False) -> _Frame:
+    """Render, add sensor noise, and cut the masks of one camera view of ``scene``.
+
+    ``relight``: random coloured lights with highlights, shadows and ambient occlusion on
+    the objects (:func:`~posekit.synth.lighting.shade`) instead of the scene's Lambertian lights.
+    """
     from .scene import camera_pose, composite_table, lights_in_camera
 
     cam_from_world = camera_pose(scene, profile, rng)
@@ -91,6 +118,8 @@ def _render_image(renderer, silhouettes, scene, profile: Profile, camera: Camera
     lights = lights_in_camera(scene, cam_from_world)
     out = renderer.render(camera, [(o.key, p) for o, p in zip(scene.objects, poses)], colour=True,
                           lights=lights, ambient=scene.ambient, background=scene.background)
+    if relight:  # its own stream, so that the poses and the sensor noise stay those of the plain render
+        out = _relight(out, scene, poses, renderer, camera, rng.spawn(1)[0])
     out = composite_table(out, scene.table, cam_from_world, camera, lights, scene.ambient, len(scene.objects))
     targets = scene.targets
     full = silhouettes([o.mesh for o in targets], poses[: len(targets)], camera)
@@ -115,6 +144,7 @@ class _Job:
     camera: CameraIntrinsics
     seed: int
     sizes: Mapping[str, SplitSize]
+    relight: bool = False
 
 
 def _write_scene(job: _Job, split: str, scene_id: int, tick) -> list[Target]:
@@ -132,7 +162,7 @@ def _write_scene(job: _Job, split: str, scene_id: int, tick) -> list[Target]:
     with BopWriter(job.root, ext).scene(split, scene_id) as sw:
         for im_id in range(job.sizes[split].images):
             frame = _render_image(renderer, silhouettes, scene, job.profile, camera, sensor,
-                                  _rng(job.seed, code, scene_id, im_id + 1))
+                                  _rng(job.seed, code, scene_id, im_id + 1), job.relight)
             sw.add_image(im_id, frame.rgb, frame.depth, camera, DEPTH_SCALE, frame.instances)
             targets += _targets(scene_id, im_id, frame.instances)
             tick(1)
@@ -355,8 +385,13 @@ def generate_from_models(
     force: bool = False,
     progress: bool = True,
     workers: int = 1,
+    relight: bool = True,
 ) -> SynthReport:
     """Render ``train_pbr`` and ``val`` scenes of the models of a BOP dataset into ``out``.
+
+    ``relight`` (default) lights the objects with random coloured lights, highlights,
+    shadows and ambient occlusion (:mod:`posekit.synth.lighting`); False shades them as
+    the profiles' scenes are (Lambertian).
 
     ``models`` is a BOP models/ folder or a dataset root holding one. When
     ``out`` is another folder, models/ (and models_eval/, camera*.json) are
@@ -384,8 +419,10 @@ def generate_from_models(
             BopWriter(out).write_camera(camera, DEPTH_SCALE)
     profile = models_profile(root.name, [d for _, d in loaded.values()])
     report = SynthReport(out)
-    _render_splits(_Job(out, profile, {k: m for k, (m, _) in loaded.items()}, camera, seed, sizes), workers,
-                   progress, report)
+    # The offline counterpart of BOP's physically based train_pbr: several coloured lights,
+    # highlights, shadows and ambient occlusion on the objects (synth.lighting).
+    _render_splits(_Job(out, profile, {k: m for k, (m, _) in loaded.items()}, camera, seed, sizes, relight=relight),
+                   workers, progress, report)
     _write_info(out, f"models of {models_dir}", seed, sizes, {k: f"obj_{k:06d}" for k in loaded})
     report.seconds = time.perf_counter() - start
     return report

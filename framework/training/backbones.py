@@ -39,7 +39,8 @@ if TYPE_CHECKING:
 
 __all__ = ["Backbone", "BACKBONES", "get_backbone", "build_backbone", "build_body", "transform_args",
            "norm_layer", "group_norm", "uses_pretrained", "freeze_stages",
-           "EfficientNetLite", "load_efficientnet_lite", "TinyResNet", "ExtraLevels", "load_pretrained", "checkpoint_norm",
+           "EfficientNetLite", "load_efficientnet_lite", "TinyResNet", "ExtraLevels", "load_pretrained",
+           "checkpoint_norm",
            "IMAGE_MEAN", "IMAGE_STD"]
 
 #: torchvision's ImageNet statistics (RGB, on images in [0, 1]).

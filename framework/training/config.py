@@ -52,6 +52,8 @@ class TrainConfig:
         crops: where object crops come from: ``auto`` (train_pbr if the dataset has it, else
             rendered from the models), ``train_pbr``, ``val`` or ``render``.
         crops_per_object: most crops kept per object.
+        shaded_crops: light crops rendered from the models with random coloured lights,
+            highlights, self-shadows and ambient occlusion (False: one white Lambertian light).
         backgrounds: a folder of background images (e.g. COCO); "" for the dataset's own scenes
             with the objects inpainted away (``scene_backgrounds`` train_pbr images, half the
             backgrounds) and procedural ones (the other half).
@@ -101,6 +103,7 @@ class TrainConfig:
     scene_fraction: float = 0.5
     crops: str = "auto"
     crops_per_object: int = 200
+    shaded_crops: bool = True
     backgrounds: str = ""
     scene_backgrounds: int = 200
     distractors: int = 24
@@ -153,26 +156,35 @@ class TrainConfig:
                **overrides: Any) -> TrainConfig:
         """The ``quick`` or ``full`` setting, with ``overrides`` applied (setting becomes ``custom``).
 
-        ``quick`` trains a small residual net at 320 x 240 on 300 images, 3 epochs, for CPU
-        tests and the demo (one to three minutes on 2 cores); ``full`` is the paper's: SGD,
-        10,000 images at 512 x 384, ResNet-50 on a GPU, ResNet-18 (the lighter CPU default)
-        otherwise.
+        ``quick`` trains EfficientNet-Lite0 from ImageNet (stem and first two stages frozen)
+        at 320 x 240 on 300 images, 3 epochs, for CPU tests and the demo; ``full`` is the
+        paper's schedule: SGD, 10,000 images at 512 x 384, EfficientNet-Lite2 on a GPU,
+        Lite0 on a CPU, all but the stem trained. A ``backbone`` override brings its own
+        normalisation unless ``norm`` is given too (quick ``tiny``: BatchNorm from scratch,
+        as the quick setting trained before ImageNet backbones).
         """
         if setting == "quick":
-            # A few hundred steps from scratch: AdamW reaches about twice the mAP of SGD there
-            # (measured on lmo-like: 0.33 vs 0.15 after 900 images), batches of 2 give more steps.
-            base = cls(detector, trainset, "quick", backbone=_default_backbone(detector, "tiny"),
+            # A few hundred steps: AdamW reaches about twice the mAP of SGD there (measured on
+            # lmo-like from scratch: 0.33 vs 0.15 after 900 images), batches of 2 give more steps.
+            follow = dict(stages=2, scratch_norm="bn")
+            backbone = _default_backbone(detector, "efficientnet-lite0")
+            base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
                        input_size=(320, 240), images=300,
-                       epochs=3, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, norm="bn", warmup_iters=50,
+                       epochs=3, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
                        fpn_channels=64, light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300,
                        rpn_post_nms_test=300, crops_per_object=60, pbr_images=300, scene_backgrounds=60,
                        distractors=16, device=device)
         elif setting == "full":
-            backbone = "resnet50" if device.startswith("cuda") else "resnet18"
-            base = cls(detector, trainset, "full", backbone=_default_backbone(detector, backbone), device=device)
+            follow = dict(stages=4, scratch_norm="auto")
+            backbone = "efficientnet-lite2" if device.startswith("cuda") else "efficientnet-lite0"
+            backbone = _default_backbone(detector, backbone)
+            base = cls(detector, trainset, "full", backbone=backbone, **_backbone_defaults(backbone, **follow),
+                       device=device)
         else:
             raise TrainingError(f"unknown training setting {setting!r}; use quick or full")
         overrides = {k: v for k, v in overrides.items() if v is not None}
+        if overrides.get("backbone", base.backbone) != base.backbone:  # its normalisation and frozen stages
+            overrides = {**_backbone_defaults(overrides["backbone"], **follow), **overrides}
         changed = {k: v for k, v in overrides.items() if getattr(base, k) != (tuple(v) if isinstance(v, list) else v)}
         if changed:
             return replace(base, setting="custom" if changed.keys() - {"device", "threads"} else setting, **overrides)
@@ -271,6 +283,22 @@ def _trainable(detector: str):
     from ..manager import list_trainable
 
     return next((r.trainable for r in list_trainable() if r.name == detector), None)
+
+
+#: Backbones that start from ImageNet weights (the records of posekit.training.backbones with a
+#: package; named here so that reading a config needs no torch).
+PRETRAINED_BACKBONES = ("efficientnet-lite0", "efficientnet-lite2")
+
+
+def _backbone_defaults(backbone: str, stages: int, scratch_norm: str) -> dict[str, Any]:
+    """A preset's normalisation and trained stages for ``backbone``.
+
+    ImageNet bodies: frozen BatchNorm (``auto``) and only the top ``stages`` trained; from
+    scratch: ``scratch_norm`` and everything trained.
+    """
+    if backbone in PRETRAINED_BACKBONES:
+        return {"norm": "auto", "trainable_stages": stages}
+    return {"norm": scratch_norm, "trainable_stages": 5}
 
 
 def _default_backbone(detector: str, preset: str) -> str:

@@ -393,7 +393,8 @@ class CutPasteGenerator:
         for p in placements:
             c = p.crop
             rgb = randomiser.crop(c.rgb, rng)
-            out.append(replace(p, crop=Crop(c.obj_id, rgb, c.mask, c.source_width), edge_sigma=randomiser.edge_sigma(rng)))
+            out.append(replace(p, crop=Crop(c.obj_id, rgb, c.mask, c.source_width),
+                               edge_sigma=randomiser.edge_sigma(rng)))
             count = randomiser.occluder_count(rng)
             if not occluders:
                 continue
@@ -469,7 +470,7 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def render_crops(models, camera, obj_ids: Sequence[int], per_object: int, *,
-                 distance_mm: tuple[float, float] | None = None, seed: int = 0) -> list[Crop]:
+                 distance_mm: tuple[float, float] | None = None, seed: int = 0, realistic: bool = True) -> list[Crop]:
     """Render each object alone at random orientations and cut it out.
 
     Args:
@@ -477,17 +478,23 @@ def render_crops(models, camera, obj_ids: Sequence[int], per_object: int, *,
         camera: the dataset's camera (sets the crops' scale: source_width = camera.width).
         distance_mm: range of object distances; default 3 to 8 diameters of the largest object.
         seed: seeds the orientations, distances and lights.
+        realistic: light each crop with :func:`posekit.synth.lighting.shade` (several coloured
+            lights, highlights, self-shadows, ambient occlusion); False: one white Lambertian
+            light, as the renderer shades.
     """
-    from ..render import Light, Renderer
+    from ..render import Light, Renderer, pixel_rays
+    from ..synth.lighting import shade
     from ..types import Pose
 
     rng = np.random.default_rng(seed)
+    lights_rng = np.random.default_rng([seed, 613])  # its own stream: poses do not depend on ``realistic``
     renderer = Renderer({o: models[o].mesh for o in obj_ids})
     if distance_mm is None:
         d = max(models[o].diameter for o in obj_ids)
         distance_mm = (3.0 * d, 8.0 * d)
     crops = []
     for obj_id in obj_ids:
+        mesh = models[obj_id].mesh
         for _ in range(per_object):
             z = rng.uniform(*distance_mm)
             pose = Pose(_random_rotation(rng), np.array([0.0, 0.0, z]))
@@ -495,14 +502,24 @@ def render_crops(models, camera, obj_ids: Sequence[int], per_object: int, *,
             cx, cy = camera.cx, camera.cy
             roi = (int(cx - r), int(cy - r), int(cx + r) + 2, int(cy + r) + 2)
             light = Light(tuple(rng.normal(size=3) + (0, 0, 2)), float(rng.uniform(0.4, 0.9)))
-            out = renderer.render(camera, [(obj_id, pose)], lights=(light,), ambient=float(rng.uniform(0.2, 0.5)),
-                                  roi=roi)
+            ambient = float(rng.uniform(0.2, 0.5))
+            if realistic:  # the renderer gives the albedo (unlit, ambient 1); shade() lights it
+                out = renderer.render(camera, [(obj_id, pose)], lights=(), ambient=1.0, roi=roi)
+            else:
+                out = renderer.render(camera, [(obj_id, pose)], lights=(light,), ambient=ambient, roi=roi)
             mask = out.instance == 0
             if mask.sum() < 20:
                 continue
             ys, xs = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
             win = (slice(ys[0], ys[-1] + 1), slice(xs[0], xs[-1] + 1))
             rgb, m = np.array(out.rgb[win]), mask[win]
+            if realistic:
+                x0, y0 = int(xs[0]), int(ys[0])
+                rays = pixel_rays(camera, (x0, y0, x0 + m.shape[1], y0 + m.shape[0]))[..., 3:][m]
+                points = rays * out.depth[win][m][:, None]
+                posed = (np.asarray(mesh.vertices, np.float64) @ pose.R.T + pose.t, mesh.faces)
+                rgb[m] = shade(rgb[m].astype(np.float32) / 255.0, points.astype(np.float32), out.normals[win][m],
+                               posed, lights_rng, 0.25 * models[obj_id].diameter)
             rgb[~m] = rgb[m].mean(axis=0)  # no black fringe where bilinear warping mixes in the surround
             crops.append(Crop(obj_id, rgb, np.ascontiguousarray(m), camera.width))
     return crops

@@ -100,13 +100,15 @@ def _gt_distances(dataset) -> tuple[float, float] | None:
     return float(np.percentile(z, 5)), float(np.percentile(z, 95))
 
 
-def collect_crops(dataset, obj_ids: Sequence[int], source: str, per_object: int, seed: int) -> list[Crop]:
+def collect_crops(dataset, obj_ids: Sequence[int], source: str, per_object: int, seed: int,
+                  shaded: bool = True) -> list[Crop]:
     """Object crops for cut-and-paste.
 
     ``auto``: crops from train_pbr when the dataset has it, plus ``per_object / 2``
     renders of the models for each object that got fewer than half of ``per_object``
     (``per_object`` renders each without train_pbr); ``train_pbr`` or ``val``: crops
-    from that split only; ``render``: ``per_object`` renders per object.
+    from that split only; ``render``: ``per_object`` renders per object. ``shaded``: renders
+    lit by :func:`~posekit.training.cutpaste.shade` (else one white Lambertian light).
     """
     crops: list[Crop] = []
     cut = False
@@ -123,7 +125,8 @@ def collect_crops(dataset, obj_ids: Sequence[int], source: str, per_object: int,
         if need:
             camera = _camera(dataset)
             n = max(per_object // 2, 1) if cut else per_object
-            crops += render_crops(dataset.models(), camera, need, n, distance_mm=_gt_distances(dataset), seed=seed)
+            crops += render_crops(dataset.models(), camera, need, n, distance_mm=_gt_distances(dataset), seed=seed,
+                                  realistic=shaded)
     missing = sorted(set(obj_ids) - {c.obj_id for c in crops})
     if missing:
         raise TrainingError(f"{dataset.root}: no usable crops of objects {missing} (source {source!r})")
@@ -149,7 +152,8 @@ def make_backgrounds(dataset, config, obj_ids: Sequence[int]) -> BackgroundSourc
         rng = np.random.default_rng([config.seed, 37])
         prims = primitive_meshes(rng, config.distractors, scale)
         distractors = render_crops(prims, _camera(dataset), list(prims), 1,
-                                   distance_mm=_gt_distances(dataset), seed=config.seed + 1)
+                                   distance_mm=_gt_distances(dataset), seed=config.seed + 1,
+                                   realistic=config.shaded_crops)
     return BackgroundSource(config.backgrounds or None, scenes=scenes, scene_fraction=config.scene_fraction,
                             distractors=distractors)
 
@@ -184,7 +188,8 @@ class TrainingData:
         self.dataset, self.config = dataset, config
         self.obj_ids = [int(o) for o in obj_ids]
         self.size = config.input_size
-        crops = collect_crops(dataset, self.obj_ids, config.crops, config.crops_per_object, config.seed)
+        crops = collect_crops(dataset, self.obj_ids, config.crops, config.crops_per_object, config.seed,
+                              config.shaded_crops)
         self.n_crops = len(crops)
         backgrounds = make_backgrounds(dataset, config, self.obj_ids)
         self.generator = CutPasteGenerator(crops, self.size, config.max_objects, config.seed, backgrounds)

@@ -151,3 +151,23 @@ def test_worker_processes_write_the_same_files(tmp_path):
     assert files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file())
     assert all((one / f).read_bytes() == (two / f).read_bytes() for f in files)
     assert len(json.loads((two / "test_targets_bop19.json").read_text())) >= 1
+
+
+def test_models_renders_are_relit_with_the_same_geometry(tiny_datasets, tmp_path):
+    """Relighting changes the objects' colours only: the same GT, masks and depth as the plain render."""
+    src = tiny_datasets("icbin-like")
+    sizes = {"train_pbr": SplitSize(1, 1)}
+    lit = BopDataset(generate_from_models(src / "models", tmp_path / "lit", 3, sizes=sizes, progress=False).root)
+    flat = BopDataset(generate_from_models(src / "models", tmp_path / "flat", 3, sizes=sizes, progress=False,
+                                           relight=False).root)
+    a, b = lit.split("train_pbr"), flat.split("train_pbr")
+    key = a.image_keys()[0]
+    fa, fb = a.frame(*key), b.frame(*key)
+    np.testing.assert_array_equal(fa.depth, fb.depth)
+    assert [g.obj_id for g in a.gt(*key)] == [g.obj_id for g in b.gt(*key)]
+    objects = np.zeros(fa.depth.shape, bool)
+    for g in a.gt(*key):
+        np.testing.assert_array_equal(a.mask(*key, g.gt_index), b.mask(*key, g.gt_index))
+        objects |= a.mask(*key, g.gt_index)
+    diff = np.abs(fa.rgb.astype(int) - fb.rgb).sum(-1)  # summed over RGB, 0-765
+    assert objects.any() and diff[objects].mean() > 15

@@ -32,7 +32,7 @@ def test_train_detector_writes_folder_and_store(cli_model):
     root, work, output = cli_model
     assert "best validation mask mAP@0.5" in output and "model store:" in output
     meta = json.loads((work / "model" / "meta.json").read_text())
-    assert meta["setting"] == "custom" and meta["config"]["images"] == 12 and meta["backbone"] == "tiny"
+    assert meta["setting"] == "custom" and meta["config"]["images"] == 12 and meta["backbone"] == "efficientnet-lite0"
     assert (work / "store" / "tiny" / "maskrcnn" / "cutpaste" / "model.onnx").is_file()
 
 

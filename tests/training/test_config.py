@@ -11,12 +11,20 @@ from posekit.training.config import TrainConfig, lr_at
 
 def test_presets():
     quick = TrainConfig.preset("quick", "maskrcnn")
-    assert (quick.setting, quick.backbone, quick.input_size, quick.images) == ("quick", "tiny", (320, 240), 300)
-    assert (quick.optimizer, quick.batch_size, quick.norm) == ("adamw", 2, "bn")
+    assert (quick.setting, quick.backbone, quick.input_size, quick.images) == (
+        "quick", "efficientnet-lite0", (320, 240), 300)
+    assert (quick.optimizer, quick.batch_size, quick.trainable_stages, quick.resolved_norm) == (
+        "adamw", 2, 2, "frozen_bn")
+    # Another backbone brings its own normalisation: tiny trains from scratch with BatchNorm.
+    tiny = TrainConfig.preset("quick", "maskrcnn", backbone="tiny")
+    assert (tiny.setting, tiny.norm, tiny.resolved_norm, tiny.trainable_stages) == ("custom", "bn", "bn", 5)
+    assert TrainConfig.preset("quick", "maskrcnn", backbone="tiny", norm="gn").norm == "gn"
     full = TrainConfig.preset("full", "retinamask", "cutpaste+pbr")
-    assert (full.backbone, full.input_size, full.images, full.max_objects) == ("resnet18", (512, 384), 10000, 20)
-    assert (full.optimizer, full.momentum, full.weight_decay) == ("sgd", 0.9, 1e-5)
-    assert TrainConfig.preset("full", "maskrcnn", device="cuda").backbone == "resnet50"
+    assert (full.backbone, full.input_size, full.images, full.max_objects) == (
+        "efficientnet-lite0", (512, 384), 10000, 20)
+    assert (full.optimizer, full.momentum, full.weight_decay, full.trainable_stages) == ("sgd", 0.9, 1e-5, 4)
+    assert TrainConfig.preset("full", "maskrcnn", device="cuda").backbone == "efficientnet-lite2"
+    assert TrainConfig.preset("full", "maskrcnn", backbone="resnet18").resolved_norm == "gn"
 
 
 def test_overrides_make_a_custom_setting():
@@ -45,7 +53,7 @@ def test_digest_and_round_trip():
     assert a.digest() == TrainConfig.preset("quick", "maskrcnn", threads=1).digest()
     assert a.digest() != TrainConfig.preset("quick", "maskrcnn", lr=0.03).digest()
     assert TrainConfig.from_dict(a.to_dict()) == a
-    assert a.resolved_norm == "bn" and TrainConfig.preset("full", "maskrcnn").resolved_norm == "gn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
+    assert a.resolved_norm == "frozen_bn" and TrainConfig.preset("full", "maskrcnn").resolved_norm == "frozen_bn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
 
 
 def test_learning_rate_schedule():

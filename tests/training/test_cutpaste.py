@@ -191,3 +191,33 @@ def test_primitive_distractors_render(tiny_root):
     assert sorted(prims) == [-3, -2, -1]
     crops = render_crops(prims, ds.default_camera, list(prims), 1, distance_mm=(300.0, 400.0))
     assert len(crops) == 3 and all(c.mask.sum() > 50 for c in crops)
+
+
+def test_shading_casts_shadows_and_occludes_ambient_light():
+    """A point 10 mm behind a blocker (lights come from the camera's side) is darker than an open one."""
+    from posekit.synth.lighting import shade
+
+    plane = np.array([[-400, -400, 100], [400, -400, 100], [400, 400, 100], [-400, 400, 100]], np.float32)
+    blocker = np.array([[-40, -40, 90], [40, -40, 90], [40, 40, 90], [-40, 40, 90]], np.float32)
+    verts = np.concatenate([plane, blocker])
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
+    points = np.array([[0, 0, 100], [250, 0, 100]], np.float32)
+    normals = np.array([[0, 0, -1], [0, 0, -1]], np.float32)
+    albedo = np.full((2, 3), 0.5, np.float32)
+    for seed in range(5):
+        out = shade(albedo, points, normals, (verts, faces), np.random.default_rng(seed), 30.0)
+        again = shade(albedo, points, normals, (verts, faces), np.random.default_rng(seed), 30.0)
+        np.testing.assert_array_equal(out, again)
+        assert (out[0].astype(int) < out[1]).all(), out
+
+
+def test_shaded_crops_keep_the_objects_silhouette(tiny_root):
+    ds = BopDataset(tiny_root)
+    cam = ds.split("val").camera(*ds.split("val").image_keys()[0])[0]
+    flat = render_crops(ds.models(), cam, ds.obj_ids[:1], 2, seed=4, realistic=False)
+    lit = render_crops(ds.models(), cam, ds.obj_ids[:1], 2, seed=4, realistic=True)
+    # The poses come first from the seed, so the silhouettes agree; only the colours change.
+    assert [c.mask.shape for c in flat] == [c.mask.shape for c in lit]
+    for a, b in zip(flat, lit):
+        np.testing.assert_array_equal(a.mask, b.mask)
+        assert not np.array_equal(a.rgb, b.rgb)
