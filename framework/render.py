@@ -49,15 +49,16 @@ class RenderOutput:
         return self.instance == index
 
 
-def pixel_rays(camera: CameraIntrinsics, roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+def pixel_rays(camera: CameraIntrinsics, roi: tuple[int, int, int, int] | None = None, step: int = 1) -> np.ndarray:
     """(h, w, 6) float32 rays through pixel centres: origin 0, direction with z = 1.
 
     With z = 1, a hit's ray parameter equals its depth. ``roi`` = (x0, y0, x1, y1),
-    exclusive ends, restricts the rays to a window.
+    exclusive ends, restricts the rays to a window; ``step`` > 1 takes every
+    step-th pixel of it in each direction (pixels x0, x0 + step, ...).
     """
     x0, y0, x1, y1 = roi if roi is not None else (0, 0, camera.width, camera.height)
-    v, u = np.mgrid[y0:y1, x0:x1].astype(np.float32)
-    rays = np.zeros((y1 - y0, x1 - x0, 6), np.float32)
+    v, u = np.mgrid[y0:y1:step, x0:x1:step].astype(np.float32)
+    rays = np.zeros(u.shape + (6,), np.float32)
     rays[..., 3] = (u - camera.cx) / camera.fx
     rays[..., 4] = (v - camera.cy) / camera.fy
     rays[..., 5] = 1.0
@@ -231,6 +232,10 @@ class ModelRaycaster:
     def vertices(self, key: Hashable) -> np.ndarray:
         return self._meshes[key].vertices
 
+    def warm(self, key: Hashable) -> None:
+        """Build ``key``'s acceleration structure now (and import open3d), not at the first render."""
+        self._scene(key)
+
     def _scene(self, key: Hashable):
         if key not in self._scenes:
             o3d = open3d()
@@ -257,3 +262,31 @@ class ModelRaycaster:
         t_hit = self._scene(key).cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))["t_hit"].numpy()
         self.renders += 1
         return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
+
+    def depth_many(self, key: Hashable, poses: Sequence[Pose], camera: CameraIntrinsics,
+                   windows: Sequence[Window], step: int = 1) -> list[np.ndarray]:
+        """:meth:`depth` of several poses in one ray cast, each in its window, every ``step``-th pixel.
+
+        Returns one (ceil(h / step), ceil(w / step)) float32 depth array (mm, 0 = background)
+        per pose: pixels (x0 + step * i, y0 + step * j) of its window.
+        """
+        o3d = open3d()
+        parts = []
+        for pose, win in zip(poses, windows):
+            rays = pixel_rays(camera, win, step)
+            R = np.asarray(pose.R, np.float64)
+            rays[..., :3] = (-(R.T @ pose.t)).astype(np.float32)
+            rays[..., 3:] = rays[..., 3:] @ R.astype(np.float32)
+            parts.append(rays)
+        if not parts:
+            return []
+        flat = np.concatenate([r.reshape(-1, 6) for r in parts])
+        t_hit = self._scene(key).cast_rays(o3d.core.Tensor(flat))["t_hit"].numpy()
+        self.renders += len(parts)
+        t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
+        out, at = [], 0
+        for r in parts:
+            n = r.shape[0] * r.shape[1]
+            out.append(t_hit[at:at + n].reshape(r.shape[:2]))
+            at += n
+        return out

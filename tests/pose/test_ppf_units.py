@@ -11,7 +11,8 @@ from posekit.plugins.pose.ppf.geometry import (align_to_x, angle_between, matrix
 from posekit.plugins.pose.ppf.features import dense_pair_features, feature_key, planar
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample
 from posekit.plugins.pose.ppf.scene import organised_cloud
-from posekit.plugins.pose.ppf.voting import _expand_ranges, vote
+from posekit.plugins.pose.ppf.neighbours import expand_ranges
+from posekit.plugins.pose.ppf.voting import vote
 from tests.pose.conftest import CAM, object_model, rot, ycb_mesh
 
 
@@ -92,8 +93,9 @@ def test_voxel_downsample_one_point_per_cell_and_side():
 
 
 def test_expand_ranges():
-    out = _expand_ranges(torch.tensor([5, 0, 10]), torch.tensor([2, 1, 3]))
+    out, owner = expand_ranges(torch.tensor([5, 0, 10, 3]), torch.tensor([2, 1, 3, 0]))
     assert out.tolist() == [5, 6, 0, 10, 11, 12]
+    assert owner.tolist() == [0, 0, 1, 2, 2, 2]  # the empty range 3 contributes nothing
 
 
 def test_table_lists_every_model_pair_under_its_key():

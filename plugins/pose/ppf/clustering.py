@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .geometry import matrix_to_quaternion, quaternion_to_matrix
@@ -35,6 +36,84 @@ def symmetric_distance(R0, t0, R, t, syms):
     return torch.arccos(cos), (t_aligned - t0).norm(dim=1), best
 
 
+def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton products of (..., 4) quaternions (w, x, y, z), broadcasting."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+#: Up to this many (pose, pose, symmetry) products, the closeness of every pair is computed at once.
+_ALL_PAIRS = 2_000_000
+
+
+def _cluster(q_var, t_var, votes, seed, members, best, sign) -> Cluster:
+    """The cluster of ``members`` aligned to ``seed`` by their best symmetries ``best`` (quaternion signs ``sign``)."""
+    w = votes[members]
+    qa = q_var[members, best] * sign[:, None]
+    ta = t_var[members, best]
+    return Cluster(quaternion_to_matrix((qa * w[:, None]).sum(0)[None])[0], (ta * w[:, None]).sum(0) / w.sum(),
+                   float(w.sum()), int(len(members)))
+
+
+def _cluster_greedy(q_var, t_var, votes, cos_half, dist_thresh, max_clusters) -> list[Cluster]:
+    """One seed at a time against the poses still free: (P, K) work per cluster."""
+    free = torch.ones(len(votes), dtype=torch.bool, device=votes.device)
+    clusters = []
+    while len(clusters) < max_clusters:
+        idx = torch.nonzero(free).squeeze(1)
+        if len(idx) == 0:
+            break
+        seed = idx[0]
+        dots = q_var[idx] @ q_var[seed, 0]  # (p, K): cos(angle / 2) of each symmetric variant to the seed, up to sign
+        best = dots.abs().argmax(1)
+        rows = torch.arange(len(idx), device=idx.device)
+        d_best = dots[rows, best]
+        close = (d_best.abs() > cos_half) & ((t_var[idx, best] - t_var[seed, 0]).norm(dim=1) < dist_thresh)
+        members = idx[close]
+        sign = torch.where(d_best[close] < 0, -1.0, 1.0).to(q_var.dtype)  # q and -q are one rotation
+        clusters.append(_cluster(q_var, t_var, votes, seed, members, best[close], sign))
+        free[members] = False
+    return clusters
+
+
+def _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters) -> list[Cluster]:
+    """Closeness of every pair of poses at once (few poses); the greedy pass then runs on a small bool matrix."""
+    P = len(votes)
+    dots = torch.einsum("jkc,ic->ijk", q_var, q_var[:, 0])  # (P, P, K)
+    best = dots.abs().argmax(2)
+    d_best = torch.gather(dots, 2, best[..., None])[..., 0]
+    cols = torch.arange(P, device=votes.device)
+    t_best = t_var[cols[None, :], best]  # (P, P, 3)
+    close = (d_best.abs() > cos_half) & ((t_best - t_var[:, 0][:, None]).norm(dim=2) < dist_thresh)
+    close_np = close.cpu().numpy()
+    free = np.ones(P, bool)
+    ids, seeds, mem = [], [], []
+    while len(seeds) < max_clusters and free.any():
+        seed = int(np.argmax(free))
+        members = np.flatnonzero(close_np[seed] & free)
+        free[members] = False
+        ids.append(np.full(len(members), len(seeds)))
+        seeds.append(np.full(len(members), seed))
+        mem.append(members)
+    dev = votes.device
+    ids_t, seed_t, m = (torch.from_numpy(np.concatenate(a)).to(dev) for a in (ids, seeds, mem))
+    b = best[seed_t, m]
+    sign = torch.where(d_best[seed_t, m] < 0, -1.0, 1.0).to(q_var.dtype)  # q and -q are one rotation
+    w = votes[m]
+    C = len(seeds)
+    q_sum = torch.zeros(C, 4, dtype=q_var.dtype, device=dev).index_add_(0, ids_t, q_var[m, b] * (sign * w)[:, None])
+    t_sum = torch.zeros(C, 3, dtype=t_var.dtype, device=dev).index_add_(0, ids_t, t_var[m, b] * w[:, None])
+    w_sum = torch.zeros(C, dtype=votes.dtype, device=dev).index_add_(0, ids_t, w)
+    Rm = quaternion_to_matrix(q_sum)
+    tm = t_sum / w_sum[:, None]
+    sizes = [len(a) for a in mem]
+    return [Cluster(Rm[c], tm[c], float(v), sizes[c]) for c, v in enumerate(w_sum.tolist())]
+
+
 def cluster_poses(
     R: torch.Tensor,
     t: torch.Tensor,
@@ -52,35 +131,24 @@ def cluster_poses(
     aligned to the seed through their best symmetry, then averaged (translation
     vote-weighted mean; rotation the normalised vote-weighted mean of
     sign-aligned quaternions). Clusters are returned by summed votes.
+
+    Every pose's symmetric variants are computed once, as quaternions
+    ``q(R S_k) = q(R) q(S_k)`` and translations ``t + R s_k``: each cluster then
+    costs one (P, K) product against its seed.
     """
     if len(votes) == 0:
         return []
     order = torch.argsort(votes, descending=True)[:max_poses]
     R, t, votes = R[order], t[order], votes[order]
-    angle_thresh = math.radians(angle_thresh_deg)
-    free = torch.ones(len(votes), dtype=torch.bool, device=votes.device)
-    clusters = []
-    S = syms[:, :3, :3]
-    s_t = syms[:, :3, 3]
-    while len(clusters) < max_clusters and bool(free.any()):
-        seed = int(torch.nonzero(free)[0])
-        idx = torch.nonzero(free).squeeze(1)
-        ang, dist, best = symmetric_distance(R[seed], t[seed], R[idx], t[idx], syms)
-        close = (ang < angle_thresh) & (dist < dist_thresh)
-        members = idx[close]
-        w = votes[members]
-        Ra = R[members] @ S[best[close]]
-        ta = t[members] + (R[members] @ s_t[best[close]][..., None])[..., 0]
-        q = matrix_to_quaternion(Ra)
-        q0 = matrix_to_quaternion(R[seed][None])[0]
-        q = torch.where(((q * q0).sum(1) < 0)[:, None], -q, q)
-        q_mean = (q * w[:, None]).sum(0)
-        clusters.append(Cluster(
-            quaternion_to_matrix(q_mean[None])[0],
-            (ta * w[:, None]).sum(0) / w.sum(),
-            float(w.sum()),
-            int(len(members)),
-        ))
-        free[members] = False
+    dt = R.dtype
+    syms = syms.to(dt)
+    q_var = _quat_mul(matrix_to_quaternion(R)[:, None], matrix_to_quaternion(syms[:, :3, :3])[None])  # (P, K, 4)
+    t_var = t[:, None] + (R[:, None] @ syms[None, :, :3, 3, None])[..., 0]  # (P, K, 3)
+    cos_half = math.cos(math.radians(angle_thresh_deg) / 2.0)
+    P, K = q_var.shape[:2]
+    if P * P * K <= _ALL_PAIRS:
+        clusters = _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
+    else:
+        clusters = _cluster_greedy(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
     clusters.sort(key=lambda c: -c.votes)
     return clusters

@@ -23,6 +23,8 @@ PARAMS = ParamSpec(
     Param("icp_iterations", 15, "ICP iterations (coarse; the fine pass runs half as many)", min=1, max=1000),
     Param("support_tol", 0.03, "coarse point-based scoring tolerance, times the model diameter", above=0, max=1),
     Param("render_tol", 0.02, "final render-based scoring tolerance, times the model diameter", above=0, max=1),
+    Param("render_step", 1, "final scoring renders every N-th pixel of the pose's window in each direction",
+          min=1, max=8),
     Param("min_score", 0.1, "hypotheses scoring lower are dropped", min=0, max=1),
     Param("device", "cpu", "torch device of the voting", type="device"),
     Param("seed", 0, "seeds the choice of reference points and partners", min=0),
@@ -33,6 +35,16 @@ PARAMS = ParamSpec(
     Param("refine_top", 3, "clusters refined by ICP and scored by rendering", min=1),
     Param("max_hypotheses", 1, "poses returned per detection (ppf-masked) or object (ppf-full)", min=1),
     Param("mask_dilation", 3, "pixels the detection mask is dilated by before voting", min=0, max=50),
+    Param("min_det_score", 0.05, "detections scoring lower get no pose search (ppf-masked)", min=0, max=1),
+    Param("det_nms_iou", 0.5, "a detection whose mask overlaps a better one of its object by more than this IoU "
+          "gets no pose search (ppf-masked); 1 = search every one", min=0, max=1),
+    Param("max_detections", 0, "pose searches per image at most, best detections first (ppf-masked); 0 = all",
+          min=0),
+    Param("remove_plane", False, "drop the scene's dominant plane (a supporting table) before voting (ppf-full)"),
+    Param("plane_tol", 0.5, "distance to the dominant plane that counts as on it, times the finest sampling step",
+          above=0, max=10),
+    Param("threads", 0, "searches of one image run side by side on this many threads; 0 = torch's thread count "
+          "(1 in a one-thread worker)", min=0, max=256),
 )
 # The baseline votes with every scene point as a partner: sampling partners in a
 # cluttered scene leaves too few on the object. Inside a mask every partner is on

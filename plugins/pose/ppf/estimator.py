@@ -5,15 +5,22 @@ points spread over the whole scene. ``ppf-masked`` (the hybrid's second stage)
 votes only with points inside each detection's (slightly dilated) mask, for
 that detection's object. Both refine the best clusters with point-to-plane
 ICP and score them against the depth image; the same code with different
-defaults (see plugins/builtin.py).
+defaults (see defaults.py).
+
+The searches of one image (one per target object, or per detection) are
+independent: with ``threads`` > 1 they run side by side in a thread pool, the
+torch operations of each on one thread, so a run that processes one image at
+a time still uses every core.
 """
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from contextlib import contextmanager
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,14 +30,86 @@ from posekit.interfaces import PoseEstimator
 from posekit.render import ModelRaycaster
 from posekit.types import Detection, Frame, ObjectModel, Pose, PoseHypothesis
 
-from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED, PARAMS_FULL, PARAMS_MASKED
 from .clustering import Cluster, cluster_poses, symmetric_distance
+from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED, PARAMS_FULL, PARAMS_MASKED
 from .model import PPFModel, PPFParams, voxel_downsample_index
-from .refine import consistency_scores, icp_refine, render_scores
-from .scene import SceneCloud, organised_cloud
+from .refine import consistency_scores, icp_batch, render_scores
+from .scene import SceneCloud, dominant_plane, organised_cloud
 from .voting import vote
 
-__all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED"]
+__all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED", "select_detections"]
+
+#: Scene points ICP uses per pose at most (a seeded random subset beyond): plenty for 6 unknowns.
+_ICP_POINTS = 1500
+
+#: The clock of the stage timings (:attr:`PPFVoting.timings`); a profiler may set ``time.process_time``
+#: to count CPU seconds, which other processes on a busy machine do not inflate.
+CLOCK = time.perf_counter
+
+
+class _Clock:
+    """Per-stage seconds of one search, added to a Counter; CUDA is synchronised at each lap."""
+
+    def __init__(self, timings: Counter, device: torch.device) -> None:
+        self.timings, self.cuda = timings, device.type == "cuda"
+        self.t = CLOCK()
+
+    def __call__(self, stage: str) -> None:
+        if self.cuda:
+            torch.cuda.synchronize()
+        now = CLOCK()
+        self.timings[stage] += now - self.t
+        self.t = now
+
+
+@dataclass
+class _Scene:
+    """What every search of one image shares: the depth, the cloud and its valid points."""
+
+    frame: Frame
+    depth: torch.Tensor  # (H, W) mm
+    cloud: SceneCloud
+    pts: torch.Tensor  # (N, 3) valid points of the cloud (mm)
+    nrm: torch.Tensor  # (N, 3)
+
+
+def select_detections(detections: Sequence[Detection], min_score: float, nms_iou: float,
+                      max_count: int = 0) -> list[Detection]:
+    """The detections worth a pose search: above ``min_score``, one per overlapping group of one object.
+
+    Greedy non-maximum suppression by mask IoU among detections of the same
+    object: a detection whose mask overlaps a better-scored one of its object by
+    more than ``nms_iou`` would only repeat that search. ``max_count`` > 0 keeps
+    the best that many. Order: by score, best first.
+    """
+    kept: list[Detection] = []
+    for det in sorted(detections, key=lambda d: -d.score):
+        if det.score < min_score:
+            break
+        if nms_iou < 1.0:
+            mask = np.asarray(det.mask)
+            area = int(mask.sum())
+            dup = False
+            for k in kept:
+                if k.obj_id != det.obj_id or not _boxes_overlap(k.bbox_xywh, det.bbox_xywh):
+                    continue
+                km = np.asarray(k.mask)
+                inter = int(np.logical_and(km, mask).sum())
+                union = area + int(km.sum()) - inter
+                if union > 0 and inter / union > nms_iou:
+                    dup = True
+                    break
+            if dup:
+                continue
+        kept.append(det)
+        if 0 < max_count <= len(kept):
+            break
+    return kept
+
+
+def _boxes_overlap(a, b) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
+
 
 class PPFVoting(PoseEstimator):
     """Point-pair-feature voting, over the whole scene or inside detection masks."""
@@ -47,16 +126,10 @@ class PPFVoting(PoseEstimator):
         self._models: dict[int, PPFModel] = {}
         self._meshes: dict[int, Any] = {}
         self._raycaster = ModelRaycaster()
-        #: Seconds spent per stage (cloud, sample, vote, cluster, icp, score), summed over calls.
+        self._lock = threading.Lock()
+        #: Seconds spent per stage (cloud, normals, sample, vote, peaks, cluster, score, icp, render),
+        #: summed over calls (and over threads: with ``threads`` > 1 the sum exceeds the wall time).
         self.timings: Counter = Counter()
-
-    @contextmanager
-    def _timed(self, stage: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.timings[stage] += time.perf_counter() - t0
 
     @property
     def wants_detections(self) -> bool:
@@ -64,12 +137,13 @@ class PPFVoting(PoseEstimator):
         return bool(self.params["use_detections"])
 
     def setup(self, split) -> None:
-        """Build (or load from cache) the model description of every object of the split."""
+        """Build (or load from cache) every object's description and raycaster before the first frame."""
         from tqdm import tqdm
 
         models = split.models
         for obj_id in tqdm(sorted(models), desc="PPF models", unit="obj", leave=False):
             self.model_for(models[obj_id])
+            self._raycaster.warm(obj_id)
 
     def export_state(self) -> dict[str, Any] | None:
         """The built model descriptions (on the CPU), for workers of a distributed run."""
@@ -88,10 +162,18 @@ class PPFVoting(PoseEstimator):
             self._models.setdefault(int(obj_id), model.to(self.device))
 
     def model_for(self, model: ObjectModel) -> PPFModel:
-        self._meshes[model.obj_id] = model.mesh
-        if model.obj_id not in self._models:
-            self._models[model.obj_id] = PPFModel.build(model, self.ppf_params, device=str(self.device))
-        return self._models[model.obj_id]
+        """The (cached) description of ``model``; registers its mesh for rendering."""
+        with self._lock:
+            if model.obj_id not in self._meshes:
+                self._meshes[model.obj_id] = model.mesh
+                self._raycaster.add_mesh(model.obj_id, model.mesh)
+            if model.obj_id not in self._models:
+                self._models[model.obj_id] = PPFModel.build(model, self.ppf_params, device=str(self.device))
+            return self._models[model.obj_id]
+
+    def _threads(self, tasks: int) -> int:
+        n = int(self.params["threads"]) or torch.get_num_threads()
+        return max(1, min(n, tasks))
 
     # -- the interface ------------------------------------------------------------
     def estimate(
@@ -100,180 +182,235 @@ class PPFVoting(PoseEstimator):
         detections: Sequence[Detection] | None,
         models: Mapping[int, ObjectModel],
     ) -> list[PoseHypothesis]:
+        p = self.params
+        timings: Counter = Counter()
+        clock = _Clock(timings, self.device)
         depth = torch.from_numpy(np.array(frame.depth)).to(self.device)
         if detections is None:
-            with self._timed("cloud"):
-                cloud = organised_cloud(depth, frame.camera)
-            out = []
-            for obj_id in sorted(models):
-                out += self._search(frame, depth, cloud, None, self.model_for(models[obj_id]), None)
-            return out
-        out = []
-        for det in detections:
-            if det.obj_id not in models or not det.mask.any():
-                continue
-            out += self._estimate_detection(frame, depth, det, self.model_for(models[det.obj_id]))
-        return out
+            cloud = organised_cloud(depth, frame.camera, clock=clock)
+            pts, nrm = cloud.points[cloud.valid], cloud.normals[cloud.valid]
+            targets = [self.model_for(models[o]) for o in sorted(models)]
+            if targets:
+                pts, nrm = self._prepare_full_scene(pts, nrm, targets, clock)
+            scene = _Scene(frame, depth, cloud, pts, nrm)
+            tasks = [(scene, m, None) for m in targets]
+        else:
+            chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()],
+                                       float(p["min_det_score"]), float(p["det_nms_iou"]), int(p["max_detections"]))
+            tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
+        out = self._run(tasks, detections is None)
+        self.timings.update(timings)
+        return [h for hyps in out for h in hyps]
+
+    def _run(self, tasks: list, full: bool) -> list[list[PoseHypothesis]]:
+        """Every search of the image, side by side when there are threads to spare."""
+        fn = self._search_full if full else self._search_detection
+        threads = self._threads(len(tasks))
+        if threads <= 1:
+            return [self._call(fn, task) for task in tasks]
+        previous = torch.get_num_threads()
+        torch.set_num_threads(1)  # one core per search, not every search on every core
+        try:
+            with ThreadPoolExecutor(threads) as pool:
+                return list(pool.map(lambda task: self._call(fn, task), tasks))
+        finally:
+            torch.set_num_threads(previous)
+
+    def _call(self, fn, task) -> list[PoseHypothesis]:
+        timings: Counter = Counter()
+        try:
+            return fn(*task, _Clock(timings, self.device))
+        finally:
+            with self._lock:
+                self.timings.update(timings)
+
+    # -- full scene ---------------------------------------------------------------
+    def _prepare_full_scene(self, pts, nrm, targets: list[PPFModel], clock: _Clock):
+        """Thin the cloud once for every object (half the finest step) and drop the supporting plane."""
+        p = self.params
+        finest = min(m.step for m in targets)
+        keep = voxel_downsample_index(pts, nrm, 0.5 * finest)
+        pts, nrm = pts[keep], nrm[keep]
+        clock("sample")
+        if p["remove_plane"]:
+            plane = dominant_plane(pts, nrm, float(p["plane_tol"]) * finest, seed=int(p["seed"]))
+            if plane is not None:
+                pts, nrm = pts[~plane], nrm[~plane]
+            clock("plane")
+        return pts, nrm
+
+    def _search_full(self, scene: _Scene, model: PPFModel, _none, clock: _Clock) -> list[PoseHypothesis]:
+        p = self.params
+        if len(scene.pts) < 10:
+            return []
+        keep = voxel_downsample_index(scene.pts, scene.nrm, model.step)
+        s_pts, s_nrm = scene.pts[keep], scene.nrm[keep]
+        clock("sample")
+        refs = self._references(torch.arange(len(s_pts), device=s_pts.device))
+        clusters = self._vote_and_cluster(model, s_pts, s_nrm, refs, clock)
+        if not clusters:
+            return []
+        return self._refine_and_score(scene.frame, scene.depth, scene.cloud, None, clusters, model, None,
+                                      (s_pts, s_nrm), (scene.pts, scene.nrm), clock)
 
     # -- masked -------------------------------------------------------------------
-    def _estimate_detection(self, frame: Frame, depth: torch.Tensor, det: Detection, model: PPFModel):
+    def _search_detection(self, frame: Frame, depth: torch.Tensor, det: Detection, model: PPFModel,
+                          clock: _Clock) -> list[PoseHypothesis]:
         import cv2
 
-        r = int(self.params["mask_dilation"])
+        p = self.params
+        r = int(p["mask_dilation"])
         mask = np.asarray(det.mask)
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))  # the mask's own box, whatever bbox_xywh says
+        margin = r + 4
+        H, W = mask.shape
+        x0, y0 = max(0, x - margin), max(0, y - margin)
+        x1, y1 = min(W, x + w + margin), min(H, y + h + margin)
+        core_np = np.ascontiguousarray(mask[y0:y1, x0:x1])
         if r > 0:
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-            dilated = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+            region_np = cv2.dilate(core_np.astype(np.uint8), kernel).astype(bool)
         else:
-            dilated = mask
-        ys, xs = np.nonzero(dilated)
-        margin = 4
-        roi = (int(xs.min()) - margin, int(ys.min()) - margin, int(xs.max()) + margin + 1, int(ys.max()) + margin + 1)
-        with self._timed("cloud"):
-            cloud = organised_cloud(depth, frame.camera, roi)
-        region = torch.from_numpy(dilated).to(self.device)
-        core = torch.from_numpy(mask.copy()).to(self.device)
-        hyps = self._search(frame, depth, cloud, (region, core), model, det)
-        if det is not None:
-            hyps = [PoseHypothesis(h.obj_id, h.pose, h.score * det.score, det) for h in hyps]
-        return hyps
-
-    # -- shared search ------------------------------------------------------------
-    def _search(self, frame, depth, cloud: SceneCloud, masks, model: PPFModel, det: Detection | None):
-        p = self.params
-        h, w = cloud.shape
-        valid = cloud.valid
-        full_region = None
-        if masks is not None:
-            region, core = masks
-            full_region = region
-            sub = (slice(cloud.y0, cloud.y0 + h), slice(cloud.x0, cloud.x0 + w))
-            valid = valid & region[sub]
-            core_sub = core[sub]
-        pts = cloud.points[valid]
-        nrm = cloud.normals[valid]
+            region_np = core_np
+        cloud = organised_cloud(depth, frame.camera, (x0, y0, x1, y1), clock=clock)
+        region = torch.from_numpy(region_np).to(self.device)
+        core = torch.from_numpy(core_np).to(self.device)
+        valid = cloud.valid & region
+        pts, nrm = cloud.points[valid], cloud.normals[valid]
         if len(pts) < 10:
             return []
-        with self._timed("sample"):
-            keep = voxel_downsample_index(pts, nrm, model.step)
-            s_pts, s_nrm = pts[keep], nrm[keep]
-        if masks is not None:
-            is_core = core_sub[valid][keep]
-            candidates = torch.nonzero(is_core).squeeze(1)
-        else:
-            candidates = torch.arange(len(s_pts), device=s_pts.device)
+        keep = voxel_downsample_index(pts, nrm, model.step)
+        s_pts, s_nrm = pts[keep], nrm[keep]
+        candidates = torch.nonzero(core[valid][keep]).squeeze(1)
+        clock("sample")
         if len(candidates) == 0 or len(s_pts) < 3:
             return []
+        refs = self._references(candidates)
+        clusters = self._vote_and_cluster(model, s_pts, s_nrm, refs, clock)
+        if not clusters:
+            return []
+        hyps = self._refine_and_score(frame, depth, cloud, region, clusters, model, det, (s_pts, s_nrm),
+                                      (pts, nrm), clock)
+        return [PoseHypothesis(h.obj_id, h.pose, h.score * det.score, det) for h in hyps]
+
+    # -- shared search ------------------------------------------------------------
+    def _references(self, candidates: torch.Tensor) -> torch.Tensor:
+        p = self.params
         gen = torch.Generator().manual_seed(int(p["seed"]))
         perm = torch.randperm(len(candidates), generator=gen).to(candidates.device)
         refs = candidates[perm[:: max(1, int(p["ref_stride"]))]]
         if int(p["max_refs"]) > 0:
             refs = refs[: int(p["max_refs"])]
-        with self._timed("vote"):
-            R, t, votes = vote(model, s_pts, s_nrm, refs, peaks_per_ref=int(p["peaks_per_ref"]),
-                               max_bucket=int(p["max_bucket"]), max_partners=int(p["max_partners"]),
-                               seed=int(p["seed"]))
-        with self._timed("cluster"):
-            clusters = cluster_poses(R, t, votes, model.symmetries.to(R.dtype),
-                                     dist_thresh=p["cluster_dist"] * model.diameter,
-                                     angle_thresh_deg=p["cluster_angle_deg"], max_clusters=int(p["max_clusters"]))
-        if not clusters:
-            return []
-        return self._refine_and_score(frame, depth, cloud, pts, nrm, clusters, model, det, full_region,
-                                      (s_pts, s_nrm))
+        return refs
 
-    def _refine_and_score(self, frame, depth, cloud, pts, nrm, clusters: list[Cluster], model: PPFModel,
-                          det, region, sparse=None) -> list[PoseHypothesis]:
+    def _vote_and_cluster(self, model: PPFModel, s_pts, s_nrm, refs, clock: _Clock) -> list[Cluster]:
         p = self.params
-        full_normals, full_valid = self._frame_normals(frame, depth, cloud)
+        stage_times: dict[str, float] = {}
+        R, t, votes = vote(model, s_pts, s_nrm, refs, peaks_per_ref=int(p["peaks_per_ref"]),
+                           max_bucket=int(p["max_bucket"]), max_partners=int(p["max_partners"]),
+                           seed=int(p["seed"]), timings=stage_times)
+        clock("vote")  # the remainder not attributed to peaks
+        clock.timings["vote"] -= stage_times.get("peaks", 0.0)
+        clock.timings["peaks"] += stage_times.get("peaks", 0.0)
+        clusters = cluster_poses(R, t, votes, model.symmetries.to(R.dtype),
+                                 dist_thresh=p["cluster_dist"] * model.diameter,
+                                 angle_thresh_deg=p["cluster_angle_deg"], max_clusters=int(p["max_clusters"]))
+        clock("cluster")
+        return clusters
+
+    def _refine_and_score(self, frame, depth, cloud: SceneCloud, region, clusters: list[Cluster], model: PPFModel,
+                          det, sparse, dense, clock: _Clock) -> list[PoseHypothesis]:
+        """ICP on the best clusters, then the final scores from renders; ``region`` is in the cloud's window."""
+        p = self.params
         tol = p["support_tol"] * model.diameter
-
-        def score(R, t):
-            return consistency_scores(R.float(), t.float(), model.dense_points, model.dense_normals, depth,
-                                      full_normals, full_valid, frame.camera, tol, region=region)
-
         Rs = torch.stack([c.R for c in clusters]).double()
         ts = torch.stack([c.t for c in clusters]).double()
         # Coarse scores of the cluster centres pick which ones get ICP.
-        with self._timed("score"):
-            coarse = score(Rs, ts)
+        coarse = consistency_scores(Rs.float(), ts.float(), model.dense_points, model.dense_normals, depth,
+                                    cloud.normals, cloud.valid, frame.camera, tol, region=region,
+                                    normals_origin=(cloud.x0, cloud.y0))
         top = torch.argsort(coarse, descending=True)[: int(p["refine_top"])]
         Rs, ts = Rs[top], ts[top]
         votes = torch.tensor([clusters[i].votes for i in top.tolist()], dtype=torch.float64)
         vote_share = (votes / votes.max().clamp_min(1e-9)).sqrt()
+        clock("score")
         if p["icp"]:
-            with self._timed("icp"):
-                Rs, ts = self._icp(Rs, ts, pts, nrm, model, sparse)
+            Rs, ts = self._icp(Rs, ts, model, sparse, dense)
+            clock("icp")
         # Final scores: the rendered model against the observed depth (and the mask).
-        poses = [Pose(R.cpu().numpy(), t_.cpu().numpy()) for R, t_ in zip(Rs, ts)]
-        if model.obj_id not in self._raycaster:
-            self._raycaster.add_mesh(model.obj_id, self._meshes[model.obj_id])
+        poses = [Pose(R, t_) for R, t_ in zip(Rs.cpu().numpy(), ts.cpu().numpy())]
         mask = None if det is None else np.asarray(det.mask)
-        with self._timed("render"):
-            surface = None if mask is not None else (model.dense_points.cpu().numpy().astype(np.float64),
-                                                     model.dense_normals.cpu().numpy().astype(np.float64))
-            scores = torch.from_numpy(render_scores(
-                self._raycaster, model.obj_id, poses, np.asarray(frame.depth), frame.camera,
-                p["render_tol"] * model.diameter, mask, surface,
-            ))
+        surface = None if mask is not None else (model.dense_points.cpu().numpy().astype(np.float64),
+                                                 model.dense_normals.cpu().numpy().astype(np.float64))
+        scores = torch.from_numpy(render_scores(
+            self._raycaster, model.obj_id, poses, np.asarray(frame.depth), frame.camera,
+            p["render_tol"] * model.diameter, mask, surface, int(p["render_step"]),
+        ))
+        clock("render")
         if det is None:
             # Full scene: the geometric check alone cannot reject poses sunk into planes
             # that confirm one coplanar face; weigh in the cluster's share of the votes.
             scores = scores * vote_share
         order = torch.argsort(scores, descending=True)
         chosen: list[int] = []
-        syms = model.symmetries.to(Rs.dtype)
+        Rc, tc = Rs.cpu(), ts.cpu()
+        syms = model.symmetries.cpu().to(Rc.dtype)
         for i in order.tolist():  # non-maximum suppression over the few refined clusters
             if float(scores[i]) < p["min_score"]:
                 break
             if chosen:
-                ang, dist, _ = symmetric_distance(Rs[i], ts[i], Rs[chosen], ts[chosen], syms)
+                ang, dist, _ = symmetric_distance(Rc[i], tc[i], Rc[chosen], tc[chosen], syms)
                 if bool(((ang < math.radians(p["cluster_angle_deg"])) &
                          (dist < p["cluster_dist"] * model.diameter)).any()):
                     continue
             chosen.append(i)
             if len(chosen) >= int(p["max_hypotheses"]):
                 break
-        out = []
-        for i in chosen:
-            out.append(PoseHypothesis(model.obj_id, poses[i], float(scores[i]), det))
-        return out
+        clock("score")
+        return [PoseHypothesis(model.obj_id, poses[i], float(scores[i]), det) for i in chosen]
 
-    def _icp(self, Rs, ts, pts, nrm, model: PPFModel, sparse=None):
-        """Point-to-plane ICP of each pose: coarse on the voting samples, then fine on dense ones.
+    def _icp(self, Rs, ts, model: PPFModel, sparse, dense):
+        """Point-to-plane ICP of every pose at once: coarse on the voting samples, then fine on denser ones.
 
-        ``sparse`` = (points, normals) of the scene sampled at the voting step.
+        ``sparse`` = (points, normals) of the scene sampled at the voting step, ``dense``
+        the search's valid points (mask or scene); each pose uses the points within
+        0.75 diameters of its model centre, at most :data:`_ICP_POINTS` of them.
         """
         p = self.params
         iters = int(p["icp_iterations"])
-        coarse_m = (model.points.cpu().numpy().astype(np.float64), model.normals.cpu().numpy().astype(np.float64))
-        fine_m = (model.dense_points.cpu().numpy().astype(np.float64),
-                  model.dense_normals.cpu().numpy().astype(np.float64))
-        dense = voxel_downsample_index(pts, nrm, 0.5 * model.step)
-        fine_s = (pts[dense].cpu().numpy(), nrm[dense].cpu().numpy())
-        coarse_s = fine_s if sparse is None else (sparse[0].cpu().numpy(), sparse[1].cpu().numpy())
-        centre = fine_m[0].mean(0)
-        out_R, out_t = [], []
-        for R1, t1 in zip(Rs.cpu().numpy(), ts.cpu().numpy()):
-            for (mp, mn), (sp, sn), dist, n_it in ((coarse_m, coarse_s, 1.5 * model.step, iters),
-                                                   (fine_m, fine_s, 0.5 * model.step, max(1, iters // 2))):
-                near = np.linalg.norm(sp - (R1 @ centre + t1), axis=1) < 0.75 * model.diameter
-                R1, t1, _ = icp_refine(R1, t1, mp, mn, sp[near], sn[near], dist, n_it)
-            out_R.append(R1)
-            out_t.append(t1)
-        return (torch.from_numpy(np.stack(out_R)).to(self.device), torch.from_numpy(np.stack(out_t)).to(self.device))
+        d_coarse, d_fine = model.icp_distances
+        centre = model.dense_points.double().mean(0)
+        radius = 0.75 * model.diameter
+        # The dense points near any pose, thinned to half the voting step.
+        c = ((Rs @ centre[:, None])[..., 0] + ts).to(dense[0].dtype)
+        near_any = (torch.cdist(dense[0], c) < radius).any(1)
+        d_pts, d_nrm = dense[0][near_any], dense[1][near_any]
+        keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step)
+        fine_s = (d_pts[keep], d_nrm[keep])
+        gen = torch.Generator().manual_seed(int(p["seed"]))
+        for (sp, sn), grid, mp, mn, dist, n_it in (
+                (sparse, model.coarse_grid, model.points, model.normals, d_coarse, iters),
+                (fine_s, model.fine_grid, model.dense_points, model.dense_normals, d_fine, max(1, iters // 2))):
+            q, qn, use = self._near_points(sp, sn, Rs, ts, centre, radius, gen)
+            Rs, ts, _ = icp_batch(Rs, ts, q, qn, use, grid, mp, mn, dist, n_it)
+        return Rs, ts
 
-    def _frame_normals(self, frame, depth, cloud: SceneCloud):
-        """Full-image normals for scoring: the cloud's, pasted into an image-sized array."""
-        H, W = depth.shape
-        if cloud.shape == (H, W):
-            return cloud.normals, cloud.valid
-        normals = torch.zeros(H, W, 3, device=depth.device)
-        valid = torch.zeros(H, W, dtype=torch.bool, device=depth.device)
-        h, w = cloud.shape
-        normals[cloud.y0:cloud.y0 + h, cloud.x0:cloud.x0 + w] = cloud.normals
-        valid[cloud.y0:cloud.y0 + h, cloud.x0:cloud.x0 + w] = cloud.valid
-        return normals, valid
+    @staticmethod
+    def _near_points(sp, sn, Rs, ts, centre, radius: float, gen):
+        """Each pose's scene points within ``radius`` of its model centre: (H, S, 3) points, normals, (H, S) use."""
+        c = (Rs @ centre.to(Rs.dtype)[:, None])[..., 0] + ts  # (H, 3)
+        near = torch.cdist(c.to(sp.dtype), sp) < radius  # (H, S)
+        counts = near.sum(1)
+        S = int(counts.max()) if len(counts) else 0
+        S = min(S, _ICP_POINTS)
+        H = len(Rs)
+        if S == 0:
+            return sp[:0][None].expand(H, 0, 3), sn[:0][None].expand(H, 0, 3), near[:, :0]
+        # Random priorities, near points first: each pose's first S columns are a sample of its near points.
+        prio = torch.rand(near.shape, generator=gen).to(sp.device) + (~near).to(sp.dtype) * 2.0
+        idx = torch.argsort(prio, dim=1)[:, :S]
+        use = torch.gather(near, 1, idx)
+        return sp[idx], sn[idx], use
 
 
 class PPFFull(PPFVoting):

@@ -1,12 +1,12 @@
-"""Point pair features of many reference points against many partners, as dense matrices.
+"""Point pair features of reference points against partners, pair by pair or as dense matrices.
 
-For references r (c of them) and partners j (S), everything the voting needs
-comes from a few (c, S) matrix products: ``d_rj = p_j - p_r``,
-``|d|``, ``cos(n_r, d)``, ``cos(n_j, d)``, ``cos(n_r, n_j)``, and the angle
+For a reference r and a partner j: ``d = p_j - p_r``, ``|d|``, the angles
+``angle(n_r, d)``, ``angle(n_j, d)``, ``angle(n_r, n_j)``, and the angle
 ``theta_rj`` of the partner about +x once the reference is moved to the origin
 with its normal on +x. Angles are ``atan2(sin, cos)`` with ``sin`` from the
-Lagrange identity, robust near 0 and pi. The model table and the scene use
-this same function, so equal geometry always gets equal keys.
+Lagrange identity, robust near 0 and pi. :func:`pair_features` broadcasts, so
+the model table (every pair), the scene's listed pairs and the dense matrices
+all go through the same arithmetic: equal geometry always gets equal keys.
 """
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["PairFeatures", "dense_pair_features", "feature_key"]
+__all__ = ["PairFeatures", "pair_features", "dense_pair_features", "feature_key", "planar", "alpha_bin"]
 
 
 @dataclass
 class PairFeatures:
-    """(c, S) matrices: distance (mm), the three angles (rad), and theta (rad)."""
+    """Same-shaped tensors: distance (mm), the three angles (rad), and theta (rad)."""
 
     dist: torch.Tensor
     a1: torch.Tensor
@@ -34,27 +34,41 @@ def _angle(cos: torch.Tensor) -> torch.Tensor:
     return torch.atan2(torch.sqrt((1.0 - cos * cos).clamp_min(0.0)), cos)
 
 
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-1)
+
+
+def pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
+    """Features of pairs (reference, partner); the arguments broadcast against each other.
+
+    Args:
+        ref_p, ref_n: (..., 3) reference points (mm) and unit normals.
+        ref_R: (..., 3, 3) rotations taking each reference normal onto +x.
+        P, N: (..., 3) partner points and unit normals.
+
+    Returns:
+        :class:`PairFeatures` of the broadcast shape (without the last axis).
+    """
+    d = P - ref_p
+    dist = torch.sqrt(_dot(d, d))
+    inv = 1.0 / dist.clamp_min(1e-9)
+    c1 = _dot(ref_n, d) * inv
+    c2 = _dot(N, d) * inv
+    c3 = _dot(ref_n, N)
+    y = _dot(ref_R[..., 1, :], d)
+    z = _dot(ref_R[..., 2, :], d)
+    return PairFeatures(dist, _angle(c1), _angle(c2), _angle(c3), torch.atan2(z, y))
+
+
 def dense_pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
-    """Features of every (reference, partner) pair.
+    """(c, S) features of every (reference, partner) pair.
 
     Args:
         ref_p, ref_n: (c, 3) reference points (mm) and unit normals.
         ref_R: (c, 3, 3) rotations taking each reference normal onto +x.
         P, N: (S, 3) partner points and unit normals.
     """
-    centre = ref_p.mean(0, keepdim=True)  # centred coordinates keep float32 exact enough
-    rp, Pc = ref_p - centre, P - centre
-    gram = rp @ Pc.T
-    d2 = ((rp * rp).sum(1)[:, None] + (Pc * Pc).sum(1)[None, :] - 2.0 * gram).clamp_min(0.0)
-    dist = torch.sqrt(d2)
-    inv = 1.0 / dist.clamp_min(1e-9)
-    c1 = (ref_n @ Pc.T - (ref_n * rp).sum(1)[:, None]) * inv
-    c2 = ((N * Pc).sum(1)[None, :] - rp @ N.T) * inv
-    c3 = ref_n @ N.T
-    ry, rz = ref_R[:, 1, :], ref_R[:, 2, :]
-    y = ry @ Pc.T - (ry * rp).sum(1)[:, None]
-    z = rz @ Pc.T - (rz * rp).sum(1)[:, None]
-    return PairFeatures(dist, _angle(c1), _angle(c2), _angle(c3), torch.atan2(z, y))
+    return pair_features(ref_p[:, None], ref_n[:, None], ref_R[:, None], P[None], N[None])
 
 
 def feature_key(f: PairFeatures, dist_step: float, angle_step: float, n_angle: int) -> torch.Tensor:

@@ -23,12 +23,16 @@ import torch
 
 from posekit.types import Mesh, ObjectModel
 
-from .features import alpha_bin, dense_pair_features, feature_key, planar
+from .features import PairFeatures, alpha_bin, dense_pair_features, feature_key, planar
 from .geometry import align_to_x
+from .neighbours import ClosestPointGrid
 
 __all__ = ["PPFParams", "PPFModel", "sample_surface", "voxel_downsample", "voxel_downsample_index", "cache_dir"]
 
-_VERSION = 7  # bump when the table layout or sampling changes (invalidates caches)
+_VERSION = 8  # bump when the table layout or sampling changes (invalidates caches)
+
+#: ICP correspondence distances of the coarse and the fine pass, times the sampling step.
+ICP_COARSE, ICP_FINE = 1.5, 0.5
 
 
 @dataclass(frozen=True)
@@ -85,11 +89,12 @@ def sample_surface(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, n
 
 
 def voxel_downsample(points: torch.Tensor, normals: torch.Tensor, step: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """One point per voxel of size ``step`` and per normal direction class.
+    """One point per voxel of size ``step`` and per side of the surface.
 
-    In each cell the point nearest to the cell's mean is kept with its normal;
-    splitting cells by the dominant normal axis and sign keeps both sides of
-    thin parts. Vectorized (unique + scatter).
+    In each cell the point nearest to the mean of its side is kept with its
+    normal. A cell's points are split into two sides by the sign of their
+    normal against one of them (the lowest-index point's): a thin part's two
+    faces stay apart, a curved patch stays one point. Vectorized (unique + scatter).
     """
     idx = voxel_downsample_index(points, normals, step)
     return points[idx], normals[idx]
@@ -97,27 +102,31 @@ def voxel_downsample(points: torch.Tensor, normals: torch.Tensor, step: float) -
 
 def voxel_downsample_index(points: torch.Tensor, normals: torch.Tensor, step: float) -> torch.Tensor:
     """Indices of the points :func:`voxel_downsample` keeps, in cell order."""
-    if len(points) == 0:
-        return torch.zeros(0, dtype=torch.int64, device=points.device)
+    dev = points.device
+    n = len(points)
+    if n == 0:
+        return torch.zeros(0, dtype=torch.int64, device=dev)
     cell = torch.floor(points / step).to(torch.int64)
     cell = cell - cell.min(0).values
     dims = cell.max(0).values + 1
-    axis = normals.abs().argmax(1)
-    sign = (normals.gather(1, axis[:, None])[:, 0] > 0).to(torch.int64)
-    key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * 6 + axis * 2 + sign
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     uniq, inv = torch.unique(key, return_inverse=True)
-    count = torch.zeros(len(uniq), dtype=points.dtype, device=points.device).index_add_(
-        0, inv, torch.ones_like(points[:, 0]))
-    mean = torch.zeros(len(uniq), 3, dtype=points.dtype, device=points.device).index_add_(0, inv, points)
-    mean = mean / count[:, None]
-    dist = (points - mean[inv]).norm(dim=1)
-    best = torch.full((len(uniq),), float("inf"), dtype=points.dtype, device=points.device)
-    best = best.scatter_reduce(0, inv, dist, reduce="amin")
-    is_best = dist <= best[inv]
-    idx = torch.nonzero(is_best).squeeze(1)
-    # Ties: keep the first index per cell.
-    first = torch.full((len(uniq),), len(points), dtype=torch.int64, device=points.device)
-    return first.scatter_reduce(0, inv[idx], idx, reduce="amin")
+    arange = torch.arange(n, device=dev)
+    first = torch.full((len(uniq),), n, dtype=torch.int64, device=dev).scatter_reduce_(0, inv, arange, reduce="amin")
+    side = ((normals * normals[first][inv]).sum(1) < 0).to(torch.int64)
+    group = inv * 2 + side
+    n_group = 2 * len(uniq)
+    count = torch.zeros(n_group, dtype=points.dtype, device=dev).index_add_(0, group, torch.ones_like(points[:, 0]))
+    mean = torch.zeros(n_group, 3, dtype=points.dtype, device=dev).index_add_(0, group, points)
+    mean = mean / count.clamp_min(1.0)[:, None]
+    dist = (points - mean[group]).norm(dim=1)
+    best = torch.full((n_group,), float("inf"), dtype=points.dtype, device=dev).scatter_reduce_(
+        0, group, dist, reduce="amin")
+    is_best = torch.nonzero(dist <= best[group]).squeeze(1)
+    # Ties: keep the first index per group; empty groups (a cell with one side) drop out.
+    pick = torch.full((n_group,), n, dtype=torch.int64, device=dev).scatter_reduce_(
+        0, group[is_best], is_best, reduce="amin")
+    return pick[pick < n]
 
 
 @dataclass
@@ -131,13 +140,15 @@ class PPFModel:
     normals: torch.Tensor  # (N, 3)
     ref_R: torch.Tensor  # (N, 3, 3): rotation taking each normal onto +x
     offsets: torch.Tensor  # (n_keys + 1,) int64 CSR offsets
-    entry_code: torch.Tensor  # (E,) int64: m_r * 2 * alpha_bins + (alpha_bins - alpha_m bin) per entry
+    entry_code: torch.Tensor  # (E,) int32: m_r * 2 * alpha_bins + (alpha_bins - alpha_m bin) per entry
     dense_points: torch.Tensor  # (M, 3) finer samples for ICP and verification
     dense_normals: torch.Tensor  # (M, 3)
     symmetries: torch.Tensor  # (K, 4, 4) shape symmetries, identity first
     n_dist: int
     n_angle: int
     step: float  # sampling step in mm (sample_step * diameter, larger if max_points capped it)
+    coarse_grid: ClosestPointGrid | None = None  # nearest of ``points`` (ICP, coarse pass)
+    fine_grid: ClosestPointGrid | None = None  # nearest of ``dense_points`` (ICP, fine pass)
 
     @property
     def dist_step(self) -> float:
@@ -155,8 +166,14 @@ class PPFModel:
     def device(self) -> torch.device:
         return self.points.device
 
+    @property
+    def icp_distances(self) -> tuple[float, float]:
+        """Correspondence distances (mm) of the coarse and the fine ICP pass."""
+        return ICP_COARSE * self.step, ICP_FINE * self.step
+
     def to(self, device: str | torch.device) -> PPFModel:
-        fields = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.__dict__.items()}
+        fields = {k: (v.to(device) if isinstance(v, (torch.Tensor, ClosestPointGrid)) else v)
+                  for k, v in self.__dict__.items()}
         return PPFModel(**fields)
 
     # -- building ---------------------------------------------------------------
@@ -193,9 +210,11 @@ class PPFModel:
     def _from_dict(cls, model: ObjectModel, params: PPFParams, d: dict) -> PPFModel:
         n_angle = int(d["n_angle"].item())
         n_dist = int(d["n_dist"].item())
+        grids = [ClosestPointGrid.from_state({k[len(name) + 1:]: v for k, v in d.items() if k.startswith(name + ".")})
+                 for name in ("coarse_grid", "fine_grid")]
         return cls(model.obj_id, model.diameter, params, d["points"], d["normals"], d["ref_R"], d["offsets"],
-                   d["entry_code"].long(), d["dense_points"], d["dense_normals"], d["symmetries"], n_dist, n_angle,
-                   float(d["step"].item()))
+                   d["entry_code"].to(torch.int32), d["dense_points"], d["dense_normals"], d["symmetries"], n_dist, n_angle,
+                   float(d["step"].item()), *grids)
 
     @staticmethod
     def _build_tensors(model: ObjectModel, params: PPFParams) -> dict[str, torch.Tensor]:
@@ -203,7 +222,9 @@ class PPFModel:
         step = params.sample_step * diam
         mesh = model.mesh
         area = _mesh_area(mesh)
-        count = int(min(400_000, max(20_000, 60 * area / (0.5 * step) ** 2)))
+        # About 16 surface samples per dense (half-step) cell: enough for each cell's
+        # nearest-to-mean point to be a good representative.
+        count = int(min(200_000, max(20_000, 16 * area / (0.5 * step) ** 2)))
         pts_np, nrm_np = sample_surface(mesh, count, seed=model.obj_id)
         pts = torch.from_numpy(pts_np).float()
         nrm = torch.from_numpy(nrm_np).float()
@@ -217,46 +238,46 @@ class PPFModel:
         angle_step = math.radians(params.angle_step_deg)
         n_angle = int(math.ceil(math.pi / angle_step))
         n_dist = int(math.floor(1.05 * diam / dist_step)) + 1
-        keys, refs, a_bins = [], [], []
-        n = len(points)
-        idx = torch.arange(n)
         n_alpha = params.alpha_bins
-        for start in range(0, n, 256):  # reference rows in chunks: bounded memory
-            rows = idx[start:start + 256]
+        n = len(points)
+        span = n * 2 * n_alpha  # codes per key
+        packed = []
+        rows_per_chunk = max(1, 1_000_000 // max(1, n))
+        for start in range(0, n, rows_per_chunk):  # reference rows in chunks: bounded memory
+            rows = torch.arange(start, min(n, start + rows_per_chunk))
             f = dense_pair_features(points[rows], normals[rows], ref_R[rows], points, normals)
-            key = feature_key(f, dist_step, angle_step, n_angle)
             ok = (f.dist < n_dist * dist_step) & ~planar(f, params.skip_planar_deg)
             ok[torch.arange(len(rows)), rows] = False  # no pair of a point with itself
             r, j = torch.nonzero(ok, as_tuple=True)
-            key_rj, a_rj = key[r, j], alpha_bin(f.theta[r, j], n_alpha)
+            sub = PairFeatures(f.dist[r, j], f.a1[r, j], f.a2[r, j], f.a3[r, j], f.theta[r, j])
+            key = feature_key(sub, dist_step, angle_step, n_angle)
+            a_m = alpha_bin(sub.theta, n_alpha)
+            m_r = rows[r]
             if params.spread:
-                raw = torch.stack([f.dist[r, j] / dist_step, f.a1[r, j] / angle_step, f.a2[r, j] / angle_step,
-                                   f.a3[r, j] / angle_step], 1)
-                key_rj, r, a_rj = _spread(key_rj, raw, r, a_rj, n_dist, n_angle)
-            keys.append(key_rj)
-            refs.append(rows[r])
-            a_bins.append(a_rj)
-        key = torch.cat(keys)
-        # Random order inside each bucket: the first k entries of a bucket are a uniform
-        # sample of it, which lets voting cap the votes per scene pair (see voting.py).
-        gen = torch.Generator().manual_seed(model.obj_id)
-        shuffle = torch.randperm(len(key), generator=gen)
-        order = shuffle[torch.argsort(key[shuffle], stable=True)]
-        key = key[order]
+                raw = torch.stack([sub.dist / dist_step, sub.a1 / angle_step, sub.a2 / angle_step,
+                                   sub.a3 / angle_step], 1)
+                key, m_r, a_m = _spread(key, raw, m_r, a_m, n_dist, n_angle)
+            # One int64 per entry, (key, code): sorting the values alone groups the table by key.
+            packed.append(key * span + m_r * (2 * n_alpha) + (n_alpha - a_m))
+        packed = torch.sort(torch.cat(packed)).values
+        key = packed // span
+        code = packed - key * span
         n_keys = n_dist * n_angle**3
         counts = torch.bincount(key, minlength=n_keys)
         offsets = torch.zeros(n_keys + 1, dtype=torch.int64)
         offsets[1:] = torch.cumsum(counts, 0)
         syms = model.geometric_symmetries if model.geometric_symmetries is not None else model.symmetries
-        a_m = torch.cat(a_bins)[order]
-        code = torch.cat(refs)[order] * (2 * n_alpha) + (n_alpha - a_m)
-        return {
+        out = {
             "points": points, "normals": normals, "ref_R": ref_R, "offsets": offsets,
             "entry_code": code.to(torch.int32),
             "dense_points": dense_p, "dense_normals": dense_n,
             "symmetries": torch.from_numpy(np.array(syms)).float(),
             "n_dist": torch.tensor(n_dist), "n_angle": torch.tensor(n_angle), "step": torch.tensor(step),
         }
+        for name, pts_g, dist in (("coarse_grid", points, ICP_COARSE * step), ("fine_grid", dense_p, ICP_FINE * step)):
+            grid = ClosestPointGrid(pts_g, resolution=dist, reach=dist * (1.0 + 0.5 * math.sqrt(3.0)))
+            out.update({f"{name}.{k}": v for k, v in grid.state().items()})
+        return out
 
 
 def _mesh_area(mesh: Mesh) -> float:

@@ -9,7 +9,9 @@ import torch
 from posekit._open3d import open3d
 from posekit.types import CameraIntrinsics
 
-__all__ = ["icp_refine", "consistency_scores"]
+from .neighbours import ClosestPointGrid
+
+__all__ = ["icp_refine", "icp_batch", "consistency_scores", "render_scores"]
 
 
 def icp_refine(
@@ -22,7 +24,9 @@ def icp_refine(
     max_distance: float,
     iterations: int = 30,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Point-to-plane ICP of the camera-facing model points onto the scene points.
+    """Point-to-plane ICP of the camera-facing model points onto the scene points (open3d).
+
+    The reference implementation the batched :func:`icp_batch` is checked against.
 
     Args:
         R, t: initial object-to-camera pose (3, 3), (3,) mm.
@@ -59,6 +63,95 @@ def icp_refine(
     return Rn, T[:3, 3].copy(), float(result.fitness)
 
 
+# w (3,) @ _SKEW = the 9 entries of the skew matrix [w]x, row-major.
+_SKEW = torch.tensor([[0, 0, 0, 0, 0, -1, 0, 1, 0],
+                      [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                      [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=torch.float64)
+
+
+def icp_batch(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    scene_points: torch.Tensor,
+    scene_normals: torch.Tensor,
+    use: torch.Tensor | None,
+    grid: ClosestPointGrid,
+    model_points: torch.Tensor,
+    model_normals: torch.Tensor,
+    max_distance: float,
+    iterations: int,
+    max_normal_angle_deg: float = 60.0,
+    tolerance: float = 1e-4,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Point-to-plane ICP of H poses at once: scene points onto the model's surface (torch).
+
+    Each scene point, moved into the model's frame by the current pose, takes
+    the model point its :class:`ClosestPointGrid` cell stores as its
+    correspondence (one lookup, no search), if it lies within ``max_distance``
+    and the normals agree; the 6-dof update minimising the point-to-plane
+    distances to the model's tangent planes is solved per pose (a damped 6x6
+    system). The model's neighbour structure is built once per model, so an
+    iteration is a few tensor operations for all poses together, on any device.
+
+    Args:
+        R, t: (H, 3, 3), (H, 3) object-to-camera poses (mm); float64 recommended.
+        scene_points, scene_normals: (S, 3) camera-frame points (mm) and unit normals shared by
+            every pose, or (H, S, 3): each pose's own.
+        use: (H, S) bool, which scene points each pose may match (None: all).
+        grid: nearest-point grid of ``model_points`` (object frame).
+        model_points, model_normals: (M, 3) the grid's points and their unit normals.
+        max_distance: correspondence distance (mm).
+        iterations: at most this many updates; stops once no pose moves by more than
+            ``tolerance`` (radians of rotation, and mm of translation times 1e-2).
+
+    Returns:
+        The refined R (H, 3, 3), t (H, 3), and (H,) the fraction of usable scene points matched.
+    """
+    H = len(R)
+    dt = R.dtype
+    if H == 0 or scene_points.shape[-2] == 0:
+        return R, t, torch.zeros(H, dtype=dt, device=R.device)
+    q = scene_points.to(dt)
+    qn = scene_normals.to(dt)
+    if q.dim() == 2:
+        q, qn = q[None], qn[None]
+    surface = torch.cat([model_points, model_normals], 1).to(dt)  # (M, 6): one gather per iteration
+    cos_lim = math.cos(math.radians(max_normal_angle_deg))
+    reach2 = min(max_distance, grid.reach) ** 2
+    damping = 1e-9 * torch.eye(6, dtype=dt, device=R.device)
+    eye3 = torch.eye(3, dtype=dt, device=R.device)
+    n_use = use.sum(1).to(dt).clamp_min(1.0) if use is not None else torch.full((H,), float(q.shape[1]), dtype=dt)
+    frac = torch.zeros(H, dtype=dt, device=R.device)
+    for _ in range(max(1, iterations)):
+        x = (q - t[:, None, :]) @ R  # (H, S, 3): R^T (q - t), the model frame
+        mn = surface[grid.lookup(x).clamp_min(0)]  # -1 (none) reads point 0, rejected by ok below
+        diff = x - mn[..., :3]
+        n = mn[..., 3:]
+        ok = (diff * diff).sum(-1) < reach2
+        ok &= ((n @ R.transpose(1, 2)) * qn).sum(-1) > cos_lim  # same side of the surface
+        if use is not None:
+            ok &= use
+        w = ok.to(dt)
+        frac = w.sum(1) / n_use
+        Jw = torch.cat([torch.linalg.cross(x, n, dim=-1), n], -1) * w[..., None]  # (H, S, 6)
+        A = Jw.transpose(1, 2) @ Jw + damping
+        b = -(Jw.transpose(1, 2) @ (diff * n).sum(-1, keepdim=True))  # (H, 6, 1)
+        delta = torch.linalg.solve(A, b)[..., 0] * (w.sum(1, keepdim=True) >= 6)
+        # The update acts on the camera-to-model transform: x' = dR x + v, dR the Cayley
+        # rotation (I - W/2)^-1 (I + W/2) of the skew matrix W = [w]x (exactly orthonormal,
+        # exp([w]x) to second order).
+        W = (delta[:, :3] @ _SKEW.to(dt)).view(H, 3, 3) * 0.5
+        dR = torch.linalg.solve(eye3 - W, eye3 + W)
+        R_inv = dR @ R.transpose(1, 2)
+        t_inv = delta[:, 3:] - (R_inv @ t[..., None])[..., 0]  # dR (-R^T t) + v
+        R = R_inv.transpose(1, 2)
+        t = -(R @ t_inv[..., None])[..., 0]
+        moved = torch.maximum(delta[:, :3].abs().amax(1), 1e-2 * delta[:, 3:].abs().amax(1))
+        if float(moved.max()) < tolerance:
+            break
+    return R, t, frac
+
+
 def consistency_scores(
     R: torch.Tensor,
     t: torch.Tensor,
@@ -71,6 +164,7 @@ def consistency_scores(
     tolerance: float,
     max_normal_angle_deg: float = 35.0,
     region: torch.Tensor | None = None,
+    normals_origin: tuple[int, int] = (0, 0),
 ) -> torch.Tensor:
     """Scores in [0, 1] of poses (H, 3, 3), (H, 3) against the observed depth.
 
@@ -86,7 +180,9 @@ def consistency_scores(
 
     Args:
         depth: (H_img, W_img) observed depth in mm (0 = missing).
-        normals, normal_valid: (H_img, W_img, 3) scene normals and their validity.
+        normals, normal_valid: (h, w, 3) scene normals and their validity, of the image
+            window whose top-left pixel is ``normals_origin`` = (x0, y0) (the whole image by default).
+        region: (h, w) bool, same window.
     """
     H, W = depth.shape
     p = model_points[None] @ R.transpose(1, 2) + t[:, None, :]  # (H, M, 3)
@@ -101,11 +197,16 @@ def consistency_scores(
     has = inside & (z_obs > 0)
     diff = p[..., 2] - z_obs
     cos_lim = math.cos(math.radians(max_normal_angle_deg))
-    n_obs = normals[vc, uc]
-    agree = ((n_obs * n).sum(-1) > cos_lim) & normal_valid[vc, uc]
+    x0, y0 = normals_origin
+    h, w = normal_valid.shape
+    un, vn = uc - x0, vc - y0
+    in_win = (un >= 0) & (un < w) & (vn >= 0) & (vn < h)
+    un, vn = un.clamp(0, w - 1), vn.clamp(0, h - 1)
+    n_obs = normals[vn, un]
+    agree = ((n_obs * n).sum(-1) > cos_lim) & normal_valid[vn, un] & in_win
     supported = facing & has & (diff.abs() < tolerance) & agree
     if region is not None:
-        supported &= region[vc, uc]
+        supported &= region[vn, un]
     violating = facing & has & (diff < -tolerance)
     total = (facing & inside).sum(1).clamp_min(1)
     score = (supported.sum(1) - violating.sum(1)).float() / total.float()
@@ -121,6 +222,7 @@ def render_scores(
     tolerance: float,
     mask: np.ndarray | None = None,
     surface: tuple[np.ndarray, np.ndarray] | None = None,
+    step: int = 1,
 ) -> np.ndarray:
     """Scores in [0, 1] of poses from their rendered depth against the observed depth.
 
@@ -148,6 +250,9 @@ def render_scores(
         depth: (H, W) observed depth in mm, 0 = missing.
         mask: optional (H, W) bool detection mask.
         surface: model samples (M, 3) mm and normals (M, 3); required without a mask.
+        step: render and compare every ``step``-th pixel of each window in each direction
+            (all poses in one ray cast); the scores are ratios, so a regular subsample
+            estimates them with 1/step^2 of the rays.
     """
     out = np.zeros(len(poses))
     mask_box = None
@@ -158,19 +263,23 @@ def render_scores(
         mask_box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
     elif surface is None:
         raise ValueError("render_scores needs the model surface samples when there is no mask")
+    todo, windows = [], []
     for i, pose in enumerate(poses):
         win = raycaster.window(key, pose, camera)
         if win is None:
             continue
         if mask_box is not None:
             win = (min(win[0], mask_box[0]), min(win[1], mask_box[1]), max(win[2], mask_box[2]), max(win[3], mask_box[3]))
+        todo.append(i)
+        windows.append(win)
+    renders = raycaster.depth_many(key, [poses[i] for i in todo], camera, windows, step)
+    for i, win, rendered in zip(todo, windows, renders):
         x0, y0, x1, y1 = win
-        rendered = raycaster.depth(key, pose, camera, win)
-        observed = depth[y0:y1, x0:x1]
+        observed = depth[y0:y1:step, x0:x1:step]
         if mask is not None:
-            out[i] = _mask_score(rendered, observed, mask[y0:y1, x0:x1], tolerance)
+            out[i] = _mask_score(rendered, observed, mask[y0:y1:step, x0:x1:step], tolerance)
         else:
-            out[i] = _surface_score(rendered, observed, win, pose, camera, surface, tolerance)
+            out[i] = _surface_score(rendered, observed, win, poses[i], camera, surface, tolerance, step)
     return np.clip(out, 0.0, 1.0)
 
 
@@ -187,15 +296,16 @@ def _mask_score(rendered, observed, m, tolerance) -> float:
     return float((agree & m).sum() / with_depth * (1.0 - violate.sum() / n_r))
 
 
-def _surface_score(rendered, observed, win, pose, camera, surface, tolerance) -> float:
+def _surface_score(rendered, observed, win, pose, camera, surface, tolerance, step: int = 1) -> float:
     pts, nrm = surface
     p = pts @ pose.R.T + pose.t
     n = nrm @ pose.R.T
     facing = (n * p).sum(1) < 0
     z = p[:, 2]
     ok = facing & (z > 1e-6)
-    u = np.round(p[:, 0] / np.where(ok, z, 1.0) * camera.fx + camera.cx).astype(np.int64) - win[0]
-    v = np.round(p[:, 1] / np.where(ok, z, 1.0) * camera.fy + camera.cy).astype(np.int64) - win[1]
+    # Nearest pixel of the (step-subsampled) grid of the window.
+    u = np.round((p[:, 0] / np.where(ok, z, 1.0) * camera.fx + camera.cx - win[0]) / step).astype(np.int64)
+    v = np.round((p[:, 1] / np.where(ok, z, 1.0) * camera.fy + camera.cy - win[1]) / step).astype(np.int64)
     h, w = rendered.shape
     ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
     u, v, z = u[ok], v[ok], z[ok]

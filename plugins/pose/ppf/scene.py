@@ -1,12 +1,14 @@
 """Scene points and normals from an organised depth image (torch, any device)."""
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
 from posekit.types import CameraIntrinsics
 
-__all__ = ["SceneCloud", "organised_cloud"]
+__all__ = ["SceneCloud", "organised_cloud", "dominant_plane"]
 
 
 class SceneCloud:
@@ -42,6 +44,7 @@ def organised_cloud(
     smooth_radius: int = 2,
     normal_radius: int = 2,
     max_jump: float = 0.03,
+    clock=None,
 ) -> SceneCloud:
     """Points and normals of ``depth`` (H, W) mm inside ``roi`` = (x0, y0, x1, y1).
 
@@ -49,7 +52,8 @@ def organised_cloud(
     (pixels whose window straddles a depth jump keep their raw depth); normals
     are the cross product of central differences ``normal_radius`` pixels
     apart, invalid where a neighbour is missing or the depth jumps by more than
-    ``max_jump`` times the depth.
+    ``max_jump`` times the depth. ``clock``, if given, is called with "cloud" after
+    the back-projection and with "normals" at the end (stage timing).
     """
     H, W = depth.shape
     x0, y0, x1, y1 = roi if roi is not None else (0, 0, W, H)
@@ -69,6 +73,8 @@ def organised_cloud(
     v, u = torch.meshgrid(torch.arange(y0, y1, device=z.device, dtype=z.dtype),
                           torch.arange(x0, x1, device=z.device, dtype=z.dtype), indexing="ij")
     pts = torch.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], -1)
+    if clock is not None:
+        clock("cloud")
     r = normal_radius
     normals = torch.zeros_like(pts)
     ok = torch.zeros_like(valid)
@@ -86,4 +92,60 @@ def organised_cloud(
         good &= length > 0
         normals[r:-r, r:-r] = torch.where(good[..., None], nrm, torch.zeros_like(nrm))
         ok[r:-r, r:-r] = good
+    if clock is not None:
+        clock("normals")
     return SceneCloud(pts, normals, ok, depth[y0:y1, x0:x1].float(), x0, y0)
+
+
+def dominant_plane(
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    tolerance: float,
+    *,
+    min_fraction: float = 0.2,
+    max_angle_deg: float = 20.0,
+    hypotheses: int = 64,
+    sample: int = 4000,
+    seed: int = 0,
+) -> torch.Tensor | None:
+    """Which points lie on the scene's dominant plane (a supporting table), or None if none dominates.
+
+    RANSAC with one point and its normal per plane hypothesis: the plane with
+    the most points within ``tolerance`` (mm) whose normals agree within
+    ``max_angle_deg`` wins, is refitted to those points (least squares), and
+    counts if it holds at least ``min_fraction`` of the points.
+
+    Args:
+        points, normals: (N, 3) camera-frame points (mm) and unit normals.
+
+    Returns:
+        (N,) bool inliers of the refitted plane, or None.
+    """
+    n = len(points)
+    if n < 50:
+        return None
+    gen = torch.Generator().manual_seed(seed)
+    dev = points.device
+    probe = torch.randperm(n, generator=gen)[:sample].to(dev)
+    seeds = probe[torch.randperm(len(probe), generator=gen)[:hypotheses].to(dev)]
+    cos_lim = math.cos(math.radians(max_angle_deg))
+    P, Nn = points[probe], normals[probe]
+    off = ((P[None] - points[seeds][:, None]) * normals[seeds][:, None]).sum(-1).abs()  # (h, sample)
+    agree = (Nn[None] * normals[seeds][:, None]).sum(-1) > cos_lim
+    support = ((off < tolerance) & agree).sum(1)
+    best = int(torch.argmax(support))
+    if int(support[best]) < min_fraction * len(probe):
+        return None
+    s = seeds[best]
+    inl = ((((points - points[s]) * normals[s]).sum(-1).abs() < tolerance)
+           & ((normals * normals[s]).sum(-1) > cos_lim))
+    # Least-squares refit: the normal is the direction of least spread of the inliers.
+    Q = points[inl].double()
+    c = Q.mean(0)
+    _, _, V = torch.linalg.svd(Q - c, full_matrices=False)
+    nrm = V[-1].to(points.dtype)
+    nrm = nrm if float((nrm * normals[s]).sum()) > 0 else -nrm
+    inl = (((points - c.to(points.dtype)) * nrm).sum(-1).abs() < tolerance) & ((normals * nrm).sum(-1) > cos_lim)
+    if int(inl.sum()) < min_fraction * n:
+        return None
+    return inl

@@ -1,29 +1,53 @@
-"""Voting: scene pairs look up model pairs with the same feature and vote for (m_r, alpha)."""
+"""Voting: scene pairs look up model pairs with the same feature and vote for (m_r, alpha).
+
+For a chunk of reference points at a time: their partners within the voting
+radius come from a voxel hash (:class:`~.neighbours.VoxelHash`, no all-pairs
+matrix), the features of those pairs are quantised into keys, each key's
+bucket of model pairs is read from the model's CSR table, and every model pair
+adds one vote to an int32 accumulator over (reference, model point, alpha).
+The best few local maxima of each reference's accumulator become poses.
+"""
 from __future__ import annotations
 
 import math
+from collections.abc import MutableMapping
 
 import torch
 
+from .features import alpha_bin, feature_key, pair_features, planar
 from .geometry import align_to_x, rot_x
-from .features import PairFeatures, alpha_bin, dense_pair_features, feature_key, planar
 from .model import PPFModel
+from .neighbours import VoxelHash
 
-__all__ = ["vote"]
+__all__ = ["vote", "voting_radius", "radius_pairs"]
+
+#: Below this many (reference, point) combinations, partners come from dense distances, not a voxel hash.
+_DENSE_PAIRS = 1_000_000
 
 
-def _expand_ranges(start: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
-    """Concatenation of the index ranges [start_i, start_i + count_i), all counts > 0.
+def voting_radius(model: PPFModel) -> float:
+    """Partners farther than this (mm) from their reference point do not vote: the model's extent."""
+    return min(1.05 * model.diameter, model.n_dist * model.dist_step)
 
-    One cumulative sum over per-element increments: 1 inside a range, a jump at
-    each range's first element.
-    """
-    total = int(count.sum())
-    first = torch.cumsum(count, 0) - count
-    inc = torch.ones(total, dtype=torch.int64, device=count.device)
-    inc[first[1:]] = start[1:] - (start[:-1] + count[:-1] - 1)
-    inc[0] = start[0]
-    return torch.cumsum(inc, 0)
+
+class _Clock:
+    """Adds elapsed seconds per stage to ``timings`` (a no-op without it); synchronises CUDA first."""
+
+    def __init__(self, timings: MutableMapping[str, float] | None, device: torch.device) -> None:
+        from . import estimator
+
+        self.timings, self.cuda = timings, device.type == "cuda"
+        self.clock = estimator.CLOCK
+        self.t = self.clock()
+
+    def lap(self, stage: str) -> None:
+        if self.timings is None:
+            return
+        if self.cuda:
+            torch.cuda.synchronize()
+        now = self.clock()
+        self.timings[stage] = self.timings.get(stage, 0.0) + now - self.t
+        self.t = now
 
 
 def vote(
@@ -38,7 +62,10 @@ def vote(
     max_bucket: int = 0,
     max_partners: int = 0,
     seed: int = 0,
-    max_votes_per_chunk: int = 12_000_000,
+    max_votes_per_chunk: int = 8_000_000,
+    max_accumulator: int = 8_000_000,
+    grid: VoxelHash | None = None,
+    timings: MutableMapping[str, float] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Vote for every reference point and return its best (m_r, alpha) peaks as poses.
 
@@ -47,111 +74,199 @@ def vote(
         points, normals: (S, 3) sampled scene points (mm) and unit normals.
         ref_index: (R,) indices of the reference points into ``points``.
         peaks_per_ref: local maxima kept per reference point.
-        chunk: reference points voted at once (bounds memory); 0 = default (48).
+        chunk: reference points voted at once; 0 = as many as ``max_accumulator`` allows.
         dedupe: a reference point votes once per (feature key, scene alpha bin),
             so that repeated structure (planes) does not swamp the accumulator.
         max_bucket: if > 0, scene pairs whose feature matches more than this many
             model pairs do not vote: such common features say little about the pose
             and cost the most (see PPFParams on coplanar pairs).
         max_partners: if > 0, each reference point pairs with a random sample of
-            about this many of its neighbours within the diameter (seeded).
+            about this many of its informative neighbours within the radius (seeded).
+        max_votes_per_chunk: votes expanded at once (bounds memory).
+        max_accumulator: accumulator cells per chunk (bounds memory).
+        grid: a :class:`VoxelHash` of ``points`` with cell :func:`voting_radius` (built if None
+            and the problem is large).
+        timings: if given, seconds are added under "vote" and "peaks".
 
     Returns:
         R (P, 3, 3), t (P, 3) object-to-camera poses and their votes (P,) float.
     """
     dev = points.device
+    clock = _Clock(timings, dev)
     n_alpha = model.params.alpha_bins
     n_model = len(model.points)
-    two_pi = 2.0 * math.pi
-    radius = min(1.05 * model.diameter, model.n_dist * model.dist_step)
-    out_R, out_t, out_v = [], [], []
+    radius = voting_radius(model)
+    if len(ref_index) == 0:
+        return _empty(dev)
+    if grid is None and len(ref_index) * len(points) > _DENSE_PAIRS:
+        grid = VoxelHash(points, radius)
     gen = torch.Generator().manual_seed(seed)
-    # Spatially sorted reference points make each chunk compact, so that only the
-    # scene points near the chunk (its box grown by the radius) are partners.
-    cell = torch.floor(points[ref_index] / radius).long()
-    cell -= cell.min(0).values
-    span = cell.max(0).values + 1
-    ref_index = ref_index[torch.argsort((cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2], stable=True)]
+    if grid is not None:
+        # Spatially sorted reference points: each chunk's partners lie in few cells (cache-friendly).
+        ref_index = ref_index[torch.argsort(grid.cell_key(points[ref_index]), stable=True)]
+    cells_per_ref = n_model * 2 * n_alpha
     if chunk <= 0:
-        chunk = 48
+        chunk = max(1, max_accumulator // cells_per_ref)
+    out_R, out_t, out_v = [], [], []
     for start in range(0, len(ref_index), chunk):
         refs = ref_index[start:start + chunk]
-        ref_pts, ref_nrm = points[refs], normals[refs]
-        lo_box = ref_pts.min(0).values - radius
-        hi_box = ref_pts.max(0).values + radius
-        sel = torch.nonzero(((points >= lo_box) & (points <= hi_box)).all(1)).squeeze(1)
-        R_s = align_to_x(ref_nrm)  # (c, 3, 3)
-        f = dense_pair_features(ref_pts, ref_nrm, R_s, points[sel], normals[sel])
-        ok = (f.dist < radius) & (f.dist > 0) & ~planar(f, model.params.skip_planar_deg)
-        if max_partners > 0:
-            # A random sample of about max_partners informative partners per reference point.
-            n_ok = ok.sum(1, keepdim=True).clamp_min(1)
-            keep_p = (max_partners / n_ok.float()).clamp(max=1.0)
-            ok &= torch.rand(ok.shape, generator=gen).to(dev) < keep_p
-        r_local, j = torch.nonzero(ok, as_tuple=True)
-        if len(j) == 0:
+        got = _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
+                           max_votes_per_chunk)
+        clock.lap("vote")
+        if got is None:
             continue
-        sub = PairFeatures(f.dist[r_local, j], f.a1[r_local, j], f.a2[r_local, j], f.a3[r_local, j], f.theta[r_local, j])
-        key = feature_key(sub, model.dist_step, model.angle_step, model.n_angle)
-        a_s = alpha_bin(sub.theta, n_alpha)
-        del f
-        inside = key < model.n_keys  # a distance within float rounding of the table's last bin
-        if not bool(inside.all()):
-            r_local, key, a_s = r_local[inside], key[inside], a_s[inside]
-        if dedupe:
-            combo = (r_local * model.n_keys + key) * n_alpha + a_s
-            uniq, inv = torch.unique(combo, return_inverse=True)
-            first = torch.full((len(uniq),), len(combo), dtype=torch.int64, device=dev)
-            first = first.scatter_reduce(0, inv, torch.arange(len(combo), device=dev), reduce="amin")
-            r_local, key, a_s = r_local[first], key[first], a_s[first]
-        # Only reference points with at least one vote get an accumulator (on tables
-        # and walls most have none once coplanar pairs are skipped).
-        lo = model.offsets[key]
-        count = model.offsets[key + 1] - lo
-        nz = count > 0
-        if max_bucket > 0:
-            nz &= count <= max_bucket
-        lo, count, r_local, a_s = lo[nz], count[nz], r_local[nz], a_s[nz]
-        if len(count) == 0:
-            continue
-        active, r_local = torch.unique(r_local, return_inverse=True)
-        refs, ref_pts, R_s = refs[active], ref_pts[active], R_s[active]
-        c = len(active)
-        # Accumulator over (ref, m_r, a_s - a_m + n_alpha): one add per vote, no modulo;
-        # the two halves of the doubled alpha axis are folded afterwards.
-        pair_base = r_local * (n_model * 2 * n_alpha) + a_s
-        acc = torch.zeros(c * n_model * 2 * n_alpha, dtype=torch.float32, device=dev)
-        csum = torch.cumsum(count, 0)
-        total = int(csum[-1]) if len(csum) else 0
-        bounds = [0]
-        for cut in range(max_votes_per_chunk, total, max_votes_per_chunk):
-            bounds.append(int(torch.searchsorted(csum, torch.tensor(cut, device=dev))))
-        bounds.append(len(count))
-        for a, b in zip(bounds[:-1], bounds[1:]):  # bounded expansion size
-            if b <= a:
-                continue
-            entry = _expand_ranges(lo[a:b], count[a:b])
-            flat = torch.repeat_interleave(pair_base[a:b], count[a:b]) + model.entry_code[entry]
-            acc += torch.bincount(flat, minlength=acc.numel()).float()
-        acc = acc.view(c, n_model, 2 * n_alpha)
-        acc = acc[..., :n_alpha] + acc[..., n_alpha:]
-        # Neighbouring alpha bins share a peak (quantisation error): 3-bin circular window.
-        smooth = acc + torch.roll(acc, 1, 2) + torch.roll(acc, -1, 2)
-        is_max = (smooth >= torch.roll(smooth, 1, 2)) & (smooth >= torch.roll(smooth, -1, 2))
-        smooth = torch.where(is_max, smooth, torch.zeros_like(smooth)).view(c, -1)
-        k = min(peaks_per_ref, smooth.shape[1])
-        val, idx = torch.topk(smooth, k, dim=1)
-        m_r = idx // n_alpha
-        # Bin b holds a_s - a_m = b (mod n): alpha = theta_s - theta_m ~ b bin widths.
-        alpha = (idx % n_alpha).float() * (two_pi / n_alpha)
-        # pose = T_s^-1 R_x(alpha) T_m :  R = R_s^T R_x(alpha) R_m,  t = s_r - R m_r
-        R = R_s.transpose(1, 2)[:, None] @ rot_x(alpha) @ model.ref_R[m_r]
-        t = ref_pts[:, None, :] - (R @ model.points[m_r][..., None])[..., 0]
-        keep = val > 0
-        out_R.append(R[keep])
-        out_t.append(t[keep])
-        out_v.append(val[keep])
+        acc, active = got
+        R, t, v = _peaks(model, acc, points[refs[active]], normals[refs[active]], peaks_per_ref)
+        clock.lap("peaks")
+        out_R.append(R)
+        out_t.append(t)
+        out_v.append(v)
     if not out_R:
-        empty = torch.zeros(0, device=dev)
-        return empty.view(0, 3, 3), empty.view(0, 3), empty
+        return _empty(dev)
     return torch.cat(out_R), torch.cat(out_t), torch.cat(out_v)
+
+
+def _empty(dev):
+    empty = torch.zeros(0, device=dev)
+    return empty.view(0, 3, 3), empty.view(0, 3), empty
+
+
+def radius_pairs(points: torch.Tensor, refs: torch.Tensor, radius: float, grid: VoxelHash | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every (reference, point) pair closer than ``radius``: (P,) positions in ``refs`` and (P,) point indices.
+
+    Through ``grid`` (a :class:`VoxelHash` of ``points``), or, without one, from
+    the dense (R, S) distances: fewer operations for small problems (one mask's
+    points), the same pairs (the same arithmetic).
+    """
+    if grid is not None:
+        return grid.pairs(points[refs], radius)
+    d = points[None] - points[refs][:, None]
+    return torch.nonzero((d * d).sum(-1) < radius * radius, as_tuple=True)
+
+
+def _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
+                 max_votes) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The int32 accumulator (c, n_model, 2 * n_alpha) of the chunk's voting references, and which they are."""
+    dev = points.device
+    n_alpha = model.params.alpha_bins
+    n_model = len(model.points)
+    r_local, j = radius_pairs(points, refs, radius, grid)
+    keep = (j != refs[r_local])
+    r_local, j = r_local[keep], j[keep]
+    if len(j) == 0:
+        return None
+    ref_pts, ref_nrm = points[refs], normals[refs]
+    R_s = align_to_x(ref_nrm)
+    f = pair_features(ref_pts[r_local], ref_nrm[r_local], R_s[r_local], points[j], normals[j])
+    ok = (f.dist > 0) & ~planar(f, model.params.skip_planar_deg)
+    if max_partners > 0:
+        # A random sample of about max_partners informative partners per reference point.
+        n_ok = torch.bincount(r_local[ok], minlength=len(refs)).clamp_min(1)
+        keep_p = (max_partners / n_ok.float()).clamp(max=1.0)[r_local]
+        ok &= torch.rand(len(r_local), generator=gen).to(dev) < keep_p
+    idx = torch.nonzero(ok).squeeze(1)
+    if len(idx) == 0:
+        return None
+    r_local = r_local[idx]
+    for name in ("dist", "a1", "a2", "a3", "theta"):
+        setattr(f, name, getattr(f, name)[idx])
+    key = feature_key(f, model.dist_step, model.angle_step, model.n_angle)
+    a_s = alpha_bin(f.theta, n_alpha)
+    del f
+    inside = key < model.n_keys  # a distance within float rounding of the table's last bin
+    if not bool(inside.all()):
+        r_local, key, a_s = r_local[inside], key[inside], a_s[inside]
+    if dedupe:
+        combo = (r_local * model.n_keys + key) * n_alpha + a_s
+        uniq = torch.unique(combo)  # sorted: reference-major, as the accumulator is laid out
+        a_s = uniq % n_alpha
+        key = (uniq // n_alpha) % model.n_keys
+        r_local = uniq // (n_alpha * model.n_keys)
+    lo = model.offsets[key]
+    count = model.offsets[key + 1] - lo
+    nz = count > 0
+    if max_bucket > 0:
+        nz &= count <= max_bucket
+    lo, count, r_local, a_s = lo[nz], count[nz], r_local[nz], a_s[nz]
+    if len(count) == 0:
+        return None
+    # Only reference points with at least one vote get an accumulator (on tables and
+    # walls most have none once coplanar pairs are skipped).
+    active, r_local = torch.unique(r_local, return_inverse=True)
+    c = len(active)
+    # Accumulator over (ref, m_r, a_s - a_m + n_alpha): one add per vote, no modulo;
+    # the two halves of the doubled alpha axis are folded when the peaks are read.
+    pair_base = r_local * (n_model * 2 * n_alpha) + a_s
+    if c * n_model * 2 * n_alpha >= 2**31:
+        raise ValueError(f"PPF voting: an accumulator of {c} x {n_model} x {2 * n_alpha} cells is too large; "
+                         "vote in smaller chunks")
+    acc = torch.zeros(c * n_model * 2 * n_alpha, dtype=torch.int32, device=dev)
+    csum = torch.cumsum(count, 0)
+    total = int(csum[-1])
+    bounds = [0]
+    for cut in range(max_votes, total, max_votes):
+        bounds.append(int(torch.searchsorted(csum, torch.tensor(cut, device=dev))))
+    bounds.append(len(count))
+    # int32 indices: half the memory traffic of int64, and index_select / index_add_ take them.
+    pair_base = pair_base.to(torch.int32)
+    lo32, count32 = lo.to(torch.int32), count.to(torch.int32)
+    one = torch.ones(1, dtype=torch.int32, device=dev)
+    for a, b in zip(bounds[:-1], bounds[1:]):  # bounded expansion size
+        if b <= a:
+            continue
+        n = int(csum[b - 1] - (csum[a - 1] if a > 0 else 0))
+        flat = torch.repeat_interleave(pair_base[a:b], count32[a:b], output_size=n)
+        flat += torch.index_select(model.entry_code, 0, _range_indices(lo32[a:b], count32[a:b], n))
+        acc.index_add_(0, flat, one.expand(n))
+    return acc.view(c, n_model, 2 * n_alpha), active
+
+
+def _range_indices(start: torch.Tensor, count: torch.Tensor, total: int) -> torch.Tensor:
+    """The concatenated ranges [start_i, start_i + count_i) (every count > 0), ``total`` = sum(count).
+
+    int32 in, int32 out: one cumulative sum over per-element increments (1 inside a
+    range, a jump at each range's first element).
+    """
+    first = (torch.cumsum(count, 0, dtype=torch.int64) - count)[1:]
+    inc = torch.ones(total, dtype=start.dtype, device=count.device)
+    inc[first] = start[1:] - (start[:-1] + count[:-1] - 1)
+    inc[0] = start[0]
+    return torch.cumsum(inc, 0, dtype=start.dtype)
+
+
+def _peaks(model: PPFModel, acc: torch.Tensor, ref_pts: torch.Tensor, ref_nrm: torch.Tensor, peaks_per_ref: int):
+    """The best local maxima of each reference's accumulator (c, n_model, 2 * n_alpha), as poses."""
+    n_alpha = model.params.alpha_bins
+    c, n = acc.shape[:2]
+    # Fold the doubled alpha axis into a buffer padded by one bin on each side (circular),
+    # then neighbouring alpha bins share a peak (quantisation error): 3-bin window sums.
+    pad = torch.empty(c, n, n_alpha + 2, dtype=acc.dtype, device=acc.device)
+    torch.add(acc[..., :n_alpha], acc[..., n_alpha:], out=pad[..., 1:-1])
+    pad[..., 0] = pad[..., n_alpha]
+    pad[..., -1] = pad[..., 1]
+    smooth = pad[..., :-2] + pad[..., 1:-1]
+    smooth += pad[..., 2:]
+    del pad
+    flat = smooth.view(c, -1)
+    # Candidates first (a few times more than needed), then keep those that are local maxima
+    # along alpha: far cheaper than testing every cell, and the best cell always is one.
+    k = min(flat.shape[1], 4 * peaks_per_ref)
+    val, idx = torch.topk(flat, k, dim=1)
+    m_r, a = idx // n_alpha, idx % n_alpha
+    rows = torch.arange(c, device=acc.device)[:, None]
+    left = smooth[rows, m_r, (a - 1) % n_alpha]
+    right = smooth[rows, m_r, (a + 1) % n_alpha]
+    is_max = (val >= left) & (val >= right) & (val > 0)
+    # Keep the first peaks_per_ref local maxima of each row (topk is sorted).
+    rank = torch.cumsum(is_max.int(), 1)
+    keep = is_max & (rank <= peaks_per_ref)
+    r_i, k_i = torch.nonzero(keep, as_tuple=True)
+    m_r, a, val = m_r[r_i, k_i], a[r_i, k_i], val[r_i, k_i]
+    # Bin b holds a_s - a_m = b (mod n): alpha = theta_s - theta_m ~ b bin widths.
+    alpha = a.to(ref_pts.dtype) * (2.0 * math.pi / n_alpha)
+    R_s = align_to_x(ref_nrm[r_i])
+    # pose = T_s^-1 R_x(alpha) T_m :  R = R_s^T R_x(alpha) R_m,  t = s_r - R m_r
+    R = R_s.transpose(1, 2) @ rot_x(alpha) @ model.ref_R[m_r]
+    t = ref_pts[r_i] - (R @ model.points[m_r][..., None])[..., 0]
+    return R, t, val.to(ref_pts.dtype)
