@@ -26,7 +26,7 @@ from .registry import Combination, Registry
 from .results import atomic_write_text, read_results, results_filename
 from .runner import RunSummary, run_split
 
-__all__ = ["MethodScores", "Comparison", "compare", "BASELINE"]
+__all__ = ["BASELINE", "Comparison", "MethodScores", "compare"]
 
 #: The baseline of the paper: the same voting over the whole scene, no detector.
 BASELINE = Combination(detector="none", pose="ppf-full", verifier="none")
@@ -210,7 +210,9 @@ def pose_overlays(comp: Comparison, roots: Sequence[str | Path], out_dir: str | 
     """For a few images per dataset: baseline | hybrid estimates drawn as model outlines on the RGB."""
     import cv2
 
-    from .metrics.evaluate import _top_estimates  # same selection as the evaluation: top inst_count per object
+    from .metrics.evaluate import (
+        _top_estimates,  # same selection as the evaluation: top inst_count per object
+    )
     from .types import Pose
     from .viz import draw_pose, palette, tile
 

@@ -30,13 +30,13 @@ from .errors import DatasetError
 from .types import Detection
 
 __all__ = [
+    "SCORE_TOLERANCE",
     "DetectionRecord",
     "mask_to_rle",
-    "rle_to_mask",
-    "write_detections",
     "read_detection_records",
     "read_detections",
-    "SCORE_TOLERANCE",
+    "rle_to_mask",
+    "write_detections",
 ]
 
 #: Scores up to this far outside [0, 1] are clipped; further out is an error.

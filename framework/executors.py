@@ -84,8 +84,18 @@ if TYPE_CHECKING:  # pragma: no cover
     from .pipeline import ImageResult, Pipeline
     from .types import ObjectModel
 
-__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "RayExecutor", "ExecutorError", "TaskOutcome",
-           "WorkerLost", "make_executor", "PipelineWorker", "worker_spec"]
+__all__ = [
+    "Executor",
+    "ExecutorError",
+    "LocalExecutor",
+    "PipelineWorker",
+    "ProcessExecutor",
+    "RayExecutor",
+    "TaskOutcome",
+    "WorkerLost",
+    "make_executor",
+    "worker_spec",
+]
 
 #: One image task: an image key and its target obj_ids (empty: every object).
 Task = tuple[tuple[int, int], Sequence[int]]
@@ -380,7 +390,6 @@ class ProcessExecutor(Executor):
 
     def map(self, fn, tasks, *, init=None, init_args=(), preload=()):
         from concurrent.futures import FIRST_COMPLETED, wait
-        from concurrent.futures.process import BrokenProcessPool
 
         tasks = list(tasks)
         if not tasks:
@@ -391,32 +400,43 @@ class ProcessExecutor(Executor):
         queue, attempts = deque(range(len(tasks))), {}
         pool = self._pool(n, initargs)
         self.startup_seconds = time.perf_counter() - t0
+        running: dict[Any, int] = {}  # future -> task index; at most one per worker
         try:
-            while queue:
-                running = {pool.submit(_process_call, fn, tasks[i]): i for i in queue}
-                queue.clear()
-                broken = False
-                while running:
-                    done, _ = wait(running, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        index = running.pop(fut)
-                        tries = attempts.get(index, 0) + 1
-                        try:
-                            value = fut.result()
-                        except BrokenProcessPool as exc:
-                            broken = True
-                            lost = self._give_up_or_retry(index, attempts, str(exc), queue.append)
-                            if lost is not None:
-                                yield TaskOutcome(index, tasks[index], lost=lost, attempts=tries)
-                        except Exception as exc:  # noqa: BLE001 - the task raised: its outcome
-                            yield TaskOutcome(index, tasks[index], error=exc, attempts=tries)
-                        else:
-                            yield TaskOutcome(index, tasks[index], value=value, attempts=tries)
-                if broken:
+            while queue or running:
+                while queue and len(running) < n:  # only what the workers run: a broken pool loses no more
+                    index = queue.popleft()
+                    running[pool.submit(_process_call, fn, tasks[index])] = index
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                broken = [False]
+                yield from self._collect(done, running, tasks, attempts, queue, broken)
+                if broken[0]:
+                    # the pool is gone: its other tasks end now too (a result, or broken: they go again)
+                    done, _ = wait(running)
+                    yield from self._collect(done, running, tasks, attempts, queue, broken)
                     pool.shutdown(wait=False, cancel_futures=True)
                     pool = self._pool(n, initargs)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+    def _collect(self, done, running: dict, tasks: list, attempts: dict, queue: deque,
+                 broken: list) -> Iterator[TaskOutcome]:
+        """Outcomes of the finished futures ``done`` (taken out of ``running``); a broken pool's are requeued."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        for fut in done:
+            index = running.pop(fut)
+            tries = attempts.get(index, 0) + 1
+            try:
+                value = fut.result()
+            except BrokenProcessPool as exc:
+                broken[0] = True
+                lost = self._give_up_or_retry(index, attempts, str(exc), queue.append)
+                if lost is not None:
+                    yield TaskOutcome(index, tasks[index], lost=lost, attempts=tries)
+            except Exception as exc:  # noqa: BLE001 - the task raised: its outcome
+                yield TaskOutcome(index, tasks[index], error=exc, attempts=tries)
+            else:
+                yield TaskOutcome(index, tasks[index], value=value, attempts=tries)
 
 
 # -- Ray ------------------------------------------------------------------------------------

@@ -39,8 +39,15 @@ if TYPE_CHECKING:  # pragma: no cover
     from .datasets import BopDataset
     from .pipeline import Pipeline
 
-__all__ = ["ResultsJournal", "RunLock", "ResumeError", "provenance", "provenance_differences", "HEADER_MARK",
-           "DONE_MARK"]
+__all__ = [
+    "DONE_MARK",
+    "HEADER_MARK",
+    "ResultsJournal",
+    "ResumeError",
+    "RunLock",
+    "provenance",
+    "provenance_differences",
+]
 
 HEADER_MARK = "#posekit-run"
 DONE_MARK = "#done"
@@ -74,7 +81,7 @@ def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
         out: dict[str, Any] = {}
         for k, v in value.items():
             name = f"{prefix}.{k}" if prefix else str(k)
-            out.update(_flatten(v, name[len("params."):] if name.startswith("params.") else name))
+            out.update(_flatten(v, name.removeprefix("params.")))
         return out
     return {prefix: value}
 

@@ -34,8 +34,16 @@ from .registry import Combination
 from .results import ResultRow
 from .types import Detection, Frame, PoseHypothesis
 
-__all__ = ["Pipeline", "NoDetectorError", "Skipped", "ImageResult", "StageError", "process_image", "image_targets",
-           "STAGES"]
+__all__ = [
+    "STAGES",
+    "ImageResult",
+    "NoDetectorError",
+    "Pipeline",
+    "Skipped",
+    "StageError",
+    "image_targets",
+    "process_image",
+]
 
 #: The timed stages of one image, in order.
 STAGES = ("read", "detector", "pose", "verifier")

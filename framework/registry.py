@@ -45,7 +45,7 @@ from .errors import RegistryError
 from .hookspecs import PLUGIN_KINDS
 from .params import ParamError, ParamSpec
 
-__all__ = ["Combination", "DatasetEntry", "Registry", "BUILTIN_DEFAULTS"]
+__all__ = ["BUILTIN_DEFAULTS", "Combination", "DatasetEntry", "Registry"]
 
 #: What runs when neither the registry nor the command line says otherwise. No detector: the
 #: ground-truth ``oracle`` must be asked for by name, and a trained one is chosen by ``posekit select``.

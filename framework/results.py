@@ -29,13 +29,13 @@ __all__ = [
     "HEADER",
     "TIME_TOLERANCE",
     "ResultRow",
-    "format_row",
-    "parse_row",
-    "write_results",
     "atomic_write_text",
+    "format_row",
+    "parse_results_filename",
+    "parse_row",
     "read_results",
     "results_filename",
-    "parse_results_filename",
+    "write_results",
 ]
 
 HEADER = "scene_id,im_id,obj_id,score,R,t,time"

@@ -28,7 +28,7 @@ from .types import PoseHypothesis
 if TYPE_CHECKING:  # pragma: no cover
     from .executors import Executor
 
-__all__ = ["RunSummary", "RunInterrupted", "run_split"]
+__all__ = ["RunInterrupted", "RunSummary", "run_split"]
 
 
 def _n(count: int, word: str) -> str:
@@ -82,8 +82,8 @@ class RunSummary:
         return {s: self.stage_seconds[s] / self.n_images for s in STAGES if s in self.stage_seconds}
 
     def lines(self) -> list[str]:
-        out = [f"{_n(self.n_images, 'image')} processed, {self.n_resumed} already done, {_n(self.n_rows, 'row')} "
-               f"-> {self.out}"]
+        out = [(f"{_n(self.n_images, 'image')} processed, {self.n_resumed} already done, "
+                f"{_n(self.n_rows, 'row')} -> {self.out}")]
         if self.n_images:
             line = f"mean time per image {self.seconds / self.n_images:.3f} s"
             stages = self.mean_stage_seconds()

@@ -1,10 +1,14 @@
+import re
 import subprocess
 import sys
 
+import click
+import pytest
 from click.testing import CliRunner
 
 from posekit import __version__
 from posekit.cli import cli, main
+from posekit.cli._common import ENVIRONMENT, DeviceType
 
 
 def run(*args):
@@ -31,8 +35,6 @@ def test_plugins_cli_does_not_import_torch():
 
 
 def test_user_error_is_one_line_without_traceback(capsys, monkeypatch):
-    import pytest
-
     from posekit.cli import plugins as plugins_cmd
     from posekit.errors import PluginError
 
@@ -49,13 +51,6 @@ def test_user_error_is_one_line_without_traceback(capsys, monkeypatch):
 
 
 # -- one CLI vocabulary (issue 15, items 11-12) ----------------------------------------------------------
-import re  # noqa: E402
-
-import click  # noqa: E402
-import pytest  # noqa: E402
-
-from posekit.cli._common import ENVIRONMENT, DeviceType  # noqa: E402
-
 COMMANDS = sorted(cli.list_commands(None))
 #: The environment variables each command reads (and must name in its help).
 READS = {"run": {"POSEKIT_REGISTRY", "POSEKIT_STORE", "POSEKIT_CACHE"},
@@ -104,7 +99,7 @@ def test_every_help_ends_with_examples_and_names_what_it_reads(name):
         assert var in text, (name, var)
     assert _command(name).context_settings.get("show_default") is True, name
     for p in _command(name).params:
-        assert not re.search(r"\(default|\[default", p.help or "", re.I), (name, p.name, p.help)
+        assert not re.search(r"\(default|\[default", p.help or "", re.IGNORECASE), (name, p.name, p.help)
 
 
 @pytest.mark.parametrize("name", COMMANDS)
@@ -147,9 +142,7 @@ def test_show_takes_the_dataset_by_option_and_symmetries_takes_dataset_or_models
 
 
 def test_synth_out_points_to_out_dir(capsys):
-    import pytest as _pytest
-
-    with _pytest.raises(SystemExit) as exc:
+    with pytest.raises(SystemExit) as exc:
         main(["synth", "--profile", "lmo-like", "--out", "x"])
     assert exc.value.code == 2
     assert capsys.readouterr().err.strip() == ("error: synth writes a folder: give it as --out-dir DIR (--out is "
@@ -157,9 +150,7 @@ def test_synth_out_points_to_out_dir(capsys):
 
 
 def test_usage_errors_are_one_line(capsys):
-    import pytest as _pytest
-
-    with _pytest.raises(SystemExit) as exc:
+    with pytest.raises(SystemExit) as exc:
         main(["run", "--limit", "0"])
     err = capsys.readouterr().err
     assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error: ")

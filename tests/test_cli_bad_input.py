@@ -26,6 +26,7 @@ from posekit.detections_io import mask_to_rle
 from posekit.journal import ResultsJournal
 from posekit.pipeline import Pipeline
 from posekit.results import ResultRow, read_results, write_results
+
 from tests.test_robustness import empty_registry, expected_rows, got_rows, install_fakes
 
 FAKES = ["--detector", "faulty", "--pose", "counting"]
@@ -141,8 +142,9 @@ def test_default_file_name_differs_when_parameters_differ(fakes, tiny_lmo, tmp_p
 def test_a_second_run_to_the_same_out_refuses_while_the_first_holds_it(fakes, tiny_lmo, tmp_path, capsys):
     out = tmp_path / "r.csv"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from posekit.journal import RunLock; "
-         "RunLock(sys.argv[1], 'x').acquire(); print('held', flush=True); time.sleep(60)", f"{out}.lock"],
+        [sys.executable, "-c", ("import sys, time; from posekit.journal import RunLock; "
+                                "RunLock(sys.argv[1], 'x').acquire(); print('held', flush=True); time.sleep(60)"),
+         f"{out}.lock"],
         stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
@@ -519,13 +521,13 @@ def test_ctrl_c_says_what_was_saved_and_how_to_resume(plugin_site, tiny_lmo, tmp
         time.sleep(0.05)
     time.sleep(0.3)  # into the hanging second image
     proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
+    _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
     line = stderr.strip().splitlines()[-1]
     assert line.startswith("interrupted: 1 image saved by this run (1 done in all, in ") and str(journal) in line
     assert "resume with: posekit run --dataset" in line and f"--out {out}" in line and "Traceback" not in stderr
     proc = subprocess.run([sys.executable, "-m", "posekit.cli", *argv], env=env, capture_output=True, text=True,
-                          timeout=120)
+                          timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert "2 images processed, 1 already done" in proc.stdout
     assert got_rows(out) == expected_rows(BopDataset(tiny_lmo).split("test"), keys)

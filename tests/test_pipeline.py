@@ -12,9 +12,10 @@ import pytest
 from posekit.datasets import BopDataset
 from posekit.journal import ResultsJournal, provenance
 from posekit.pipeline import Pipeline
-from posekit.runner import run_split
 from posekit.registry import Combination
 from posekit.results import read_results
+from posekit.runner import run_split
+
 from tests.test_robustness import empty_registry
 
 ORACLE = Combination("oracle", "ppf-masked", "none")

@@ -9,7 +9,14 @@ from posekit.datasets import BopDataset
 from posekit.executors import ExecutorError, ProcessExecutor, make_executor
 from posekit.pipeline import Pipeline
 from posekit.runner import run_split
-from tests.test_ray import PPF, check_state_shipped_to_two_workers, counting, log_lines, same_rows
+
+from tests.test_ray import (
+    PPF,
+    check_state_shipped_to_two_workers,
+    counting,
+    log_lines,
+    same_rows,
+)
 from tests.test_robustness import expected_rows, got_rows, install_fakes
 
 
@@ -55,8 +62,9 @@ def test_make_executor_names():
 
 
 # -- any task function: Executor.map -------------------------------------------------------------------
-from posekit.executors import LocalExecutor, TaskOutcome, WorkerLost  # noqa: E402
-from tests import _executor_tasks as tasks_mod  # noqa: E402
+from posekit.executors import LocalExecutor, TaskOutcome, WorkerLost
+
+from tests import _executor_tasks as tasks_mod
 
 
 def _tasks(tmp_path):

@@ -17,10 +17,17 @@ import pytest
 from posekit.datasets import BopDataset
 from posekit.executors import ExecutorError, LocalExecutor, RayExecutor, make_executor
 from posekit.pipeline import Pipeline
-from posekit.runner import run_split
 from posekit.registry import Combination
 from posekit.results import read_results
-from tests.test_robustness import empty_registry, expected_rows, fake_combo, got_rows, install_fakes
+from posekit.runner import run_split
+
+from tests.test_robustness import (
+    empty_registry,
+    expected_rows,
+    fake_combo,
+    got_rows,
+    install_fakes,
+)
 
 ray = pytest.importorskip("ray")
 
@@ -39,7 +46,8 @@ def test_an_unreachable_cluster_is_an_error_naming_it(tiny_lmo, tmp_path, capsys
     if ray.is_initialized():
         pytest.skip("this process is connected to a Ray already")
     with pytest.raises(SystemExit) as exc:
-        cli_main(["run", "--dataset", str(tiny_lmo), "--registry", empty_registry(tmp_path), "--executor", "ray",
+        cli_main(["run", "--dataset", str(tiny_lmo), "--registry", empty_registry(tmp_path), "--detector", "oracle",
+                  "--executor", "ray",
                   "--address", f"127.0.0.1:{port}", "--out", str(tmp_path / "o.csv"), "--quiet"])
     assert exc.value.code == 2
     assert f"error: cannot reach the Ray cluster at 127.0.0.1:{port}" in capsys.readouterr().err
@@ -135,7 +143,7 @@ def test_a_worker_dying_in_a_task_is_retried_on_a_fresh_worker(ray_cluster, fake
                         progress=False, executor=RayExecutor(workers=2))
     assert got_rows(tmp_path / "ray.csv") == expected_rows(split, split.target_keys())
     assert summary.retried == 1 and not summary.skipped and summary.n_images == 3
-    assert "1 tasks retried after worker failures (ray executor)" in summary.lines()
+    assert "1 task retried after worker failures (ray executor)" in summary.lines()
     tries = [e[3] for e in log_lines(log, "estimate") if (int(e[1]), int(e[2])) == crash]
     assert len(tries) == 2 and tries[0] != tries[1]  # the second try ran in another process
 
@@ -203,7 +211,7 @@ def test_cli_executor_ray_connects_to_a_cluster(ray_cluster, tiny_lmo, tmp_path)
            ray_cluster.address_info["address"], "--workers", "2", "--out", str(out), "--quiet"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "(ray executor)" in proc.stderr and "3 images processed" in proc.stdout
+    assert ", ray executor" in proc.stderr and "3 images processed" in proc.stdout
     same_rows(ref, out)
 
 

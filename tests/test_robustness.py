@@ -20,9 +20,10 @@ from posekit.datasets import BopDataset
 from posekit.errors import DatasetError, PosekitError, RegistryError, ResultsError
 from posekit.journal import ResultsJournal, provenance
 from posekit.pipeline import Pipeline
-from posekit.runner import run_split
 from posekit.registry import Combination, Registry
 from posekit.results import read_results
+from posekit.runner import run_split
+
 from tests.conftest import write_dist
 
 REGISTRATION = '''

@@ -83,7 +83,7 @@ def cli() -> None:
 def _usage_line(exc: click.UsageError) -> str:
     """A click usage error as one line, pointing at the command's help."""
     hint = f"; see '{exc.ctx.command_path} --help'" if exc.ctx is not None else ""
-    return f"error: {exc.format_message()}{hint}"
+    return f"error: {exc.format_message().rstrip('.')}{hint}"
 
 
 def main(argv: list[str] | None = None) -> None:

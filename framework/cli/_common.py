@@ -49,12 +49,39 @@ import click
 from ..errors import PosekitError
 
 __all__ = [
-    "EXIT_OK", "EXIT_INTERNAL", "EXIT_BAD_INPUT", "EXIT_SKIPPED", "EXIT_INTERRUPTED", "ENVIRONMENT",
-    "PLUGIN_KINDS", "DeviceType", "posekit_command", "help_epilog", "dataset_option", "split_option",
-    "limit_option", "seed_option", "quiet_option", "out_option", "out_dir_option", "param_option",
-    "device_option", "store_option", "registry_option", "registry_path", "parse_params",
-    "combination_options", "executor_options", "choose_pipeline", "build_pipeline", "check_out_file", "check_out_dir",
-    "removing_new_dirs", "show_progress", "progress", "exit_for_skipped",
+    "ENVIRONMENT",
+    "EXIT_BAD_INPUT",
+    "EXIT_INTERNAL",
+    "EXIT_INTERRUPTED",
+    "EXIT_OK",
+    "EXIT_SKIPPED",
+    "PLUGIN_KINDS",
+    "DeviceType",
+    "build_pipeline",
+    "check_out_dir",
+    "check_out_file",
+    "choose_pipeline",
+    "combination_options",
+    "dataset_option",
+    "device_option",
+    "executor_options",
+    "exit_for_skipped",
+    "help_epilog",
+    "limit_option",
+    "out_dir_option",
+    "out_option",
+    "param_option",
+    "parse_params",
+    "posekit_command",
+    "progress",
+    "quiet_option",
+    "registry_option",
+    "registry_path",
+    "removing_new_dirs",
+    "seed_option",
+    "show_progress",
+    "split_option",
+    "store_option",
 ]
 
 # -- exit codes ------------------------------------------------------------------
@@ -148,10 +175,11 @@ def quiet_option() -> Callable:
                    help="No progress bars (they are also off when stderr is not a terminal).")
 
 
-def out_option(*, help: str, required: bool = False, default: str | None = None, name: str = "out") -> Callable:
+def out_option(*, help: str, required: bool = False, default: str | None = None, name: str = "out",
+               show_default: bool | str = True) -> Callable:
     """``--out FILE``: always a file; ``help`` says which file and what is written to it."""
     return _option("--out", name, type=click.Path(dir_okay=False, path_type=Path), default=default,
-                   required=required, metavar="FILE", help=help)
+                   required=required, metavar="FILE", help=help, show_default=show_default)
 
 
 def out_dir_option(*, help: str, required: bool = False, default: str | None = None,
@@ -226,7 +254,7 @@ class DeviceType(click.ParamType):
 
     name = "device"
 
-    def get_metavar(self, param: click.Parameter, ctx: click.Context | None = None) -> str:  # noqa: ARG002
+    def get_metavar(self, param: click.Parameter, ctx: click.Context | None = None) -> str:
         return "[cpu|cuda|cuda:N]"
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> str:
@@ -271,7 +299,7 @@ def combination_options(f: Callable) -> Callable:
         _option("--verifier", default=None, metavar="NAME", show_default="registry.toml's, else none",
                 help="Symmetry resolver plugin."),
         param_option(),
-        device_option(default=None, show_default="each plugin's own (cpu)",
+        device_option(default=None, show_default="each plugin's own, cpu",
                       help="Torch device of the plugins that take one."),
     ]):
         f = opt(f)

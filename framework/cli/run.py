@@ -47,7 +47,7 @@ def _resume_command(out_path: Path) -> str:
 @split_option()
 @out_option(help="Results CSV to write (BOP format); next to it OUT.partial (the journal while it runs), "
                  "OUT.run.json (settings and summary) and OUT.lock.",
-            default=None)
+            default=None, show_default="results/METHOD_DATASET-SPLIT.csv")
 @limit_option()
 @combination_options
 @executor_options

@@ -5,7 +5,14 @@ from pathlib import Path
 
 import click
 
-from ._common import check_out_file, dataset_option, out_option, posekit_command, removing_new_dirs, split_option
+from ._common import (
+    check_out_file,
+    dataset_option,
+    out_option,
+    posekit_command,
+    removing_new_dirs,
+    split_option,
+)
 
 
 def render_overview(dataset_dir: Path, split: str, scene: int | None, image: int | None):
@@ -59,12 +66,10 @@ def render_overview(dataset_dir: Path, split: str, scene: int | None, image: int
 @click.option("--scene", type=int, default=None, metavar="ID", show_default="the split's first",
               help="Scene id.")
 @click.option("--image", type=int, default=None, metavar="ID", show_default="the scene's first", help="Image id.")
-@out_option(help="PNG file to write the picture to.", default=None)
+@out_option(help="PNG file to write the picture to.", default=None,
+            show_default="show_DATASET_SPLIT_SCENE_IMAGE.png here")
 def command(dataset: Path, split: str, scene: int | None, image: int | None, out: Path | None) -> None:
-    """Write a picture of one dataset image: RGB, depth, visible masks and GT pose outlines.
-
-    The default --out is show_DATASET_SPLIT_SCENE_IMAGE.png in the current folder.
-    """
+    """Write a picture of one dataset image: RGB, depth, visible masks and GT pose outlines."""
     import cv2
 
     from ..errors import PosekitError

@@ -6,7 +6,13 @@ from pathlib import Path
 
 import click
 
-from ._common import check_out_file, dataset_option, posekit_command, progress, quiet_option
+from ._common import (
+    check_out_file,
+    dataset_option,
+    posekit_command,
+    progress,
+    quiet_option,
+)
 
 
 def _models_folder(path: Path) -> Path:
@@ -65,8 +71,8 @@ def command(dataset: Path | None, models_dir: Path | None, tolerance: float, sam
     """
     from ..datasets.bop import load_json
     from ..datasets.ply import read_mesh
-    from ..results import atomic_write_text
     from ..errors import PosekitError
+    from ..results import atomic_write_text
     from ..symmetry_detect import find_symmetries, mesh_diameter, same_symmetries
 
     if (dataset is None) == (models_dir is None):

@@ -6,8 +6,15 @@ from pathlib import Path
 import click
 
 from ..synth.profiles import PROFILES  # data only: no numpy-heavy imports
-from ._common import check_out_dir, out_dir_option, posekit_command, quiet_option, removing_new_dirs, seed_option, \
-    show_progress
+from ._common import (
+    check_out_dir,
+    out_dir_option,
+    posekit_command,
+    quiet_option,
+    removing_new_dirs,
+    seed_option,
+    show_progress,
+)
 
 
 def _moved_out(ctx: click.Context, param: click.Parameter, value) -> None:
@@ -47,7 +54,13 @@ def command(profile: str | None, models: Path | None, out_dir: Path, seed: int, 
             width: int, height: int, force: bool, workers: int, quiet: bool) -> None:
     """Write a synthetic BOP dataset: models, train_pbr / val / test scenes with GT, test targets."""
     from ..errors import PosekitError
-    from ..synth import FULL_SIZES, QUICK_SIZES, generate, generate_from_models, parse_sizes
+    from ..synth import (
+        FULL_SIZES,
+        QUICK_SIZES,
+        generate,
+        generate_from_models,
+        parse_sizes,
+    )
 
     if (profile is None) == (models is None):
         raise PosekitError("give exactly one of --profile NAME or --models DIR")

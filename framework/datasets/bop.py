@@ -36,7 +36,7 @@ from ..errors import DatasetError
 from ..types import CameraIntrinsics, Frame, ObjectModel, Pose
 from .symmetry import BOP_EVAL_STEP, symmetry_transforms
 
-__all__ = ["BopDataset", "BopSplit", "GtInstance", "Target", "load_json", "GEOMETRIC_SYMMETRIES_FILE"]
+__all__ = ["GEOMETRIC_SYMMETRIES_FILE", "BopDataset", "BopSplit", "GtInstance", "Target", "load_json"]
 
 GEOMETRIC_SYMMETRIES_FILE = "models_symmetries_geometric.json"
 #: BOP-style step parameter for continuous geometric symmetries: ceil(pi / step)

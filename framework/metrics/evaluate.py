@@ -32,8 +32,16 @@ from .pose_errors import mspd_matrix, mssd_matrix
 from .recall import MSPD_THRESHOLDS, MSSD_THRESHOLDS, VSD_TAUS, RecallCounter
 from .vsd import VsdRenderer, vsd_delta
 
-__all__ = ["EvalResult", "evaluate", "evaluate_rows", "core_average", "MIN_VISIB_FRACT", "time_per_image",
-           "ResultsCheck", "check_results"]
+__all__ = [
+    "MIN_VISIB_FRACT",
+    "EvalResult",
+    "ResultsCheck",
+    "check_results",
+    "core_average",
+    "evaluate",
+    "evaluate_rows",
+    "time_per_image",
+]
 
 #: GT instances less visible than this are not targets (BOP's visib_gt_min).
 MIN_VISIB_FRACT = 0.1
@@ -314,7 +322,7 @@ def core_average(results: Mapping[str, EvalResult]) -> EvalResult:
         raise ValueError("core_average needs at least one dataset's result")
     vals = list(results.values())
     times = [r.time_per_image for r in vals]
-    mean = lambda name: float(np.mean([getattr(r, name) for r in vals]))  # noqa: E731
+    mean = lambda name: float(np.mean([getattr(r, name) for r in vals]))
     return EvalResult(
         ar=mean("ar"), ar_vsd=mean("ar_vsd"), ar_mssd=mean("ar_mssd"), ar_mspd=mean("ar_mspd"),
         time_per_image=-1.0 if any(t < 0 or math.isnan(t) for t in times) else float(np.mean(times)),

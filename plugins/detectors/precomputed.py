@@ -10,7 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar
 
-from posekit.detections_io import SCORE_TOLERANCE, DetectionRecord, read_detection_records
+from posekit.detections_io import (
+    SCORE_TOLERANCE,
+    DetectionRecord,
+    read_detection_records,
+)
 from posekit.errors import DatasetError
 from posekit.interfaces import Detector
 from posekit.params import Param, ParamSpec
@@ -19,7 +23,7 @@ from posekit.types import Detection, Frame
 if TYPE_CHECKING:  # pragma: no cover
     from posekit.datasets import BopSplit
 
-__all__ = ["PrecomputedDetector", "PRECOMPUTED_PARAMS"]
+__all__ = ["PRECOMPUTED_PARAMS", "PrecomputedDetector"]
 
 PRECOMPUTED_PARAMS = ParamSpec(
     Param("path", "", "the detections JSON file; {dataset} and {split} are replaced by the split's names"),
@@ -88,9 +92,9 @@ class PrecomputedDetector(Detector):
             if rec.score < float(self.params["min_score"]):
                 continue
             if tuple(rec.size) != size:
-                self.dropped.append(("mask of wrong size", f"{rec.source} (obj_id {rec.obj_id}): mask is "
-                                     f"{rec.size[1]}x{rec.size[0]}, but image {frame.key} is {size[1]}x{size[0]}: "
-                                     "detections of another dataset?"))
+                why = (f"{rec.source} (obj_id {rec.obj_id}): mask is {rec.size[1]}x{rec.size[0]}, but image "
+                       f"{frame.key} is {size[1]}x{size[0]}: detections of another dataset?")
+                self.dropped.append(("mask of wrong size", why))
                 continue
             try:
                 out.append(rec.decode())
