@@ -23,7 +23,8 @@ from .metrics import EvalResult, evaluate
 from .metrics.evaluate import core_average
 from .pipeline import NoDetectorError, Pipeline
 from .registry import Combination, Registry
-from .results import atomic_write_text, read_results, results_filename
+from .fileio import atomic_write
+from .results import read_results, results_filename
 from .runner import RunSummary, run_split
 
 __all__ = ["BASELINE", "Comparison", "MethodScores", "compare"]
@@ -167,7 +168,7 @@ def compare(
 
 
 def write_json(comp: Comparison, path: str | Path) -> None:
-    atomic_write_text(path, json.dumps(comp.as_dict(), indent=2) + "\n")
+    atomic_write(path, json.dumps(comp.as_dict(), indent=2) + "\n")
 
 
 def plot_ar_vs_time(comp: Comparison, path: str | Path) -> Path:

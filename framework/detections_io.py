@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from .errors import DatasetError
+from .fileio import atomic_write, load_json
 from .types import Detection
 
 __all__ = [
@@ -150,17 +150,7 @@ def write_detections(
                 "score": float(det.score), "bbox": [float(v) for v in det.bbox_xywh],
                 "segmentation": mask_to_rle(det.mask), "time": time,
             })
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(entries, fh)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, json.dumps(entries) + "\n")
 
 
 def _record(entry: Any, score_tolerance: float, source: str) -> tuple[tuple[int, int], DetectionRecord, float]:
@@ -202,15 +192,7 @@ def read_detection_records(
         DatasetError: a missing or malformed file, naming the file and the entry.
     """
     path = Path(path)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            raw = json.load(fh)
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: detections file not found") from None
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"{path}, line {exc.lineno}, column {exc.colno}: malformed JSON: {exc.msg}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read: {exc}") from None
+    raw = load_json(path, "detections file")
     if not isinstance(raw, list):
         raise DatasetError(f"{path}: a detections file must be a JSON list of detections, got {type(raw).__name__}")
     records: dict[tuple[int, int], list[DetectionRecord]] = {}

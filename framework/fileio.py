@@ -45,6 +45,8 @@ def atomic_write(path: str | os.PathLike[str], content: str | bytes | Callable[[
                 content(fh)
             else:
                 fh.write(content)
+            fh.flush()
+            os.fsync(fh.fileno())  # the data is on disk before the name points at it
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING, Any
 
 from . import __version__
 from .errors import PosekitError
-from .results import ResultRow, atomic_write_text, format_row, parse_row, write_results
+from .fileio import atomic_write
+from .results import ResultRow, format_row, parse_row, write_results
 
 try:
     import fcntl
@@ -335,4 +336,4 @@ class ResultsJournal:
 
 
 def _write_json_atomic(path: Path, value: Any) -> None:
-    atomic_write_text(path, json.dumps(value, indent=2, sort_keys=True, default=str) + "\n")
+    atomic_write(path, json.dumps(value, indent=2, sort_keys=True, default=str) + "\n")

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ import tomlkit.exceptions
 from tomlkit.items import Table
 
 from .errors import RegistryError
+from .fileio import atomic_write
 from .hookspecs import PLUGIN_KINDS
 from .params import ParamError, ParamSpec
 
@@ -387,15 +387,5 @@ class Registry:
     def save(self, path: str | os.PathLike[str] | None = None) -> Path:
         """Write atomically (a temporary file in the same folder, then rename)."""
         target = Path(path) if path is not None else self.path
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(self.dumps())
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write(target, self.dumps())
         return target

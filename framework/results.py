@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,13 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ResultsError
+from .fileio import atomic_write
 from .types import ROTATION_TOLERANCE, Pose, PoseHypothesis
 
 __all__ = [
     "HEADER",
     "TIME_TOLERANCE",
     "ResultRow",
-    "atomic_write_text",
     "format_row",
     "parse_results_filename",
     "parse_row",
@@ -118,37 +117,9 @@ def format_row(row: ResultRow) -> str:
     return f"{row.scene_id},{row.im_id},{row.obj_id},{_num(row.score)},{R},{t},{_num(row.time)}"
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` atomically: a temporary file in the same folder, then ``os.replace``.
-
-    The file gets the mode a plain ``open`` would give it (0666 less the umask),
-    not ``mkstemp``'s 0600. Missing parent folders are created.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def write_results(path: str | os.PathLike[str], rows: Iterable[ResultRow]) -> None:
-    """Write a results CSV with its header, atomically (:func:`atomic_write_text`)."""
-    atomic_write_text(path, "".join([HEADER + "\n"] + [format_row(row) + "\n" for row in rows]))
+    """Write a results CSV with its header, atomically (:func:`posekit.fileio.atomic_write`)."""
+    atomic_write(path, "".join([HEADER + "\n"] + [format_row(row) + "\n" for row in rows]))
 
 
 def _floats(text: str, count: int, what: str) -> np.ndarray:

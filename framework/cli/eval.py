@@ -91,6 +91,6 @@ def command(dataset: Path, split: str, results_csv: Path, json_out: Path | None,
     coverage = f"{check.images_with_results} of {check.images} target images have results"
     click.echo(format_table(f"{ds.name} ({split})", result, per_object, coverage))
     if json_out is not None:
-        from ..results import atomic_write_text
+        from ..fileio import atomic_write
 
-        atomic_write_text(json_out, json.dumps(result.as_dict(), indent=2) + "\n")
+        atomic_write(json_out, json.dumps(result.as_dict(), indent=2) + "\n")

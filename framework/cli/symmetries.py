@@ -36,7 +36,8 @@ def _mesh_files(folder: Path) -> dict[int, Path]:
 
 def _given(folder: Path) -> tuple[str, dict[int, dict]]:
     """The symmetries the folder already declares: the geometric file, else models_info.json."""
-    from ..datasets.bop import GEOMETRIC_SYMMETRIES_FILE, load_json
+    from ..datasets.bop import GEOMETRIC_SYMMETRIES_FILE
+    from ..fileio import load_json
 
     for name in (GEOMETRIC_SYMMETRIES_FILE, "models_info.json"):
         if (folder / name).is_file():
@@ -69,10 +70,10 @@ def command(dataset: Path | None, models_dir: Path | None, tolerance: float, sam
     The 'declared' column compares with models_symmetries_geometric.json
     (or models_info.json) when the folder has one.
     """
-    from ..datasets.bop import load_json
+    from ..fileio import load_json
     from ..datasets.ply import read_mesh
     from ..errors import PosekitError
-    from ..results import atomic_write_text
+    from ..fileio import atomic_write
     from ..symmetry_detect import find_symmetries, mesh_diameter, same_symmetries
 
     if (dataset is None) == (models_dir is None):
@@ -108,5 +109,5 @@ def command(dataset: Path | None, models_dir: Path | None, tolerance: float, sam
         if str(json_out) == "-":
             click.echo(text)
         else:
-            atomic_write_text(json_out, text + "\n")
+            atomic_write(json_out, text + "\n")
             click.echo(f"wrote {json_out}", err=True)

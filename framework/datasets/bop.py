@@ -23,7 +23,6 @@ mix, nearly invisible objects are kept.
 from __future__ import annotations
 
 import functools
-import json
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DatasetError
+from ..fileio import load_json
 from ..types import CameraIntrinsics, Frame, ObjectModel, Pose
 from .symmetry import BOP_EVAL_STEP, symmetry_transforms
 
@@ -43,19 +43,6 @@ GEOMETRIC_SYMMETRIES_FILE = "models_symmetries_geometric.json"
 #: rotations 2 pi / n apart, i.e. 72 rotations 5 degrees apart (for the resolver).
 GEOMETRIC_STEP = np.radians(2.5)
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
-
-
-def load_json(path: Path) -> Any:
-    """Parse a JSON file; a missing or malformed file raises DatasetError naming it."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            return json.load(fh)
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: file not found") from None
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"{path}, line {exc.lineno}, column {exc.colno}: malformed JSON: {exc.msg}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read: {exc}") from None
 
 
 def _int_keyed(path: Path, raw: Any, what: str) -> dict[int, Any]:
