@@ -456,10 +456,6 @@ class _RayWorker:
         self.state = init(*init_args) if init is not None else None
         return os.getpid()
 
-    def ready(self) -> int:
-        """The worker's process id (it answers once its earlier calls are done)."""
-        return os.getpid()
-
     def call(self, fn: Callable, task: Any) -> Any:
         return fn(self.state, task)
 
