@@ -4,9 +4,10 @@ For a reference r and a partner j: ``d = p_j - p_r``, ``|d|``, the angles
 ``angle(n_r, d)``, ``angle(n_j, d)``, ``angle(n_r, n_j)``, and the angle
 ``theta_rj`` of the partner about +x once the reference is moved to the origin
 with its normal on +x. Angles are ``atan2(sin, cos)`` with ``sin`` from the
-Lagrange identity, robust near 0 and pi. :func:`pair_features` broadcasts, so
-the model table (every pair), the scene's listed pairs and the dense matrices
-all go through the same arithmetic: equal geometry always gets equal keys.
+Lagrange identity, robust near 0 and pi. :func:`pair_features` computes them
+pair by pair (the scene's listed pairs), :func:`dense_pair_features` for every
+pair of two sets with matrix products (the model table); both from the
+differences ``p_j - p_r``, so they agree to float rounding.
 """
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["PairFeatures", "pair_features", "dense_pair_features", "feature_key", "planar", "alpha_bin"]
+__all__ = ["PairFeatures", "PairGeometry", "pair_geometry", "dense_pair_geometry", "pair_features",
+           "dense_pair_features", "feature_key", "planar", "alpha_bin"]
 
 
 @dataclass
@@ -29,46 +31,80 @@ class PairFeatures:
     theta: torch.Tensor
 
 
+@dataclass
+class PairGeometry:
+    """What the features are made of, before any angle is taken (same-shaped tensors).
+
+    Attributes:
+        dist: |d| (mm); c1, c2, c3: cos(n_r, d), cos(n_j, d), cos(n_r, n_j);
+        y, z: coordinates of d in the plane normal to n_r (the reference's frame).
+    """
+
+    dist: torch.Tensor
+    c1: torch.Tensor
+    c2: torch.Tensor
+    c3: torch.Tensor
+    y: torch.Tensor
+    z: torch.Tensor
+
+    def take(self, idx: torch.Tensor) -> PairGeometry:
+        """The pairs at flat indices ``idx`` (1-D)."""
+        return PairGeometry(*(torch.index_select(v.reshape(-1), 0, idx)
+                              for v in (self.dist, self.c1, self.c2, self.c3, self.y, self.z)))
+
+    def features(self) -> PairFeatures:
+        return PairFeatures(self.dist, _angle(self.c1), _angle(self.c2), _angle(self.c3), torch.atan2(self.z, self.y))
+
+
 def _angle(cos: torch.Tensor) -> torch.Tensor:
     cos = cos.clamp(-1.0, 1.0)
     return torch.atan2(torch.sqrt((1.0 - cos * cos).clamp_min(0.0)), cos)
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(-1)
+    return torch.linalg.vecdot(a, b)
 
 
-def pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
-    """Features of pairs (reference, partner); the arguments broadcast against each other.
+def pair_geometry(ref_p, ref_n, ref_R, P, N) -> PairGeometry:
+    """:class:`PairGeometry` of pairs (reference, partner), pair by pair ((K, 3) arguments).
 
     Args:
-        ref_p, ref_n: (..., 3) reference points (mm) and unit normals.
-        ref_R: (..., 3, 3) rotations taking each reference normal onto +x.
-        P, N: (..., 3) partner points and unit normals.
-
-    Returns:
-        :class:`PairFeatures` of the broadcast shape (without the last axis).
+        ref_p, ref_n: (K, 3) reference points (mm) and unit normals.
+        ref_R: (K, 3, 3) rotations taking each reference normal onto +x.
+        P, N: (K, 3) partner points and unit normals.
     """
     d = P - ref_p
     dist = torch.sqrt(_dot(d, d))
     inv = 1.0 / dist.clamp_min(1e-9)
-    c1 = _dot(ref_n, d) * inv
-    c2 = _dot(N, d) * inv
-    c3 = _dot(ref_n, N)
-    y = _dot(ref_R[..., 1, :], d)
-    z = _dot(ref_R[..., 2, :], d)
-    return PairFeatures(dist, _angle(c1), _angle(c2), _angle(c3), torch.atan2(z, y))
+    return PairGeometry(dist, _dot(ref_n, d) * inv, _dot(N, d) * inv, _dot(ref_n, N),
+                        _dot(ref_R[:, 1, :], d), _dot(ref_R[:, 2, :], d))
 
 
-def dense_pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
-    """(c, S) features of every (reference, partner) pair.
+def dense_pair_geometry(ref_p, ref_n, ref_R, P, N) -> PairGeometry:
+    """(c, S) :class:`PairGeometry` of every (reference, partner) pair, as matrix products.
 
     Args:
         ref_p, ref_n: (c, 3) reference points (mm) and unit normals.
         ref_R: (c, 3, 3) rotations taking each reference normal onto +x.
         P, N: (S, 3) partner points and unit normals.
     """
-    return pair_features(ref_p[:, None], ref_n[:, None], ref_R[:, None], P[None], N[None])
+    d = P[None] - ref_p[:, None]  # (c, S, 3)
+    dist = d.norm(dim=-1)
+    inv = 1.0 / dist.clamp_min(1e-9)
+    # One batched product gives n_r . d and the two in-plane coordinates of d.
+    proj = d @ torch.stack([ref_n, ref_R[:, 1, :], ref_R[:, 2, :]], 2)  # (c, S, 3)
+    return PairGeometry(dist, proj[..., 0] * inv, torch.einsum("csk,sk->cs", d, N) * inv, ref_n @ N.T,
+                        proj[..., 1], proj[..., 2])
+
+
+def pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
+    """Features of pairs (reference, partner), pair by pair ((K, 3) arguments, see :func:`pair_geometry`)."""
+    return pair_geometry(ref_p, ref_n, ref_R, P, N).features()
+
+
+def dense_pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
+    """(c, S) features of every (reference, partner) pair (see :func:`dense_pair_geometry`)."""
+    return dense_pair_geometry(ref_p, ref_n, ref_R, P, N).features()
 
 
 def feature_key(f: PairFeatures, dist_step: float, angle_step: float, n_angle: int) -> torch.Tensor:
@@ -80,11 +116,18 @@ def feature_key(f: PairFeatures, dist_step: float, angle_step: float, n_angle: i
     return ((qd * n_angle + q1) * n_angle + q2) * n_angle + q3
 
 
-def planar(f: PairFeatures, tol_deg: float) -> torch.Tensor:
-    """Near-coplanar pairs: both normals near perpendicular to d, and near parallel."""
+def planar(f: PairFeatures | PairGeometry, tol_deg: float) -> torch.Tensor:
+    """Near-coplanar pairs: both normals within ``tol_deg`` of perpendicular to d, and of each other.
+
+    On a :class:`PairGeometry` the same test runs on the cosines (|cos| < sin(tol),
+    cos > cos(tol)), so coplanar pairs are dropped before any angle is computed.
+    """
     if tol_deg <= 0:
         return torch.zeros_like(f.dist, dtype=torch.bool)
     tol = math.radians(tol_deg)
+    if isinstance(f, PairGeometry):
+        s, c = math.sin(tol), math.cos(tol)
+        return (f.c1.abs() < s) & (f.c2.abs() < s) & (f.c3 > c)
     half = math.pi / 2
     return ((f.a1 - half).abs() < tol) & ((f.a2 - half).abs() < tol) & (f.a3 < tol)
 

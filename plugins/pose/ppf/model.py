@@ -23,13 +23,13 @@ import torch
 
 from posekit.types import Mesh, ObjectModel
 
-from .features import PairFeatures, alpha_bin, dense_pair_features, feature_key, planar
+from .features import alpha_bin, dense_pair_geometry, feature_key, planar
 from .geometry import align_to_x
 from .neighbours import ClosestPointGrid
 
 __all__ = ["PPFParams", "PPFModel", "sample_surface", "voxel_downsample", "voxel_downsample_index", "cache_dir"]
 
-_VERSION = 8  # bump when the table layout or sampling changes (invalidates caches)
+_VERSION = 9  # bump when the table layout or sampling changes (invalidates caches)
 
 #: ICP correspondence distances of the coarse and the fine pass, times the sampling step.
 ICP_COARSE, ICP_FINE = 1.5, 0.5
@@ -240,16 +240,17 @@ class PPFModel:
         n_dist = int(math.floor(1.05 * diam / dist_step)) + 1
         n_alpha = params.alpha_bins
         n = len(points)
-        span = n * 2 * n_alpha  # codes per key
-        packed = []
+        keys, codes = [], []
         rows_per_chunk = max(1, 1_000_000 // max(1, n))
         for start in range(0, n, rows_per_chunk):  # reference rows in chunks: bounded memory
             rows = torch.arange(start, min(n, start + rows_per_chunk))
-            f = dense_pair_features(points[rows], normals[rows], ref_R[rows], points, normals)
-            ok = (f.dist < n_dist * dist_step) & ~planar(f, params.skip_planar_deg)
+            g = dense_pair_geometry(points[rows], normals[rows], ref_R[rows], points, normals)
+            ok = (g.dist < n_dist * dist_step) & ~planar(g, params.skip_planar_deg)
             ok[torch.arange(len(rows)), rows] = False  # no pair of a point with itself
-            r, j = torch.nonzero(ok, as_tuple=True)
-            sub = PairFeatures(f.dist[r, j], f.a1[r, j], f.a2[r, j], f.a3[r, j], f.theta[r, j])
+            flat = torch.nonzero(ok.view(-1)).squeeze(1)
+            r = flat // n
+            sub = g.take(flat).features()  # angles only of the pairs kept
+            del g
             key = feature_key(sub, dist_step, angle_step, n_angle)
             a_m = alpha_bin(sub.theta, n_alpha)
             m_r = rows[r]
@@ -257,11 +258,12 @@ class PPFModel:
                 raw = torch.stack([sub.dist / dist_step, sub.a1 / angle_step, sub.a2 / angle_step,
                                    sub.a3 / angle_step], 1)
                 key, m_r, a_m = _spread(key, raw, m_r, a_m, n_dist, n_angle)
-            # One int64 per entry, (key, code): sorting the values alone groups the table by key.
-            packed.append(key * span + m_r * (2 * n_alpha) + (n_alpha - a_m))
-        packed = torch.sort(torch.cat(packed)).values
-        key = packed // span
-        code = packed - key * span
+            keys.append(key.to(torch.int32))
+            codes.append((m_r * (2 * n_alpha) + (n_alpha - a_m)).to(torch.int32))
+        key = torch.cat(keys)
+        order = torch.argsort(key, stable=True)  # int32 keys: the table grouped by key
+        code = torch.index_select(torch.cat(codes), 0, order)
+        key = torch.index_select(key, 0, order).long()
         n_keys = n_dist * n_angle**3
         counts = torch.bincount(key, minlength=n_keys)
         offsets = torch.zeros(n_keys + 1, dtype=torch.int64)
@@ -269,13 +271,14 @@ class PPFModel:
         syms = model.geometric_symmetries if model.geometric_symmetries is not None else model.symmetries
         out = {
             "points": points, "normals": normals, "ref_R": ref_R, "offsets": offsets,
-            "entry_code": code.to(torch.int32),
+            "entry_code": code,
             "dense_points": dense_p, "dense_normals": dense_n,
             "symmetries": torch.from_numpy(np.array(syms)).float(),
             "n_dist": torch.tensor(n_dist), "n_angle": torch.tensor(n_angle), "step": torch.tensor(step),
         }
-        for name, pts_g, dist in (("coarse_grid", points, ICP_COARSE * step), ("fine_grid", dense_p, ICP_FINE * step)):
-            grid = ClosestPointGrid(pts_g, resolution=dist, reach=dist * (1.0 + 0.5 * math.sqrt(3.0)))
+        for name, pts_g, nrm_g, dist in (("coarse_grid", points, normals, ICP_COARSE * step),
+                                         ("fine_grid", dense_p, dense_n, ICP_FINE * step)):
+            grid = ClosestPointGrid(pts_g, nrm_g, resolution=dist, reach=dist * (1.0 + 0.5 * math.sqrt(3.0)))
             out.update({f"{name}.{k}": v for k, v in grid.state().items()})
         return out
 

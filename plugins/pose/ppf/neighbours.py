@@ -133,21 +133,25 @@ class VoxelHash:
 
 
 class ClosestPointGrid:
-    """For every grid cell near a point set, the index of the point nearest to the cell's centre.
+    """For every grid cell near a surface, its samples nearest to the cell's centre, one per side.
 
-    A query then costs one lookup: the point stored for its cell, which is the
-    query's nearest point up to the cell's half-diagonal (``resolution`` * 0.87).
+    A query then costs one lookup: the sample stored for its cell, which is the
+    query's nearest sample up to the cell's half-diagonal (``resolution`` * 0.87).
     That is what point-to-plane ICP needs: a point of the local surface, whose
-    plane gives the residual, found in constant time.
+    plane gives the residual, found in constant time. Where a thin part puts
+    both faces of the surface in one cell, the cell also stores the nearest
+    sample of the other face (normal opposite to the first's): a query with a
+    normal picks the face it sees.
 
     Args:
-        points: (N, 3) float points (mm), e.g. a model's dense samples.
+        points: (N, 3) float samples (mm), e.g. a model's dense samples.
+        normals: (N, 3) their unit normals.
         resolution: cell edge (mm).
-        reach: cells whose centre is farther than this (mm) from every point store none (-1);
-            at least ``max_dist + 0.87 * resolution`` to find every point within ``max_dist`` of a query.
+        reach: cells whose centre is farther than this (mm) from every sample store none (-1);
+            at least ``max_dist + 0.87 * resolution`` to find every sample within ``max_dist`` of a query.
     """
 
-    def __init__(self, points: torch.Tensor, resolution: float, reach: float) -> None:
+    def __init__(self, points: torch.Tensor, normals: torch.Tensor, resolution: float, reach: float) -> None:
         if resolution <= 0 or reach <= 0:
             raise ValueError(f"ClosestPointGrid: resolution {resolution} and reach {reach} must be positive")
         if len(points) >= 2**31:
@@ -157,37 +161,53 @@ class ClosestPointGrid:
         margin = reach + resolution
         self.origin = points.min(0).values - margin
         self.dims = torch.floor((points.max(0).values + margin - self.origin) / self.resolution).long() + 1
+        self.normals = normals
         n_cells = int(self.dims.prod())
-        # Cell centres within reach of a point lie within k cells of the point's own cell.
+        # Cell centres within reach of a sample lie within k cells of the sample's own cell.
         k = int(math.floor(reach / self.resolution + 0.5))
         rng = torch.arange(-k, k + 1, device=dev)
         stencil = torch.stack(torch.meshgrid(rng, rng, rng, indexing="ij"), -1).reshape(-1, 3)
-        # Distance (quantised, high bits) and point index (low bits) in one int64: one amin
-        # gives the nearest point per cell, ties to the lowest index (deterministic).
-        packed_best = torch.full((n_cells,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=dev)
         home = torch.floor((points - self.origin) / self.resolution).long()
         chunk = max(1, 2_000_000 // len(stencil))
         scale = float(2**20) / self.resolution
-        for s in range(0, len(points), chunk):
-            cells = home[s:s + chunk, None, :] + stencil[None]  # (c, K, 3)
-            centre = self.origin + (cells.to(dt) + 0.5) * self.resolution
-            dist = (centre - points[s:s + chunk, None, :]).norm(dim=-1)
-            ok = dist <= reach
-            key = ((cells[..., 0] * self.dims[1] + cells[..., 1]) * self.dims[2] + cells[..., 2])[ok]
-            idx = torch.arange(s, s + len(cells), device=dev)[:, None].expand(ok.shape)[ok]
-            packed = (torch.round(dist[ok].double() * scale).long() << 31) | idx
-            packed_best.scatter_reduce_(0, key, packed, reduce="amin")
-        empty = packed_best == torch.iinfo(torch.int64).max
-        index = packed_best & (2**31 - 1)
-        self.index = torch.where(empty, torch.full_like(index, -1), index).to(torch.int32)
+        none = torch.iinfo(torch.int64).max
+        layers = []
+        for layer in range(2):  # 0: the nearest sample; 1: the nearest of the other face
+            # Distance (quantised, high bits) and index (low bits) in one int64: one amin gives
+            # the nearest sample per cell, ties to the lowest index (deterministic).
+            best = torch.full((n_cells,), none, dtype=torch.int64, device=dev)
+            for s in range(0, len(points), chunk):
+                cells = home[s:s + chunk, None, :] + stencil[None]  # (c, K, 3)
+                centre = self.origin + (cells.to(dt) + 0.5) * self.resolution
+                dist = (centre - points[s:s + chunk, None, :]).norm(dim=-1)
+                key = (cells * self.strides).sum(-1)
+                ok = dist <= reach
+                if layer == 1:
+                    first = layers[0].clamp_min(0)[key]
+                    ok &= (normals[first] * normals[s:s + chunk, None, :]).sum(-1) < 0
+                idx = torch.arange(s, s + len(cells), device=dev)[:, None].expand(ok.shape)[ok]
+                packed = (torch.round(dist[ok].double() * scale).long() << 31) | idx
+                best.scatter_reduce_(0, key[ok], packed, reduce="amin")
+            index = best & (2**31 - 1)
+            layers.append(torch.where(best == none, torch.full_like(index, -1), index))
+        self.index = torch.stack(layers).to(torch.int32)  # (2, n_cells)
 
-    def lookup(self, x: torch.Tensor) -> torch.Tensor:
-        """(...,) int64 index of the stored point for each query (..., 3), -1 where none is stored."""
+    def lookup(self, x: torch.Tensor, facing: torch.Tensor | None = None) -> torch.Tensor:
+        """(...,) int64 index of the stored sample for each query (..., 3), -1 where none is stored.
+
+        ``facing`` (..., 3): the query's normal; where the nearest sample's normal points
+        away from it, the other face's sample is returned.
+        """
         # Queries outside the grid clamp onto its border cells, which are empty: the margin
         # is wider than the reach.
         c = torch.floor((x - self.origin) / self.resolution).long()
         c = torch.minimum(c.clamp_min_(0), self.dims - 1)
-        return self.index[(c * self.strides).sum(-1)].long()
+        key = (c * self.strides).sum(-1)
+        first = self.index[0][key].long()
+        if facing is None:
+            return first
+        away = (self.normals[first.clamp_min(0)] * facing).sum(-1) < 0
+        return torch.where(away, self.index[1][key].long(), first)
 
     @property
     def strides(self) -> torch.Tensor:
@@ -201,16 +221,17 @@ class ClosestPointGrid:
         new = object.__new__(ClosestPointGrid)
         new.resolution, new.reach = self.resolution, self.reach
         new.origin, new.dims, new.index = self.origin.to(device), self.dims.to(device), self.index.to(device)
+        new.normals = self.normals.to(device)
         return new
 
     def state(self) -> dict[str, torch.Tensor]:
         """Tensors to save (see :meth:`from_state`)."""
-        return {"origin": self.origin, "dims": self.dims, "index": self.index,
+        return {"origin": self.origin, "dims": self.dims, "index": self.index, "normals": self.normals,
                 "resolution": torch.tensor(self.resolution), "reach": torch.tensor(self.reach)}
 
     @classmethod
     def from_state(cls, d: dict[str, torch.Tensor]) -> ClosestPointGrid:
         new = object.__new__(cls)
         new.resolution, new.reach = float(d["resolution"].item()), float(d["reach"].item())
-        new.origin, new.dims, new.index = d["origin"], d["dims"], d["index"]
+        new.origin, new.dims, new.index, new.normals = d["origin"], d["dims"], d["index"], d["normals"]
         return new

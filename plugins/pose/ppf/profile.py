@@ -228,6 +228,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--ar", action="store_true", help="also evaluate AR (BOP19) of each variant")
     ap.add_argument("--slowest", type=int, default=5)
+    ap.add_argument("--csv", default=None, help="also write each variant's results to CSV{variant}.csv (BOP format)")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time stages and images in CPU seconds of this process (robust on a busy machine)")
     args = ap.parse_args(argv)
@@ -247,6 +248,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                          masked_params=_params(args.masked_param), full_params=_params(args.full_param),
                          verifier=args.verifier, progress=True)
     print(format_profile(prof, args.slowest))
+    if args.csv:
+        from posekit.results import write_results
+
+        for v, rows in prof.rows.items():
+            write_results(f"{args.csv}{v}.csv", rows)
     if args.ar:
         for v, ar in _evaluate(args.dataset, args.split, prof, args.limit).items():
             print(f"AR {v}: {ar:.4f}")

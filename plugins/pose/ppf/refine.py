@@ -124,11 +124,12 @@ def icp_batch(
     frac = torch.zeros(H, dtype=dt, device=R.device)
     for _ in range(max(1, iterations)):
         x = (q - t[:, None, :]) @ R  # (H, S, 3): R^T (q - t), the model frame
-        mn = surface[grid.lookup(x).clamp_min(0)]  # -1 (none) reads point 0, rejected by ok below
+        xn = qn @ R  # the scene normals in the model frame
+        mn = surface[grid.lookup(x, xn).clamp_min(0)]  # -1 (none) reads point 0, rejected by ok below
         diff = x - mn[..., :3]
         n = mn[..., 3:]
         ok = (diff * diff).sum(-1) < reach2
-        ok &= ((n @ R.transpose(1, 2)) * qn).sum(-1) > cos_lim  # same side of the surface
+        ok &= (n * xn).sum(-1) > cos_lim  # same side of the surface
         if use is not None:
             ok &= use
         w = ok.to(dt)

@@ -14,12 +14,12 @@ from collections.abc import MutableMapping
 
 import torch
 
-from .features import alpha_bin, feature_key, pair_features, planar
+from .features import alpha_bin, feature_key, pair_geometry, planar
 from .geometry import align_to_x, rot_x
 from .model import PPFModel
 from .neighbours import VoxelHash
 
-__all__ = ["vote", "voting_radius", "radius_pairs"]
+__all__ = ["vote", "vote_accumulator", "voting_radius", "radius_pairs"]
 
 #: Below this many (reference, point) combinations, partners come from dense distances, not a voxel hash.
 _DENSE_PAIRS = 1_000_000
@@ -126,6 +126,24 @@ def vote(
     return torch.cat(out_R), torch.cat(out_t), torch.cat(out_v)
 
 
+def vote_accumulator(model: PPFModel, points: torch.Tensor, normals: torch.Tensor, ref_index: torch.Tensor, *,
+                     dedupe: bool = True, max_bucket: int = 0, grid: VoxelHash | None = None) -> torch.Tensor:
+    """The folded vote counts (R, n_model, n_alpha) int32 of each reference point, in ``ref_index`` order.
+
+    Bin [r, m, b] counts the model pairs of reference point m whose alpha differs from
+    the scene pair's by b bins (mod n_alpha): what :func:`vote` reads its peaks from
+    (with every partner, no sampling). For tests and inspection; memory R * n_model * n_alpha.
+    """
+    n_alpha = model.params.alpha_bins
+    out = torch.zeros(len(ref_index), len(model.points), n_alpha, dtype=torch.int32, device=points.device)
+    got = _chunk_votes(model, points, normals, ref_index, grid, voting_radius(model), dedupe, max_bucket, 0,
+                       torch.Generator().manual_seed(0), 8_000_000)
+    if got is not None:
+        acc, active = got
+        out[active] = acc[..., :n_alpha] + acc[..., n_alpha:]
+    return out
+
+
 def _empty(dev):
     empty = torch.zeros(0, device=dev)
     return empty.view(0, 3, 3), empty.view(0, 3), empty
@@ -158,8 +176,10 @@ def _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket,
         return None
     ref_pts, ref_nrm = points[refs], normals[refs]
     R_s = align_to_x(ref_nrm)
-    f = pair_features(ref_pts[r_local], ref_nrm[r_local], R_s[r_local], points[j], normals[j])
-    ok = (f.dist > 0) & ~planar(f, model.params.skip_planar_deg)
+    g = pair_geometry(torch.index_select(ref_pts, 0, r_local), torch.index_select(ref_nrm, 0, r_local),
+                      torch.index_select(R_s, 0, r_local), torch.index_select(points, 0, j),
+                      torch.index_select(normals, 0, j))
+    ok = (g.dist > 0) & ~planar(g, model.params.skip_planar_deg)  # before any angle is computed
     if max_partners > 0:
         # A random sample of about max_partners informative partners per reference point.
         n_ok = torch.bincount(r_local[ok], minlength=len(refs)).clamp_min(1)
@@ -169,8 +189,8 @@ def _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket,
     if len(idx) == 0:
         return None
     r_local = r_local[idx]
-    for name in ("dist", "a1", "a2", "a3", "theta"):
-        setattr(f, name, getattr(f, name)[idx])
+    f = g.take(idx).features()
+    del g
     key = feature_key(f, model.dist_step, model.angle_step, model.n_angle)
     a_s = alpha_bin(f.theta, n_alpha)
     del f

@@ -1,0 +1,302 @@
+"""The fast paths of PPF voting against slow, obvious references computed here.
+
+Neighbour search (voxel hash, closest-point grid), the vote accumulator, the
+batched torch ICP, clustering, detection selection, the dominant plane and the
+batched renders, each on small data made by the test.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from posekit.plugins.pose.ppf.clustering import _ALL_PAIRS, cluster_poses
+from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked, select_detections
+from posekit.plugins.pose.ppf.features import alpha_bin, dense_pair_features, feature_key, pair_features, planar
+from posekit.plugins.pose.ppf.geometry import align_to_x
+from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample_index
+from posekit.plugins.pose.ppf.neighbours import ClosestPointGrid, VoxelHash
+from posekit.plugins.pose.ppf.refine import icp_batch, icp_refine
+from posekit.plugins.pose.ppf.scene import dominant_plane
+from posekit.plugins.pose.ppf.voting import radius_pairs, vote_accumulator, voting_radius
+from posekit.render import ModelRaycaster
+from posekit.types import Detection, Pose
+from tests.pose.conftest import CAM, object_model, rot, ycb_mesh
+
+
+def _cloud(n=400, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(n, 3, generator=g) * torch.tensor([200.0, 150.0, 80.0]) + torch.tensor([0.0, 0.0, 600.0])
+    nrm = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=1)
+    return p, nrm
+
+
+def test_voxel_hash_lists_exactly_the_pairs_within_the_radius():
+    p, _ = _cloud(2000)
+    q = p[::7] + 1.0
+    grid = VoxelHash(p, 25.0)
+    qi, pj = grid.pairs(q, 25.0, max_candidates=5000)  # tiny chunks: the chunking must not lose pairs
+    d = ((q[:, None] - p[None]) ** 2).sum(-1)
+    expected = set(map(tuple, torch.nonzero(d < 25.0**2).tolist()))
+    assert set(zip(qi.tolist(), pj.tolist())) == expected
+    assert len(expected) > 1000
+    with pytest.raises(ValueError, match="exceeds the cell size"):
+        grid.pairs(q, 30.0)
+
+
+def test_radius_pairs_dense_and_hashed_agree():
+    p, _ = _cloud(600)
+    refs = torch.arange(0, 600, 5)
+    a = radius_pairs(p, refs, 40.0)
+    b = radius_pairs(p, refs, 40.0, VoxelHash(p, 40.0))
+    assert sorted(zip(*(x.tolist() for x in a))) == sorted(zip(*(x.tolist() for x in b)))
+
+
+def test_closest_point_grid_returns_a_near_sample_of_the_facing_side():
+    # Two parallel faces 2 mm apart (a thin wall): normals +z on the top, -z on the bottom.
+    g = torch.Generator().manual_seed(1)
+    xy = torch.rand(3000, 2, generator=g) * 100.0
+    top = torch.cat([xy[:1500], torch.full((1500, 1), 2.0)], 1)
+    bottom = torch.cat([xy[1500:], torch.zeros(1500, 1)], 1)
+    pts = torch.cat([top, bottom])
+    nrm = torch.cat([torch.tensor([[0.0, 0, 1]]).expand(1500, 3), torch.tensor([[0.0, 0, -1]]).expand(1500, 3)])
+    res = 4.0
+    grid = ClosestPointGrid(pts, nrm, res, res * 1.87)
+    q = torch.cat([torch.rand(300, 2, generator=g) * 80 + 10, torch.full((300, 1), 1.5)], 1)
+    for facing, want_z in ((torch.tensor([0.0, 0, 1]), 2.0), (torch.tensor([0.0, 0, -1]), 0.0)):
+        idx = grid.lookup(q, facing.expand(300, 3))
+        assert (idx >= 0).all()
+        assert torch.allclose(pts[idx, 2], torch.full((300,), want_z))  # the face the query faces
+        true = torch.cdist(q, pts[pts[:, 2] == want_z]).min(1).values
+        got = (q - pts[idx]).norm(dim=1)
+        assert (got - true).max() <= 0.87 * res + 1e-4  # nearest up to the cell's half-diagonal
+    far = torch.tensor([[50.0, 50.0, 40.0], [-500.0, 0.0, 0.0]])
+    assert grid.lookup(far).tolist() == [-1, -1]
+
+
+def _reference_accumulator(model, points, normals, refs):
+    """Votes by brute force: every pair, its key looked up in the table, entry by entry."""
+    n_alpha = model.params.alpha_bins
+    acc = np.zeros((len(refs), len(model.points), n_alpha), np.int64)
+    radius = voting_radius(model)
+    f = dense_pair_features(points[refs], normals[refs], align_to_x(normals[refs]), points, normals)
+    keys = feature_key(f, model.dist_step, model.angle_step, model.n_angle)
+    a_s = alpha_bin(f.theta, n_alpha)
+    ok = (f.dist < radius) & (f.dist > 0) & ~planar(f, model.params.skip_planar_deg)
+    offsets = model.offsets.numpy()
+    code = model.entry_code.numpy().astype(np.int64)
+    for r in range(len(refs)):
+        seen = set()
+        for j in torch.nonzero(ok[r]).squeeze(1).tolist():
+            k, a = int(keys[r, j]), int(a_s[r, j])
+            if k >= model.n_keys or (k, a) in seen:
+                continue
+            seen.add((k, a))
+            for c in code[offsets[k]:offsets[k + 1]]:
+                m_r, rest = divmod(int(c), 2 * n_alpha)
+                a_m = n_alpha - rest
+                acc[r, m_r, (a - a_m) % n_alpha] += 1
+    return acc
+
+
+def test_accumulator_equals_the_all_pairs_reference():
+    model = object_model(1, ycb_mesh())
+    ppm = PPFModel.build(model, PPFParams(skip_planar_deg=12.0), use_cache=False)
+    pose = Pose(rot([1, 0.2, 0.4], 35), np.array([10.0, 0.0, 700.0]))
+    g = torch.Generator().manual_seed(3)
+    sub = torch.randperm(len(ppm.dense_points), generator=g)[:350]
+    R = torch.tensor(pose.R, dtype=torch.float32)
+    pts = ppm.dense_points[sub] @ R.T + torch.tensor(pose.t, dtype=torch.float32)
+    nrm = ppm.dense_normals[sub] @ R.T
+    refs = torch.arange(0, 350, 23)
+    expected = _reference_accumulator(ppm, pts, nrm, refs)
+    assert expected.sum() > 10_000
+    dense = vote_accumulator(ppm, pts, nrm, refs)
+    hashed = vote_accumulator(ppm, pts, nrm, refs, grid=VoxelHash(pts, voting_radius(ppm)))
+    np.testing.assert_array_equal(dense.numpy(), expected)
+    np.testing.assert_array_equal(hashed.numpy(), expected)
+
+
+def test_pair_features_agree_with_the_dense_matrices():
+    p, n = _cloud(60)
+    R = align_to_x(n[:7])
+    dense = dense_pair_features(p[:7], n[:7], R, p, n)
+    r, j = torch.meshgrid(torch.arange(7), torch.arange(60), indexing="ij")
+    r, j = r.reshape(-1), j.reshape(-1)
+    pw = pair_features(p[r], n[r], R[r], p[j], n[j])
+    for name in ("dist", "a1", "a2", "a3", "theta"):
+        assert torch.allclose(getattr(pw, name), getattr(dense, name).reshape(-1), atol=2e-4), name
+
+
+def _drill_surface():
+    model = object_model(1, ycb_mesh())
+    return model, PPFModel.build(model, PPFParams(), use_cache=False)
+
+
+def _scene_of(ppm, pose, noise=0.0, seed=0):
+    """The model's camera-facing dense samples at ``pose`` (camera frame), with normals."""
+    R = torch.tensor(pose.R, dtype=torch.float64)
+    t = torch.tensor(pose.t, dtype=torch.float64)
+    p = ppm.dense_points.double() @ R.T + t
+    n = ppm.dense_normals.double() @ R.T
+    facing = (p * n).sum(1) < 0
+    p, n = p[facing], n[facing]
+    if noise:
+        g = torch.Generator().manual_seed(seed)
+        p = p + torch.randn(p.shape, generator=g, dtype=torch.float64) * noise
+    return p.float(), n.float()
+
+
+def _perturbed(pose, deg, mm, axis):
+    dR = torch.from_numpy(rot(axis, deg))
+    return (torch.tensor(pose.R) @ dR)[None], torch.tensor(pose.t + mm * np.asarray(axis) / np.linalg.norm(axis))[None]
+
+
+def test_batched_icp_recovers_perturbed_poses_at_once():
+    model, ppm = _drill_surface()
+    truth = Pose(rot([0.3, 1, 0.1], 50), np.array([15.0, -10.0, 650.0]))
+    q, qn = _scene_of(ppm, truth, noise=0.3)
+    starts = [_perturbed(truth, 6.0, 5.0, [1, 0, 0]), _perturbed(truth, -4.0, 3.0, [0, 1, 1]),
+              _perturbed(truth, 3.0, -6.0, [1, 1, 0])]
+    R0 = torch.cat([s[0] for s in starts])
+    t0 = torch.cat([s[1] for s in starts])
+    d_coarse, d_fine = ppm.icp_distances
+    R, t, _ = icp_batch(R0, t0, q, qn, None, ppm.coarse_grid, ppm.points, ppm.normals, d_coarse, 30)
+    R, t, frac = icp_batch(R, t, q, qn, None, ppm.fine_grid, ppm.dense_points, ppm.dense_normals, d_fine, 30)
+    for i in range(3):
+        est = Pose(R[i].numpy(), t[i].numpy())
+        assert est.rotation_error_deg(truth) < 0.5 and est.translation_error(truth) < 0.5
+        assert np.allclose(R[i].numpy() @ R[i].numpy().T, np.eye(3), atol=1e-9)
+    assert (frac > 0.8).all()
+
+
+def test_batched_icp_matches_the_open3d_reference():
+    model, ppm = _drill_surface()
+    truth = Pose(rot([1, 0.2, 0.5], 120), np.array([-20.0, 5.0, 720.0]))
+    q, qn = _scene_of(ppm, truth, noise=0.5, seed=2)
+    R0, t0 = _perturbed(truth, 4.0, 4.0, [0, 1, 0.3])
+    d_fine = ppm.icp_distances[1]
+    R, t, _ = icp_batch(R0, t0, q, qn, None, ppm.coarse_grid, ppm.points, ppm.normals, ppm.icp_distances[0], 30)
+    R, t, _ = icp_batch(R, t, q, qn, None, ppm.fine_grid, ppm.dense_points, ppm.dense_normals, d_fine, 30)
+    Ro, to, _ = icp_refine(R0[0].numpy(), t0[0].numpy(), ppm.points.double().numpy(), ppm.normals.double().numpy(),
+                           q.double().numpy(), qn.double().numpy(), ppm.icp_distances[0], 30)
+    Ro, to, _ = icp_refine(Ro, to, ppm.dense_points.double().numpy(), ppm.dense_normals.double().numpy(),
+                           q.double().numpy(), qn.double().numpy(), d_fine, 30)
+    ours, theirs = Pose(R[0].numpy(), t[0].numpy()), Pose(Ro, to)
+    assert ours.rotation_error_deg(theirs) < 0.3 and ours.translation_error(theirs) < 0.5
+    assert ours.rotation_error_deg(truth) < 0.5
+
+
+def test_icp_uses_only_the_points_each_pose_may_use():
+    model, ppm = _drill_surface()
+    truth = Pose(rot([0, 1, 0], 30), np.array([0.0, 0.0, 600.0]))
+    q, qn = _scene_of(ppm, truth)
+    R0, t0 = _perturbed(truth, 3.0, 3.0, [1, 0, 0])
+    use = torch.zeros(2, len(q), dtype=torch.bool)
+    use[0] = True  # pose 0 sees every point, pose 1 none: it must not move
+    R, t, frac = icp_batch(R0.repeat(2, 1, 1), t0.repeat(2, 1), q, qn, use, ppm.fine_grid, ppm.dense_points,
+                           ppm.dense_normals, 3 * ppm.icp_distances[1], 20)
+    assert Pose(R[0].numpy(), t[0].numpy()).rotation_error_deg(truth) < 0.5
+    assert torch.allclose(R[1], R0[0], atol=1e-9) and torch.allclose(t[1], t0[0], atol=1e-9)
+    assert float(frac[1]) == 0.0
+
+
+def _random_poses(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    base = [torch.from_numpy(rot(a, d)).float() for a, d in (([1, 0, 0], 10), ([0, 1, 0], 100), ([1, 1, 0], 200))]
+    R, t = [], []
+    for i in range(n):
+        jitter = torch.from_numpy(rot(torch.randn(3, generator=g).tolist(), float(torch.rand(1, generator=g)) * 12))
+        R.append(base[i % 3] @ jitter.float())
+        t.append(torch.tensor([100.0 * (i % 3), 0.0, 600.0]) + torch.randn(3, generator=g) * 4)
+    return torch.stack(R), torch.stack(t), torch.rand(n, generator=g) * 10 + 1
+
+
+def test_clustering_all_pairs_and_greedy_paths_agree(monkeypatch):
+    import posekit.plugins.pose.ppf.clustering as cl
+
+    R, t, v = _random_poses(90, 5)
+    syms = torch.eye(4)[None].repeat(2, 1, 1)
+    syms[1, :3, :3] = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
+    fast = cluster_poses(R, t, v, syms, dist_thresh=15.0, angle_thresh_deg=18.0, max_clusters=10)
+    assert 90 * 90 * 2 <= _ALL_PAIRS
+    monkeypatch.setattr(cl, "_ALL_PAIRS", 0)
+    slow = cluster_poses(R, t, v, syms, dist_thresh=15.0, angle_thresh_deg=18.0, max_clusters=10)
+    assert [c.size for c in fast] == [c.size for c in slow]
+    assert 3 <= len(fast) <= 10 and sum(c.size for c in fast) <= 90
+    for a, b in zip(fast, slow):
+        assert a.votes == pytest.approx(b.votes)
+        assert torch.allclose(a.R, b.R, atol=1e-5) and torch.allclose(a.t, b.t, atol=1e-4)
+
+
+def _det(obj_id, score, box):
+    m = np.zeros((CAM.height, CAM.width), bool)
+    x, y, w, h = box
+    m[y:y + h, x:x + w] = True
+    return Detection.from_mask(obj_id, score, m)
+
+
+def test_select_detections_floor_and_nms_per_object():
+    a = _det(1, 0.9, (100, 100, 50, 50))
+    b = _det(1, 0.8, (105, 102, 50, 50))  # IoU about 0.75 with a: the same instance
+    c = _det(2, 0.7, (100, 100, 50, 50))  # same pixels, another object: kept
+    d = _det(1, 0.6, (300, 100, 50, 50))  # another instance of object 1
+    e = _det(1, 0.04, (400, 300, 20, 20))  # below the floor
+    assert select_detections([e, d, c, b, a], 0.05, 0.5) == [a, c, d]
+    assert select_detections([e, d, c, b, a], 0.0, 1.0) == [a, b, c, d, e]
+    assert select_detections([e, d, c, b, a], 0.05, 0.5, max_count=2) == [a, c]
+
+
+def test_dominant_plane_finds_the_table_not_the_object():
+    g = torch.Generator().manual_seed(4)
+    xy = torch.rand(5000, 2, generator=g) * 600 - 300
+    table = torch.cat([xy, 900.0 + 0.3 * xy[:, :1] + torch.randn(5000, 1, generator=g) * 0.5], 1)
+    n_t = torch.nn.functional.normalize(torch.tensor([[0.3, 0.0, -1.0]]), dim=1).expand(5000, 3)
+    box = torch.rand(800, 3, generator=g) * 60 + torch.tensor([0.0, 0.0, 800.0])
+    n_b = torch.nn.functional.normalize(torch.randn(800, 3, generator=g), dim=1)
+    inl = dominant_plane(torch.cat([table, box]), torch.cat([n_t, n_b]), tolerance=3.0)
+    assert inl is not None and inl[:5000].float().mean() > 0.99 and inl[5000:].float().mean() < 0.02
+    assert dominant_plane(box, n_b, tolerance=3.0) is None  # no plane holds a fifth of the points
+
+
+def test_depth_many_equals_one_render_at_a_time():
+    mesh = ycb_mesh()
+    rc = ModelRaycaster({1: mesh})
+    poses = [Pose(rot([1, 0, 0], 20), np.array([0.0, 0.0, 600.0])), Pose(rot([0, 1, 1], 70), np.array([40.0, 10.0, 700.0]))]
+    wins = [rc.window(1, p, CAM) for p in poses]
+    many = rc.depth_many(1, poses, CAM, wins)
+    for p, w, d in zip(poses, wins, many):
+        np.testing.assert_array_equal(d, rc.depth(1, p, CAM, w))
+    strided = rc.depth_many(1, poses, CAM, wins, step=2)
+    for w, d, full in zip(wins, strided, many):
+        np.testing.assert_array_equal(d, full[::2, ::2])
+
+
+def test_voxel_downsample_keeps_the_two_faces_of_a_thin_wall():
+    xy = torch.rand(4000, 2, generator=torch.Generator().manual_seed(0)) * 20
+    pts = torch.cat([torch.cat([xy, torch.full((4000, 1), 0.5)], 1), torch.cat([xy, torch.full((4000, 1), 1.0)], 1)])
+    nrm = torch.cat([torch.tensor([[0.0, 0, -1]]).expand(4000, 3), torch.tensor([[0.0, 0, 1]]).expand(4000, 3)])
+    # A slightly curved patch (normals within 30 degrees) in the same cells is one side.
+    keep = voxel_downsample_index(pts, nrm, 5.0)
+    assert len(keep) == 2 * 16  # 4 x 4 cells, two faces each
+    tilt = torch.nn.functional.normalize(nrm[4000:] + torch.tensor([0.5, 0.0, 0.0]), dim=1)
+    assert len(voxel_downsample_index(pts[4000:], torch.cat([nrm[4000:4001], tilt[1:]]), 5.0)) == 16
+
+
+@pytest.mark.parametrize("cls", [PPFMasked, PPFFull])
+def test_threads_give_the_same_hypotheses(cls):
+    from tests.pose.test_ppf_estimator import DRILL_POSES, table_scene
+
+    mesh = ycb_mesh()
+    models = {1: object_model(1, mesh), 2: object_model(2, mesh)}
+    frame, inst = table_scene(mesh, DRILL_POSES[0], models[1].diameter)
+    dets = [Detection.from_mask(1, 1.0, inst == 0), Detection.from_mask(2, 0.9, inst == 0)]
+    extra = {} if cls is PPFMasked else {"ref_stride": 20}
+    arg = dets if cls is PPFMasked else None
+    one = cls(threads=1, **extra).estimate(frame, arg, models)
+    two = cls(threads=2, **extra).estimate(frame, arg, models)
+    # Same searches, same seeds: the same poses (up to the rounding of multi-threaded reductions).
+    assert len(one) == len(two) > 0
+    for a, b in zip(one, two):
+        assert a.obj_id == b.obj_id and a.score == pytest.approx(b.score, abs=1e-6)
+        np.testing.assert_allclose(a.pose.matrix, b.pose.matrix, atol=1e-4)
