@@ -204,11 +204,17 @@ class EvidenceScorer:
             return out
         pix = crop.to_crop(transfer(pose, sources, target, scene_cam[ok], K)).reshape(-1, 2)
         shape = np.tile(scene.shape[ok], (J, 1))
-        desc, got = describe_at(self.detector, rend.gray, pix, shape)
+        # Only positions whose descriptor support lies on the render's object can agree:
+        # the others are not described at all.
+        sup = np.flatnonzero(self._supported(crop, inside, pix, shape[:, 0]))
+        if len(sup) == 0:
+            return out
+        desc, got = describe_at(self.detector, rend.gray, pix[sup], shape[sup])
         if desc.shape[1] == 0:
             return out
-        got &= self._supported(crop, inside, pix, shape[:, 0])
-        w = agreement(np.tile(scene.desc[ok], (J, 1)), desc, np.tile(ref[ok], J), self.guided_ratio, self.binary) * got
+        w = np.zeros(len(pix))
+        w[sup] = agreement(np.tile(scene.desc[ok], (J, 1))[sup], desc, np.tile(ref[ok], J)[sup], self.guided_ratio,
+                           self.binary) * got
         out[:, ok] = w.reshape(J, -1)
         return out
 
@@ -225,9 +231,13 @@ class EvidenceScorer:
     def _render_in_scene(self, crop: Crop, requests: list[tuple], hard: np.ndarray, soft: np.ndarray) -> None:
         """Describe every requested scene position at once (one pyramid) and add the agreements."""
         idx, pix, shape, own, ref, inside = (np.concatenate(parts) for parts in zip(*requests))
+        sel = np.flatnonzero(inside)  # positions off the object cannot agree: not described
+        if len(sel) == 0:
+            return
+        idx, pix, shape, own, ref = idx[sel], pix[sel], shape[sel], own[sel], ref[sel]
         desc, got = describe_at(self.detector, crop.gray, pix, shape)
         if desc.shape[1] == 0:
             return
-        w = agreement(own, desc, ref, self.guided_ratio, self.binary) * got * inside
+        w = agreement(own, desc, ref, self.guided_ratio, self.binary) * got
         np.add.at(soft, idx, w)
         np.add.at(hard, idx, (w > 0).astype(hard.dtype))

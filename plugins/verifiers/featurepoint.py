@@ -49,6 +49,9 @@ from .symmetry_search import CandidateSet, distinct_modulo
 
 __all__ = ["FeaturePointResolver"]
 
+#: The clock of :attr:`FeaturePointResolver.timings` (a profiler may set ``time.process_time``).
+CLOCK = time.perf_counter
+
 
 @dataclass
 class _ObjectPrep:
@@ -132,7 +135,7 @@ class FeaturePointResolver(SymmetryResolver):
         prep = self._objects.get(model.obj_id)
         if prep is not None and prep.mesh is model.mesh:
             return prep
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         syms = model.geometric_symmetries
         if syms is None:
             from posekit.symmetry_detect import find_symmetries
@@ -154,7 +157,7 @@ class FeaturePointResolver(SymmetryResolver):
             cands = CandidateSet.build(syms, int(self.params["max_symmetries"]), radius)
             prep = _ObjectPrep(model.mesh, cands, TexturedRaycaster(model.mesh))
         self._objects[model.obj_id] = prep
-        self.timings["prep"] += time.perf_counter() - t0
+        self.timings["prep"] += CLOCK() - t0
         return prep
 
     # -- per hypothesis ---------------------------------------------------------------
@@ -184,7 +187,9 @@ class FeaturePointResolver(SymmetryResolver):
         best = int(np.argmax(soft))
         if self.params["refine"] and best != 0:
             members = cands.members(int(cands.cell[best]))
-            self._score(ctx, cands, members, [np.array([j]) for j in members], hard, soft)
+            members = members[~np.isin(members, cands.reps)]  # stage 1 scored the representative with its own render
+            if len(members):
+                self._score(ctx, cands, members, [np.array([j]) for j in members], hard, soft)
             best = int(np.argmax(soft))
         # Moving within the identity's cell is a small correction; elsewhere it must beat the input clearly.
         margin = 0.0 if cands.cell[best] == 0 else float(self.params["min_margin"])
@@ -229,9 +234,9 @@ class FeaturePointResolver(SymmetryResolver):
         """Scene keypoints of the crop; cached per detection and window within one frame."""
         key = (id(hyp.detection), crop.window, crop.u.shape) if hyp.detection is not None else None
         if key is None or key not in scene_cache:
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             feats = self._scorer.scene_features(crop)
-            self.timings["evidence"] += time.perf_counter() - t0
+            self.timings["evidence"] += CLOCK() - t0
             if key is None:
                 return feats
             scene_cache[key] = feats
@@ -241,12 +246,12 @@ class FeaturePointResolver(SymmetryResolver):
                scored: Sequence[np.ndarray], hard: np.ndarray, soft: np.ndarray) -> bool:
         """Render ``cands.transforms[render_ids]`` in one batch; render k scores the symmetries ``scored[k]``."""
         cam, crop = ctx.frame.camera, ctx.crop
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         renders = ctx.raycaster.render(cam.fx, cam.fy, cam.cx, cam.cy, crop.u, crop.v,
                                        ctx.hyp.pose.matrix[None] @ cands.transforms[render_ids])
-        t1 = time.perf_counter()
+        t1 = CLOCK()
         ok = self._scorer.score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
                                 cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft)
         self.timings["render"] += t1 - t0
-        self.timings["evidence"] += time.perf_counter() - t1
+        self.timings["evidence"] += CLOCK() - t1
         return ok

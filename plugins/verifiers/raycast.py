@@ -97,7 +97,7 @@ class TexturedRaycaster:
     def _cast(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R, t = poses[:, :3, :3], poses[:, :3, 3]
         origins = -np.einsum("kji,kj->ki", R, t)  # R^T (0 - t)
-        local = np.einsum("kji,pj->kpi", R, dirs)  # R^T d: z = 1 in the camera, so t_hit = depth
+        local = np.matmul(dirs[None], R)  # rows R^T d: z = 1 in the camera, so t_hit = depth (BLAS, not einsum)
         rays = np.concatenate([np.broadcast_to(origins[:, None], local.shape), local], axis=-1)
         hit = self._scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)))
         t_hit = hit["t_hit"].numpy()

@@ -101,7 +101,7 @@ class CandidateSet:
 
 def project(T: np.ndarray, points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (J, M, 2) and depths (J, M) in mm of model points (M, 3) under J object-to-camera transforms (J, 4, 4)."""
-    cam = np.einsum("jab,mb->jma", T[:, :3, :3], points) + T[:, None, :3, 3]
+    cam = np.matmul(points[None], T[:, :3, :3].transpose(0, 2, 1)) + T[:, None, :3, 3]
     z = np.maximum(cam[..., 2], 1e-6)
     uv = np.stack([K[0, 0] * cam[..., 0] / z + K[0, 2], K[1, 1] * cam[..., 1] / z + K[1, 2]], axis=-1)
     return uv, cam[..., 2]

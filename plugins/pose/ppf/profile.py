@@ -233,9 +233,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="time stages and images in CPU seconds of this process (robust on a busy machine)")
     args = ap.parse_args(argv)
     if args.cpu_time:
+        from posekit.plugins.verifiers import featurepoint
+
         from . import estimator
 
-        estimator.CLOCK = time.process_time
+        estimator.CLOCK = featurepoint.CLOCK = time.process_time
     if args.threads > 0:
         import torch
 
