@@ -15,7 +15,7 @@ from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked, select_detect
 from posekit.plugins.pose.ppf.features import alpha_bin, dense_pair_features, feature_key, pair_features, planar
 from posekit.plugins.pose.ppf.geometry import align_to_x
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample_index
-from posekit.plugins.pose.ppf.neighbours import ClosestPointGrid, VoxelHash
+from posekit.plugins.pose.ppf.neighbours import ClosestPointGrid, GridStack, VoxelHash
 from posekit.plugins.pose.ppf.refine import icp_batch, icp_refine
 from posekit.plugins.pose.ppf.scene import dominant_plane
 from posekit.plugins.pose.ppf.voting import radius_pairs, vote_accumulator, voting_radius
@@ -72,6 +72,20 @@ def test_closest_point_grid_returns_a_near_sample_of_the_facing_side():
         assert (got - true).max() <= 0.87 * res + 1e-4  # nearest up to the cell's half-diagonal
     far = torch.tensor([[50.0, 50.0, 40.0], [-500.0, 0.0, 0.0]])
     assert grid.lookup(far).tolist() == [-1, -1]
+
+
+def test_grid_stack_looks_each_row_up_in_its_own_grid():
+    p1, n1 = _cloud(500, seed=1)
+    p2, n2 = _cloud(300, seed=2)
+    g1 = ClosestPointGrid(p1, n1, 6.0, 6.0 * 1.87)
+    g2 = ClosestPointGrid(p2 * 0.5, n2, 3.0, 3.0 * 1.87)
+    stack = GridStack([g1, g2])
+    q = torch.stack([p1[:50] + 0.5, p2[:50] * 0.5 + 0.3])  # (2, 50, 3): row 0 in grid 0, row 1 in grid 1
+    f = torch.stack([n1[:50], n2[:50]])
+    got = stack.lookup(q.double(), f.double(), torch.tensor([0, 1]))
+    assert torch.equal(got[0], g1.lookup(q[0], f[0]))
+    assert torch.equal(got[1], torch.where(g2.lookup(q[1], f[1]) >= 0, g2.lookup(q[1], f[1]) + 500, -1))
+    assert torch.equal(stack.surface[got[1], :3].float(), p2[got[1] - 500] * 0.5)
 
 
 def _reference_accumulator(model, points, normals, refs):
@@ -161,8 +175,8 @@ def test_batched_icp_recovers_perturbed_poses_at_once():
     R0 = torch.cat([s[0] for s in starts])
     t0 = torch.cat([s[1] for s in starts])
     d_coarse, d_fine = ppm.icp_distances
-    R, t, _ = icp_batch(R0, t0, q, qn, None, ppm.coarse_grid, ppm.points, ppm.normals, d_coarse, 30)
-    R, t, frac = icp_batch(R, t, q, qn, None, ppm.fine_grid, ppm.dense_points, ppm.dense_normals, d_fine, 30)
+    R, t, _ = icp_batch(R0, t0, q, qn, None, GridStack([ppm.coarse_grid]), None, d_coarse, 30)
+    R, t, frac = icp_batch(R, t, q, qn, None, GridStack([ppm.fine_grid]), None, d_fine, 30)
     for i in range(3):
         est = Pose(R[i].numpy(), t[i].numpy())
         assert est.rotation_error_deg(truth) < 0.5 and est.translation_error(truth) < 0.5
@@ -176,8 +190,8 @@ def test_batched_icp_matches_the_open3d_reference():
     q, qn = _scene_of(ppm, truth, noise=0.5, seed=2)
     R0, t0 = _perturbed(truth, 4.0, 4.0, [0, 1, 0.3])
     d_fine = ppm.icp_distances[1]
-    R, t, _ = icp_batch(R0, t0, q, qn, None, ppm.coarse_grid, ppm.points, ppm.normals, ppm.icp_distances[0], 30)
-    R, t, _ = icp_batch(R, t, q, qn, None, ppm.fine_grid, ppm.dense_points, ppm.dense_normals, d_fine, 30)
+    R, t, _ = icp_batch(R0, t0, q, qn, None, GridStack([ppm.coarse_grid]), None, ppm.icp_distances[0], 30)
+    R, t, _ = icp_batch(R, t, q, qn, None, GridStack([ppm.fine_grid]), None, d_fine, 30)
     Ro, to, _ = icp_refine(R0[0].numpy(), t0[0].numpy(), ppm.points.double().numpy(), ppm.normals.double().numpy(),
                            q.double().numpy(), qn.double().numpy(), ppm.icp_distances[0], 30)
     Ro, to, _ = icp_refine(Ro, to, ppm.dense_points.double().numpy(), ppm.dense_normals.double().numpy(),
@@ -194,8 +208,8 @@ def test_icp_uses_only_the_points_each_pose_may_use():
     R0, t0 = _perturbed(truth, 3.0, 3.0, [1, 0, 0])
     use = torch.zeros(2, len(q), dtype=torch.bool)
     use[0] = True  # pose 0 sees every point, pose 1 none: it must not move
-    R, t, frac = icp_batch(R0.repeat(2, 1, 1), t0.repeat(2, 1), q, qn, use, ppm.fine_grid, ppm.dense_points,
-                           ppm.dense_normals, 3 * ppm.icp_distances[1], 20)
+    R, t, frac = icp_batch(R0.repeat(2, 1, 1), t0.repeat(2, 1), q, qn, use, GridStack([ppm.fine_grid]), None,
+                           3 * ppm.icp_distances[1], 20)
     assert Pose(R[0].numpy(), t[0].numpy()).rotation_error_deg(truth) < 0.5
     assert torch.allclose(R[1], R0[0], atol=1e-9) and torch.allclose(t[1], t0[0], atol=1e-9)
     assert float(frac[1]) == 0.0

@@ -33,6 +33,7 @@ from posekit.types import Detection, Frame, ObjectModel, Pose, PoseHypothesis
 from .clustering import Cluster, cluster_poses, symmetric_distance
 from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED, PARAMS_FULL, PARAMS_MASKED
 from .model import PPFModel, PPFParams, voxel_downsample_index
+from .neighbours import GridStack
 from .refine import consistency_scores, icp_batch, render_scores
 from .scene import SceneCloud, dominant_plane, organised_cloud
 from .voting import vote
@@ -71,6 +72,20 @@ class _Scene:
     cloud: SceneCloud
     pts: torch.Tensor  # (N, 3) valid points of the cloud (mm)
     nrm: torch.Tensor  # (N, 3)
+
+
+@dataclass
+class _Candidates:
+    """One search's best clusters, on their way through ICP to the final scores."""
+
+    frame: Frame
+    model: PPFModel
+    det: Detection | None
+    R: torch.Tensor  # (k, 3, 3) float64
+    t: torch.Tensor  # (k, 3)
+    votes: torch.Tensor  # (k,) float64, the clusters' votes
+    sparse: tuple[torch.Tensor, torch.Tensor]  # voting samples (points, normals)
+    dense: tuple[torch.Tensor, torch.Tensor]  # the search's valid points
 
 
 def select_detections(detections: Sequence[Detection], min_score: float, nms_iou: float,
@@ -127,6 +142,7 @@ class PPFVoting(PoseEstimator):
         self._meshes: dict[int, Any] = {}
         self._raycaster = ModelRaycaster()
         self._lock = threading.Lock()
+        self._stacks: dict[tuple, GridStack] = {}  # stacked ICP grids per set of objects
         #: Seconds spent per stage (cloud, normals, sample, vote, peaks, cluster, score, icp, render),
         #: summed over calls (and over threads: with ``threads`` > 1 the sum exceeds the wall time).
         self.timings: Counter = Counter()
@@ -182,6 +198,8 @@ class PPFVoting(PoseEstimator):
         detections: Sequence[Detection] | None,
         models: Mapping[int, ObjectModel],
     ) -> list[PoseHypothesis]:
+        """Vote and cluster per search (side by side), ICP of every search's best clusters in one batch,
+        then each search's render-based scores."""
         p = self.params
         timings: Counter = Counter()
         clock = _Clock(timings, self.device)
@@ -193,18 +211,23 @@ class PPFVoting(PoseEstimator):
             if targets:
                 pts, nrm = self._prepare_full_scene(pts, nrm, targets, clock)
             scene = _Scene(frame, depth, cloud, pts, nrm)
-            tasks = [(scene, m, None) for m in targets]
+            tasks = [(scene, m) for m in targets]
+            search = self._search_full
         else:
             chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()],
                                        float(p["min_det_score"]), float(p["det_nms_iou"]), int(p["max_detections"]))
             tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
-        out = self._run(tasks, detections is None)
+            search = self._search_detection
+        found = [c for c in self._run(search, tasks) if c is not None]
+        if found and p["icp"]:
+            clock.t = CLOCK()  # the searches timed themselves
+            self._icp(found, clock)
+        out = self._run(self._finish, [(c,) for c in found])
         self.timings.update(timings)
         return [h for hyps in out for h in hyps]
 
-    def _run(self, tasks: list, full: bool) -> list[list[PoseHypothesis]]:
-        """Every search of the image, side by side when there are threads to spare."""
-        fn = self._search_full if full else self._search_detection
+    def _run(self, fn, tasks: list) -> list:
+        """``fn(*task, clock)`` for every task, side by side when there are threads to spare."""
         threads = self._threads(len(tasks))
         if threads <= 1:
             return [self._call(fn, task) for task in tasks]
@@ -216,7 +239,7 @@ class PPFVoting(PoseEstimator):
         finally:
             torch.set_num_threads(previous)
 
-    def _call(self, fn, task) -> list[PoseHypothesis]:
+    def _call(self, fn, task):
         timings: Counter = Counter()
         try:
             return fn(*task, _Clock(timings, self.device))
@@ -239,23 +262,22 @@ class PPFVoting(PoseEstimator):
             clock("plane")
         return pts, nrm
 
-    def _search_full(self, scene: _Scene, model: PPFModel, _none, clock: _Clock) -> list[PoseHypothesis]:
-        p = self.params
+    def _search_full(self, scene: _Scene, model: PPFModel, clock: _Clock) -> _Candidates | None:
         if len(scene.pts) < 10:
-            return []
+            return None
         keep = voxel_downsample_index(scene.pts, scene.nrm, model.step)
         s_pts, s_nrm = scene.pts[keep], scene.nrm[keep]
         clock("sample")
         refs = self._references(torch.arange(len(s_pts), device=s_pts.device))
         clusters = self._vote_and_cluster(model, s_pts, s_nrm, refs, clock)
         if not clusters:
-            return []
-        return self._refine_and_score(scene.frame, scene.depth, scene.cloud, None, clusters, model, None,
-                                      (s_pts, s_nrm), (scene.pts, scene.nrm), clock)
+            return None
+        return self._best_clusters(scene.frame, scene.depth, scene.cloud, None, clusters, model, None,
+                                   (s_pts, s_nrm), (scene.pts, scene.nrm), clock)
 
     # -- masked -------------------------------------------------------------------
     def _search_detection(self, frame: Frame, depth: torch.Tensor, det: Detection, model: PPFModel,
-                          clock: _Clock) -> list[PoseHypothesis]:
+                          clock: _Clock) -> _Candidates | None:
         import cv2
 
         p = self.params
@@ -278,20 +300,19 @@ class PPFVoting(PoseEstimator):
         valid = cloud.valid & region
         pts, nrm = cloud.points[valid], cloud.normals[valid]
         if len(pts) < 10:
-            return []
+            return None
         keep = voxel_downsample_index(pts, nrm, model.step)
         s_pts, s_nrm = pts[keep], nrm[keep]
         candidates = torch.nonzero(core[valid][keep]).squeeze(1)
         clock("sample")
         if len(candidates) == 0 or len(s_pts) < 3:
-            return []
+            return None
         refs = self._references(candidates)
         clusters = self._vote_and_cluster(model, s_pts, s_nrm, refs, clock)
         if not clusters:
-            return []
-        hyps = self._refine_and_score(frame, depth, cloud, region, clusters, model, det, (s_pts, s_nrm),
-                                      (pts, nrm), clock)
-        return [PoseHypothesis(h.obj_id, h.pose, h.score * det.score, det) for h in hyps]
+            return None
+        return self._best_clusters(frame, depth, cloud, region, clusters, model, det, (s_pts, s_nrm), (pts, nrm),
+                                   clock)
 
     # -- shared search ------------------------------------------------------------
     def _references(self, candidates: torch.Tensor) -> torch.Tensor:
@@ -318,42 +339,41 @@ class PPFVoting(PoseEstimator):
         clock("cluster")
         return clusters
 
-    def _refine_and_score(self, frame, depth, cloud: SceneCloud, region, clusters: list[Cluster], model: PPFModel,
-                          det, sparse, dense, clock: _Clock) -> list[PoseHypothesis]:
-        """ICP on the best clusters, then the final scores from renders; ``region`` is in the cloud's window."""
+    def _best_clusters(self, frame, depth, cloud: SceneCloud, region, clusters: list[Cluster], model: PPFModel,
+                       det, sparse, dense, clock: _Clock) -> _Candidates:
+        """The clusters worth ICP, by a coarse point-based score; ``region`` is in the cloud's window."""
         p = self.params
         tol = p["support_tol"] * model.diameter
         Rs = torch.stack([c.R for c in clusters]).double()
         ts = torch.stack([c.t for c in clusters]).double()
-        # Coarse scores of the cluster centres pick which ones get ICP.
         coarse = consistency_scores(Rs.float(), ts.float(), model.dense_points, model.dense_normals, depth,
                                     cloud.normals, cloud.valid, frame.camera, tol, region=region,
                                     normals_origin=(cloud.x0, cloud.y0))
         top = torch.argsort(coarse, descending=True)[: int(p["refine_top"])]
-        Rs, ts = Rs[top], ts[top]
         votes = torch.tensor([clusters[i].votes for i in top.tolist()], dtype=torch.float64)
-        vote_share = (votes / votes.max().clamp_min(1e-9)).sqrt()
         clock("score")
-        if p["icp"]:
-            Rs, ts = self._icp(Rs, ts, model, sparse, dense)
-            clock("icp")
-        # Final scores: the rendered model against the observed depth (and the mask).
-        poses = [Pose(R, t_) for R, t_ in zip(Rs.cpu().numpy(), ts.cpu().numpy())]
+        return _Candidates(frame, model, det, Rs[top], ts[top], votes, sparse, dense)
+
+    def _finish(self, c: _Candidates, clock: _Clock) -> list[PoseHypothesis]:
+        """Final scores from renders (the model against the observed depth, and the mask), then NMS."""
+        p = self.params
+        model, det = c.model, c.det
+        poses = [Pose(R, t_) for R, t_ in zip(c.R.cpu().numpy(), c.t.cpu().numpy())]
         mask = None if det is None else np.asarray(det.mask)
         surface = None if mask is not None else (model.dense_points.cpu().numpy().astype(np.float64),
                                                  model.dense_normals.cpu().numpy().astype(np.float64))
         scores = torch.from_numpy(render_scores(
-            self._raycaster, model.obj_id, poses, np.asarray(frame.depth), frame.camera,
+            self._raycaster, model.obj_id, poses, np.asarray(c.frame.depth), c.frame.camera,
             p["render_tol"] * model.diameter, mask, surface, int(p["render_step"]),
         ))
         clock("render")
         if det is None:
             # Full scene: the geometric check alone cannot reject poses sunk into planes
             # that confirm one coplanar face; weigh in the cluster's share of the votes.
-            scores = scores * vote_share
+            scores = scores * (c.votes / c.votes.max().clamp_min(1e-9)).sqrt()
         order = torch.argsort(scores, descending=True)
         chosen: list[int] = []
-        Rc, tc = Rs.cpu(), ts.cpu()
+        Rc, tc = c.R.cpu(), c.t.cpu()
         syms = model.symmetries.cpu().to(Rc.dtype)
         for i in order.tolist():  # non-maximum suppression over the few refined clusters
             if float(scores[i]) < p["min_score"]:
@@ -367,42 +387,75 @@ class PPFVoting(PoseEstimator):
             if len(chosen) >= int(p["max_hypotheses"]):
                 break
         clock("score")
-        return [PoseHypothesis(model.obj_id, poses[i], float(scores[i]), det) for i in chosen]
+        det_score = 1.0 if det is None else det.score
+        return [PoseHypothesis(model.obj_id, poses[i], float(scores[i]) * det_score, det) for i in chosen]
 
-    def _icp(self, Rs, ts, model: PPFModel, sparse, dense):
-        """Point-to-plane ICP of every pose at once: coarse on the voting samples, then fine on denser ones.
-
-        ``sparse`` = (points, normals) of the scene sampled at the voting step, ``dense``
-        the search's valid points (mask or scene); each pose uses the points within
-        0.75 diameters of its model centre, at most :data:`_ICP_POINTS` of them.
-        """
+    def _icp(self, found: list[_Candidates], clock: _Clock) -> None:
+        """Point-to-plane ICP of every search's best clusters in one batch: coarse on the voting
+        samples, then fine on denser ones (each pose on the points within 0.75 diameters of its model
+        centre, at most :data:`_ICP_POINTS` of them). Updates the candidates' poses."""
         p = self.params
         iters = int(p["icp_iterations"])
-        d_coarse, d_fine = model.icp_distances
-        centre = model.dense_points.double().mean(0)
-        radius = 0.75 * model.diameter
-        # The dense points near any pose, thinned to half the voting step.
-        c = ((Rs @ centre[:, None])[..., 0] + ts).to(dense[0].dtype)
-        near_any = (torch.cdist(dense[0], c) < radius).any(1)
-        d_pts, d_nrm = dense[0][near_any], dense[1][near_any]
-        keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step)
-        fine_s = (d_pts[keep], d_nrm[keep])
         gen = torch.Generator().manual_seed(int(p["seed"]))
-        for (sp, sn), grid, mp, mn, dist, n_it in (
-                (sparse, model.coarse_grid, model.points, model.normals, d_coarse, iters),
-                (fine_s, model.fine_grid, model.dense_points, model.dense_normals, d_fine, max(1, iters // 2))):
-            q, qn, use = self._near_points(sp, sn, Rs, ts, centre, radius, gen)
-            Rs, ts, _ = icp_batch(Rs, ts, q, qn, use, grid, mp, mn, dist, n_it)
-        return Rs, ts
+        index = {}
+        for c in found:
+            index.setdefault(c.model.obj_id, len(index))
+        models = {c.model.obj_id: c.model for c in found}
+        order = sorted(index, key=index.get)
+        which = torch.cat([torch.full((len(c.R),), index[c.model.obj_id], dtype=torch.int64) for c in found])
+        which = which.to(self.device)
+        Rs = torch.cat([c.R for c in found])
+        ts = torch.cat([c.t for c in found])
+        fine_sets = [self._fine_points(c) for c in found]
+        for stage, n_it in (("coarse", iters), ("fine", max(1, iters // 2))):
+            sets = [c.sparse for c in found] if stage == "coarse" else fine_sets
+            parts, at = [], 0
+            for c, (sp, sn) in zip(found, sets):
+                k = len(c.R)
+                parts.append(self._near_points(sp, sn, Rs[at:at + k], ts[at:at + k], c.model, gen))
+                at += k
+            q, qn, use = _pad_cat(parts)
+            grids = self._grid_stack(stage, order, models)
+            dist = torch.tensor([m.icp_distances[0 if stage == "coarse" else 1] for m in (models[o] for o in order)],
+                                dtype=torch.float64, device=self.device)[which]
+            Rs, ts, _ = icp_batch(Rs, ts, q, qn, use, grids, which, dist, n_it)
+        at = 0
+        for c in found:
+            k = len(c.R)
+            c.R, c.t = Rs[at:at + k], ts[at:at + k]
+            at += k
+        clock("icp")
+
+    def _grid_stack(self, stage: str, order: list[int], models: dict[int, PPFModel]) -> GridStack:
+        key = (stage, tuple(order))
+        with self._lock:
+            stack = self._stacks.get(key)
+            if stack is None:
+                stack = GridStack([models[o].coarse_grid if stage == "coarse" else models[o].fine_grid for o in order])
+                if len(self._stacks) > 64:
+                    self._stacks.clear()
+                self._stacks[key] = stack
+        return stack
 
     @staticmethod
-    def _near_points(sp, sn, Rs, ts, centre, radius: float, gen):
-        """Each pose's scene points within ``radius`` of its model centre: (H, S, 3) points, normals, (H, S) use."""
+    def _fine_points(c: _Candidates):
+        """The search's valid points near any of its poses, thinned to half the voting step."""
+        model = c.model
+        centre = model.dense_points.double().mean(0)
+        cen = ((c.R @ centre[:, None])[..., 0] + c.t).to(c.dense[0].dtype)
+        near_any = (torch.cdist(c.dense[0], cen) < 0.75 * model.diameter).any(1)
+        d_pts, d_nrm = c.dense[0][near_any], c.dense[1][near_any]
+        keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step)
+        return d_pts[keep], d_nrm[keep]
+
+    @staticmethod
+    def _near_points(sp, sn, Rs, ts, model: PPFModel, gen):
+        """Each pose's scene points within 0.75 diameters of its model centre: (H, S, 3) points, normals, (H, S) use."""
+        centre = model.dense_points.double().mean(0)
         c = (Rs @ centre.to(Rs.dtype)[:, None])[..., 0] + ts  # (H, 3)
-        near = torch.cdist(c.to(sp.dtype), sp) < radius  # (H, S)
+        near = torch.cdist(c.to(sp.dtype), sp) < 0.75 * model.diameter  # (H, S)
         counts = near.sum(1)
-        S = int(counts.max()) if len(counts) else 0
-        S = min(S, _ICP_POINTS)
+        S = min(int(counts.max()) if len(counts) else 0, _ICP_POINTS)
         H = len(Rs)
         if S == 0:
             return sp[:0][None].expand(H, 0, 3), sn[:0][None].expand(H, 0, 3), near[:, :0]
@@ -411,6 +464,22 @@ class PPFVoting(PoseEstimator):
         idx = torch.argsort(prio, dim=1)[:, :S]
         use = torch.gather(near, 1, idx)
         return sp[idx], sn[idx], use
+
+
+def _pad_cat(parts):
+    """Concatenate (H_i, S_i, 3) points, normals and (H_i, S_i) use masks along H, padding S with unused points."""
+    S = max(p[0].shape[1] for p in parts)
+    out_q, out_n, out_u = [], [], []
+    for q, n, u in parts:
+        pad = S - q.shape[1]
+        if pad:
+            q = torch.nn.functional.pad(q, (0, 0, 0, pad))
+            n = torch.nn.functional.pad(n, (0, 0, 0, pad))
+            u = torch.nn.functional.pad(u, (0, pad))
+        out_q.append(q)
+        out_n.append(n)
+        out_u.append(u)
+    return torch.cat(out_q), torch.cat(out_n), torch.cat(out_u)
 
 
 class PPFFull(PPFVoting):

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-__all__ = ["VoxelHash", "ClosestPointGrid", "expand_ranges"]
+__all__ = ["VoxelHash", "ClosestPointGrid", "GridStack", "expand_ranges"]
 
 # The 27 offsets of a cell's neighbourhood, (27, 3).
 _OFFSETS = torch.stack(torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -161,7 +161,7 @@ class ClosestPointGrid:
         margin = reach + resolution
         self.origin = points.min(0).values - margin
         self.dims = torch.floor((points.max(0).values + margin - self.origin) / self.resolution).long() + 1
-        self.normals = normals
+        self.points, self.normals = points, normals
         n_cells = int(self.dims.prod())
         # Cell centres within reach of a sample lie within k cells of the sample's own cell.
         k = int(math.floor(reach / self.resolution + 0.5))
@@ -221,17 +221,65 @@ class ClosestPointGrid:
         new = object.__new__(ClosestPointGrid)
         new.resolution, new.reach = self.resolution, self.reach
         new.origin, new.dims, new.index = self.origin.to(device), self.dims.to(device), self.index.to(device)
-        new.normals = self.normals.to(device)
+        new.points, new.normals = self.points.to(device), self.normals.to(device)
         return new
 
     def state(self) -> dict[str, torch.Tensor]:
         """Tensors to save (see :meth:`from_state`)."""
-        return {"origin": self.origin, "dims": self.dims, "index": self.index, "normals": self.normals,
+        return {"origin": self.origin, "dims": self.dims, "index": self.index, "points": self.points,
+                "normals": self.normals,
                 "resolution": torch.tensor(self.resolution), "reach": torch.tensor(self.reach)}
 
     @classmethod
     def from_state(cls, d: dict[str, torch.Tensor]) -> ClosestPointGrid:
         new = object.__new__(cls)
         new.resolution, new.reach = float(d["resolution"].item()), float(d["reach"].item())
-        new.origin, new.dims, new.index, new.normals = d["origin"], d["dims"], d["index"], d["normals"]
+        new.origin, new.dims, new.index = d["origin"], d["dims"], d["index"]
+        new.points, new.normals = d["points"], d["normals"]
         return new
+
+
+class GridStack:
+    """Several :class:`ClosestPointGrid` (one per model) queried together: query row h uses grid ``which[h]``.
+
+    The grids' cells and samples are concatenated, so one lookup serves poses
+    of different objects at once (the ICP of every detection of an image in
+    one batch). Samples are numbered in the concatenated :attr:`surface`.
+
+    Args:
+        grids: the grids; their samples and normals come along.
+        dtype: of :attr:`surface` (samples and normals, (sum M, 6)).
+    """
+
+    def __init__(self, grids, dtype: torch.dtype = torch.float64) -> None:
+        grids = list(grids)
+        if not grids:
+            raise ValueError("GridStack: no grids")
+        self.n_grids = len(grids)
+        cells = torch.tensor([int(g.dims.prod()) for g in grids])
+        pts = torch.tensor([len(g.points) for g in grids])
+        cell_base = torch.cumsum(cells, 0) - cells
+        point_base = torch.cumsum(pts, 0) - pts
+        dev = grids[0].index.device
+        self.origin = torch.stack([g.origin for g in grids]).to(dtype)  # (G, 3)
+        self.inv_res = torch.tensor([1.0 / g.resolution for g in grids], dtype=dtype, device=dev)
+        self.high = torch.stack([g.dims - 1 for g in grids]).to(dtype)  # (G, 3) last cell per axis
+        self.strides = torch.stack([g.strides for g in grids]).to(dtype)  # exact: cell counts < 2^53
+        self.cell_base = cell_base.to(dev)
+        self.reach = torch.tensor([g.reach for g in grids], dtype=dtype, device=dev)
+        index = [torch.where(g.index >= 0, g.index.long() + int(b), -1) for g, b in zip(grids, point_base.tolist())]
+        self.index = torch.cat(index, 1)  # (2, sum cells) int64, global sample numbers
+        self.surface = torch.cat([torch.cat([g.points, g.normals], 1) for g in grids]).to(dtype)  # (sum M, 6)
+
+    def lookup(self, x: torch.Tensor, facing: torch.Tensor, which: torch.Tensor) -> torch.Tensor:
+        """(H, S) global sample index (or -1) of queries x (H, S, 3) with normals ``facing`` (H, S, 3).
+
+        Row h is looked up in grid ``which[h]`` (see :meth:`ClosestPointGrid.lookup`).
+        """
+        dt = x.dtype
+        u = torch.floor((x - self.origin[which][:, None].to(dt)) * self.inv_res[which][:, None, None].to(dt))
+        u = torch.minimum(u.clamp_min_(0), self.high[which][:, None].to(dt)).long()
+        key = (u * self.strides[which][:, None, :].long()).sum(-1) + self.cell_base[which][:, None]
+        first = self.index[0][key]
+        away = (self.surface[first.clamp_min(0), 3:] * facing).sum(-1) < 0
+        return torch.where(away, self.index[1][key], first)

@@ -9,7 +9,7 @@ import torch
 from posekit._open3d import open3d
 from posekit.types import CameraIntrinsics
 
-from .neighbours import ClosestPointGrid
+from .neighbours import GridStack
 
 __all__ = ["icp_refine", "icp_batch", "consistency_scores", "render_scores"]
 
@@ -75,32 +75,32 @@ def icp_batch(
     scene_points: torch.Tensor,
     scene_normals: torch.Tensor,
     use: torch.Tensor | None,
-    grid: ClosestPointGrid,
-    model_points: torch.Tensor,
-    model_normals: torch.Tensor,
-    max_distance: float,
+    grids: GridStack,
+    which: torch.Tensor | None,
+    max_distance: torch.Tensor | float,
     iterations: int,
     max_normal_angle_deg: float = 60.0,
     tolerance: float = 1e-4,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Point-to-plane ICP of H poses at once: scene points onto the model's surface (torch).
+    """Point-to-plane ICP of H poses at once: scene points onto each model's surface (torch).
 
     Each scene point, moved into the model's frame by the current pose, takes
-    the model point its :class:`ClosestPointGrid` cell stores as its
+    the model sample its :class:`ClosestPointGrid` cell stores as its
     correspondence (one lookup, no search), if it lies within ``max_distance``
     and the normals agree; the 6-dof update minimising the point-to-plane
     distances to the model's tangent planes is solved per pose (a damped 6x6
-    system). The model's neighbour structure is built once per model, so an
-    iteration is a few tensor operations for all poses together, on any device.
+    system). The models' grids are built once per model and stacked, so one
+    iteration is a few tensor operations for every pose of every object of an
+    image together, on any device.
 
     Args:
         R, t: (H, 3, 3), (H, 3) object-to-camera poses (mm); float64 recommended.
         scene_points, scene_normals: (S, 3) camera-frame points (mm) and unit normals shared by
             every pose, or (H, S, 3): each pose's own.
         use: (H, S) bool, which scene points each pose may match (None: all).
-        grid: nearest-point grid of ``model_points`` (object frame).
-        model_points, model_normals: (M, 3) the grid's points and their unit normals.
-        max_distance: correspondence distance (mm).
+        grids: the models' nearest-sample grids; pose h refines against grid ``which[h]``.
+        which: (H,) int64 grid of each pose (None: all grid 0).
+        max_distance: correspondence distance (mm), one or (H,).
         iterations: at most this many updates; stops once no pose moves by more than
             ``tolerance`` (radians of rotation, and mm of translation times 1e-2).
 
@@ -109,35 +109,44 @@ def icp_batch(
     """
     H = len(R)
     dt = R.dtype
+    dev = R.device
     if H == 0 or scene_points.shape[-2] == 0:
-        return R, t, torch.zeros(H, dtype=dt, device=R.device)
-    q = scene_points.to(dt)
-    qn = scene_normals.to(dt)
+        return R, t, torch.zeros(H, dtype=dt, device=dev)
+    # Per-point work in float32 (millimetre coordinates, residuals of tenths of a millimetre:
+    # plenty), the 6x6 systems and the poses in the poses' dtype.
+    pt = torch.float32
+    q = scene_points.to(pt)
+    qn = scene_normals.to(pt)
     if q.dim() == 2:
         q, qn = q[None], qn[None]
-    surface = torch.cat([model_points, model_normals], 1).to(dt)  # (M, 6): one gather per iteration
+    if which is None:
+        which = torch.zeros(H, dtype=torch.int64, device=dev)
+    surface = grids.surface.to(pt)
     cos_lim = math.cos(math.radians(max_normal_angle_deg))
-    reach2 = min(max_distance, grid.reach) ** 2
-    damping = 1e-9 * torch.eye(6, dtype=dt, device=R.device)
-    eye3 = torch.eye(3, dtype=dt, device=R.device)
+    reach = torch.minimum(torch.as_tensor(max_distance, dtype=dt, device=dev).expand(H), grids.reach[which].to(dt))
+    reach2 = (reach * reach)[:, None].to(pt)
+    damping = 1e-9 * torch.eye(6, dtype=dt, device=dev)
+    eye3 = torch.eye(3, dtype=dt, device=dev)
     n_use = use.sum(1).to(dt).clamp_min(1.0) if use is not None else torch.full((H,), float(q.shape[1]), dtype=dt)
-    frac = torch.zeros(H, dtype=dt, device=R.device)
+    frac = torch.zeros(H, dtype=dt, device=dev)
     for _ in range(max(1, iterations)):
-        x = (q - t[:, None, :]) @ R  # (H, S, 3): R^T (q - t), the model frame
-        xn = qn @ R  # the scene normals in the model frame
-        mn = surface[grid.lookup(x, xn).clamp_min(0)]  # -1 (none) reads point 0, rejected by ok below
+        Rf, tf = R.to(pt), t.to(pt)
+        x = (q - tf[:, None, :]) @ Rf  # (H, S, 3): R^T (q - t), the model frame
+        xn = qn @ Rf  # the scene normals in the model frame
+        mn = surface[grids.lookup(x, xn, which).clamp_min(0)]  # -1 (none) reads sample 0, rejected below
         diff = x - mn[..., :3]
         n = mn[..., 3:]
         ok = (diff * diff).sum(-1) < reach2
         ok &= (n * xn).sum(-1) > cos_lim  # same side of the surface
         if use is not None:
             ok &= use
-        w = ok.to(dt)
-        frac = w.sum(1) / n_use
-        Jw = torch.cat([torch.linalg.cross(x, n, dim=-1), n], -1) * w[..., None]  # (H, S, 6)
-        A = Jw.transpose(1, 2) @ Jw + damping
-        b = -(Jw.transpose(1, 2) @ (diff * n).sum(-1, keepdim=True))  # (H, 6, 1)
-        delta = torch.linalg.solve(A, b)[..., 0] * (w.sum(1, keepdim=True) >= 6)
+        w = ok.to(pt)
+        count = w.sum(1).to(dt)
+        frac = count / n_use
+        # Rows [J, r] of the linearised point-to-plane system, weighted: one product gives J^T J and J^T r.
+        Jr = torch.cat([torch.linalg.cross(x, n, dim=-1), n, (diff * n).sum(-1, keepdim=True)], -1) * w[..., None]
+        M = (Jr.transpose(1, 2) @ Jr).to(dt)  # (H, 7, 7)
+        delta = torch.linalg.solve(M[:, :6, :6] + damping, -M[:, :6, 6:])[..., 0] * (count[:, None] >= 6)
         # The update acts on the camera-to-model transform: x' = dR x + v, dR the Cayley
         # rotation (I - W/2)^-1 (I + W/2) of the skew matrix W = [w]x (exactly orthonormal,
         # exp([w]x) to second order).
@@ -147,8 +156,7 @@ def icp_batch(
         t_inv = delta[:, 3:] - (R_inv @ t[..., None])[..., 0]  # dR (-R^T t) + v
         R = R_inv.transpose(1, 2)
         t = -(R @ t_inv[..., None])[..., 0]
-        moved = torch.maximum(delta[:, :3].abs().amax(1), 1e-2 * delta[:, 3:].abs().amax(1))
-        if float(moved.max()) < tolerance:
+        if float(torch.maximum(delta[:, :3].abs().amax(), 1e-2 * delta[:, 3:].abs().amax())) < tolerance:
             break
     return R, t, frac
 
