@@ -54,8 +54,9 @@ def _csv(value: str) -> list[str]:
               help="Epochs every candidate trains before the choice (0: train every candidate to the end).")
 @click.option("--val-images", type=click.IntRange(min=1), default=3,
               help="Validation images on which each dataset's combinations are scored by AR and time.")
-@click.option("--baseline-stride", type=click.IntRange(min=1), default=10,
-              help="ppf-full's reference-point stride in the demo (the full experiment uses its default, 5).")
+@click.option("--baseline-stride", type=click.IntRange(min=1), default=None,
+              help="ppf-full's reference-point stride in the demo (default: ppf-full's own default, as the "
+                   "speed ratio must be measured against).")
 @seed_option()
 @quiet_option()
 def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, race, val_images,
@@ -106,7 +107,8 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
             click.echo(line, err=True)
     _step(f"3/3 hybrid vs full-scene baseline on the first {images} test images of each dataset")
     comp = compare(roots, out / "results", registry=Registry.load(registry_file), limit=images,
-                   baseline_overrides={"pose": {"ref_stride": baseline_stride}}, progress=show_progress(quiet),
+                   baseline_overrides={"pose": {"ref_stride": baseline_stride}} if baseline_stride else None,
+                   progress=show_progress(quiet),
                    executor=ProcessExecutor(workers=2))
     json_path = out / "comparison.json"
     write_json(comp, json_path)
