@@ -14,7 +14,7 @@ def test_presets():
     assert (quick.setting, quick.backbone, quick.input_size, quick.images) == (
         "quick", "efficientnet-lite0", (320, 240), 300)
     assert (quick.optimizer, quick.batch_size, quick.trainable_stages, quick.resolved_norm) == (
-        "adamw", 2, 1, "frozen_bn")
+        "adamw", 2, 2, "frozen_bn")
     # Another backbone brings its own normalisation: tiny trains from scratch with BatchNorm.
     tiny = TrainConfig.preset("quick", "maskrcnn", backbone="tiny")
     assert (tiny.setting, tiny.norm, tiny.resolved_norm, tiny.trainable_stages) == ("custom", "bn", "bn", 5)
