@@ -29,5 +29,7 @@ FEATUREPOINT_PARAMS = ParamSpec(
     Param("sift_contrast", 0.02, "SIFT's contrastThreshold", above=0, max=1),
     Param("render_blur", 0.7, "Gaussian sigma (crop pixels) applied to renders, like the camera's blur", min=0),
     Param("symmetry_tolerance", 0.01, "times the diameter: symmetries found from the mesh", above=0, max=1),
+    Param("threads", 0, "hypotheses resolved side by side on this many threads; 0 = torch's thread count "
+          "(1 in a one-thread worker)", min=0, max=256),
 )
 FEATUREPOINT_DEFAULTS = FEATUREPOINT_PARAMS.defaults

@@ -27,9 +27,11 @@ likely the detection is.
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,7 +84,7 @@ class FeaturePointResolver(SymmetryResolver):
     ``posekit.plugins.verifiers.defaults.FEATUREPOINT_PARAMS``): detector, matching,
     ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, refine,
     reproj_tol_px, reproj_tol, crop_margin, max_crop, border_px, support, max_features,
-    sift_contrast, render_blur, symmetry_tolerance.
+    sift_contrast, render_blur, symmetry_tolerance, threads.
     """
 
     name = "featurepoint"
@@ -95,6 +97,8 @@ class FeaturePointResolver(SymmetryResolver):
         self._scorer = EvidenceScorer(detector, binary, ratio=float(p["ratio"]), guided_ratio=float(p["guided_ratio"]),
                                       matching=str(p["matching"]), border_px=int(p["border_px"]),
                                       support=float(p["support"]), render_blur=float(p["render_blur"]))
+        self._lock = threading.Lock()
+        self._local = threading.local()  # a scorer (and OpenCV detector) per worker thread
         self._objects: dict[int, _ObjectPrep] = {}
         #: Counts of what happened to hypotheses ("changed", "kept", "no symmetry", ...).
         self.stats: Counter = Counter()
@@ -119,19 +123,66 @@ class FeaturePointResolver(SymmetryResolver):
                 seen[hypotheses[i].obj_id] += 1
                 if seen[hypotheses[i].obj_id] <= limit:
                     chosen.add(i)
-        out = []
+        out = list(hypotheses)
+        todo = []
         for i, hyp in enumerate(hypotheses):
             model = models.get(hyp.obj_id)
             if model is None or i not in chosen:
                 if model is not None:
-                    self.stats["below the best of its object"] += 1
-                out.append(hyp)
+                    self._count("below the best of its object")
             else:
-                out.append(self._resolve_one(frame, hyp, model, scene_cache))
+                todo.append((i, hyp, model))
+        for i, resolved in zip((t[0] for t in todo), self._map(todo, frame, scene_cache)):
+            out[i] = resolved
         return out
+
+    def _map(self, todo, frame: Frame, scene_cache: dict) -> list[PoseHypothesis]:
+        """Resolve the hypotheses, side by side on ``threads`` threads (OpenCV and numpy release the GIL)."""
+        threads = int(self.params["threads"])
+        if threads == 0:
+            import torch
+
+            threads = torch.get_num_threads()
+        threads = max(1, min(threads, len(todo)))
+        if threads == 1:
+            return [self._resolve_one(frame, hyp, model, scene_cache) for _, hyp, model in todo]
+        previous = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # one core per hypothesis, not nested thread pools
+        try:
+            with ThreadPoolExecutor(threads) as pool:
+                return list(pool.map(lambda t: self._resolve_one(frame, t[1], t[2], scene_cache), todo))
+        finally:
+            cv2.setNumThreads(previous)
+
+    def _scorer_here(self) -> EvidenceScorer:
+        """This thread's scorer: the resolver's own on the calling thread, a fresh one on a worker."""
+        if threading.current_thread() is threading.main_thread():
+            return self._scorer
+        scorer = getattr(self._local, "scorer", None)
+        if scorer is None:
+            p = self.params
+            detector, binary = make_detector(str(p["detector"]), int(p["max_features"]), float(p["sift_contrast"]))
+            base = self._scorer
+            scorer = EvidenceScorer(detector, binary, ratio=base.ratio, guided_ratio=base.guided_ratio,
+                                    matching=base.matching, border_px=base.border_px, support=base.support,
+                                    render_blur=base.render_blur)
+            self._local.scorer = scorer
+        return scorer
+
+    def _count(self, what: str) -> None:
+        with self._lock:
+            self.stats[what] += 1
+
+    def _time(self, stage: str, seconds: float) -> None:
+        with self._lock:
+            self.timings[stage] += seconds
 
     # -- per object -----------------------------------------------------------------
     def _prep(self, model: ObjectModel) -> _ObjectPrep:
+        with self._lock:
+            return self._prep_locked(model)
+
+    def _prep_locked(self, model: ObjectModel) -> _ObjectPrep:
         prep = self._objects.get(model.obj_id)
         if prep is not None and prep.mesh is model.mesh:
             return prep
@@ -157,7 +208,7 @@ class FeaturePointResolver(SymmetryResolver):
             cands = CandidateSet.build(syms, int(self.params["max_symmetries"]), radius)
             prep = _ObjectPrep(model.mesh, cands, TexturedRaycaster(model.mesh))
         self._objects[model.obj_id] = prep
-        self.timings["prep"] += CLOCK() - t0
+        self.timings["prep"] += CLOCK() - t0  # under the lock already
         return prep
 
     # -- per hypothesis ---------------------------------------------------------------
@@ -165,11 +216,11 @@ class FeaturePointResolver(SymmetryResolver):
                      scene_cache: dict) -> PoseHypothesis:
         prep = self._prep(model)
         if prep.candidates is None:
-            self.stats[prep.reason] += 1
+            self._count(prep.reason)
             return hyp
         crop = self._crop(frame, hyp, model)
         if crop is None:
-            self.stats["outside the image"] += 1
+            self._count("outside the image")
             return hyp
         cam = frame.camera
         if crop.region is None:  # a full-scene hypothesis: its projected silhouette is the scene region
@@ -181,7 +232,7 @@ class FeaturePointResolver(SymmetryResolver):
         # Stage 1: render the representatives; each scores every symmetry of its cell.
         hard, soft = np.zeros(len(cands.transforms), np.int64), np.zeros(len(cands.transforms))
         if not self._score(ctx, cands, cands.reps, [cands.members(r) for r in range(len(cands.reps))], hard, soft):
-            self.stats["too few keypoints"] += 1
+            self._count("too few keypoints")
             return hyp
         # Stage 2: render every symmetry of the best cell and score it with its own render.
         best = int(np.argmax(soft))
@@ -194,9 +245,9 @@ class FeaturePointResolver(SymmetryResolver):
         # Moving within the identity's cell is a small correction; elsewhere it must beat the input clearly.
         margin = 0.0 if cands.cell[best] == 0 else float(self.params["min_margin"])
         if best == 0 or hard[best] < int(self.params["min_matches"]) or soft[best] < soft[0] + margin:
-            self.stats["kept"] += 1
+            self._count("kept")
             return hyp
-        self.stats["changed"] += 1
+        self._count("changed")
         pose = Pose.from_matrix(hyp.pose.matrix @ cands.transforms[best])
         return PoseHypothesis(hyp.obj_id, pose, hyp.score, hyp.detection)
 
@@ -235,8 +286,8 @@ class FeaturePointResolver(SymmetryResolver):
         key = (id(hyp.detection), crop.window, crop.u.shape) if hyp.detection is not None else None
         if key is None or key not in scene_cache:
             t0 = CLOCK()
-            feats = self._scorer.scene_features(crop)
-            self.timings["evidence"] += CLOCK() - t0
+            feats = self._scorer_here().scene_features(crop)
+            self._time("evidence", CLOCK() - t0)
             if key is None:
                 return feats
             scene_cache[key] = feats
@@ -250,8 +301,8 @@ class FeaturePointResolver(SymmetryResolver):
         renders = ctx.raycaster.render(cam.fx, cam.fy, cam.cx, cam.cy, crop.u, crop.v,
                                        ctx.hyp.pose.matrix[None] @ cands.transforms[render_ids])
         t1 = CLOCK()
-        ok = self._scorer.score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
+        ok = self._scorer_here().score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
                                 cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft)
-        self.timings["render"] += t1 - t0
-        self.timings["evidence"] += CLOCK() - t1
+        self._time("render", t1 - t0)
+        self._time("evidence", CLOCK() - t1)
         return ok

@@ -183,3 +183,19 @@ def test_akaze_is_used_where_opencv_has_it():
     else:  # OpenCV 5 moved AKAZE to the contrib modules: the error says which detectors there are
         with pytest.raises(PluginError, match="not in this OpenCV build.*sift, orb"):
             FeaturePointResolver(detector="akaze")
+
+
+def test_threads_resolve_like_one_thread():
+    """Hypotheses resolved side by side (a detector per worker thread) come out as resolved one by one."""
+    model = can_model()
+    wrong = base_pose(Z_MM)
+    truths = [Pose.from_matrix(wrong.matrix @ about_z(a)) for a in (97.0, 212.0)]
+    frame, mask = render_scene(model, truths[0])
+    hyps = [hypothesis(model, wrong, mask), hypothesis(model, Pose.from_matrix(wrong.matrix @ about_z(40.0)), mask)]
+    one = get_plugin("verifier", "featurepoint", threads=1).resolve(frame, hyps, {model.obj_id: model})
+    two_resolver = get_plugin("verifier", "featurepoint", threads=2)
+    two = two_resolver.resolve(frame, hyps, {model.obj_id: model})
+    assert len(one) == len(two) == 2
+    for a, b in zip(one, two):
+        np.testing.assert_allclose(a.pose.matrix, b.pose.matrix, atol=1e-9)
+    assert sum(two_resolver.stats.values()) == 2

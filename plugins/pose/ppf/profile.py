@@ -72,6 +72,7 @@ def profile_split(
     masked_params: Mapping[str, Any] | None = None,
     full_params: Mapping[str, Any] | None = None,
     verifier: str | None = None,
+    verifier_params: Mapping[str, Any] | None = None,
     min_visib_fract: float = 0.0,
     progress: bool = False,
 ) -> Profile:
@@ -81,7 +82,8 @@ def profile_split(
         dataset: a :class:`posekit.datasets.BopDataset` or its folder.
         variants: any of "masked" (oracle masks) and "full".
         masked_params, full_params: parameter overrides of ``ppf-masked`` / ``ppf-full``.
-        verifier: a resolver plugin name run after ``ppf-masked`` (e.g. "featurepoint"), or None.
+        verifier: a resolver plugin name run after ``ppf-masked`` (e.g. "featurepoint"), or None;
+            ``verifier_params`` its parameter overrides.
         min_visib_fract: the oracle detector's visibility floor.
     """
     import torch
@@ -102,7 +104,9 @@ def profile_split(
     out = Profile(ds.name, threads=torch.get_num_threads())
     oracle = get_plugin("detector", "oracle", min_visib_fract=min_visib_fract)
     oracle.setup(sp)
-    resolver = get_plugin("verifier", verifier) if verifier and verifier != "none" else None
+    resolver = None
+    if verifier and verifier != "none":
+        resolver = get_plugin("verifier", verifier, **dict(verifier_params or {}))
     if resolver is not None:
         resolver.setup(sp)
     estimators = {}
@@ -225,6 +229,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--masked-param", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--full-param", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--verifier", default=None, help="resolver after ppf-masked, e.g. featurepoint")
+    ap.add_argument("--verifier-param", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--ar", action="store_true", help="also evaluate AR (BOP19) of each variant")
     ap.add_argument("--slowest", type=int, default=5)
@@ -248,7 +253,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(f"--variants: unknown {sorted(unknown)}; use masked and/or full")
     prof = profile_split(args.dataset, args.split, limit=args.limit, variants=variants,
                          masked_params=_params(args.masked_param), full_params=_params(args.full_param),
-                         verifier=args.verifier, progress=True)
+                         verifier=args.verifier, verifier_params=_params(args.verifier_param), progress=True)
     print(format_profile(prof, args.slowest))
     if args.csv:
         from posekit.results import write_results
