@@ -49,7 +49,10 @@ PARAMS = ParamSpec(
 # The baseline votes with every scene point as a partner: sampling partners in a
 # cluttered scene leaves too few on the object. Inside a mask every partner is on
 # the object, so a sample suffices.
-PARAMS_FULL = PARAMS.with_defaults(use_detections=False, max_refs=0, max_partners=0, max_clusters=50,
+# ref_stride 40: the fastest setting whose AR on lmo-like is no lower than the old default's
+# (issue 16's knob table: stride 5 -> 40 costs little AR once voting is exact per pair;
+# coarser sampling_step or sampled partners cost much more).
+PARAMS_FULL = PARAMS.with_defaults(use_detections=False, ref_stride=40, max_refs=0, max_partners=0, max_clusters=50,
                                    refine_top=16, max_hypotheses=5)
 PARAMS_MASKED = PARAMS
 DEFAULTS_FULL = PARAMS_FULL.defaults
