@@ -108,12 +108,18 @@ def dense_pair_features(ref_p, ref_n, ref_R, P, N) -> PairFeatures:
 
 
 def feature_key(f: PairFeatures, dist_step: float, angle_step: float, n_angle: int) -> torch.Tensor:
-    """Integer keys ((d * A + a1) * A + a2) * A + a3 of quantised features (same shape)."""
-    qd = torch.floor(f.dist / dist_step).long()
-    q1 = torch.floor(f.a1 / angle_step).long().clamp(0, n_angle - 1)
-    q2 = torch.floor(f.a2 / angle_step).long().clamp(0, n_angle - 1)
-    q3 = torch.floor(f.a3 / angle_step).long().clamp(0, n_angle - 1)
-    return ((qd * n_angle + q1) * n_angle + q2) * n_angle + q3
+    """Integer keys ((d * A + a1) * A + a2) * A + a3 of quantised features (same shape), int64.
+
+    The bins are computed in floating point (exact: keys stay far below 2^24) and
+    converted once.
+    """
+    top = float(n_angle - 1)
+    q1 = torch.floor(f.a1 / angle_step).clamp_(0.0, top)
+    q2 = torch.floor(f.a2 / angle_step).clamp_(0.0, top)
+    q3 = torch.floor(f.a3 / angle_step).clamp_(0.0, top)
+    key = torch.floor(f.dist / dist_step) * n_angle + q1
+    key = (key * n_angle + q2) * n_angle + q3
+    return key.long()
 
 
 def planar(f: PairFeatures | PairGeometry, tol_deg: float) -> torch.Tensor:

@@ -3,11 +3,12 @@
 Every ordered pair (m_r, m_i) of sampled model points gets the feature
 ``F = (|d|, angle(n_r, d), angle(n_i, d), angle(n_r, n_i))`` with ``d = m_i - m_r``,
 quantised into one integer key. The table lists, key by key (CSR: ``offsets``
-into ``entry_ref``/``entry_alpha``), the reference point of each pair and its
-model-side angle ``alpha_m``: the angle about +x of the partner once the
-reference point is moved to the origin and its normal onto +x. Features are
-bounded (distance <= diameter, angles in [0, pi]), so the keys form a dense
-range and a CSR table needs no hashing.
+into ``entry_code``), the reference point of each pair and its model-side
+angle ``alpha_m`` packed in one int32: the angle about +x of the partner once
+the reference point is moved to the origin and its normal onto +x. Features
+are bounded (distance <= diameter, angles in [0, pi]), so the keys form a
+dense range and a CSR table needs no hashing. Two closest-point grids (voting
+samples and dense samples) make ICP correspondences one lookup each.
 """
 from __future__ import annotations
 
@@ -247,9 +248,8 @@ class PPFModel:
             g = dense_pair_geometry(points[rows], normals[rows], ref_R[rows], points, normals)
             ok = (g.dist < n_dist * dist_step) & ~planar(g, params.skip_planar_deg)
             ok[torch.arange(len(rows)), rows] = False  # no pair of a point with itself
-            flat = torch.nonzero(ok.view(-1)).squeeze(1)
-            r = flat // n
-            sub = g.take(flat).features()  # angles only of the pairs kept
+            r, j = torch.nonzero(ok, as_tuple=True)
+            sub = g.take(r * n + j).features()  # angles only of the pairs kept
             del g
             key = feature_key(sub, dist_step, angle_step, n_angle)
             a_m = alpha_bin(sub.theta, n_alpha)

@@ -127,7 +127,7 @@ def icp_batch(
     reach2 = (reach * reach)[:, None].to(pt)
     damping = 1e-9 * torch.eye(6, dtype=dt, device=dev)
     eye3 = torch.eye(3, dtype=dt, device=dev)
-    n_use = use.sum(1).to(dt).clamp_min(1.0) if use is not None else torch.full((H,), float(q.shape[1]), dtype=dt)
+    n_use = use.sum(1).to(dt).clamp_min(1.0) if use is not None else torch.full((H,), float(q.shape[1]), dtype=dt, device=dev)
     frac = torch.zeros(H, dtype=dt, device=dev)
     for _ in range(max(1, iterations)):
         Rf, tf = R.to(pt), t.to(pt)
@@ -150,7 +150,7 @@ def icp_batch(
         # The update acts on the camera-to-model transform: x' = dR x + v, dR the Cayley
         # rotation (I - W/2)^-1 (I + W/2) of the skew matrix W = [w]x (exactly orthonormal,
         # exp([w]x) to second order).
-        W = (delta[:, :3] @ _SKEW.to(dt)).view(H, 3, 3) * 0.5
+        W = (delta[:, :3] @ _SKEW.to(device=dev, dtype=dt)).view(H, 3, 3) * 0.5
         dR = torch.linalg.solve(eye3 - W, eye3 + W)
         R_inv = dR @ R.transpose(1, 2)
         t_inv = delta[:, 3:] - (R_inv @ t[..., None])[..., 0]  # dR (-R^T t) + v
