@@ -54,9 +54,9 @@ def _csv(value: str) -> list[str]:
               help="Epochs every candidate trains before the choice (0: train every candidate to the end).")
 @click.option("--val-images", type=click.IntRange(min=1), default=3,
               help="Validation images on which each dataset's combinations are scored by AR and time.")
-@click.option("--baseline-stride", type=click.IntRange(min=1), default=None,
-              help="ppf-full's reference-point stride in the demo (default: ppf-full's own default, as the "
-                   "speed ratio must be measured against).")
+@click.option("--baseline-stride", type=click.IntRange(min=1), default=None, show_default="ppf-full's own",
+              help="ppf-full's reference-point stride in the demo (the speed ratio is measured against ppf-full's "
+                   "own default).")
 @seed_option()
 @quiet_option()
 def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, race, val_images,
