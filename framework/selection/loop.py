@@ -197,7 +197,8 @@ def select(
         sel.combos += scores
     # 5. choose and write
     settings = {"setting": setting, "keep": keep, "max_time": max_time, "race_epochs": race_epochs,
-                "val_images": val_images, "poses": ",".join(poses), "verifiers": ",".join(verifiers)}
+                "val_images": val_images, "poses": ",".join(poses), "verifiers": ",".join(verifiers),
+                "timed_on": _timed_on(executor)}
     for sel in active:
         if sel in with_val:
             sel.winner, sel.reason = choose(sel.combos, max_time)
@@ -207,6 +208,15 @@ def select(
             raise SelectionError(f"{sel.dataset}: {sel.reason}")
         write_selection(registry, sel, settings)
     return selections
+
+
+def _timed_on(executor) -> str:
+    """Where the times per image were measured, for the registry's provenance."""
+    import os
+
+    threads = getattr(executor, "threads", None)
+    where = f"{executor.name} executor" + (f", {threads} CPU thread(s) per worker" if threads else "")
+    return f"{where}, on a machine with {os.cpu_count()} CPUs"
 
 
 def _without_val(sel: Selection, best: DetectorCandidate, poses: Sequence[str], verifiers: Sequence[str]
