@@ -149,10 +149,13 @@ class EvidenceScorer:
 
     def score(self, crop: Crop, scene: Features, renders: BatchRender, pose: np.ndarray, transforms: np.ndarray,
               render_ids: np.ndarray, scored: Sequence[np.ndarray], K: np.ndarray, tol: float, min_keypoints: int,
-              hard: np.ndarray, soft: np.ndarray) -> bool:
+              hard: np.ndarray, soft: np.ndarray, describe_all: bool = True) -> bool:
         """Score ``transforms[scored[k]]`` with render k (rendered at ``transforms[render_ids[k]]``).
 
         Overwrites ``hard`` (matches) and ``soft`` (weighted matches) at the scored indices.
+        ``describe_all`` False: scene keypoints are described in render k only where its own
+        transform predicts them (the costliest evidence, one SIFT descriptor per keypoint and
+        candidate); the other candidates of ``scored[k]`` get the other two kinds.
         Returns False, scoring nothing, when the scene or every render has fewer than
         ``min_keypoints`` keypoints.
         """
@@ -177,10 +180,12 @@ class EvidenceScorer:
                 hard[js] += h
                 soft[js] += s
             if self.matching in ("guided", "both"):
-                w = self._scene_in_render(crop, rend, scene, scene_cam, scene_ref, inside, pose, transforms[js],
-                                          transforms[render_ids[k]], K)
-                hard[js] += (w > 0).sum(axis=1)
-                soft[js] += w.sum(axis=1)
+                own = js if describe_all else js[js == render_ids[k]]
+                if len(own):
+                    w = self._scene_in_render(crop, rend, scene, scene_cam, scene_ref, inside, pose, transforms[own],
+                                              transforms[render_ids[k]], K)
+                    hard[own] += (w > 0).sum(axis=1)
+                    soft[own] += w.sum(axis=1)
                 requests.append(self._render_in_scene_request(crop, rend, d, inside, pose, transforms[js], js, K))
         if requests:
             self._render_in_scene(crop, requests, hard, soft)

@@ -231,7 +231,8 @@ class FeaturePointResolver(SymmetryResolver):
         cands = prep.candidates
         # Stage 1: render the representatives; each scores every symmetry of its cell.
         hard, soft = np.zeros(len(cands.transforms), np.int64), np.zeros(len(cands.transforms))
-        if not self._score(ctx, cands, cands.reps, [cands.members(r) for r in range(len(cands.reps))], hard, soft):
+        if not self._score(ctx, cands, cands.reps, [cands.members(r) for r in range(len(cands.reps))], hard, soft,
+                           describe_all=False):
             self._count("too few keypoints")
             return hyp
         # Stage 2: render every symmetry of the best cell and score it with its own render.
@@ -294,7 +295,7 @@ class FeaturePointResolver(SymmetryResolver):
         return scene_cache[key]
 
     def _score(self, ctx: _Context, cands: CandidateSet, render_ids: np.ndarray,
-               scored: Sequence[np.ndarray], hard: np.ndarray, soft: np.ndarray) -> bool:
+               scored: Sequence[np.ndarray], hard: np.ndarray, soft: np.ndarray, describe_all: bool = True) -> bool:
         """Render ``cands.transforms[render_ids]`` in one batch; render k scores the symmetries ``scored[k]``."""
         cam, crop = ctx.frame.camera, ctx.crop
         t0 = CLOCK()
@@ -302,7 +303,7 @@ class FeaturePointResolver(SymmetryResolver):
                                        ctx.hyp.pose.matrix[None] @ cands.transforms[render_ids])
         t1 = CLOCK()
         ok = self._scorer_here().score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
-                                cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft)
+                                cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft, describe_all)
         self._time("render", t1 - t0)
         self._time("evidence", CLOCK() - t1)
         return ok
