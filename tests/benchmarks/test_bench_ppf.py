@@ -1,10 +1,15 @@
-"""How fast PPF voting is: model build, masked per instance, full scene per image, scaling.
+"""How fast PPF voting is: model build, the per-stage profile of both variants, masked vs full, scaling.
 
-Run with ``make bench``. Both estimators run on the same frames of a synthetic
-lmo-like test split in one process; the ratio is printed, as is a table of the
-voting time against the number of scene points.
+Run with ``make bench``. Both estimators run on the same frames of synthetic
+640x480 test splits (lmo-like: clutter on a table that fills most of the view;
+icbin-like: a bin of many instances) in one process. Printed: the per-stage
+table of both variants, each variant's per-image and per-instance times with
+their spread, the 5 slowest images with their stage times (the long tail),
+the full/masked ratio, the model build time per object, and the voting time
+against the number of scene points. Timings are wall-clock seconds of this
+process at its torch thread count; on a shared machine they are only
+comparable within one run.
 """
-import os
 import time
 
 import numpy as np
@@ -14,79 +19,84 @@ import torch
 from posekit.datasets import BopDataset
 from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams
-from posekit.types import Detection
+from posekit.plugins.pose.ppf.profile import format_profile, profile_split
 
-N_IMAGES = 3
+PROFILES = {"lmo-like": 4, "icbin-like": 2}  # test images per profile
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
+def datasets(tmp_path_factory):
     from posekit.synth import SplitSize, generate
 
-    root = tmp_path_factory.mktemp("bench-ppf") / "lmo-like"
-    generate("lmo-like", root, seed=1, sizes={"test": SplitSize(1, N_IMAGES)}, progress=False)
-    return BopDataset(root)
-
-
-@pytest.fixture(scope="module")
-def frames(dataset):
-    split = dataset.split("test")
-    out = []
-    for key in split.target_keys()[:N_IMAGES]:
-        frame = split.frame(*key)
-        dets = [Detection.from_mask(g.obj_id, 1.0, split.mask(*key, g.gt_index))
-                for g in split.gt(*key) if g.visib_fract >= 0.1]
-        out.append((frame, [d for d in dets if d.mask.any()]))
+    out = {}
+    for name, n in PROFILES.items():
+        root = tmp_path_factory.mktemp("bench-ppf") / name
+        generate(name, root, seed=1, sizes={"test": SplitSize(1, n)}, progress=False)
+        out[name] = BopDataset(root)
     return out
 
 
-def test_model_build_per_object(benchmark, dataset, tmp_path):
-    models = list(dataset.models().values())
+@pytest.fixture(scope="module", autouse=True)
+def _cache(tmp_path_factory):
+    import os
+
+    old = os.environ.get("POSEKIT_CACHE")
+    os.environ["POSEKIT_CACHE"] = str(tmp_path_factory.mktemp("ppf-cache"))
+    yield
+    if old is None:
+        os.environ.pop("POSEKIT_CACHE", None)
+    else:
+        os.environ["POSEKIT_CACHE"] = old
+
+
+def test_model_build_per_object(benchmark, datasets):
+    models = list(datasets["lmo-like"].models().values())
+    times = []
 
     def build_all():
+        times.clear()
         for m in models:
+            t0 = time.perf_counter()
             PPFModel.build(m, PPFParams(skip_planar_deg=12.0), use_cache=False)
+            times.append(time.perf_counter() - t0)
 
     benchmark.pedantic(build_all, rounds=1, iterations=1)
-    per_object = benchmark.stats.stats.mean / len(models)
-    benchmark.extra_info["seconds_per_object"] = per_object
-    print(f"\nPPF model build: {per_object:.2f} s per object ({len(models)} objects)")
+    benchmark.extra_info["seconds_per_object"] = times
+    print(f"\nPPF model build (lmo-like, {len(models)} objects): mean {np.mean(times):.2f} s, "
+          f"max {np.max(times):.2f} s per object")
 
 
-def test_masked_vs_full_same_frames(benchmark, dataset, frames):
-    models = dataset.models()
-    masked, full = PPFMasked(), PPFFull()
-    for m in models.values():  # tables built (or loaded) before timing
-        masked.model_for(m)
-        full.model_for(m)
-    n_inst = sum(len(d) for _, d in frames)
+@pytest.mark.parametrize("profile", list(PROFILES))
+def test_stage_profile_both_variants(benchmark, datasets, profile):
+    """The per-stage table of ppf-masked (true masks) and ppf-full (defaults) on the same frames."""
+    ds = datasets[profile]
+    holder = {}
 
-    def run_masked():
-        for frame, dets in frames:
-            masked.estimate(frame, dets, models)
+    def run():
+        holder["p"] = profile_split(ds, "test", variants=("masked", "full"))
 
-    benchmark.pedantic(run_masked, rounds=2, iterations=1)
-    t_masked = benchmark.stats.stats.mean
-    t0 = time.perf_counter()
-    for frame, dets in frames:
-        full.estimate(frame, None, {d.obj_id: models[d.obj_id] for d in dets})
-    t_full = time.perf_counter() - t0
-    per_img_masked, per_img_full = t_masked / len(frames), t_full / len(frames)
-    benchmark.extra_info.update(masked_s_per_instance=t_masked / n_inst, masked_s_per_image=per_img_masked,
-                                full_s_per_image=per_img_full, ratio=per_img_full / per_img_masked)
-    print(f"\nppf-masked: {1000 * t_masked / n_inst:.0f} ms per instance, {per_img_masked:.2f} s per image"
-          f"\nppf-full:   {per_img_full:.1f} s per image (same {len(frames)} frames)"
-          f"\nfull / masked: {per_img_full / per_img_masked:.0f}x   (torch threads: {torch.get_num_threads()})")
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    prof = holder["p"]
+    print(f"\n{format_profile(prof, slowest=5)}")
+    masked = sum(im.seconds for im in prof.images["masked"])
+    full = sum(im.seconds for im in prof.images["full"])
+    n_inst = sum(im.instances for im in prof.images["masked"])
+    benchmark.extra_info.update(masked_s_per_image=masked / len(prof.images["masked"]),
+                                masked_s_per_instance=masked / max(1, n_inst),
+                                full_s_per_image=full / len(prof.images["full"]), ratio=full / max(masked, 1e-9))
+    print(f"full / masked per image: {full / max(masked, 1e-9):.1f}x")
 
 
-def test_voting_time_against_scene_points(benchmark, dataset, frames):
+def test_voting_time_against_scene_points(benchmark, datasets):
     """Votes of one object against growing windows of one frame: how time grows with scene points."""
     from posekit.plugins.pose.ppf.model import voxel_downsample_index
     from posekit.plugins.pose.ppf.scene import organised_cloud
     from posekit.plugins.pose.ppf.voting import vote
 
-    frame = frames[0][0]
-    model = next(iter(dataset.models().values()))
+    ds = datasets["lmo-like"]
+    split = ds.split("test")
+    frame = split.frame(*split.target_keys()[0])
+    model = next(iter(ds.models().values()))
     ppm = PPFModel.build(model, PPFParams(skip_planar_deg=12.0))
     cloud = organised_cloud(torch.from_numpy(np.array(frame.depth)), frame.camera)
     pts, nrm = cloud.points[cloud.valid], cloud.normals[cloud.valid]
@@ -108,4 +118,37 @@ def test_voting_time_against_scene_points(benchmark, dataset, frames):
     print("\nscene points  reference points  vote time [s]")
     for n, r, t in rows:
         print(f"{n:>12}  {r:>16}  {t:>13.3f}")
+    benchmark.extra_info["table"] = rows
+
+
+def test_one_image_on_two_threads(benchmark, datasets):
+    """One image at a time, its searches side by side on 2 threads against 1 (the local executor's case)."""
+    ds = datasets["lmo-like"]
+    split = ds.split("test")
+    key = split.target_keys()[0]
+    frame = split.frame(*key)
+    models = ds.models()
+    dets = [d for d in (split.gt(*key)) if d.visib_fract >= 0.0]
+    from posekit.types import Detection
+
+    dets = [Detection.from_mask(g.obj_id, 1.0, split.mask(*key, g.gt_index)) for g in dets]
+    dets = [d for d in dets if d.mask.any()]
+    rows = []
+
+    def run():
+        rows.clear()
+        for cls, arg in ((PPFMasked, dets), (PPFFull, None)):
+            for threads in (1, 2):
+                est = cls(threads=threads)
+                for m in models.values():
+                    est.model_for(m)
+                est.estimate(frame, arg, models)  # warm
+                t0 = time.perf_counter()
+                est.estimate(frame, arg, models)
+                rows.append((cls.name, threads, time.perf_counter() - t0))
+
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    print("\nestimator    threads  seconds (one lmo-like image)")
+    for name, th, t in rows:
+        print(f"{name:<12} {th:>7}  {t:>8.3f}")
     benchmark.extra_info["table"] = rows

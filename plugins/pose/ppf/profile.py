@@ -175,6 +175,9 @@ def format_profile(profile: Profile, slowest: int = 5) -> str:
             row += f"{t / n_img[v]:>16.4f}{100 * t / max(totals[v], 1e-12):>6.1f}%"
         lines.append(row)
     lines.append(f"{'total':<18}" + "".join(f"{totals[v] / n_img[v]:>16.4f}{'':>7}" for v in variants))
+    if profile.threads > 1:
+        lines.append("(stage seconds are summed over the searches running side by side, so 'other' can be "
+                     "negative; total is the wall time)")
     lines.append("")
     for v in variants:
         ims = profile.images[v]
