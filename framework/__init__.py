@@ -2,7 +2,7 @@
 
 Stage one, a detector plugin, finds object instances in the RGB image; stage
 two, a pose estimator plugin, recovers each instance's pose from depth
-(point-pair-feature voting); an optional symmetry resolver picks the symmetric
+(point-pair-feature voting); an optional verifier picks the symmetric
 pose the texture supports. ``import posekit`` is light: torch, open3d and
 onnxruntime load only when a plugin that needs them is built.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from .errors import PluginError, PosekitError
 from .hookspecs import PLUGIN_KINDS, PluginRecord, Trainable, hookimpl, hookspec
-from .interfaces import Detector, Plugin, PoseEstimator, SymmetryResolver
+from .interfaces import Detector, Plugin, PoseEstimator, Verifier
 from .manager import get_plugin, list_plugins
 from .params import Param, ParamError, ParamSpec
 from .types import CameraIntrinsics, Detection, Frame, Mesh, ObjectModel, Pose, PoseHypothesis
@@ -32,7 +32,7 @@ __all__ = [
     "Plugin",
     "Detector",
     "PoseEstimator",
-    "SymmetryResolver",
+    "Verifier",
     "CameraIntrinsics",
     "Pose",
     "Frame",

@@ -1,4 +1,4 @@
-"""The three plugin interfaces: detector, pose estimator, symmetry resolver.
+"""The three plugin interfaces: detector, pose estimator, verifier.
 
 A plugin is a class with a ``name`` and keyword parameters. It is built by
 :func:`posekit.get_plugin`, which fills in the defaults its registration
@@ -20,7 +20,7 @@ from .types import Detection, Frame, ObjectModel, PoseHypothesis
 if TYPE_CHECKING:  # pragma: no cover
     from .datasets import BopSplit
 
-__all__ = ["Plugin", "Detector", "PoseEstimator", "SymmetryResolver", "KINDS"]
+__all__ = ["Plugin", "Detector", "PoseEstimator", "Verifier", "KINDS"]
 
 
 class Plugin(ABC):
@@ -94,13 +94,13 @@ class PoseEstimator(Plugin):
         """
 
 
-class SymmetryResolver(Plugin):
+class Verifier(Plugin):
     """Optional stage three: pick among symmetric poses the one the image supports."""
 
     kind: ClassVar[str] = "verifier"
 
     @abstractmethod
-    def resolve(
+    def verify(
         self,
         frame: Frame,
         hypotheses: Sequence[PoseHypothesis],
@@ -113,5 +113,5 @@ class SymmetryResolver(Plugin):
 KINDS: dict[str, type[Plugin]] = {
     "detector": Detector,
     "pose": PoseEstimator,
-    "verifier": SymmetryResolver,
+    "verifier": Verifier,
 }

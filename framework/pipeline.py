@@ -28,7 +28,7 @@ from typing import Any
 
 from .datasets import BopSplit
 from .errors import PluginError, PosekitError
-from .interfaces import Detector, PoseEstimator, SymmetryResolver
+from .interfaces import Detector, PoseEstimator, Verifier
 from .manager import get_plugin, get_record
 from .registry import Combination
 from .results import ResultRow
@@ -146,7 +146,7 @@ class Pipeline:
             keys = ", ".join(f"detector.{k}" for k in self.overrides["detector"])
             raise PluginError(f"{keys} given, but pose plugin {combination.pose!r} uses no detector "
                               "(it votes over the whole scene)")
-        self.verifier: SymmetryResolver = get_plugin("verifier", combination.verifier, **params["verifier"])
+        self.verifier: Verifier = get_plugin("verifier", combination.verifier, **params["verifier"])
 
     @property
     def label(self) -> str:
@@ -186,7 +186,7 @@ class Pipeline:
                 plugin.setup(split)
 
     @property
-    def plugins(self) -> dict[str, Detector | PoseEstimator | SymmetryResolver]:
+    def plugins(self) -> dict[str, Detector | PoseEstimator | Verifier]:
         """The plugins by kind (no detector for a full-scene estimator)."""
         out = {"detector": self.detector, "pose": self.pose, "verifier": self.verifier}
         return {k: v for k, v in out.items() if v is not None}
@@ -230,7 +230,7 @@ class Pipeline:
         hyps = _checked("pose", _stage("pose", self.pose.estimate, frame, detections, models))
         times["pose"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        hyps = _checked("verifier", _stage("verifier", self.verifier.resolve, frame, hyps, models))
+        hyps = _checked("verifier", _stage("verifier", self.verifier.verify, frame, hyps, models))
         times["verifier"] = time.perf_counter() - t0
         return hyps, times, dropped
 

@@ -21,13 +21,13 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pytest
 
-from .interfaces import Detector, PoseEstimator, SymmetryResolver
+from .interfaces import Detector, PoseEstimator, Verifier
 from .types import CameraIntrinsics, Detection, Frame, Mesh, ObjectModel, Pose, PoseHypothesis
 
 __all__ = [
     "DetectorContract",
     "PoseEstimatorContract",
-    "SymmetryResolverContract",
+    "VerifierContract",
     "box_model",
     "box_scene_frame",
     "assert_proper_rotation",
@@ -211,12 +211,12 @@ class PoseEstimatorContract:
         assert _digest(frame) == before
 
 
-class SymmetryResolverContract:
-    """What every SymmetryResolver must do. Override ``resolver``; optionally ``case``."""
+class VerifierContract:
+    """What every Verifier must do. Override ``verifier``; optionally ``case``."""
 
     @pytest.fixture
-    def resolver(self) -> SymmetryResolver:
-        raise NotImplementedError("override the 'resolver' fixture to return your SymmetryResolver")
+    def verifier(self) -> Verifier:
+        raise NotImplementedError("override the 'verifier' fixture to return your Verifier")
 
     @pytest.fixture
     def case(self) -> tuple[Frame, list[PoseHypothesis], dict[int, ObjectModel]]:
@@ -226,13 +226,13 @@ class SymmetryResolverContract:
         hyp = PoseHypothesis(1, pose, 0.9, Detection.from_mask(1, 1.0, mask))
         return frame, [hyp], {1: model}
 
-    def test_is_a_named_resolver(self, resolver: SymmetryResolver) -> None:
-        assert isinstance(resolver, SymmetryResolver)
-        assert resolver.name and resolver.kind == "verifier"
+    def test_is_a_named_verifier(self, verifier: Verifier) -> None:
+        assert isinstance(verifier, Verifier)
+        assert verifier.name and verifier.kind == "verifier"
 
-    def test_one_output_per_input(self, resolver: SymmetryResolver, case) -> None:
+    def test_one_output_per_input(self, verifier: Verifier, case) -> None:
         frame, hyps, models = case
-        out = resolver.resolve(frame, hyps, models)
+        out = verifier.verify(frame, hyps, models)
         assert len(out) == len(hyps)
         for a, b in zip(hyps, out):
             assert a.obj_id == b.obj_id
@@ -240,14 +240,14 @@ class SymmetryResolverContract:
             assert_proper_rotation(b.pose.R)
             assert 0.0 <= b.score <= 1.0
 
-    def test_asymmetric_objects_unchanged(self, resolver: SymmetryResolver, case) -> None:
+    def test_asymmetric_objects_unchanged(self, verifier: Verifier, case) -> None:
         frame, hyps, models = case
-        out = resolver.resolve(frame, hyps, models)
+        out = verifier.verify(frame, hyps, models)
         for a, b in zip(hyps, out):
             sym = models[a.obj_id].geometric_symmetries
             if sym is None or len(sym) == 1:
                 np.testing.assert_allclose(b.pose.matrix, a.pose.matrix, atol=1e-9)
 
-    def test_empty_input(self, resolver: SymmetryResolver, case) -> None:
+    def test_empty_input(self, verifier: Verifier, case) -> None:
         frame, _, models = case
-        assert resolver.resolve(frame, [], models) == []
+        assert verifier.verify(frame, [], models) == []

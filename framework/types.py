@@ -359,7 +359,7 @@ class ObjectModel:
             to ``pose`` for the evaluation (BOP's symmetries, texture-aware;
             continuous ones discretised); always includes the identity first.
         geometric_symmetries: (K', 4, 4) shape-only symmetries (the texture may
-            break them) or None when unknown; used by the symmetry resolver.
+            break them) or None when unknown; used by the featurepoint verifier.
     """
 
     obj_id: int

@@ -38,14 +38,14 @@ def posekit_plugins() -> Iterator[PluginRecord]:
     yield PluginRecord(
         name="none",
         kind="verifier",
-        factory="posekit.plugins.verifiers.passthrough:PassThrough",
+        factory="posekit.plugins.verifiers.none:NoVerifier",
         summary="no symmetry resolution: hypotheses pass unchanged",
         params=ParamSpec(),
     )
     yield PluginRecord(
         name="featurepoint",
         kind="verifier",
-        factory="posekit.plugins.verifiers.featurepoint:FeaturePointResolver",
+        factory="posekit.plugins.verifiers.featurepoint:FeaturePointVerifier",
         summary="symmetric shapes: renders each symmetric pose, keeps the one with most consistent feature matches",
         params=FEATUREPOINT_PARAMS,
     )

@@ -297,7 +297,7 @@ def combination_options(f: Callable) -> Callable:
         _option("--pose", default=None, metavar="NAME", show_default="registry.toml's, else ppf-masked",
                 help="Pose estimator plugin."),
         _option("--verifier", default=None, metavar="NAME", show_default="registry.toml's, else none",
-                help="Symmetry resolver plugin."),
+                help="Verifier plugin."),
         param_option(),
         device_option(default=None, show_default="each plugin's own, cpu",
                       help="Torch device of the plugins that take one."),

@@ -40,7 +40,7 @@ __all__ = ["GEOMETRIC_SYMMETRIES_FILE", "BopDataset", "BopSplit", "GtInstance", 
 
 GEOMETRIC_SYMMETRIES_FILE = "models_symmetries_geometric.json"
 #: BOP-style step parameter for continuous geometric symmetries: ceil(pi / step)
-#: rotations 2 pi / n apart, i.e. 72 rotations 5 degrees apart (for the resolver).
+#: rotations 2 pi / n apart, i.e. 72 rotations 5 degrees apart (for the featurepoint verifier).
 GEOMETRIC_STEP = np.radians(2.5)
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 

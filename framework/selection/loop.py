@@ -48,7 +48,7 @@ def choose_verifier(dataset: BopDataset, verifiers: Sequence[str] = ("none", "fe
     """Without validation data: ``featurepoint`` where a textured object's shape has symmetries its texture breaks.
 
     That is when the geometric (shape-only) symmetries list more poses than the
-    evaluation's texture-aware ones: the case the paper's resolver is for (YCB-V).
+    evaluation's texture-aware ones: the case the paper's symmetry resolver is for (YCB-V).
     Otherwise the first of ``verifiers``.
     """
     if "featurepoint" in verifiers:

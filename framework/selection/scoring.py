@@ -137,25 +137,25 @@ def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, verifiers:
         frame = split.frame(*key)
         models = {o: split.models[o] for o in targets[key] if o in split.models}
         for name, verifier in verifiers.items():
-            resolved, seconds = _resolve(verifier, frame, result.hyps or [], models)
-            if resolved is None:
+            verified, seconds = _verify(verifier, frame, result.hyps or [], models)
+            if verified is None:
                 skipped[name] += 1
                 continue
             stage = {**base, "verifier": seconds}
             total = sum(stage.values())
-            rows[name] += _rows(key, resolved, total)
+            rows[name] += _rows(key, verified, total)
             times[name].append(stage)
             done[name].append(key)
     return {v: _summary(dataset, job, pose, v, rows[v], times[v], done[v], skipped[v]) for v in verifiers}
 
 
-def _resolve(verifier, frame, hyps, models) -> tuple[list | None, float]:
+def _verify(verifier, frame, hyps, models) -> tuple[list | None, float]:
     """The verifier's hypotheses and seconds; None when it raises or returns something else (image skipped)."""
     from ..types import PoseHypothesis
 
     t0 = time.perf_counter()
     try:
-        out = verifier.resolve(frame, hyps, models)
+        out = verifier.verify(frame, hyps, models)
     except (KeyboardInterrupt, MemoryError):
         raise
     except Exception:  # noqa: BLE001 - one image must not end a selection (as in posekit run)

@@ -5,7 +5,7 @@ on every call: its texture draws from a Generator seeded by the object's name.
 Each :class:`ObjectSpec` carries two symmetry entries in BOP's models_info
 form: ``symmetries``, what the evaluation uses (texture-aware: a can with an
 asymmetric label has none), and ``geometric``, the shape-only ones (the can's
-axis) that the symmetry resolver chooses among.
+axis) that the featurepoint verifier chooses among.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """``oracle``: the ground-truth visible masks of a frame, to measure the pose stage alone.
 
 With perfect detections, the errors left in a pose evaluation are the pose
-estimator's (and the symmetry resolver's) own.
+estimator's (and the verifier's) own.
 """
 from __future__ import annotations
 

@@ -22,7 +22,7 @@ Hypotheses pass unchanged when the object has no symmetry (geometric_symmetries
 None is filled by :func:`posekit.symmetry_detect.find_symmetries` from the mesh),
 none that its texture breaks, no texture or vertex colours, too few keypoints in its renders, or when no
 symmetric pose beats the input by ``min_margin`` consistent matches. The score
-is the input's: the resolver changes which equivalent pose is reported, not how
+is the input's: the verifier changes which equivalent pose is reported, not how
 likely the detection is.
 """
 from __future__ import annotations
@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from posekit.datasets.bop import GEOMETRIC_STEP
-from posekit.interfaces import SymmetryResolver
+from posekit.interfaces import Verifier
 from posekit.render import projected_window
 from posekit.types import Frame, ObjectModel, Pose, PoseHypothesis
 
@@ -49,9 +49,9 @@ from .features import Features, make_detector
 from .raycast import TexturedRaycaster, pixel_grid
 from .symmetry_search import CandidateSet, distinct_modulo
 
-__all__ = ["FeaturePointResolver"]
+__all__ = ["FeaturePointVerifier"]
 
-#: The clock of :attr:`FeaturePointResolver.timings` (a profiler may set ``time.process_time``).
+#: The clock of :attr:`FeaturePointVerifier.timings` (a profiler may set ``time.process_time``).
 CLOCK = time.perf_counter
 
 
@@ -77,7 +77,7 @@ class _Context:
     tol: float  # reprojection tolerance, image pixels
 
 
-class FeaturePointResolver(SymmetryResolver):
+class FeaturePointVerifier(Verifier):
     """Resolves texture-broken geometric symmetries by feature-point matching against renders.
 
     Parameters (``self.params``; types, ranges and meanings in
@@ -110,8 +110,8 @@ class FeaturePointResolver(SymmetryResolver):
         for model in split.models.values():
             self._prep(model)
 
-    def resolve(self, frame: Frame, hypotheses: Sequence[PoseHypothesis],
-                models: Mapping[int, ObjectModel]) -> list[PoseHypothesis]:
+    def verify(self, frame: Frame, hypotheses: Sequence[PoseHypothesis],
+               models: Mapping[int, ObjectModel]) -> list[PoseHypothesis]:
         scene_cache: dict[Any, Features] = {}
         limit = int(self.params["max_per_object"])
         chosen = set(range(len(hypotheses)))
@@ -145,17 +145,17 @@ class FeaturePointResolver(SymmetryResolver):
             threads = torch.get_num_threads()
         threads = max(1, min(threads, len(todo)))
         if threads == 1:
-            return [self._resolve_one(frame, hyp, model, scene_cache) for _, hyp, model in todo]
+            return [self._verify_one(frame, hyp, model, scene_cache) for _, hyp, model in todo]
         previous = cv2.getNumThreads()
         cv2.setNumThreads(1)  # one core per hypothesis, not nested thread pools
         try:
             with ThreadPoolExecutor(threads) as pool:
-                return list(pool.map(lambda t: self._resolve_one(frame, t[1], t[2], scene_cache), todo))
+                return list(pool.map(lambda t: self._verify_one(frame, t[1], t[2], scene_cache), todo))
         finally:
             cv2.setNumThreads(previous)
 
     def _scorer_here(self) -> EvidenceScorer:
-        """This thread's scorer: the resolver's own on the calling thread, a fresh one on a worker."""
+        """This thread's scorer: the verifier's own on the calling thread, a fresh one on a worker."""
         if threading.current_thread() is threading.main_thread():
             return self._scorer
         scorer = getattr(self._local, "scorer", None)
@@ -212,8 +212,8 @@ class FeaturePointResolver(SymmetryResolver):
         return prep
 
     # -- per hypothesis ---------------------------------------------------------------
-    def _resolve_one(self, frame: Frame, hyp: PoseHypothesis, model: ObjectModel,
-                     scene_cache: dict) -> PoseHypothesis:
+    def _verify_one(self, frame: Frame, hyp: PoseHypothesis, model: ObjectModel,
+                    scene_cache: dict) -> PoseHypothesis:
         prep = self._prep(model)
         if prep.candidates is None:
             self._count(prep.reason)

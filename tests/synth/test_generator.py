@@ -60,7 +60,7 @@ def test_symmetry_files(tiny_datasets):
     info = ycbv.models_info
     geo = json.loads((ycbv.root / "models" / "models_symmetries_geometric.json").read_text())
     can, brick = ycbv.models()[1], ycbv.models()[6]
-    # The can's label breaks its shape's symmetry: nothing for BOP, the axis for the resolver.
+    # The can's label breaks its shape's symmetry: nothing for BOP, the axis for the featurepoint verifier.
     assert "symmetries_continuous" not in info[1] and "symmetries_discrete" not in info[1]
     assert geo["1"]["symmetries_continuous"][0]["axis"] == [0.0, 0.0, 1.0]
     assert len(can.symmetries) == 1 and len(can.geometric_symmetries) > 100

@@ -1,4 +1,4 @@
-"""Small rendered scenes for the symmetry resolver's tests: meshes, textures and frames made in code."""
+"""Small rendered scenes for the featurepoint verifier's tests: meshes, textures and frames made in code."""
 from __future__ import annotations
 
 import cv2
@@ -87,7 +87,7 @@ def background(seed: int = 1) -> np.ndarray:
 
 
 def render_scene(model: ObjectModel, pose: Pose, noise: float = 3.0, seed: int = 2) -> tuple[Frame, np.ndarray]:
-    """A frame of ``model`` at ``pose`` (lit unlike the resolver's renders, blurred, noisy) and its mask."""
+    """A frame of ``model`` at ``pose`` (lit unlike the verifier's renders, blurred, noisy) and its mask."""
     out = Renderer({model.obj_id: model.mesh}).render(
         CAMERA, [(model.obj_id, pose)], lights=(Light((0.4, 0.6, 1.0), 0.6),), ambient=0.4, background=background())
     rgb = cv2.GaussianBlur(out.rgb, (0, 0), 0.6).astype(np.float64)

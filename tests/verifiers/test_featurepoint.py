@@ -1,4 +1,4 @@
-"""The ``featurepoint`` symmetry resolver on scenes rendered here with posekit.render.Renderer."""
+"""The ``featurepoint`` verifier on scenes rendered here with posekit.render.Renderer."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,9 +7,9 @@ import pytest
 from posekit.errors import PluginError, RegistryError
 from posekit.manager import get_plugin, list_plugins
 from posekit.plugins.verifiers.defaults import FEATUREPOINT_DEFAULTS
-from posekit.plugins.verifiers.featurepoint import FeaturePointResolver
+from posekit.plugins.verifiers.featurepoint import FeaturePointVerifier
 from posekit.registry import Registry
-from posekit.testing import SymmetryResolverContract, box_model
+from posekit.testing import VerifierContract, box_model
 from posekit.types import Mesh, ObjectModel, Pose
 
 from .scenes import (
@@ -27,9 +27,9 @@ from .scenes import (
 Z_MM = 560.0  # the can is ~80 x 100 px: enough label for the detectors, quick to check
 
 
-class TestFeaturePointContract(SymmetryResolverContract):
+class TestFeaturePointContract(VerifierContract):
     @pytest.fixture
-    def resolver(self):
+    def verifier(self):
         return get_plugin("verifier", "featurepoint")
 
 
@@ -48,23 +48,23 @@ def test_textured_cylinder_resolved_within_the_sampling_step(detector, true_sym)
     truth = Pose.from_matrix(wrong.matrix @ true_sym)
     frame, mask = render_scene(model, truth)
     assert rotation_error_deg(wrong.R, truth.R) > 30.0
-    resolver = get_plugin("verifier", "featurepoint", detector=detector)
+    verifier = get_plugin("verifier", "featurepoint", detector=detector)
     hyp = hypothesis(model, wrong, mask)
-    (out,) = resolver.resolve(frame, [hyp], {model.obj_id: model})
+    (out,) = verifier.verify(frame, [hyp], {model.obj_id: model})
     assert rotation_error_deg(out.pose.R, truth.R) <= CAN_STEP_DEG + 0.5
     np.testing.assert_allclose(out.pose.t, truth.t, atol=1.0)  # symmetries about the centre keep it
     assert out.score == hyp.score and out.detection is hyp.detection
-    assert resolver.stats["changed"] == 1
+    assert verifier.stats["changed"] == 1
 
 
 def test_correct_pose_is_kept():
     model = can_model()
     truth = base_pose(Z_MM)
     frame, mask = render_scene(model, truth)
-    resolver = get_plugin("verifier", "featurepoint")
-    (out,) = resolver.resolve(frame, [hypothesis(model, truth, mask)], {model.obj_id: model})
+    verifier = get_plugin("verifier", "featurepoint")
+    (out,) = verifier.verify(frame, [hypothesis(model, truth, mask)], {model.obj_id: model})
     np.testing.assert_allclose(out.pose.matrix, truth.matrix, atol=1e-9)
-    assert resolver.stats["kept"] == 1
+    assert verifier.stats["kept"] == 1
 
 
 def _asymmetric_mesh() -> Mesh:
@@ -84,11 +84,11 @@ def test_object_without_symmetries_is_untouched(declared):
     truth = base_pose(Z_MM)
     frame, mask = render_scene(model, truth)
     wrong = Pose.from_matrix(truth.matrix @ about_z(90.0))  # texture would say otherwise: it must not be asked
-    resolver = get_plugin("verifier", "featurepoint")
+    verifier = get_plugin("verifier", "featurepoint")
     hyp = hypothesis(model, wrong, mask)
-    (out,) = resolver.resolve(frame, [hyp], {model.obj_id: model})
+    (out,) = verifier.verify(frame, [hyp], {model.obj_id: model})
     assert out is hyp
-    assert resolver.stats["no symmetry"] == 1
+    assert verifier.stats["no symmetry"] == 1
 
 
 @pytest.mark.parametrize("colour", [None, (170, 120, 60)])
@@ -97,22 +97,22 @@ def test_textureless_symmetric_object_keeps_its_input_pose(colour):
     model = can_model(mesh=cylinder(colour=colour))
     wrong = base_pose(Z_MM)
     frame, mask = render_scene(model, Pose.from_matrix(wrong.matrix @ about_z(97.0)))
-    resolver = get_plugin("verifier", "featurepoint")
+    verifier = get_plugin("verifier", "featurepoint")
     hyp = hypothesis(model, wrong, mask)
-    (out,) = resolver.resolve(frame, [hyp], {model.obj_id: model})
+    (out,) = verifier.verify(frame, [hyp], {model.obj_id: model})
     np.testing.assert_allclose(out.pose.matrix, wrong.matrix, atol=1e-12)
     expected = "no texture" if colour is None else ("too few keypoints", "kept")
-    assert any(resolver.stats[k] == 1 for k in np.atleast_1d(expected))
+    assert any(verifier.stats[k] == 1 for k in np.atleast_1d(expected))
 
 
 def test_symmetries_are_found_from_the_mesh_when_not_declared():
-    model = can_model(geometric=False)  # geometric_symmetries None: the resolver finds them
-    resolver = get_plugin("verifier", "featurepoint")
-    prep = resolver._prep(model)
+    model = can_model(geometric=False)  # geometric_symmetries None: the verifier finds them
+    verifier = get_plugin("verifier", "featurepoint")
+    prep = verifier._prep(model)
     assert prep.candidates is not None
     # continuous about z every 5 degrees, times the flip: 72 x 2 proper rotations
     assert len(prep.candidates.transforms) == 144
-    assert resolver._prep(model) is prep  # per-object work is cached
+    assert verifier._prep(model) is prep  # per-object work is cached
 
 
 def test_several_hypotheses_one_output_each_in_order():
@@ -121,7 +121,7 @@ def test_several_hypotheses_one_output_each_in_order():
     wrong = base_pose(Z_MM)
     frame, mask = render_scene(model, Pose.from_matrix(wrong.matrix @ about_z(140.0)))
     hyps = [hypothesis(model, wrong, mask), hypothesis(box, wrong, mask, 0.3)]
-    out = get_plugin("verifier", "featurepoint").resolve(frame, hyps, {1: model})  # no model 2: passes
+    out = get_plugin("verifier", "featurepoint").verify(frame, hyps, {1: model})  # no model 2: passes
     assert [h.obj_id for h in out] == [1, 2] and out[1] is hyps[1]
     assert rotation_error_deg(out[0].pose.R, (wrong.matrix @ about_z(140.0))[:3, :3]) <= CAN_STEP_DEG + 0.5
 
@@ -132,11 +132,11 @@ def test_only_the_best_hypotheses_of_an_object_are_resolved():
     truth = Pose.from_matrix(wrong.matrix @ about_z(140.0))
     frame, mask = render_scene(model, truth)
     hyps = [hypothesis(model, wrong, mask, 0.2), hypothesis(model, wrong, mask, 0.9)]
-    resolver = get_plugin("verifier", "featurepoint", max_per_object=1)
-    low, high = resolver.resolve(frame, hyps, {1: model})
+    verifier = get_plugin("verifier", "featurepoint", max_per_object=1)
+    low, high = verifier.verify(frame, hyps, {1: model})
     assert low is hyps[0]  # below the best of its object: passed as it came
     assert rotation_error_deg(high.pose.R, truth.R) <= CAN_STEP_DEG + 0.5
-    assert resolver.stats["below the best of its object"] == 1 and resolver.stats["changed"] == 1
+    assert verifier.stats["below the best of its object"] == 1 and verifier.stats["changed"] == 1
 
 
 @pytest.mark.parametrize(("key", "value"), [("detector", "surf"), ("matching", "nearest"), ("ratio", 1.5),
@@ -144,7 +144,7 @@ def test_only_the_best_hypotheses_of_an_object_are_resolved():
                                             ("max_per_object", -1)])
 def test_bad_parameters_name_the_parameter(key, value):
     with pytest.raises(PluginError, match=key if key != "detector" else "surf"):
-        FeaturePointResolver(**{key: value})
+        FeaturePointVerifier(**{key: value})
 
 
 def test_registered_and_selectable_in_the_registry(tmp_path):
@@ -155,8 +155,8 @@ def test_registered_and_selectable_in_the_registry(tmp_path):
                     '[datasets.ycbv.params.verifier]\ndetector = "orb"\n')
     combo = Registry.load(path).combination_for("ycbv")
     assert combo.verifier == "featurepoint" and combo.params_for("verifier") == {"detector": "orb"}
-    resolver = get_plugin("verifier", combo.verifier, **combo.params_for("verifier"))
-    assert isinstance(resolver, FeaturePointResolver) and resolver.params["detector"] == "orb"
+    verifier = get_plugin("verifier", combo.verifier, **combo.params_for("verifier"))
+    assert isinstance(verifier, FeaturePointVerifier) and verifier.params["detector"] == "orb"
     path.write_text(path.read_text() + "no_such_parameter = 1\n")
     with pytest.raises(RegistryError):
         Registry.load(path)
@@ -169,20 +169,20 @@ def test_symmetries_the_texture_keeps_are_not_resolved():
                         geometric_symmetries=plain.geometric_symmetries)
     wrong = base_pose(Z_MM)
     frame, mask = render_scene(model, Pose.from_matrix(wrong.matrix @ about_z(97.0)))
-    resolver = get_plugin("verifier", "featurepoint")
+    verifier = get_plugin("verifier", "featurepoint")
     hyp = hypothesis(model, wrong, mask)
-    assert resolver.resolve(frame, [hyp], {1: model})[0] is hyp
-    assert resolver.stats["texture keeps the symmetries"] == 1
+    assert verifier.verify(frame, [hyp], {1: model})[0] is hyp
+    assert verifier.stats["texture keeps the symmetries"] == 1
 
 
 def test_akaze_is_used_where_opencv_has_it():
     import cv2
 
     if hasattr(cv2, "AKAZE_create"):
-        assert FeaturePointResolver(detector="akaze").params["detector"] == "akaze"
+        assert FeaturePointVerifier(detector="akaze").params["detector"] == "akaze"
     else:  # OpenCV 5 moved AKAZE to the contrib modules: the error says which detectors there are
         with pytest.raises(PluginError, match="not in this OpenCV build.*sift, orb"):
-            FeaturePointResolver(detector="akaze")
+            FeaturePointVerifier(detector="akaze")
 
 
 def test_threads_resolve_like_one_thread():
@@ -192,10 +192,10 @@ def test_threads_resolve_like_one_thread():
     truths = [Pose.from_matrix(wrong.matrix @ about_z(a)) for a in (97.0, 212.0)]
     frame, mask = render_scene(model, truths[0])
     hyps = [hypothesis(model, wrong, mask), hypothesis(model, Pose.from_matrix(wrong.matrix @ about_z(40.0)), mask)]
-    one = get_plugin("verifier", "featurepoint", threads=1).resolve(frame, hyps, {model.obj_id: model})
-    two_resolver = get_plugin("verifier", "featurepoint", threads=2)
-    two = two_resolver.resolve(frame, hyps, {model.obj_id: model})
+    one = get_plugin("verifier", "featurepoint", threads=1).verify(frame, hyps, {model.obj_id: model})
+    two_verifier = get_plugin("verifier", "featurepoint", threads=2)
+    two = two_verifier.verify(frame, hyps, {model.obj_id: model})
     assert len(one) == len(two) == 2
     for a, b in zip(one, two):
         np.testing.assert_allclose(a.pose.matrix, b.pose.matrix, atol=1e-9)
-    assert sum(two_resolver.stats.values()) == 2
+    assert sum(two_verifier.stats.values()) == 2

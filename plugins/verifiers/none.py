@@ -3,16 +3,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
-from posekit.interfaces import SymmetryResolver
+from posekit.interfaces import Verifier
 from posekit.types import Frame, ObjectModel, PoseHypothesis
 
 
-class PassThrough(SymmetryResolver):
-    """Returns its input: the configuration without a symmetry resolver."""
+class NoVerifier(Verifier):
+    """Returns its input: the configuration without a verifier."""
 
     name = "none"
 
-    def resolve(
+    def verify(
         self,
         frame: Frame,
         hypotheses: Sequence[PoseHypothesis],
