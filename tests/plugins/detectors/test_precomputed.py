@@ -94,7 +94,19 @@ def test_errors_name_file_and_entry(tmp_path, scene):
     bad.write_text(json.dumps([{"scene_id": 0, "image_id": 0, "category_id": 1, "score": 0.5}]))
     with pytest.raises(DatasetError, match=r"bad.json: entry 0: missing key 'segmentation'"):
         PrecomputedDetector(path=str(bad)).detect(frame)
+
+
+
+def test_a_detection_of_the_wrong_size_is_dropped_and_named(tmp_path, scene):
+    frame, mask = scene
     small = tmp_path / "small.json"
-    write_detections(small, {frame.key: [Detection.from_mask(1, 0.5, np.ones((4, 5), bool))]})
-    with pytest.raises(DatasetError, match=r"small.json: entry 0: mask is 5x4"):
-        PrecomputedDetector(path=str(small)).detect(frame)
+    good = Detection.from_mask(1, 0.7, mask)
+    write_detections(small, {frame.key: [Detection.from_mask(1, 0.5, np.ones((4, 5), bool)), good]})
+    det = PrecomputedDetector(path=str(small))
+    kept = det.detect(frame)
+    assert [d.score for d in kept] == [0.7]
+    assert np.array_equal(kept[0].mask, mask)
+    assert len(det.dropped) == 1
+    reason, message = det.dropped[0]
+    assert reason == "mask of wrong size"
+    assert "small.json: entry 0" in message and "mask is 5x4" in message and "320x240" in message
