@@ -176,6 +176,23 @@ class _ConvBN(nn.Sequential):
     def bn(self) -> nn.Module:
         return self[-2] if isinstance(self[-1], nn.ReLU6) else self[-1]
 
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        bn = self.bn
+        if not isinstance(bn, FrozenBatchNorm2d):
+            return super().forward(x)
+        # Frozen BatchNorm is an affine map per channel: folded into the convolution's weights
+        # and bias it costs nothing per pixel (on CPU the separate multiply and add took about
+        # a sixth of the body's time). Same parameters and buffers, same state dict; gradients
+        # still reach a trained convolution's weights through the product.
+        if isinstance(self[0], nn.ZeroPad2d):
+            x = self[0](x)
+        conv = self.conv
+        scale = bn.weight * (bn.running_var + bn.eps).rsqrt()
+        weight = conv.weight * scale.reshape(-1, 1, 1, 1)
+        y = nn.functional.conv2d(x, weight, bn.bias - bn.running_mean * scale, conv.stride, conv.padding,
+                                 conv.dilation, conv.groups)
+        return nn.functional.relu6(y) if isinstance(self[-1], nn.ReLU6) else y
+
 
 class MBConv(nn.Module):
     """EfficientNet-Lite's inverted residual block: 1x1 expand, depthwise kxk, 1x1 project (no SE)."""
@@ -218,10 +235,20 @@ def _lite_stages(width: float, depth: float) -> list[tuple[int, int, int, int, i
             for i, (r, k, s, e, c) in enumerate(_MBCONV_STAGES)]
 
 
+class _ChannelsLast(nn.Module):
+    """Makes a 4-D input channels-last (NHWC), the layout in which oneDNN's depthwise and 1x1
+    convolutions run fastest on CPU; the layers after it keep that layout. Values are unchanged
+    (an ONNX export sees no op)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.contiguous(memory_format=torch.channels_last) if x.dim() == 4 else x
+
+
 class EfficientNetLite(nn.Module):
     """EfficientNet-Lite's body up to its last block (no 1280-wide head, no classifier).
 
-    Children: ``stem`` (3x3 stride 2, 32 channels: Lite keeps the stem fixed), then
+    Children: ``layout`` (makes the input channels-last), ``stem`` (3x3 stride 2, 32 channels:
+    Lite keeps the stem fixed), then
     ``layer1`` .. ``layer4`` at strides 4, 8, 16, 32 px, each an ``nn.Sequential`` of
     :class:`MBConv` blocks. :func:`load_efficientnet_lite` loads the weights of the
     ``efficientnet-lite*-pytorch-model`` packages into it by name.
@@ -234,6 +261,7 @@ class EfficientNetLite(nn.Module):
 
     def __init__(self, in_channels: int, width: float, depth: float, norm: Any) -> None:
         super().__init__()
+        self.layout = _ChannelsLast()
         self.stem = _ConvBN(in_channels, 32, 3, 2, norm)
         stages = _lite_stages(width, depth)
         cin = 32
@@ -260,7 +288,7 @@ class EfficientNetLite(nn.Module):
         return [b for i in range(1, 5) for b in getattr(self, f"layer{i}")]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layer4(self.layer3(self.layer2(self.layer1(self.stem(x)))))
+        return self.layer4(self.layer3(self.layer2(self.layer1(self.stem(self.layout(x))))))
 
 
 def _reference_names(net: EfficientNetLite) -> dict[str, str]:

@@ -37,6 +37,8 @@ class TrainConfig:
         val_fraction: fraction of the images (and of train_pbr images) held out for validation.
         max_objects: most objects pasted per image (the paper: 20).
         pbr_images: most train_pbr images mixed in by ``cutpaste+pbr`` (0: all; BOP ships 50,000).
+        pbr_share: with ``cutpaste+pbr``, the least share of the training samples of an epoch that are
+            train_pbr images: fewer images than that are repeated, each repeat randomised anew (0: each once).
         epochs: most epochs; early stopping may end sooner.
         patience: epochs without a better validation mAP@0.5 before stopping.
         batch_size: images per SGD step.
@@ -81,6 +83,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     max_objects: int = 20
     pbr_images: int = 10000
+    pbr_share: float = 0.0
     epochs: int = 24
     patience: int = 5
     batch_size: int = 4
@@ -150,6 +153,7 @@ class TrainConfig:
                      "jpeg"):
             check(f"aug_{name}", 0.0 <= getattr(self, f"aug_{name}") <= 1.0, "a probability")
         check("scene_fraction", 0.0 <= self.scene_fraction <= 1.0, "a fraction in [0, 1]")
+        check("pbr_share", 0.0 <= self.pbr_share < 1.0, "a fraction in [0, 1)")
 
     @classmethod
     def preset(cls, setting: str, detector: str, trainset: str = "cutpaste", device: str = "cpu",

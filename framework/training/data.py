@@ -9,6 +9,7 @@ variation) with probability ``aug_prob``; validation items never do.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -169,6 +170,22 @@ def _camera(dataset):
     raise TrainingError(f"{dataset.root}: no camera (camera.json or any split) to render crops with")
 
 
+def _pbr_repeats(keys: Sequence[tuple[int, int]], n_cutpaste: int, share: float) -> list[Item]:
+    """train_pbr training items: each key once, then repeats ``(scene, im, k)`` until they make ``share``.
+
+    A quick dataset has a few dozen train_pbr images against hundreds of cut-and-paste ones;
+    repeating them (each repeat with its own randomisation) gives them the weight ``share``.
+    """
+    items: list[Item] = [("pbr", k) for k in keys]
+    if not keys or share <= 0:
+        return items
+    want = math.ceil(share * n_cutpaste / (1.0 - share))
+    for j in range(max(want - len(keys), 0)):
+        sid, im = keys[j % len(keys)]
+        items.append(("pbr", (sid, im, 1 + j // len(keys))))
+    return items
+
+
 @dataclass
 class _Split:
     train: list[Item]
@@ -211,7 +228,7 @@ class TrainingData:
                 order = order[: config.pbr_images]
             n_pbr_val = max(1, int(round(len(order) * config.val_fraction)))
             split.val += [("pbr", keys[i]) for i in order[:n_pbr_val]]
-            split.train += [("pbr", keys[i]) for i in order[n_pbr_val:]]
+            split.train += _pbr_repeats([keys[i] for i in order[n_pbr_val:]], n_train, config.pbr_share)
         self.train_items, self.val_items = split.train, split.val
         self._pbr_cache: dict[tuple[int, int], Sample] = {}
         self._pbr_cache_bytes = 0
@@ -220,7 +237,7 @@ class TrainingData:
         kind, key = item
         if kind == "cutpaste":
             return self.generator(int(key))
-        key = tuple(key)
+        key = tuple(key)[:2]  # a repeat (scene, im, k) is the same image
         if key in self._pbr_cache:
             return self._pbr_cache[key]
         sample = load_pbr_sample(self.pbr, key, self.size)
@@ -234,7 +251,8 @@ class TrainingData:
         """The item's sample with this epoch's domain randomisation and online augmentation."""
         kind, key = item
         salt = (1 << 40) + key[0] * 1_000_003 + key[1] if kind == "pbr" else int(key)
-        rng = np.random.default_rng([self.config.seed, 7919, epoch, salt])
+        repeat = [key[2]] if kind == "pbr" and len(key) > 2 else []
+        rng = np.random.default_rng([self.config.seed, 7919, epoch, salt, *repeat])
         if self.randomiser is None:
             sample = self.sample(item)
         elif kind == "cutpaste":

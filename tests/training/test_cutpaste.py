@@ -221,3 +221,17 @@ def test_shaded_crops_keep_the_objects_silhouette(tiny_root):
     for a, b in zip(flat, lit):
         np.testing.assert_array_equal(a.mask, b.mask)
         assert not np.array_equal(a.rgb, b.rgb)
+
+
+def test_pbr_repeats_give_train_pbr_its_share():
+    from posekit.training.data import _pbr_repeats
+
+    keys = [(0, 0), (0, 1), (1, 0)]
+    assert _pbr_repeats(keys, 100, 0.0) == [("pbr", k) for k in keys]
+    items = _pbr_repeats(keys, 90, 0.25)  # 90 cut-and-paste: 30 pbr make a quarter of 120
+    assert len(items) == 30
+    assert items[:3] == [("pbr", k) for k in keys]
+    assert items[3:6] == [("pbr", (0, 0, 1)), ("pbr", (0, 1, 1)), ("pbr", (1, 0, 1))]
+    assert items[-1] == ("pbr", (1, 0, 9))
+    assert len(set(items)) == 30  # each repeat is its own item (its own randomisation)
+    assert _pbr_repeats([], 90, 0.5) == []
