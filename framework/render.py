@@ -234,9 +234,14 @@ class ModelRaycaster:
 
     def warm(self, key: Hashable) -> None:
         """Build ``key``'s acceleration structure now (and import open3d), not at the first render."""
-        self._scene(key)
+        self.scene(key)
 
-    def _scene(self, key: Hashable):
+    def scene(self, key: Hashable):
+        """The open3d ``RaycastingScene`` of ``key``'s mesh in its own frame (mm), built once and kept.
+
+        Cast rays moved into the object's frame (origin ``-R^T t``, direction
+        ``R^T d``) to render the model at pose (R, t).
+        """
         if key not in self._scenes:
             o3d = open3d()
             mesh = self._meshes[key]
@@ -259,7 +264,7 @@ class ModelRaycaster:
         R = np.asarray(pose.R, np.float64)
         rays[..., :3] = (-(R.T @ pose.t)).astype(np.float32)
         rays[..., 3:] = rays[..., 3:] @ R.astype(np.float32)  # rows d -> R^T d
-        t_hit = self._scene(key).cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))["t_hit"].numpy()
+        t_hit = self.scene(key).cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))["t_hit"].numpy()
         self.renders += 1
         return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
 
@@ -281,7 +286,7 @@ class ModelRaycaster:
         if not parts:
             return []
         flat = np.concatenate([r.reshape(-1, 6) for r in parts])
-        t_hit = self._scene(key).cast_rays(o3d.core.Tensor(flat))["t_hit"].numpy()
+        t_hit = self.scene(key).cast_rays(o3d.core.Tensor(flat))["t_hit"].numpy()
         self.renders += len(parts)
         t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
         out, at = [], 0

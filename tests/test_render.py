@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from posekit.render import Light, Renderer, render_depth
+from posekit.render import Light, Renderer, projected_window, render_depth
 from posekit.testing import box_model, box_scene_frame
 from posekit.types import CameraIntrinsics, Mesh, Pose
 
@@ -101,7 +101,7 @@ def test_roi_matches_full_render():
 
 
 def test_model_raycaster_matches_renderer():
-    from posekit.render import ModelRaycaster, projected_window
+    from posekit.render import ModelRaycaster
 
     mesh = box_model(1).mesh
     pose = Pose(rot([0.3, 1, 0.2], 50), np.array([12.0, -8.0, 450.0]))
@@ -113,3 +113,15 @@ def test_model_raycaster_matches_renderer():
     assert np.abs(crop - full[y0:y1, x0:x1]).max() < 1e-3
     assert (full[:y0] == 0).all() and (full[y1:] == 0).all()  # nothing outside the window
     assert np.abs(rc.depth(1, pose, CAM) - full).max() < 1e-3
+
+
+def test_projected_window_bounds_the_render():
+    mesh = box_model(1).mesh
+    pose = Pose(rot([1, 2, 3], 40), np.array([30.0, -20.0, 450.0]))
+    depth = render_depth(mesh, pose, CAM)
+    x0, y0, x1, y1 = projected_window(mesh.vertices, pose, CAM)
+    ys, xs = np.nonzero(depth)
+    assert x0 <= xs.min() and xs.max() < x1 and y0 <= ys.min() and ys.max() < y1
+    assert (x1 - x0) <= np.ptp(xs) + 3 and (y1 - y0) <= np.ptp(ys) + 3  # tight
+    assert projected_window(mesh.vertices, Pose(np.eye(3), np.array([0.0, 0.0, -500.0])), CAM) is None
+    assert projected_window(mesh.vertices, Pose(np.eye(3), np.array([5000.0, 0.0, 500.0])), CAM) is None

@@ -1,9 +1,9 @@
 """Batched colour renders of one textured model at many poses (open3d ray casting, CPU).
 
-The rays move into the object's frame instead of the mesh into the camera's
-(as :class:`posekit.render.ModelRaycaster` does), so one acceleration
-structure per mesh serves every pose, and the rays of all K poses go through
-a single ``cast_rays`` call. Colour comes from the texture (through per-vertex
+The rays move into the object's frame instead of the mesh into the camera's,
+in the scene :class:`posekit.render.ModelRaycaster` builds once per mesh, so
+one acceleration structure serves every pose, and the rays of all K poses go
+through a single ``cast_rays`` call. Colour comes from the texture (through per-vertex
 uvs) or the vertex colours, shaded by a light at the camera plus ambient.
 """
 from __future__ import annotations
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from posekit._open3d import open3d
+from posekit.render import ModelRaycaster
 from posekit.types import Mesh
 
 __all__ = ["TexturedRaycaster", "BatchRender", "pixel_grid"]
@@ -60,11 +61,8 @@ class TexturedRaycaster:
     """
 
     def __init__(self, mesh: Mesh, ambient: float = 0.45) -> None:
-        o3d = open3d()
-        self._o3d = o3d
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
-                                  o3d.core.Tensor(np.ascontiguousarray(mesh.faces, np.uint32)))
+        self._o3d = open3d()
+        self._scene = ModelRaycaster({0: mesh}).scene(0)
         self._faces = np.asarray(mesh.faces, np.int64)
         self._uv = None if mesh.uv is None else np.asarray(mesh.uv, np.float32)
         self._texture = None if mesh.texture is None else np.asarray(mesh.texture, np.float32)

@@ -8,8 +8,7 @@ import numpy as np
 
 from posekit.datasets import BopDataset, Target
 from posekit.datasets.writer import BopWriter, GtWrite
-from posekit.metrics.vsd import model_window
-from posekit.render import Renderer
+from posekit.render import Renderer, projected_window
 from posekit.types import CameraIntrinsics, Mesh, Pose
 
 CAM = CameraIntrinsics(572.4, 573.6, 325.3, 242.0, 640, 480)
@@ -47,7 +46,7 @@ def build_dataset(
             out = ren.render(camera, items, colour=True)
             gts = []
             for i, (obj_id, pose) in enumerate(objs):
-                window = model_window(meshes[obj_id].vertices.astype(np.float64), pose, camera)
+                window = projected_window(meshes[obj_id].vertices, pose, camera)
                 alone = ren.render(camera, [(obj_id, pose)], colour=False, roi=window).depth > 0 if window \
                     else np.zeros((camera.height, camera.width), bool)
                 gts.append(GtWrite(obj_id, pose, alone, out.instance == i))

@@ -7,7 +7,7 @@ from posekit.errors import DatasetError
 from posekit.metrics import core_average, evaluate, greedy_match, time_per_image
 from posekit.metrics.pose_errors import distance_factor, vsd_errors
 from posekit.metrics.recall import RecallCounter
-from posekit.metrics.vsd import VsdRenderer, model_window, vsd_delta
+from posekit.metrics.vsd import VsdRenderer, vsd_delta
 from posekit.render import render_depth
 from posekit.results import ResultRow, write_results
 from posekit.testing import box_model
@@ -146,17 +146,6 @@ def test_vsd_of_occluded_gt_is_zero(tmp_path):
     # Moved 20 mm right, into the hidden part, then no longer matches the visible surface.
     moved = vr.errors(2, P(np.eye(3), (45, 0, 600)), ("m",), occluded, ("g",), 15.0, taus)
     assert (moved > 0.2).all()
-
-
-def test_model_window_bounds_the_render():
-    pose = P(rot([1, 2, 3], 40), (30, -20, 450))
-    depth = render_depth(BOX1.mesh, pose, CAM)
-    x0, y0, x1, y1 = model_window(BOX1.mesh.vertices.astype(float), pose, CAM)
-    ys, xs = np.nonzero(depth)
-    assert x0 <= xs.min() and xs.max() < x1 and y0 <= ys.min() and ys.max() < y1
-    assert (x1 - x0) <= np.ptp(xs) + 3 and (y1 - y0) <= np.ptp(ys) + 3  # tight
-    assert model_window(BOX1.mesh.vertices.astype(float), P(np.eye(3), (0, 0, -500)), CAM) is None
-    assert model_window(BOX1.mesh.vertices.astype(float), P(np.eye(3), (5000, 0, 500)), CAM) is None
 
 
 def test_greedy_match_by_hand():
