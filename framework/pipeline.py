@@ -191,19 +191,12 @@ class Pipeline:
         out = {"detector": self.detector, "pose": self.pose, "verifier": self.verifier}
         return {k: v for k, v in out.items() if v is not None}
 
-    def process(self, frame: Frame, models: dict) -> tuple[list[PoseHypothesis], dict[str, float]]:
-        """Run the stages on one frame; returns hypotheses and per-stage seconds.
-
-        A stage that raises is re-raised as ``StageError`` naming the stage.
-        Detections of objects not in ``models`` (and invalid ones) are left out.
-        """
-        hyps, times, _ = self.run_image(frame, models)
-        return hyps, times
-
     def run_image(
         self, frame: Frame, models: dict, known: Collection[int] | None = None
     ) -> tuple[list[PoseHypothesis], dict[str, float], list[tuple[str, str]]]:
-        """:meth:`process` that also says which detections it dropped and why.
+        """Run the stages on one frame: hypotheses, per-stage seconds, the detections it dropped and why.
+
+        A stage that raises is re-raised as ``StageError`` naming the stage.
 
         Args:
             frame: the image.

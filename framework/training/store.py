@@ -96,10 +96,6 @@ class StoreEntry:
     def onnx_path(self) -> Path:
         return self.path / ONNX_FILE
 
-    @property
-    def weights_path(self) -> Path:
-        return self.path / WEIGHTS_FILE
-
 
 class ModelStore:
     """Trained detectors under one folder (see the module docstring for the layout)."""
