@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from posekit.fileio import atomic_write
 from posekit.types import Mesh, ObjectModel
 
 from .features import alpha_bin, dense_pair_geometry, feature_key, planar
@@ -191,10 +192,7 @@ class PPFModel:
                 path.unlink(missing_ok=True)
         data = cls._build_tensors(model, params)
         if use_cache:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{os.getpid()}")
-            torch.save(data, tmp)
-            os.replace(tmp, path)
+            atomic_write(path, lambda fh: torch.save(data, fh), binary=True)
         return cls._from_dict(model, params, {k: v.to(device) for k, v in data.items()})
 
     @staticmethod
