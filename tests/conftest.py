@@ -41,6 +41,15 @@ def plugin_site(tmp_path, monkeypatch):
     manager.reset()
 
 
+@pytest.fixture
+def fakes(plugin_site):
+    """``plugin_site`` with the fake ``faulty`` detector and ``counting`` pose estimator installed (tests._helpers)."""
+    from tests._helpers import install_fakes
+
+    install_fakes(plugin_site)
+    return plugin_site
+
+
 @pytest.fixture(scope="session")
 def tiny_lmo(tmp_path_factory):
     """A tiny lmo-like dataset (320x240; train_pbr 1x2, val 1x2, test 1x3 images), made once per session."""

@@ -1,6 +1,6 @@
 """Issue 15: no silent wrong results, honest exit codes, one-line errors; each case through the CLI.
 
-Runs use the fast fake plugins of :mod:`tests.test_robustness` (``faulty`` detector,
+Runs use the fast fake plugins of :mod:`tests._helpers` (``faulty`` detector,
 ``counting`` pose estimator) unless a case is about a real plugin's parameters;
 those are checked before any work, so they never run PPF voting here.
 """
@@ -27,7 +27,7 @@ from posekit.journal import ResultsJournal
 from posekit.pipeline import Pipeline
 from posekit.results import ResultRow, read_results, write_results
 
-from tests.test_robustness import empty_registry, expected_rows, got_rows, install_fakes
+from tests._helpers import empty_registry, expected_rows, got_rows, install_fakes
 
 FAKES = ["--detector", "faulty", "--pose", "counting"]
 

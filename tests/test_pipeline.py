@@ -16,7 +16,7 @@ from posekit.registry import Combination
 from posekit.results import read_results
 from posekit.runner import run_split
 
-from tests.test_robustness import empty_registry
+from tests._helpers import empty_registry
 
 ORACLE = Combination("oracle", "ppf-masked", "none")
 

@@ -10,20 +10,7 @@ from posekit.executors import ExecutorError, ProcessExecutor, make_executor
 from posekit.pipeline import Pipeline
 from posekit.runner import run_split
 
-from tests.test_ray import (
-    PPF,
-    check_state_shipped_to_two_workers,
-    counting,
-    log_lines,
-    same_rows,
-)
-from tests.test_robustness import expected_rows, got_rows, install_fakes
-
-
-@pytest.fixture
-def fakes(plugin_site):
-    install_fakes(plugin_site)
-    return plugin_site
+from tests._helpers import PPF, check_state_shipped_to_two_workers, counting, expected_rows, got_rows, log_lines, same_rows
 
 
 @pytest.mark.slow

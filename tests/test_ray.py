@@ -11,27 +11,26 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 from posekit.datasets import BopDataset
 from posekit.executors import ExecutorError, LocalExecutor, RayExecutor, make_executor
 from posekit.pipeline import Pipeline
-from posekit.registry import Combination
-from posekit.results import read_results
 from posekit.runner import run_split
 
-from tests.test_robustness import (
+from tests._helpers import (
+    PPF,
+    check_state_shipped_to_two_workers,
+    counting,
     empty_registry,
     expected_rows,
-    fake_combo,
     got_rows,
-    install_fakes,
+    log_lines,
+    same_rows,
 )
 
 ray = pytest.importorskip("ray")
 
-PPF = Combination("oracle", "ppf-masked", "none", params={"pose": {"ref_stride": 8, "icp_iterations": 6}})
 
 
 # These two run first, before this module's Ray starts: they need no Ray in this process.
@@ -72,31 +71,6 @@ def ray_cluster():
     ray.shutdown()
 
 
-@pytest.fixture
-def fakes(plugin_site):
-    install_fakes(plugin_site)
-    return plugin_site
-
-
-def counting(log, **pose) -> Combination:
-    combo = fake_combo()
-    return Combination(combo.detector, combo.pose, params={**combo.params, "pose": {"log": str(log), **pose}})
-
-
-def log_lines(path, word):
-    return [line.split() for line in path.read_text().splitlines() if line.startswith(word)]
-
-
-def same_rows(a, b):
-    """Rows equal but for time; poses to 1e-9 (the PPF stage is not bit-reproducible run to run)."""
-    ra, rb = read_results(a), read_results(b)
-    assert [(r.scene_id, r.im_id, r.obj_id) for r in ra] == [(r.scene_id, r.im_id, r.obj_id) for r in rb]
-    for x, y in zip(ra, rb):
-        assert x.score == pytest.approx(y.score, abs=1e-9)
-        assert np.allclose(x.R, y.R, atol=1e-9) and np.allclose(x.t, y.t, atol=1e-6)
-    return len(ra)
-
-
 @pytest.mark.slow
 def test_ray_gives_the_local_file_with_ppf_tables_shipped(ray_cluster, tiny_lmo, tmp_path):
     ds = BopDataset(tiny_lmo)
@@ -108,25 +82,6 @@ def test_ray_gives_the_local_file_with_ppf_tables_shipped(ray_cluster, tiny_lmo,
     assert summary.executor == "ray" and summary.n_images == 3 and not summary.skipped and summary.retried == 0
     assert sorted(k for k, _ in done) == ds.split("test").target_keys()  # on_image once per image, with hypotheses
     assert sum(n for _, n in done) == summary.n_rows
-
-
-def check_state_shipped_to_two_workers(root, executor, tmp_path):
-    """Run the counting fakes with ``executor`` (2 workers); check state was built on the driver only.
-
-    Returns the split and the logged estimates (scene, im, obj, pid) for further checks.
-    """
-    ds = BopDataset(root)
-    split = ds.split("test")
-    log = tmp_path / "calls.log"
-    summary = run_split(ds, "test", Pipeline(counting(log)), tmp_path / "out.csv", progress=False,
-                        executor=executor)
-    assert got_rows(tmp_path / "out.csv") == expected_rows(split, split.target_keys())
-    built, setups, estimates = (log_lines(log, w) for w in ("built", "setup", "estimate"))
-    assert len(built) == 1 and built[0][1] == str(os.getpid())  # built on the driver only, then shipped
-    assert len(setups) == 3 and len({s[1] for s in setups}) == 3  # driver + 2 workers, each its own process
-    assert {e[3] for e in estimates} <= {s[1] for s in setups} - {str(os.getpid())}
-    assert summary.n_images == 3
-    return split, estimates
 
 
 def test_state_is_built_once_and_every_image_done_once(ray_cluster, fakes, tiny_lmo, tmp_path):
