@@ -67,6 +67,19 @@ def render_scene(objects, camera=CAM, noise_sigma: float = 0.0, seed: int = 0):
     return frame, out.instance
 
 
+#: Two poses of the power drill, 65 and 78 cm away, turned about different axes.
+DRILL_POSES = [
+    Pose(rot([1, 0.3, 0.2], 40), np.array([20.0, -15.0, 650.0])),
+    Pose(rot([0.2, 1, -0.5], 130), np.array([-30.0, 10.0, 780.0])),
+]
+
+
+def table_scene(mesh, pose, diameter, extra=(), noise=0.0, seed=0):
+    """:func:`render_scene` of ``mesh`` at ``pose`` on a plate just behind it (and ``extra`` objects)."""
+    table = Pose(np.eye(3), np.array([0.0, 0.0, pose.t[2] + 0.6 * diameter + 5.0]))
+    return render_scene([(mesh, pose), (plate(), table), *extra], noise_sigma=noise, seed=seed)
+
+
 @pytest.fixture(autouse=True)
 def _ppf_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path_factory.getbasetemp() / "ppf-cache"))

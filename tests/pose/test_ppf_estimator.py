@@ -6,12 +6,17 @@ from posekit.datasets import symmetry_transforms
 from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked
 from posekit.testing import PoseEstimatorContract
 from posekit.types import Detection, Pose
-from tests.pose.conftest import CAM, cylinder_mesh, object_model, plate, render_scene, rot, ycb_mesh
-
-DRILL_POSES = [
-    Pose(rot([1, 0.3, 0.2], 40), np.array([20.0, -15.0, 650.0])),
-    Pose(rot([0.2, 1, -0.5], 130), np.array([-30.0, 10.0, 780.0])),
-]
+from tests.pose.conftest import (
+    CAM,
+    DRILL_POSES,
+    cylinder_mesh,
+    object_model,
+    plate,
+    render_scene,
+    rot,
+    table_scene,
+    ycb_mesh,
+)
 
 
 def mssd(est: Pose, gt: Pose, vertices, syms) -> float:
@@ -23,11 +28,6 @@ def mssd(est: Pose, gt: Pose, vertices, syms) -> float:
         pg = gt.apply(v @ S[:3, :3].T + S[:3, 3])
         best = min(best, np.linalg.norm(pe - pg, axis=1).max())
     return best
-
-
-def table_scene(mesh, pose, diameter, extra=(), noise=0.0, seed=0):
-    table = Pose(np.eye(3), np.array([0.0, 0.0, pose.t[2] + 0.6 * diameter + 5.0]))
-    return render_scene([(mesh, pose), (plate(), table), *extra], noise_sigma=noise, seed=seed)
 
 
 @pytest.mark.parametrize("pose", DRILL_POSES)

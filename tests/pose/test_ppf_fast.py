@@ -21,7 +21,7 @@ from posekit.plugins.pose.ppf.scene import dominant_plane
 from posekit.plugins.pose.ppf.voting import radius_pairs, vote_accumulator, voting_radius
 from posekit.render import ModelRaycaster
 from posekit.types import Detection, Pose
-from tests.pose.conftest import CAM, object_model, rot, ycb_mesh
+from tests.pose.conftest import CAM, DRILL_POSES, object_model, rot, table_scene, ycb_mesh
 
 
 def _cloud(n=400, seed=0):
@@ -299,8 +299,6 @@ def test_voxel_downsample_keeps_the_two_faces_of_a_thin_wall():
 
 @pytest.mark.parametrize("cls", [PPFMasked, PPFFull])
 def test_threads_give_the_same_hypotheses(cls):
-    from tests.pose.test_ppf_estimator import DRILL_POSES, table_scene
-
     mesh = ycb_mesh()
     models = {1: object_model(1, mesh), 2: object_model(2, mesh)}
     frame, inst = table_scene(mesh, DRILL_POSES[0], models[1].diameter)

@@ -8,10 +8,7 @@ import pytest
 from posekit.selection.candidates import DetectorCandidate
 from posekit.selection.race import prune, race_record, write_race_record
 
-TINY = dict(backbone="tiny", input_size=(128, 96), images=16, epochs=2, patience=5, batch_size=4, lr=0.01,
-            warmup_iters=2, fpn_channels=32, light_heads=True, box_batch=32, mask_batch=8, rpn_post_nms_train=100,
-            rpn_post_nms_test=100, crops_per_object=4, crops="train_pbr", max_objects=4, scene_backgrounds=3,
-            distractors=3, score_floor=0.0)
+from ._helpers import TINY
 
 
 def _cand(det, ts, m, b, skipped=""):

@@ -7,7 +7,7 @@ import pytest
 
 from tests.conftest import write_dist
 
-from .test_race import TINY
+from ._helpers import TINY
 
 #: A trainable detector (Mask R-CNN's network) whose worker dies once, at the start of its second epoch.
 DOOMED = {
