@@ -21,7 +21,7 @@ from posekit.plugins.pose.ppf.scene import dominant_plane
 from posekit.plugins.pose.ppf.voting import radius_pairs, vote_accumulator, voting_radius
 from posekit.render import ModelRaycaster
 from posekit.types import Detection, Pose
-from tests.pose.conftest import CAM, DRILL_POSES, object_model, rot, table_scene, ycb_mesh
+from tests.plugins.pose.conftest import CAM, DRILL_POSES, object_model, rot, table_scene, ycb_mesh
 
 
 def _cloud(n=400, seed=0):

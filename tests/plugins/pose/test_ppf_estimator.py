@@ -6,7 +6,7 @@ from posekit.datasets import symmetry_transforms
 from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked
 from posekit.testing import PoseEstimatorContract
 from posekit.types import Detection, Pose
-from tests.pose.conftest import (
+from tests.plugins.pose.conftest import (
     CAM,
     DRILL_POSES,
     cylinder_mesh,

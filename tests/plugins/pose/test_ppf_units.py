@@ -13,7 +13,7 @@ from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample
 from posekit.plugins.pose.ppf.scene import organised_cloud
 from posekit.plugins.pose.ppf.neighbours import expand_ranges
 from posekit.plugins.pose.ppf.voting import vote
-from tests.pose.conftest import CAM, object_model, rot, ycb_mesh
+from tests.plugins.pose.conftest import CAM, object_model, rot, ycb_mesh
 
 
 def test_angle_between_is_robust_at_0_and_pi():
