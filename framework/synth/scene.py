@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..render import Light, RenderOutput
+from ..render import Light, ModelRaycaster, RenderOutput
 from ..types import CameraIntrinsics, Mesh, Pose
 from . import textures as tx
 from .meshes import lathe, make_mesh, textured_box, ycb_mesh
@@ -340,26 +340,19 @@ def _window(v: np.ndarray, camera: CameraIntrinsics) -> tuple[int, int, int, int
 class Silhouettes:
     """Full projections of posed meshes, ignoring occlusion (BOP's ``mask``, not ``mask_visib``).
 
-    Each mesh gets one ray-casting scene in its own frame, built on first use
-    and kept; rays of a pose are moved into the object frame instead of the
-    mesh into the camera frame, so many instances and views of a mesh share it.
+    Each mesh gets one ray-casting scene in its own frame (a
+    :class:`posekit.render.ModelRaycaster` scene), built on first use and
+    kept; rays of a pose are moved into the object frame instead of the mesh
+    into the camera frame, so many instances and views of a mesh share it.
     """
 
     def __init__(self) -> None:
-        self._scenes: dict[int, tuple[Mesh, object]] = {}
+        self._raycaster = ModelRaycaster()  # meshes by id(); it keeps them alive, so an id is never reused
 
     def _scene(self, mesh: Mesh):
-        entry = self._scenes.get(id(mesh))
-        if entry is None or entry[0] is not mesh:
-            from .._open3d import open3d
-
-            o3d = open3d()
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                                o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-            entry = (mesh, scene)
-            self._scenes[id(mesh)] = entry
-        return entry[1]
+        if id(mesh) not in self._raycaster:
+            self._raycaster.add_mesh(id(mesh), mesh)
+        return self._raycaster.scene(id(mesh))
 
     def __call__(self, meshes: Sequence[Mesh], poses: Sequence[Pose], camera: CameraIntrinsics) -> np.ndarray:
         """(K, H, W) bool silhouettes; rays are cast only in each projection's window."""
