@@ -130,7 +130,7 @@ def profile_split(
             t0 = estimator.CLOCK()
             hyps = est.estimate(frame, dets, models)
             if r_before is not None:
-                hyps = resolver.resolve(frame, hyps, models)
+                hyps = resolver.verify(frame, hyps, models)
             seconds = estimator.CLOCK() - t0
             stages = _delta(est.timings, before)
             if r_before is not None:
