@@ -8,6 +8,7 @@ object (model) coordinates to camera coordinates, as BOP's ``cam_R_m2c`` and
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,6 +18,7 @@ __all__ = [
     "CameraIntrinsics",
     "Pose",
     "Frame",
+    "InstanceCounts",
     "Detection",
     "PoseHypothesis",
     "Mesh",
@@ -201,6 +203,11 @@ class Frame:
         camera: intrinsics; ``width`` x ``height`` must match the images.
         rgb: (H, W, 3) uint8 colour image (gray datasets replicate one channel).
         depth: (H, W) float32 depth in mm; 0 marks missing depth.
+        instances: the image's targets, obj_id -> number of instances (BOP 19's
+            ``inst_count``: the evaluation counts only the best that many estimates
+            per object). :meth:`BopSplit.frame <posekit.datasets.BopSplit.frame>`
+            fills it from the split's targets; empty when unknown, and then no
+            plugin caps its work by it. Read-only (:class:`InstanceCounts`).
     """
 
     scene_id: int
@@ -208,6 +215,7 @@ class Frame:
     camera: CameraIntrinsics
     rgb: np.ndarray
     depth: np.ndarray
+    instances: Mapping[int, int] | None = None
 
     def __post_init__(self) -> None:
         h, w = self.camera.height, self.camera.width
@@ -223,10 +231,47 @@ class Frame:
         _set(self, "depth", depth)
         _set(self, "scene_id", int(self.scene_id))
         _set(self, "im_id", int(self.im_id))
+        _set(self, "instances", InstanceCounts(self.instances or {}))
 
     @property
     def key(self) -> tuple[int, int]:
         return (self.scene_id, self.im_id)
+
+
+class InstanceCounts(Mapping):
+    """A read-only obj_id -> instance count mapping (picklable, unlike ``types.MappingProxyType``).
+
+    Raises:
+        ValueError: a count below 1, or an id or count that is not an integer.
+    """
+
+    __slots__ = ("_counts",)
+
+    def __init__(self, counts: Mapping[int, int] | None = None) -> None:
+        out: dict[int, int] = {}
+        for obj_id, n in dict(counts or {}).items():
+            if isinstance(n, bool) or int(n) != n or int(n) < 1 or isinstance(obj_id, bool) or int(obj_id) != obj_id:
+                raise ValueError(f"Frame.instances: obj_id {obj_id!r}: give an integer count >= 1, got {n!r}")
+            out[int(obj_id)] = int(n)
+        object.__setattr__(self, "_counts", out)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("InstanceCounts is read-only")
+
+    def __getitem__(self, obj_id: int) -> int:
+        return self._counts[obj_id]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._counts)
+
+    def __len__(self) -> int:
+        return len(self._counts)
+
+    def __repr__(self) -> str:
+        return f"InstanceCounts({self._counts!r})"
+
+    def __reduce__(self):
+        return (InstanceCounts, (dict(self._counts),))
 
 
 def bbox_from_mask(mask: np.ndarray) -> tuple[float, float, float, float]:

@@ -3,7 +3,8 @@
 ``install_fakes`` registers, through a real entry point, ``faulty`` (a detector
 returning the split's GT visible masks, with one fault injected on one image)
 and ``counting`` (a pose estimator that turns each detection into a pose
-computed from the image and object ids, and logs its calls); ``expected_rows``
+computed from the image and object ids, and logs its calls and the frame's
+instance counts); ``expected_rows``
 gives the rows they produce. The rest runs them (or PPF, ``PPF``) through an
 executor and compares results files.
 """
@@ -102,6 +103,8 @@ class CountingPose(PoseEstimator):
 
     def estimate(self, frame, detections, models):
         self._log(f"estimate {frame.scene_id} {frame.im_id}")
+        counts = ",".join(f"{o}:{n}" for o, n in sorted(frame.instances.items())) or "-"
+        self._log(f"instances {frame.scene_id} {frame.im_id} {counts}")
         if frame.im_id == self.params["crash_im"]:
             marker = self.params["log"] + f".crash{frame.im_id}"
             done = len(open(marker).read()) if os.path.exists(marker) else 0
@@ -152,6 +155,15 @@ def expected_rows(split, keys, skip=(), drop=None):
     return out
 
 
+def instances_seen(log):
+    """The Frame.instances each ``counting`` estimate saw: {(scene, im): {obj_id: count}}."""
+    out = {}
+    for _, sid, im, counts, _pid in log_lines(log, "instances"):
+        pairs = [] if counts == "-" else [c.split(":") for c in counts.split(",")]
+        out[(int(sid), int(im))] = {int(o): int(n) for o, n in pairs}
+    return out
+
+
 def got_rows(path):
     return [(r.scene_id, r.im_id, r.obj_id, r.score, r.t.tolist()) for r in read_results(path)]
 
@@ -195,4 +207,7 @@ def check_state_shipped_to_two_workers(root, executor, tmp_path):
     assert len(setups) == 3 and len({s[1] for s in setups}) == 3  # driver + 2 workers, each its own process
     assert {e[3] for e in estimates} <= {s[1] for s in setups} - {str(os.getpid())}
     assert summary.n_images == 3
+    # the frames the workers built carry the targets' instance counts
+    want = {k: split.instance_counts(*k) for k in split.target_keys()}
+    assert instances_seen(log) == want and all(want.values())
     return split, estimates

@@ -16,7 +16,7 @@ from posekit.registry import Combination
 from posekit.results import read_results
 from posekit.runner import run_split
 
-from tests._helpers import empty_registry
+from tests._helpers import counting, empty_registry, instances_seen
 
 ORACLE = Combination("oracle", "ppf-masked", "none")
 
@@ -38,6 +38,19 @@ def test_run_writes_bop_results_with_one_time_per_image(tiny_lmo, tmp_path):
         times = {r.time for r in rows if (r.scene_id, r.im_id) == key}
         assert len(times) == 1 and times.pop() > 0
     assert not (tmp_path / (out.name + ".partial")).exists()
+
+
+def test_the_targets_instance_counts_reach_the_plugins(fakes, tiny_lmo, tmp_path):
+    ds = BopDataset(tiny_lmo)
+    split = ds.split("test")
+    log = tmp_path / "calls.log"
+    run_split(ds, "test", Pipeline(counting(log)), tmp_path / "out.csv", progress=False)
+    want: dict = {}
+    for t in split.targets():
+        want.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
+    assert instances_seen(log) == want and all(want.values())
+    assert {k: split.instance_counts(*k) for k in want} == want
+    assert split.instance_counts(*split.image_keys()[0]) == dict(split.frame(*split.image_keys()[0]).instances)
 
 
 def test_rerun_skips_done_images_and_limit_extends(tiny_lmo, tmp_path):

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from posekit.types import CameraIntrinsics, Detection, Frame, Mesh, ObjectModel, Pose, PoseHypothesis
+from posekit.types import CameraIntrinsics, Detection, Frame, InstanceCounts, Mesh, ObjectModel, Pose, PoseHypothesis
 
 
 def rot_z(deg):
@@ -85,6 +85,27 @@ def test_frame_validates_and_copies():
         Frame(1, 2, CAM, np.zeros((10, 10, 3), np.uint8), depth)
     with pytest.raises(ValueError, match="uint8"):
         Frame(1, 2, CAM, rgb.astype(np.float32), depth)
+
+
+def test_frame_instances_are_a_read_only_picklable_mapping():
+    import pickle
+
+    rgb, depth = np.zeros((480, 640, 3), np.uint8), np.ones((480, 640), np.float32)
+    counts = {3: 2, 1: 1}
+    f = Frame(1, 2, CAM, rgb, depth, counts)
+    counts[3] = 9
+    assert dict(f.instances) == {3: 2, 1: 1} and f.instances[3] == 2 and len(f.instances) == 2
+    with pytest.raises(TypeError):
+        f.instances[3] = 5  # type: ignore[index]
+    with pytest.raises(AttributeError, match="read-only"):
+        f.instances._counts = {}  # type: ignore[attr-defined]
+    again = pickle.loads(pickle.dumps(f))
+    assert dict(again.instances) == {3: 2, 1: 1} and isinstance(again.instances, InstanceCounts)
+    assert dict(Frame(1, 2, CAM, rgb, depth).instances) == {}  # unknown: empty
+    with pytest.raises(ValueError, match="obj_id 3: give an integer count >= 1, got 0"):
+        Frame(1, 2, CAM, rgb, depth, {3: 0})
+    with pytest.raises(ValueError, match="obj_id 3"):
+        Frame(1, 2, CAM, rgb, depth, {3: 1.5})
 
 
 def test_frame_nan_depth_becomes_missing():

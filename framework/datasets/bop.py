@@ -173,6 +173,7 @@ class BopSplit:
             raise DatasetError(f"{path}: split has no scene folders (expected e.g. {path / '000001'})")
         self._scenes = scenes
         self._size_cache: dict[int, tuple[int, int]] = {}
+        self._target_counts: dict[tuple[int, int], dict[int, int]] | None = None
 
     def __repr__(self) -> str:
         return f"BopSplit({self.dataset.name!r}, {self.name!r}, {len(self._scenes)} scenes)"
@@ -215,6 +216,31 @@ class BopSplit:
                 where = _at_entry(self._scene(sid).path / "scene_gt.json", im)
                 raise DatasetError(f"{where}: image {im}: each instance needs an integer obj_id ({exc!r})") from None
             out += [Target(sid, im, obj, n) for obj, n in sorted(counts.items())]
+        return out
+
+    def instance_counts(self, scene_id: int, im_id: int) -> dict[int, int]:
+        """The image's targets as obj_id -> inst_count (:meth:`targets`; empty when it has none).
+
+        A test split with test_targets_bop19.json reads that file once; any other
+        split counts the image's ground-truth instances (its scene's scene_gt.json only).
+        """
+        path = self.dataset.root / "test_targets_bop19.json"
+        if self.name.startswith("test") and path.exists():
+            if self._target_counts is None:
+                counts: dict[tuple[int, int], dict[int, int]] = {}
+                for t in self.targets():
+                    per = counts.setdefault((t.scene_id, t.im_id), {})
+                    per[t.obj_id] = per.get(t.obj_id, 0) + t.inst_count
+                self._target_counts = counts
+            return dict(self._target_counts.get((int(scene_id), int(im_id)), {}))
+        out: dict[int, int] = {}
+        scene = self._scene(scene_id)
+        try:
+            for inst in scene.gt_json.get(int(im_id), []):
+                out[int(inst["obj_id"])] = out.get(int(inst["obj_id"]), 0) + 1
+        except _ENTRY_ERRORS as exc:
+            where = _at_entry(scene.path / "scene_gt.json", im_id)
+            raise DatasetError(f"{where}: image {im_id}: each instance needs an integer obj_id ({exc!r})") from None
         return out
 
     def target_keys(self) -> list[tuple[int, int]]:
@@ -265,7 +291,7 @@ class BopSplit:
         return self._scene(scene_id).image_path(folder, im_id)
 
     def frame(self, scene_id: int, im_id: int) -> Frame:
-        """Load one image pair (RGB and depth in mm) as a :class:`Frame`."""
+        """Load one image pair (RGB and depth in mm) as a :class:`Frame`, its targets' counts in ``instances``."""
         import cv2
 
         scene = self._scene(scene_id)
@@ -289,7 +315,7 @@ class BopSplit:
                     f"{scene.path}: image {im_id}: {what} is {arr.shape[1]}x{arr.shape[0]}, "
                     f"camera says {cam.width}x{cam.height}"
                 )
-        return Frame(scene_id, im_id, cam, rgb, depth)
+        return Frame(scene_id, im_id, cam, rgb, depth, self.instance_counts(scene_id, im_id))
 
     def frames(self, keys: Sequence[tuple[int, int]] | None = None) -> Iterator[Frame]:
         """Frames one at a time (never all in memory), in file order by default."""
