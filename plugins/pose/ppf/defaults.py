@@ -38,6 +38,12 @@ PARAMS = ParamSpec(
     Param("min_det_score", 0.05, "detections scoring lower get no pose search (ppf-masked)", min=0, max=1),
     Param("det_nms_iou", 0.5, "a detection whose mask overlaps a better one of its object by more than this IoU "
           "gets no pose search (ppf-masked); 1 = search every one", min=0, max=1),
+    # 0 by measurement (issue 16, trained detectors, first 5 test images): capping at N x inst_count by
+    # detection score drops the right detection too often, since the pose stage re-scores them
+    # (AR lmo-like 0.467 -> 0.437 at N=3, ycbv-like 0.454 -> 0.367 at N=3; N=5 on lmo-like: same AR, 2 % faster).
+    Param("searches_per_instance", 0, "pose searches per object at most N x the image's instance count of it "
+          "(BOP 19 counts only the best inst_count estimates), best detections first (ppf-masked); 0 = no cap",
+          min=0),
     Param("max_detections", 0, "pose searches per image at most, best detections first (ppf-masked); 0 = all",
           min=0),
     Param("remove_plane", False, "drop the scene's dominant plane (a supporting table) before voting (ppf-full)"),

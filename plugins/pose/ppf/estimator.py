@@ -38,7 +38,8 @@ from .refine import consistency_scores, icp_batch, render_scores
 from .scene import SceneCloud, dominant_plane, organised_cloud
 from .voting import vote
 
-__all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED", "select_detections"]
+__all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED", "search_caps",
+           "select_detections"]
 
 #: Scene points ICP uses per pose at most (a seeded random subset beyond): plenty for 6 unknowns.
 _ICP_POINTS = 1500
@@ -89,18 +90,23 @@ class _Candidates:
 
 
 def select_detections(detections: Sequence[Detection], min_score: float, nms_iou: float,
-                      max_count: int = 0) -> list[Detection]:
+                      max_count: int = 0, per_object: Mapping[int, int] | None = None) -> list[Detection]:
     """The detections worth a pose search: above ``min_score``, one per overlapping group of one object.
 
     Greedy non-maximum suppression by mask IoU among detections of the same
     object: a detection whose mask overlaps a better-scored one of its object by
-    more than ``nms_iou`` would only repeat that search. ``max_count`` > 0 keeps
-    the best that many. Order: by score, best first.
+    more than ``nms_iou`` would only repeat that search. ``per_object`` (obj_id ->
+    N) keeps the best N survivors of each object it names (others: no cap);
+    ``max_count`` > 0 then keeps the best that many in all. Order: by score, best first.
     """
     kept: list[Detection] = []
+    taken: Counter = Counter()
+    per_object = per_object or {}
     for det in sorted(detections, key=lambda d: -d.score):
         if det.score < min_score:
             break
+        if det.obj_id in per_object and taken[det.obj_id] >= per_object[det.obj_id]:
+            continue
         if nms_iou < 1.0:
             mask = np.asarray(det.mask)
             area = int(mask.sum())
@@ -117,9 +123,18 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
             if dup:
                 continue
         kept.append(det)
+        taken[det.obj_id] += 1
         if 0 < max_count <= len(kept):
             break
     return kept
+
+
+def search_caps(frame: Frame, per_instance: int) -> dict[int, int]:
+    """Pose searches allowed per object: ``per_instance`` x the frame's instance count (BOP 19 counts only the
+    best ``inst_count`` estimates per object); none when ``per_instance`` is 0 or the counts are unknown."""
+    if per_instance <= 0 or not frame.instances:
+        return {}
+    return {o: per_instance * n for o, n in frame.instances.items()}
 
 
 def _boxes_overlap(a, b) -> bool:
@@ -215,7 +230,8 @@ class PPFVoting(PoseEstimator):
             search = self._search_full
         else:
             chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()],
-                                       float(p["min_det_score"]), float(p["det_nms_iou"]), int(p["max_detections"]))
+                                       float(p["min_det_score"]), float(p["det_nms_iou"]), int(p["max_detections"]),
+                                       search_caps(frame, int(p["searches_per_instance"])))
             tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
             search = self._search_detection
         found = [c for c in self._run(search, tasks) if c is not None]

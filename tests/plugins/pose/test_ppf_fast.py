@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from posekit.plugins.pose.ppf.clustering import _ALL_PAIRS, cluster_poses
-from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked, select_detections
+from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked, search_caps, select_detections
 from posekit.plugins.pose.ppf.features import alpha_bin, dense_pair_features, feature_key, pair_features, planar
 from posekit.plugins.pose.ppf.geometry import align_to_x
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample_index
@@ -20,7 +20,7 @@ from posekit.plugins.pose.ppf.refine import icp_batch, icp_refine
 from posekit.plugins.pose.ppf.scene import dominant_plane
 from posekit.plugins.pose.ppf.voting import radius_pairs, vote_accumulator, voting_radius
 from posekit.render import ModelRaycaster
-from posekit.types import Detection, Pose
+from posekit.types import Detection, Frame, Pose
 from tests.plugins.pose.conftest import CAM, DRILL_POSES, object_model, rot, table_scene, ycb_mesh
 
 
@@ -259,6 +259,51 @@ def test_select_detections_floor_and_nms_per_object():
     assert select_detections([e, d, c, b, a], 0.05, 0.5) == [a, c, d]
     assert select_detections([e, d, c, b, a], 0.0, 1.0) == [a, b, c, d, e]
     assert select_detections([e, d, c, b, a], 0.05, 0.5, max_count=2) == [a, c]
+
+
+def test_select_detections_keeps_the_best_n_per_capped_object_after_the_floor_and_nms():
+    a, b = _det(1, 0.9, (100, 100, 50, 50)), _det(1, 0.8, (105, 102, 50, 50))  # b repeats a: NMS drops it
+    c, d, e = _det(1, 0.6, (300, 100, 50, 50)), _det(1, 0.5, (400, 300, 30, 30)), _det(1, 0.04, (10, 10, 9, 9))
+    f, g = _det(2, 0.7, (100, 100, 50, 50)), _det(2, 0.3, (300, 300, 40, 40))
+    dets = [g, f, e, d, c, b, a]
+    assert select_detections(dets, 0.05, 0.5, per_object={1: 2}) == [a, f, c, g]  # object 2: no cap
+    assert select_detections(dets, 0.05, 0.5, per_object={1: 1, 2: 1}) == [a, f]
+    assert select_detections(dets, 0.05, 1.0, per_object={1: 3}) == [a, b, f, c, g]  # no NMS: b takes a place
+    assert select_detections(dets, 0.0, 0.5, per_object={1: 9}) == [a, f, c, d, g, e]
+    assert select_detections(dets, 0.05, 0.5, max_count=2, per_object={1: 1}) == [a, f]
+
+
+def test_searches_per_instance_is_declared_for_both_variants():
+    from posekit.errors import PluginError
+    from posekit.plugins.pose.ppf.defaults import DEFAULTS_FULL, DEFAULTS_MASKED
+
+    assert DEFAULTS_MASKED["searches_per_instance"] == 0 and DEFAULTS_FULL["searches_per_instance"] == 0
+    assert PPFMasked(searches_per_instance=3).params["searches_per_instance"] == 3
+    with pytest.raises(PluginError, match="searches_per_instance"):
+        PPFMasked(searches_per_instance=-1)
+
+
+def test_search_caps_are_n_times_the_frames_instance_counts():
+    depth = np.zeros((CAM.height, CAM.width), np.float32)
+    rgb = np.zeros((CAM.height, CAM.width, 3), np.uint8)
+    frame = Frame(1, 2, CAM, rgb, depth, {1: 1, 5: 3})
+    assert search_caps(frame, 2) == {1: 2, 5: 6}
+    assert search_caps(frame, 0) == {}  # 0: no cap
+    assert search_caps(Frame(1, 2, CAM, rgb, depth), 2) == {}  # counts unknown: no cap
+
+
+def test_ppf_masked_searches_only_n_per_instance(monkeypatch):
+    est = PPFMasked(searches_per_instance=1)
+    seen = []
+    monkeypatch.setattr(est, "_search_detection", lambda frame, depth, det, model, clock: seen.append(det))
+    monkeypatch.setattr(est, "model_for", lambda model: model)
+    depth = np.zeros((CAM.height, CAM.width), np.float32)
+    rgb = np.zeros((CAM.height, CAM.width, 3), np.uint8)
+    dets = [_det(1, 0.9, (100, 100, 50, 50)), _det(1, 0.6, (300, 100, 50, 50)), _det(1, 0.5, (400, 300, 30, 30))]
+    models = {1: object()}
+    assert est.estimate(Frame(1, 2, CAM, rgb, depth, {1: 2}), dets, models) == [] and seen == dets[:2]
+    seen.clear()
+    assert est.estimate(Frame(1, 2, CAM, rgb, depth), dets, models) == [] and seen == dets  # no counts: all
 
 
 def test_dominant_plane_finds_the_table_not_the_object():
