@@ -18,6 +18,10 @@ FEATUREPOINT_PARAMS = ParamSpec(
     Param("max_symmetries", 24, "symmetric poses rendered per hypothesis (the rest are scored from their cells)",
           min=1),
     Param("max_per_object", 3, "resolve only the best N hypotheses of each object per image; 0 = all", min=0),
+    # 1 by measurement (issue 16: ycbv-like hybrid, trained detector, first 5 test images): verifier CPU
+    # 3.87 -> 1.72 s per image at the same AR (0.454); icbin-like (5-9 instances per object) unchanged.
+    Param("verify_per_instance", 1, "... and at most N x the image's instance count of the object (BOP 19 scores "
+          "only the best inst_count estimates); 0 = no such cap", min=0),
     Param("refine", True, "then render every symmetric pose of the best cell"),
     Param("reproj_tol_px", 5.0, "a match is consistent when it reprojects within max(this, ...) pixels", min=0),
     Param("reproj_tol", 0.03, "... this times the projected diameter", min=0, max=1),

@@ -82,7 +82,7 @@ class FeaturePointVerifier(Verifier):
 
     Parameters (``self.params``; types, ranges and meanings in
     ``posekit.plugins.verifiers.defaults.FEATUREPOINT_PARAMS``): detector, matching,
-    ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, refine,
+    ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, verify_per_instance, refine,
     reproj_tol_px, reproj_tol, crop_margin, max_crop, border_px, support, max_features,
     sift_contrast, render_blur, symmetry_tolerance, threads.
     """
@@ -113,16 +113,7 @@ class FeaturePointVerifier(Verifier):
     def verify(self, frame: Frame, hypotheses: Sequence[PoseHypothesis],
                models: Mapping[int, ObjectModel]) -> list[PoseHypothesis]:
         scene_cache: dict[Any, Features] = {}
-        limit = int(self.params["max_per_object"])
-        chosen = set(range(len(hypotheses)))
-        if limit > 0:  # only the best few of each object: those the evaluation (and a user) keeps
-            order = sorted(range(len(hypotheses)), key=lambda i: -hypotheses[i].score)
-            seen: Counter = Counter()
-            chosen = set()
-            for i in order:
-                seen[hypotheses[i].obj_id] += 1
-                if seen[hypotheses[i].obj_id] <= limit:
-                    chosen.add(i)
+        chosen = self._chosen(frame, hypotheses)
         out = list(hypotheses)
         todo = []
         for i, hyp in enumerate(hypotheses):
@@ -135,6 +126,31 @@ class FeaturePointVerifier(Verifier):
         for i, resolved in zip((t[0] for t in todo), self._map(todo, frame, scene_cache)):
             out[i] = resolved
         return out
+
+    def _chosen(self, frame: Frame, hypotheses: Sequence[PoseHypothesis]) -> set[int]:
+        """Indices of the hypotheses to resolve: the best of each object, those the evaluation (and a user) keeps.
+
+        Per object at most ``max_per_object``, and at most ``verify_per_instance`` x
+        the frame's instance count of it (BOP 19 scores only the best ``inst_count``
+        estimates per object); 0, or an object without a count, caps nothing.
+        """
+        limit = int(self.params["max_per_object"])
+        per_instance = int(self.params["verify_per_instance"])
+        counts = frame.instances or {}
+        caps: dict[int, int] = {}
+        for obj_id in {h.obj_id for h in hypotheses}:
+            options = [limit] if limit > 0 else []
+            if per_instance > 0 and obj_id in counts:
+                options.append(per_instance * counts[obj_id])
+            if options:
+                caps[obj_id] = min(options)
+        seen: Counter = Counter()
+        chosen = set()
+        for i in sorted(range(len(hypotheses)), key=lambda i: -hypotheses[i].score):
+            seen[hypotheses[i].obj_id] += 1
+            if seen[hypotheses[i].obj_id] <= caps.get(hypotheses[i].obj_id, len(hypotheses)):
+                chosen.add(i)
+        return chosen
 
     def _map(self, todo, frame: Frame, scene_cache: dict) -> list[PoseHypothesis]:
         """Resolve the hypotheses, side by side on ``threads`` threads (OpenCV and numpy release the GIL)."""

@@ -139,9 +139,26 @@ def test_only_the_best_hypotheses_of_an_object_are_resolved():
     assert verifier.stats["below the best of its object"] == 1 and verifier.stats["changed"] == 1
 
 
+def test_only_n_per_instance_of_an_object_are_resolved():
+    import dataclasses
+
+    box = box_model(2)
+    frame, mask = render_scene(box, base_pose(Z_MM))
+    hyps = [hypothesis(box, base_pose(Z_MM), mask, s) for s in (0.2, 0.9, 0.5, 0.7, 0.3)]
+    for per_instance, counts, below in [(1, {2: 2}, 3), (0, {2: 2}, 2), (1, {}, 2), (1, {5: 1}, 2), (2, {2: 1}, 3)]:
+        verifier = get_plugin("verifier", "featurepoint", verify_per_instance=per_instance)  # max_per_object 3
+        out = verifier.verify(dataclasses.replace(frame, instances=counts), hyps, {2: box})
+        assert verifier.stats["below the best of its object"] == below, (per_instance, counts)
+        assert len(out) == len(hyps) and all(o.score == h.score for o, h in zip(out, hyps))
+    assert FEATUREPOINT_DEFAULTS["verify_per_instance"] == 1
+    verifier = get_plugin("verifier", "featurepoint", verify_per_instance=1, max_per_object=0)
+    chosen = verifier._chosen(dataclasses.replace(frame, instances={2: 2}), hyps)
+    assert chosen == {1, 3}  # the best two scores, 0.9 and 0.7
+
+
 @pytest.mark.parametrize(("key", "value"), [("detector", "surf"), ("matching", "nearest"), ("ratio", 1.5),
                                             ("guided_ratio", 0.0), ("min_matches", 0), ("max_symmetries", 0),
-                                            ("max_per_object", -1)])
+                                            ("max_per_object", -1), ("verify_per_instance", -1)])
 def test_bad_parameters_name_the_parameter(key, value):
     with pytest.raises(PluginError, match=key if key != "detector" else "surf"):
         FeaturePointVerifier(**{key: value})
