@@ -86,7 +86,8 @@ class PoseEstimator(Plugin):
         """Estimate poses.
 
         Args:
-            frame: the RGB-D image.
+            frame: the RGB-D image; ``frame.instances`` (obj_id -> count, empty when
+                unknown) says how many instances of each target the evaluation scores.
             detections: instances to estimate, one hypothesis list per detection of
                 that detection's object; None searches the whole scene for every
                 object in ``models``.
@@ -106,7 +107,11 @@ class Verifier(Plugin):
         hypotheses: Sequence[PoseHypothesis],
         models: Mapping[int, ObjectModel],
     ) -> list[PoseHypothesis]:
-        """Return one hypothesis per input hypothesis, possibly with a different pose."""
+        """Return one hypothesis per input hypothesis, possibly with a different pose.
+
+        ``frame.instances`` (obj_id -> count, empty when unknown) says how many of an
+        object's hypotheses the evaluation scores: the best that many by score.
+        """
 
 
 #: Plugin kind -> interface class.
