@@ -30,7 +30,6 @@ import numpy as np
 
 from .datasets.symmetry import rotation_about_axis, symmetry_transforms
 from .geometry import mesh_diameter
-from .types import Mesh
 
 __all__ = [
     "SymmetryResult",

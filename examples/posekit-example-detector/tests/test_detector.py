@@ -1,5 +1,4 @@
 """The example plugin runs posekit's detector contract, as any plugin should."""
-import numpy as np
 import pytest
 
 from posekit.testing import DetectorContract, box_scene_frame

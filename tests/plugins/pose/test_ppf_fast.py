@@ -4,7 +4,6 @@ Neighbour search (voxel hash, closest-point grid), the vote accumulator, the
 batched torch ICP, clustering, detection selection, the dominant plane and the
 batched renders, each on small data made by the test.
 """
-import math
 
 import numpy as np
 import pytest
