@@ -14,7 +14,7 @@ from posekit.symmetry_detect import find_symmetries, same_symmetries, surface_mo
 from posekit.testing import box_model
 from posekit.types import Mesh
 
-from .verifiers.scenes import CAN_SPEC, cylinder
+from .plugins.verifiers.scenes import CAN_SPEC, cylinder
 
 
 def prism(n: int, radius: float = 30.0, height: float = 50.0, centre=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
