@@ -77,23 +77,29 @@ def provenance(dataset: BopDataset, split: str, pipeline: Pipeline) -> dict[str,
     })
 
 
-def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+def _flatten(value: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
+    """Every leaf of ``value`` by its exact key path (a key "" and a key "params" stay apart)."""
     if isinstance(value, Mapping):
-        out: dict[str, Any] = {}
+        out: dict[tuple[str, ...], Any] = {}
         for k, v in value.items():
-            name = f"{prefix}.{k}" if prefix else str(k)
-            out.update(_flatten(v, name.removeprefix("params.")))
+            out.update(_flatten(v, (*path, str(k))))
         return out
-    return {prefix: value}
+    return {path: value}
+
+
+def _key_text(path: tuple[str, ...]) -> str:
+    """A key path as the user writes it: parameters as KIND.KEY, the rest dotted."""
+    return ".".join(path[1:] if len(path) > 1 and path[0] == "params" else path)
 
 
 def provenance_differences(then: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
     """What differs between two provenances, one ``key: then -> now`` text per key (parameters as KIND.KEY)."""
     a, b = _flatten(then), _flatten(now)
     out = []
-    for key in sorted(set(a) | set(b), key=lambda k: (k.count("."), k)):
+    for key in sorted(set(a) | set(b), key=lambda k: (len(k) - (k[:1] == ("params",)), _key_text(k), k)):
         if a.get(key, "<unset>") != b.get(key, "<unset>"):
-            out.append(f"{key}: {json.dumps(a.get(key, '<unset>'))} -> {json.dumps(b.get(key, '<unset>'))}")
+            out.append(f"{_key_text(key)}: {json.dumps(a.get(key, '<unset>'))} -> "
+                       f"{json.dumps(b.get(key, '<unset>'))}")
     return out
 
 
