@@ -27,9 +27,9 @@ from typing import Any
 
 __all__ = ["ImageProfile", "Profile", "STAGES", "profile_split", "format_profile", "main"]
 
-#: Stages in pipeline order (PPFVoting.timings keys, then the resolver's, prefixed "resolver ").
+#: Stages in pipeline order (PPFVoting.timings keys, then the verifier's, prefixed "verifier ").
 STAGES = ("cloud", "normals", "sample", "vote", "peaks", "cluster", "score", "icp", "render")
-_RESOLVER_STAGES = ("resolver render", "resolver evidence", "resolver prep")
+_VERIFIER_STAGES = ("verifier render", "verifier evidence", "verifier prep")
 
 
 @dataclass
@@ -39,7 +39,7 @@ class ImageProfile:
     Attributes:
         key: (scene_id, im_id).
         instances: detections voted for (masked) or target objects searched (full).
-        seconds: wall-clock seconds of the whole image (pose stage, and resolver if any).
+        seconds: wall-clock seconds of the whole image (pose stage, and verifier if any).
         stages: seconds per stage (see :data:`STAGES`).
     """
 
@@ -82,7 +82,7 @@ def profile_split(
         dataset: a :class:`posekit.datasets.BopDataset` or its folder.
         variants: any of "masked" (oracle masks) and "full".
         masked_params, full_params: parameter overrides of ``ppf-masked`` / ``ppf-full``.
-        verifier: a resolver plugin name run after ``ppf-masked`` (e.g. "featurepoint"), or None;
+        verifier: a verifier plugin name run after ``ppf-masked`` (e.g. "featurepoint"), or None;
             ``verifier_params`` its parameter overrides.
         min_visib_fract: the oracle detector's visibility floor.
     """
@@ -134,7 +134,7 @@ def profile_split(
             seconds = estimator.CLOCK() - t0
             stages = _delta(est.timings, before)
             if r_before is not None:
-                stages.update({f"resolver {k}": v for k, v in _delta(resolver.timings, r_before).items()})
+                stages.update({f"verifier {k}": v for k, v in _delta(resolver.timings, r_before).items()})
             n = len(dets) if dets is not None else len(models)
             out.images[name].append(ImageProfile(key, n, seconds, stages))
             out.rows[name] += [ResultRow(key[0], key[1], h.obj_id, h.score, h.pose.R, h.pose.t, seconds)
@@ -157,7 +157,7 @@ def _spread(values: Sequence[float]) -> str:
 def format_profile(profile: Profile, slowest: int = 5) -> str:
     """The per-stage table of every variant, the time spreads, and the ``slowest`` images with stage times."""
     variants = list(profile.images)
-    stage_names = [s for s in STAGES + _RESOLVER_STAGES
+    stage_names = [s for s in STAGES + _VERIFIER_STAGES
                    if any(s in im.stages for v in variants for im in profile.images[v])]
     lines = [f"PPF profile: {profile.dataset}, {max(len(profile.images[v]) for v in variants)} images, "
              f"torch threads {profile.threads}", ""]
@@ -190,7 +190,7 @@ def format_profile(profile: Profile, slowest: int = 5) -> str:
             continue
         shown = [s for s in stage_names if any(s in im.stages for im in ims)]
         lines += ["", f"{v}: the {len(ims)} slowest images (seconds)"]
-        head = f"{'scene/im':<10}{'inst':>5}{'total':>8}" + "".join(f"{s[:9]:>10}" for s in shown)
+        head = f"{'scene/im':<10}{'inst':>5}{'total':>8}" + "".join(f"{s.replace('verifier ', 'v.')[:9]:>10}" for s in shown)
         lines += [head]
         for im in ims:
             lines.append(f"{im.key[0]:>4}/{im.key[1]:<5}{im.instances:>5}{im.seconds:>8.3f}"
@@ -231,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--variants", default="masked,full", help="masked, full or both (comma-separated)")
     ap.add_argument("--masked-param", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--full-param", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--verifier", default=None, help="resolver after ppf-masked, e.g. featurepoint")
+    ap.add_argument("--verifier", default=None, help="verifier after ppf-masked, e.g. featurepoint")
     ap.add_argument("--verifier-param", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--ar", action="store_true", help="also evaluate AR (BOP19) of each variant")
