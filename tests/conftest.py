@@ -75,3 +75,22 @@ def tiny_root(tmp_path_factory):
     from tests.training.fixtures import tiny_dataset
 
     return tiny_dataset(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def tiny_datasets(tmp_path_factory):
+    """Profile name -> root of its tiny synthetic dataset (tests/synth/_helpers.py's sizes; built lazily)."""
+    from posekit.synth import generate
+
+    from .synth._helpers import TINY, TINY_SEED, TINY_SIZE
+
+    root = tmp_path_factory.mktemp("synth")
+    built = {}
+
+    def get(profile: str):
+        if profile not in built:
+            built[profile] = generate(profile, root / profile, TINY_SEED, sizes=TINY, width=TINY_SIZE[0],
+                                      height=TINY_SIZE[1], progress=False).root
+        return built[profile]
+
+    return get

@@ -15,7 +15,7 @@ from posekit.synth.generator import MIN_VISIB_FRACT, _prepare_out
 from posekit.synth.objects import catalogue
 from posekit.types import bbox_from_mask
 
-from .conftest import TINY_SEED, TINY_SIZE
+from ._helpers import TINY_SEED, TINY_SIZE
 
 
 def test_every_profile_reads_back(tiny_datasets, profile_name):

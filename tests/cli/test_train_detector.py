@@ -17,7 +17,7 @@ def run(*args):
 
 @pytest.fixture(scope="module")
 def cli_model(tmp_path_factory):
-    from .fixtures import tiny_dataset
+    from tests.training.fixtures import tiny_dataset
 
     root = tiny_dataset(tmp_path_factory.getbasetemp())
     work = tmp_path_factory.mktemp("cli")

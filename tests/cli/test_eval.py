@@ -10,7 +10,7 @@ from posekit.results import ResultRow, write_results
 from posekit.testing import box_model
 from posekit.types import Pose
 
-from ._data import build_dataset, rot
+from tests.metrics._data import build_dataset, rot
 
 POSES = [Pose(rot([1, 1, 0], 30), np.array([-40.0, 10.0, 600.0])),
          Pose(rot([0, 1, 0], 60), np.array([50.0, -10.0, 650.0]))]

@@ -7,7 +7,7 @@ import pytest
 from posekit.cli import main
 from posekit.datasets import BopDataset
 
-from .conftest import TINY_SIZE
+from tests.synth._helpers import TINY_SIZE
 
 
 def run(argv):
