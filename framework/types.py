@@ -270,6 +270,11 @@ class InstanceCounts(Mapping):
     def __repr__(self) -> str:
         return f"InstanceCounts({self._counts!r})"
 
+    def caps(self, per_instance: int) -> dict[int, int]:
+        """obj_id -> ``per_instance`` x its count: how many estimates per object are worth the work
+        (BOP 19 scores only the best ``inst_count``); empty when ``per_instance`` <= 0."""
+        return {o: per_instance * n for o, n in self._counts.items()} if per_instance > 0 else {}
+
     def __reduce__(self):
         return (InstanceCounts, (dict(self._counts),))
 

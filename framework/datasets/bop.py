@@ -208,15 +208,20 @@ class BopSplit:
                 raise DatasetError(f"{path}: each target needs scene_id, im_id, obj_id, inst_count ({exc})") from None
         out = []
         for sid, im in self.image_keys():
-            counts: dict[int, int] = {}
-            try:
-                for inst in self._scene(sid).gt_json.get(im, []):
-                    counts[int(inst["obj_id"])] = counts.get(int(inst["obj_id"]), 0) + 1
-            except _ENTRY_ERRORS as exc:
-                where = _at_entry(self._scene(sid).path / "scene_gt.json", im)
-                raise DatasetError(f"{where}: image {im}: each instance needs an integer obj_id ({exc!r})") from None
-            out += [Target(sid, im, obj, n) for obj, n in sorted(counts.items())]
+            out += [Target(sid, im, obj, n) for obj, n in sorted(self._gt_counts(sid, im).items())]
         return out
+
+    def _gt_counts(self, scene_id: int, im_id: int) -> dict[int, int]:
+        """obj_id -> number of ground-truth instances in the image (its scene's scene_gt.json)."""
+        scene = self._scene(scene_id)
+        counts: dict[int, int] = {}
+        try:
+            for inst in scene.gt_json.get(int(im_id), []):
+                counts[int(inst["obj_id"])] = counts.get(int(inst["obj_id"]), 0) + 1
+        except _ENTRY_ERRORS as exc:
+            where = _at_entry(scene.path / "scene_gt.json", im_id)
+            raise DatasetError(f"{where}: image {im_id}: each instance needs an integer obj_id ({exc!r})") from None
+        return counts
 
     def instance_counts(self, scene_id: int, im_id: int) -> dict[int, int]:
         """The image's targets as obj_id -> inst_count (:meth:`targets`; empty when it has none).
@@ -233,15 +238,7 @@ class BopSplit:
                     per[t.obj_id] = per.get(t.obj_id, 0) + t.inst_count
                 self._target_counts = counts
             return dict(self._target_counts.get((int(scene_id), int(im_id)), {}))
-        out: dict[int, int] = {}
-        scene = self._scene(scene_id)
-        try:
-            for inst in scene.gt_json.get(int(im_id), []):
-                out[int(inst["obj_id"])] = out.get(int(inst["obj_id"]), 0) + 1
-        except _ENTRY_ERRORS as exc:
-            where = _at_entry(scene.path / "scene_gt.json", im_id)
-            raise DatasetError(f"{where}: image {im_id}: each instance needs an integer obj_id ({exc!r})") from None
-        return out
+        return self._gt_counts(scene_id, im_id)
 
     def target_keys(self) -> list[tuple[int, int]]:
         """The images that have targets, in file order (scene, then image).

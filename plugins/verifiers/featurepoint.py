@@ -135,15 +135,9 @@ class FeaturePointVerifier(Verifier):
         estimates per object); 0, or an object without a count, caps nothing.
         """
         limit = int(self.params["max_per_object"])
-        per_instance = int(self.params["verify_per_instance"])
-        counts = frame.instances or {}
-        caps: dict[int, int] = {}
-        for obj_id in {h.obj_id for h in hypotheses}:
-            options = [limit] if limit > 0 else []
-            if per_instance > 0 and obj_id in counts:
-                options.append(per_instance * counts[obj_id])
-            if options:
-                caps[obj_id] = min(options)
+        caps = frame.instances.caps(int(self.params["verify_per_instance"]))
+        if limit > 0:
+            caps = {o: min(limit, caps.get(o, limit)) for o in {h.obj_id for h in hypotheses}}
         seen: Counter = Counter()
         chosen = set()
         for i in sorted(range(len(hypotheses)), key=lambda i: -hypotheses[i].score):

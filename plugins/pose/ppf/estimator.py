@@ -132,9 +132,7 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
 def search_caps(frame: Frame, per_instance: int) -> dict[int, int]:
     """Pose searches allowed per object: ``per_instance`` x the frame's instance count (BOP 19 counts only the
     best ``inst_count`` estimates per object); none when ``per_instance`` is 0 or the counts are unknown."""
-    if per_instance <= 0 or not frame.instances:
-        return {}
-    return {o: per_instance * n for o, n in frame.instances.items()}
+    return frame.instances.caps(per_instance)
 
 
 def _boxes_overlap(a, b) -> bool:
