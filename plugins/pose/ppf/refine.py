@@ -101,8 +101,10 @@ def icp_batch(
         grids: the models' nearest-sample grids; pose h refines against grid ``which[h]``.
         which: (H,) int64 grid of each pose (None: all grid 0).
         max_distance: correspondence distance (mm), one or (H,).
-        iterations: at most this many updates; stops once no pose moves by more than
-            ``tolerance`` (radians of rotation, and mm of translation times 1e-2).
+        iterations: at most this many updates per pose; a pose stops once its update moves it by
+            less than ``tolerance`` (radians of rotation, and mm of translation times 1e-2), and
+            the poses still moving go on without it (smaller batches, and only as many scene
+            columns as the widest of them uses).
 
     Returns:
         The refined R (H, 3, 3), t (H, 3), and (H,) the fraction of usable scene points matched.
@@ -129,35 +131,55 @@ def icp_batch(
     eye3 = torch.eye(3, dtype=dt, device=dev)
     n_use = use.sum(1).to(dt).clamp_min(1.0) if use is not None else torch.full((H,), float(q.shape[1]), dtype=dt, device=dev)
     frac = torch.zeros(H, dtype=dt, device=dev)
+    # Columns each pose needs: up to its last usable scene point (rows padded with unused points).
+    cols = torch.arange(1, q.shape[1] + 1, device=dev)
+    width = (use * cols).amax(1) if use is not None else torch.full((H,), q.shape[1], device=dev)
+    R, t = R.clone(), t.clone()
+    active = torch.arange(H, device=dev)
+    shared = q.shape[0] == 1
+    S = int(width.max())
+    qa, qna, ua, wa, ra = q[:, :S], qn[:, :S], None if use is None else use[:, :S], which, reach2  # poses moving
     for _ in range(max(1, iterations)):
-        Rf, tf = R.to(pt), t.to(pt)
-        x = (q - tf[:, None, :]) @ Rf  # (H, S, 3): R^T (q - t), the model frame
-        xn = qn @ Rf  # the scene normals in the model frame
-        mn = surface[grids.lookup(x, xn, which).clamp_min(0)]  # -1 (none) reads sample 0, rejected below
+        Ra, ta = R[active], t[active]
+        Ha = len(active)
+        Rf, tf = Ra.to(pt), ta.to(pt)
+        x = (qa - tf[:, None, :]) @ Rf  # (Ha, S, 3): R^T (q - t), the model frame
+        xn = qna @ Rf  # the scene normals in the model frame
+        mn = surface[grids.lookup(x, xn, wa).clamp_min(0)]  # -1 (none) reads sample 0, rejected below
         diff = x - mn[..., :3]
         n = mn[..., 3:]
-        ok = (diff * diff).sum(-1) < reach2
+        ok = (diff * diff).sum(-1) < ra
         ok &= (n * xn).sum(-1) > cos_lim  # same side of the surface
-        if use is not None:
-            ok &= use
+        if ua is not None:
+            ok &= ua
         w = ok.to(pt)
         count = w.sum(1).to(dt)
-        frac = count / n_use
+        frac[active] = count / n_use[active]
         # Rows [J, r] of the linearised point-to-plane system, weighted: one product gives J^T J and J^T r.
         Jr = torch.cat([torch.linalg.cross(x, n, dim=-1), n, (diff * n).sum(-1, keepdim=True)], -1) * w[..., None]
-        M = (Jr.transpose(1, 2) @ Jr).to(dt)  # (H, 7, 7)
+        M = (Jr.transpose(1, 2) @ Jr).to(dt)  # (Ha, 7, 7)
         delta = torch.linalg.solve(M[:, :6, :6] + damping, -M[:, :6, 6:])[..., 0] * (count[:, None] >= 6)
         # The update acts on the camera-to-model transform: x' = dR x + v, dR the Cayley
         # rotation (I - W/2)^-1 (I + W/2) of the skew matrix W = [w]x (exactly orthonormal,
         # exp([w]x) to second order).
-        W = (delta[:, :3] @ _SKEW.to(device=dev, dtype=dt)).view(H, 3, 3) * 0.5
+        W = (delta[:, :3] @ _SKEW.to(device=dev, dtype=dt)).view(Ha, 3, 3) * 0.5
         dR = torch.linalg.solve(eye3 - W, eye3 + W)
-        R_inv = dR @ R.transpose(1, 2)
-        t_inv = delta[:, 3:] - (R_inv @ t[..., None])[..., 0]  # dR (-R^T t) + v
-        R = R_inv.transpose(1, 2)
-        t = -(R @ t_inv[..., None])[..., 0]
-        if float(torch.maximum(delta[:, :3].abs().amax(), 1e-2 * delta[:, 3:].abs().amax())) < tolerance:
-            break
+        R_inv = dR @ Ra.transpose(1, 2)
+        t_inv = delta[:, 3:] - (R_inv @ ta[..., None])[..., 0]  # dR (-R^T t) + v
+        Rn = R_inv.transpose(1, 2)
+        R[active] = Rn
+        t[active] = -(Rn @ t_inv[..., None])[..., 0]
+        moving = torch.maximum(delta[:, :3].abs().amax(1), 1e-2 * delta[:, 3:].abs().amax(1)) >= tolerance
+        if not bool(moving.all()):
+            if not bool(moving.any()):
+                break
+            keep = torch.nonzero(moving).squeeze(1)
+            active = active[keep]
+            S = int(width[active].max())
+            qa = (q if shared else qa[keep])[:, :S]
+            qna = (qn if shared else qna[keep])[:, :S]
+            ua = None if ua is None else ua[keep][:, :S]
+            wa, ra = wa[keep], ra[keep]
     return R, t, frac
 
 
