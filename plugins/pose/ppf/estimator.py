@@ -360,7 +360,7 @@ class PPFVoting(PoseEstimator):
         tol = p["support_tol"] * model.diameter
         Rs = torch.stack([c.R for c in clusters]).double()
         ts = torch.stack([c.t for c in clusters]).double()
-        coarse = consistency_scores(Rs.float(), ts.float(), model.dense_points, model.dense_normals, depth,
+        coarse = consistency_scores(Rs.float(), ts.float(), model.points, model.normals, depth,
                                     cloud.normals, cloud.valid, frame.camera, tol, region=region,
                                     normals_origin=(cloud.x0, cloud.y0))
         top = torch.argsort(coarse, descending=True)[: int(p["refine_top"])]

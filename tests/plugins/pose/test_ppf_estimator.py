@@ -82,7 +82,7 @@ def test_symmetric_object_recovered_up_to_its_symmetry():
     (hyp,) = PPFMasked().estimate(frame, [Detection.from_mask(1, 1.0, inst == 0)], {1: model})
     assert mssd(hyp.pose, pose, mesh.vertices, syms) < 0.03 * model.diameter
     # The symmetry axis (model z) must match even though the angle about it is arbitrary.
-    axis_err = np.degrees(np.arccos(abs(hyp.pose.R[:, 2] @ pose.R[:, 2])))
+    axis_err = np.degrees(np.arccos(min(1.0, abs(hyp.pose.R[:, 2] @ pose.R[:, 2]))))
     assert axis_err < 2.0
 
 
