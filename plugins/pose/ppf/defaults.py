@@ -15,9 +15,10 @@ PARAMS = ParamSpec(
     Param("skip_planar_deg", 12.0, "drop near-coplanar pairs (model and scene), degrees; 0 keeps them", min=0, max=90),
     Param("max_model_points", 0, "cap on voting model points (a coarser step for big models); 0 = none", min=0),
     Param("peaks_per_ref", 3, "pose candidates taken per reference point", min=1, max=100),
-    # 1000 by measurement (issue 16): on the four quick profiles with true masks AR moves by at most 0.008
-    # (ycbv-like +0.008) while the big smooth models' searches vote about a third less (icbin-like);
-    # ppf-full on 6 lmo-like images: AR 0.221 -> 0.227, 3.5 -> 3.1 s per image.
+    # 1000 for ppf-masked by measurement (issue 16): on the four quick profiles with true masks AR moves by
+    # at most 0.008 (ycbv-like +0.008) while the big smooth models' searches vote about a third less
+    # (icbin-like). Not for ppf-full (0 there): in the whole scene the common pairs carry the object
+    # (6 icbin-like images: AR 0.346 with all pairs, 0.171 at 1000).
     Param("max_bucket", 1000, "scene pairs matching more model pairs than this do not vote; 0 = all vote", min=0),
     Param("cluster_dist", 0.1, "pose clustering distance, times the model diameter", above=0, max=2),
     Param("cluster_angle_deg", 18.0, "pose clustering angle, degrees", above=0, max=180),
@@ -62,7 +63,7 @@ PARAMS = ParamSpec(
 # (issue 16's knob table: stride 5 -> 40 costs little AR once voting is exact per pair;
 # coarser sampling_step or sampled partners cost much more).
 PARAMS_FULL = PARAMS.with_defaults(use_detections=False, ref_stride=40, max_refs=0, max_partners=0, max_clusters=50,
-                                   refine_top=16, max_hypotheses=5)
+                                   refine_top=16, max_hypotheses=5, max_bucket=0)
 PARAMS_MASKED = PARAMS
 DEFAULTS_FULL = PARAMS_FULL.defaults
 DEFAULTS_MASKED = PARAMS_MASKED.defaults
