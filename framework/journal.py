@@ -88,8 +88,11 @@ def _flatten(value: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], An
 
 
 def _key_text(path: tuple[str, ...]) -> str:
-    """A key path as the user writes it: parameters as KIND.KEY, the rest dotted."""
-    return ".".join(path[1:] if len(path) > 1 and path[0] == "params" else path)
+    """A key path as the user writes it: parameters as KIND.KEY, the rest dotted; a key that is not a plain
+    name (empty, or with dots, spaces or control characters, as a damaged file may hold) in JSON quotes,
+    so that the message stays one line and says which key it is."""
+    parts = path[1:] if len(path) > 1 and path[0] == "params" else path
+    return ".".join(p if p.isidentifier() or p.replace("-", "_").isidentifier() else json.dumps(p) for p in parts)
 
 
 def provenance_differences(then: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:

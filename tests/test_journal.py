@@ -21,4 +21,10 @@ def test_a_renamed_key_is_a_difference_even_when_its_leaves_look_alike():
     then = {k: v for k, v in PROV.items() if k != "params"} | {"": PROV["params"]}
     diffs = provenance_differences(then, PROV)
     assert 'detector.min_visib_fract: "<unset>" -> 0.0' in diffs
-    assert '.detector.min_visib_fract: 0.0 -> "<unset>"' in diffs
+    assert '"".detector.min_visib_fract: 0.0 -> "<unset>"' in diffs
+
+
+def test_a_key_with_a_newline_is_quoted_on_one_line():
+    # found by the fuzz test: a header {"\n": null} printed a line break inside the message
+    diffs = provenance_differences({"\n": None} | PROV, PROV)
+    assert diffs == ['"\\n": null -> "<unset>"']

@@ -202,10 +202,16 @@ class BopSplit:
         if self.name.startswith("test") and path.exists():
             raw = load_json(path)
             try:
-                return [Target(int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"]), int(t["inst_count"]))
-                        for t in raw]
+                out = [Target(int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"]), int(t["inst_count"]))
+                       for t in raw]
             except (KeyError, TypeError, ValueError) as exc:
                 raise DatasetError(f"{path}: each target needs scene_id, im_id, obj_id, inst_count ({exc})") from None
+            bad = next((t for t in out if t.inst_count < 1), None)
+            if bad is not None:
+                raise DatasetError(f"{path}: target scene {bad.scene_id} image {bad.im_id} object {bad.obj_id} has "
+                                   f"inst_count {bad.inst_count}; it must be at least 1 (an object not in the image "
+                                   "is no target)")
+            return out
         out = []
         for sid, im in self.image_keys():
             out += [Target(sid, im, obj, n) for obj, n in sorted(self._gt_counts(sid, im).items())]

@@ -198,3 +198,12 @@ def test_iterating_frames_is_lazy(tmp_path):
     it = split.frames()
     first = next(it)
     assert first.im_id == 0 and [f.im_id for f in it] == [1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("count", [0, False, -2])
+def test_target_with_no_instances_is_an_error_naming_the_file(tmp_path, count):
+    root = handmade(tmp_path / "tiny")
+    (root / "test_targets_bop19.json").write_text(json.dumps(
+        [{"im_id": 7, "inst_count": count, "obj_id": 1, "scene_id": 2}]))
+    with pytest.raises(DatasetError, match=r"test_targets_bop19.json: target scene 2 image 7 object 1 has inst_count"):
+        BopDataset(root).split("test").targets()
