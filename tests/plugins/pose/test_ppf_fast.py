@@ -200,6 +200,33 @@ def test_batched_icp_matches_the_open3d_reference():
     assert ours.rotation_error_deg(truth) < 0.5
 
 
+def test_each_icp_pose_is_refined_as_if_alone():
+    # A pose stops when its own update is below the tolerance; the others go on without it, over only
+    # the columns they use. So a batch gives each pose what a batch of that pose alone gives.
+    model, ppm = _drill_surface()
+    truth = Pose(rot([0.3, 1, 0.1], 50), np.array([15.0, -10.0, 650.0]))
+    q, qn = _scene_of(ppm, truth, noise=0.3)
+    starts = [_perturbed(truth, 0.0, 0.0, [1, 0, 0]), _perturbed(truth, 8.0, 6.0, [1, 0, 0]),
+              _perturbed(truth, -3.0, 2.0, [0, 1, 1])]
+    R0 = torch.cat([s[0] for s in starts])
+    t0 = torch.cat([s[1] for s in starts])
+    # Each pose may use a prefix of its own length (as the estimator pads them): 40%, 100%, 70%.
+    use = torch.zeros(3, len(q), dtype=torch.bool)
+    for i, share in enumerate((0.4, 1.0, 0.7)):
+        use[i, : int(share * len(q))] = True
+    grids = GridStack([ppm.fine_grid])
+    d = 2 * ppm.icp_distances[1]
+    # A coarse tolerance, so that the poses stop at different iterations.
+    R, t, frac = icp_batch(R0, t0, q, qn, use, grids, None, d, 25, tolerance=3e-3)
+    for i in range(3):
+        Ri, ti, fi = icp_batch(R0[i:i + 1], t0[i:i + 1], q, qn, use[i:i + 1], grids, None, d, 25, tolerance=3e-3)
+        np.testing.assert_allclose(R[i].numpy(), Ri[0].numpy(), atol=1e-7)  # float32 sums of other shapes
+        np.testing.assert_allclose(t[i].numpy(), ti[0].numpy(), atol=1e-4)
+        assert float(frac[i]) == pytest.approx(float(fi[0]))
+    for i in range(3):
+        assert Pose(R[i].numpy(), t[i].numpy()).rotation_error_deg(truth) < 1.0
+
+
 def test_icp_uses_only_the_points_each_pose_may_use():
     model, ppm = _drill_surface()
     truth = Pose(rot([0, 1, 0], 30), np.array([0.0, 0.0, 600.0]))
