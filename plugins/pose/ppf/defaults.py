@@ -15,11 +15,11 @@ PARAMS = ParamSpec(
     Param("skip_planar_deg", 12.0, "drop near-coplanar pairs (model and scene), degrees; 0 keeps them", min=0, max=90),
     Param("max_model_points", 0, "cap on voting model points (a coarser step for big models); 0 = none", min=0),
     Param("peaks_per_ref", 3, "pose candidates taken per reference point", min=1, max=100),
-    # 1000 for ppf-masked by measurement (issue 16): on the four quick profiles with true masks AR moves by
-    # at most 0.008 (ycbv-like +0.008) while the big smooth models' searches vote about a third less
-    # (icbin-like). Not for ppf-full (0 there): in the whole scene the common pairs carry the object
-    # (6 icbin-like images: AR 0.346 with all pairs, 0.171 at 1000).
-    Param("max_bucket", 1000, "scene pairs matching more model pairs than this do not vote; 0 = all vote", min=0),
+    # 0 by measurement (issue 16). 1000 saves a third of the votes on big smooth models and keeps AR with the
+    # true masks (four quick profiles, within 0.008), but not with a trained detector's masks (demo seed 0,
+    # 10 test images: lmo-like 0.462 -> 0.420, tless-like 0.226 -> 0.217), nor for ppf-full (6 icbin-like
+    # images: 0.346 -> 0.171): the common pairs carry the object where the region holds background.
+    Param("max_bucket", 0, "scene pairs matching more model pairs than this do not vote; 0 = all vote", min=0),
     Param("cluster_dist", 0.1, "pose clustering distance, times the model diameter", above=0, max=2),
     Param("cluster_angle_deg", 18.0, "pose clustering angle, degrees", above=0, max=180),
     Param("max_clusters", 12, "clusters formed and coarsely scored", min=1),
@@ -63,7 +63,7 @@ PARAMS = ParamSpec(
 # (issue 16's knob table: stride 5 -> 40 costs little AR once voting is exact per pair;
 # coarser sampling_step or sampled partners cost much more).
 PARAMS_FULL = PARAMS.with_defaults(use_detections=False, ref_stride=40, max_refs=0, max_partners=0, max_clusters=50,
-                                   refine_top=16, max_hypotheses=5, max_bucket=0)
+                                   refine_top=16, max_hypotheses=5)
 PARAMS_MASKED = PARAMS
 DEFAULTS_FULL = PARAMS_FULL.defaults
 DEFAULTS_MASKED = PARAMS_MASKED.defaults

@@ -360,7 +360,11 @@ class PPFVoting(PoseEstimator):
         tol = p["support_tol"] * model.diameter
         Rs = torch.stack([c.R for c in clusters]).double()
         ts = torch.stack([c.t for c in clusters]).double()
-        coarse = consistency_scores(Rs.float(), ts.float(), model.points, model.normals, depth,
+        # Inside a mask the voting samples rank the few clusters well enough (the same AR as the 4x denser
+        # ICP samples, issue 16); in the whole scene, where 16 of 50 clusters go on, the denser ones rank
+        # better (6 ycbv-like images: AR 0.294 vs 0.262).
+        surf_p, surf_n = (model.points, model.normals) if det is not None else (model.dense_points, model.dense_normals)
+        coarse = consistency_scores(Rs.float(), ts.float(), surf_p, surf_n, depth,
                                     cloud.normals, cloud.valid, frame.camera, tol, region=region,
                                     normals_origin=(cloud.x0, cloud.y0))
         top = torch.argsort(coarse, descending=True)[: int(p["refine_top"])]
