@@ -92,7 +92,7 @@ def _key_text(path: tuple[str, ...]) -> str:
     name (empty, or with dots, spaces or control characters, as a damaged file may hold) in JSON quotes,
     so that the message stays one line and says which key it is."""
     parts = path[1:] if len(path) > 1 and path[0] == "params" else path
-    return ".".join(p if p.isidentifier() or p.replace("-", "_").isidentifier() else json.dumps(p) for p in parts)
+    return ".".join(p if p.replace("-", "_").isidentifier() else json.dumps(p) for p in parts)
 
 
 def provenance_differences(then: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
