@@ -38,7 +38,8 @@ def trainable_detector(ctx: click.Context, param: click.Parameter, value: str | 
                    "(`posekit plugins` lists them).")
 @click.option("--trainset", default="cutpaste", type=click.Choice(_TRAINSETS),
               help="Cut-and-paste images, optionally with the dataset's train_pbr renders.")
-@click.option("--quick", is_flag=True, help="The quick setting (small network at 320x240): minutes on a CPU.")
+@click.option("--quick", is_flag=True,
+              help="The quick setting (EfficientNet-Lite0 from ImageNet at 320x240): minutes on a CPU.")
 @out_dir_option(help="Model folder to write (weights.pt, model.onnx, meta.json, checkpoint.pt).",
                 default=None)
 @store_option()
@@ -48,7 +49,7 @@ def trainable_detector(ctx: click.Context, param: click.Parameter, value: str | 
                    "the objects inpainted away, and procedural images.")
 @click.option("--weights", type=click.Path(dir_okay=False, exists=True, path_type=Path), metavar="FILE",
               help="Pretrained checkpoint to start from (torchvision ResNet/Mask R-CNN/RetinaNet state dict).")
-@click.option("--backbone", metavar="NAME", show_default="full: resnet50 on cuda, resnet18 on cpu; quick: the preset's",
+@click.option("--backbone", metavar="NAME", show_default="efficientnet-lite2 on cuda, efficientnet-lite0 on cpu",
               help="Backbone: tiny, resnet18/34/50, efficientnet-lite0/2, or one the architecture builds itself.")
 @click.option("--input-size", type=(int, int), metavar="W H", show_default="full 512 384, quick 320 240",
               help="Network input size in pixels.")

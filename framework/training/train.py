@@ -155,6 +155,23 @@ class _Run:
         self.__dict__.update(state)
 
 
+def param_groups(model, config: TrainConfig) -> list[dict[str, Any]]:
+    """The trained parameters in two groups: the backbone's body at ``lr * backbone_lr``, the rest at ``lr``.
+
+    The body is every parameter named ``backbone.body.*`` (torchvision's layout, which both
+    built-in architectures follow); a third party's network without one trains as one group.
+    Each group carries its ``lr_scale``, which the schedule multiplies in.
+    """
+    body, rest = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (body if name.startswith("backbone.body.") else rest).append(p)
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if body:
+        groups.append({"params": body, "lr_scale": float(config.backbone_lr)})
+    return [g for g in groups if g["params"]]
+
+
 def _optimizer(params, config: TrainConfig) -> torch.optim.Optimizer:
     if config.optimizer == "adamw":
         return torch.optim.AdamW(params, lr=config.lr, betas=(config.momentum, 0.999), weight_decay=config.weight_decay)
@@ -210,7 +227,7 @@ def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainC
         batch = [to_tensors(data.training_sample(it, run.epoch), class_of, spec.in_channels, config.device)
                  for it in items]
         for group in optimizer.param_groups:
-            group["lr"] = lr_at(run.iteration, total_iters, config)
+            group["lr"] = lr_at(run.iteration, total_iters, config) * group.get("lr_scale", 1.0)
         loss_dict = model([b_[0] for b_ in batch], [b_[1] for b_ in batch])
         loss = sum(loss_dict.values())
         if not torch.isfinite(loss):
@@ -309,8 +326,7 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
         loaded, total = load_pretrained(model, config.weights)
         echo(f"initialised {loaded}/{total} tensors from {config.weights}")
     model.to(config.device)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = _optimizer(params, config)
+    optimizer = _optimizer(param_groups(model, config), config)
     run = _Run()
     if resume:
         _resume(out, config, model, optimizer, run, echo, stop_after)

@@ -13,6 +13,9 @@ def test_presets():
     quick = TrainConfig.preset("quick", "maskrcnn")
     assert (quick.setting, quick.backbone, quick.input_size, quick.images) == (
         "quick", "efficientnet-lite0", (320, 240), 300)
+    # With train_pbr: half the cut-and-paste images, and train_pbr samples make at least half of an epoch.
+    pbr = TrainConfig.preset("quick", "maskrcnn", "cutpaste+pbr")
+    assert (pbr.setting, pbr.images, pbr.pbr_share) == ("quick", 150, 0.5)
     assert (quick.optimizer, quick.batch_size, quick.trainable_stages, quick.resolved_norm) == (
         "adamw", 2, 2, "frozen_bn")
     # Another backbone brings its own normalisation: tiny trains from scratch with BatchNorm.

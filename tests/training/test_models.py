@@ -97,3 +97,27 @@ def test_auto_norm_follows_the_checkpoint(tmp_path):
     assert TrainConfig("maskrcnn", weights=str(tmp_path / "weights.pt")).resolved_norm == "bn"
     assert TrainConfig("maskrcnn", weights=str(tmp_path / "resnet.pth")).resolved_norm == "frozen_bn"
     assert TrainConfig("maskrcnn").resolved_norm == "gn"
+
+
+@pytest.mark.parametrize("detector", ["maskrcnn", "retinamask"])
+def test_backbone_body_trains_at_its_own_learning_rate(detector):
+    from posekit.training.config import TrainConfig
+    from posekit.training.train import param_groups
+
+    spec = ModelSpec(detector, 3, levels=(3, 4, 5), **{**SMALL, "backbone": "efficientnet-lite0",
+                                                        "norm": "frozen_bn"})
+    model = build_model(spec)
+    for p in model.backbone.body.parameters():  # the body's lower half frozen, as the presets do
+        p.requires_grad_(False)
+        break
+    config = TrainConfig.preset("quick", detector, backbone_lr=0.1)
+    groups = param_groups(model, config)
+    body = {id(p) for p in model.backbone.body.parameters() if p.requires_grad}
+    rest = {id(p) for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.body.")}
+    assert [g["lr_scale"] for g in groups] == [1.0, 0.1]
+    assert {id(p) for p in groups[0]["params"]} == rest and {id(p) for p in groups[1]["params"]} == body
+    assert body and rest  # both non-empty, and every trained parameter in exactly one group
+    assert sum(len(g["params"]) for g in groups) == sum(p.requires_grad for p in model.parameters())
+    # A network without a backbone.body: one group at the full rate.
+    plain = torch.nn.Sequential(torch.nn.Linear(2, 2))
+    assert [g["lr_scale"] for g in param_groups(plain, config)] == [1.0]
