@@ -159,6 +159,67 @@ def make_backgrounds(dataset, config, obj_ids: Sequence[int]) -> BackgroundSourc
                             distractors=distractors)
 
 
+#: Bump when collect_crops, make_backgrounds or what they call change their output.
+_INPUTS_VERSION = 1
+
+
+def cached_inputs(dataset, config, obj_ids: Sequence[int]) -> tuple[list[Crop], BackgroundSource]:
+    """:func:`collect_crops` and :func:`make_backgrounds`, from a cache when one was made.
+
+    The two take seconds (shaded renders of the models, inpainted scenes) and give the
+    same result for every detector trained on a dataset with the same settings, and for a
+    resumed run; the selection trains several. The cache (``$POSEKIT_CACHE/training``,
+    else ``~/.cache/posekit/training``) is keyed by those settings and by the size and
+    time of every file of the dataset's models and of its train_pbr and val annotations,
+    so a regenerated dataset is never served stale crops.
+    """
+    import hashlib
+    import json
+    import os
+    import pickle
+    from pathlib import Path
+
+    from ..fileio import atomic_write
+
+    def build() -> tuple[list[Crop], BackgroundSource]:
+        crops = collect_crops(dataset, obj_ids, config.crops, config.crops_per_object, config.seed,
+                              config.shaded_crops)
+        return crops, make_backgrounds(dataset, config, obj_ids)
+
+    from .. import __version__
+
+    root = os.environ.get("POSEKIT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "posekit")
+
+    stamp = []
+    for sub in ("models", "train_pbr", "val"):
+        folder = Path(dataset.root) / sub
+        if folder.is_dir():
+            files = [folder.glob("*")] if sub == "models" else [folder.glob("*/scene_*.json")]
+            for f in sorted(p for g in files for p in g if p.is_file()):
+                st = f.stat()
+                stamp.append([str(f.relative_to(dataset.root)), st.st_size, st.st_mtime_ns])
+    fields = {k: getattr(config, k) for k in ("crops", "crops_per_object", "seed", "shaded_crops", "input_size",
+                                              "scene_backgrounds", "scene_fraction", "distractors", "backgrounds")}
+    key = json.dumps([str(Path(dataset.root).resolve()), [int(o) for o in obj_ids], fields, stamp,
+                      _INPUTS_VERSION, __version__], sort_keys=True, default=str)
+    path = Path(root) / "training" / f"inputs-{hashlib.sha1(key.encode()).hexdigest()[:16]}.pkl"
+    if path.is_file():
+        try:
+            with open(path, "rb") as fh:
+                crops, scenes, distractors = pickle.load(fh)
+            return crops, BackgroundSource(config.backgrounds or None, scenes=scenes,
+                                           scene_fraction=config.scene_fraction, distractors=distractors)
+        except Exception:  # a truncated or foreign file: make it again
+            path.unlink(missing_ok=True)
+    crops, backgrounds = build()
+    try:
+        atomic_write(path, lambda fh: pickle.dump((crops, backgrounds.scenes, backgrounds.distractors), fh,
+                                                  protocol=pickle.HIGHEST_PROTOCOL), binary=True)
+    except OSError:  # a read-only cache folder: train without it
+        pass
+    return crops, backgrounds
+
+
 def _camera(dataset):
     if dataset.default_camera is not None:
         return dataset.default_camera
@@ -205,10 +266,8 @@ class TrainingData:
         self.dataset, self.config = dataset, config
         self.obj_ids = [int(o) for o in obj_ids]
         self.size = config.input_size
-        crops = collect_crops(dataset, self.obj_ids, config.crops, config.crops_per_object, config.seed,
-                              config.shaded_crops)
+        crops, backgrounds = cached_inputs(dataset, config, self.obj_ids)
         self.n_crops = len(crops)
-        backgrounds = make_backgrounds(dataset, config, self.obj_ids)
         self.generator = CutPasteGenerator(crops, self.size, config.max_objects, config.seed, backgrounds)
         dr = Randomisation.from_config(config)
         self.randomiser = Randomiser(dr) if dr.per_object or dr.per_image else None

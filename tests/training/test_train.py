@@ -170,3 +170,41 @@ def test_crop_sources(tiny_root, tmp_path):
     assert len(collect_crops(BopDataset(root), [1], "auto", 2, seed=0)) == 2
     with pytest.raises(TrainingError, match="no train_pbr split"):
         collect_crops(BopDataset(root), [1], "train_pbr", 2, seed=0)
+
+
+def test_crops_and_backgrounds_are_cached_per_dataset_and_settings(tiny_root, tmp_path, monkeypatch):
+    import os
+    import shutil
+
+    import posekit.training.data as data_mod
+    from posekit.training.data import cached_inputs
+
+    root = shutil.copytree(tiny_root, tmp_path / "tiny")
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path / "cache"))
+    config = tiny_config("maskrcnn", crops="auto")
+    dataset = BopDataset(root)
+    built = []
+    real = data_mod.collect_crops
+    monkeypatch.setattr(data_mod, "collect_crops", lambda *a, **k: built.append(1) or real(*a, **k))
+    crops, backgrounds = cached_inputs(dataset, config, [1, 2])
+    assert built == [1] and len(list((tmp_path / "cache" / "training").glob("*.pkl"))) == 1
+    again, again_bg = cached_inputs(BopDataset(root), config, [1, 2])
+    assert built == [1]  # from the cache, equal to what was built
+    assert [(c.obj_id, c.source_width) for c in again] == [(c.obj_id, c.source_width) for c in crops]
+    assert all(np.array_equal(a.rgb, b.rgb) and np.array_equal(a.mask, b.mask) for a, b in zip(again, crops))
+    assert len(again_bg.scenes) == len(backgrounds.scenes) > 0
+    assert all(np.array_equal(a, b) for a, b in zip(again_bg.scenes, backgrounds.scenes))
+    assert [d.rgb.shape for d in again_bg.distractors] == [d.rgb.shape for d in backgrounds.distractors]
+    # Another setting, or a changed dataset file, makes them again.
+    cached_inputs(dataset, tiny_config("maskrcnn", crops="auto", crops_per_object=3), [1, 2])
+    assert built == [1, 1]
+    info = root / "models" / "models_info.json"
+    stat = info.stat()
+    os.utime(info, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    cached_inputs(BopDataset(root), config, [1, 2])
+    assert built == [1, 1, 1]
+    # A truncated cache file is made again, not an error.
+    for f in (tmp_path / "cache" / "training").glob("*.pkl"):
+        f.write_bytes(b"\x80")
+    cached_inputs(BopDataset(root), config, [1, 2])
+    assert built == [1, 1, 1, 1]
