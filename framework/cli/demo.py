@@ -46,9 +46,8 @@ def _csv(value: str) -> list[str]:
               help="Trainable detectors raced on each dataset.")
 @click.option("--trainsets", default="cutpaste+pbr",
               help="Training sets for selection (the full experiment uses cutpaste,cutpaste+pbr).")
-@click.option("--train-images", type=click.IntRange(min=10), default=80,
-              help="Cut-and-paste images per detector candidate; cutpaste+pbr adds as many train_pbr samples "
-                   "(the quick setting has 150 and 150).")
+@click.option("--train-images", type=click.IntRange(min=10), default=150,
+              help="Cut-and-paste images per detector candidate (the quick setting has 300).")
 @click.option("--train-epochs", type=click.IntRange(min=1), default=6,
               help="Epochs of the selected detector (the race's winner).")
 @click.option("--race", "race", type=click.IntRange(min=0), default=1,

@@ -164,8 +164,7 @@ class TrainConfig:
         """The ``quick`` or ``full`` setting, with ``overrides`` applied (setting becomes ``custom``).
 
         ``quick`` trains EfficientNet-Lite0 from ImageNet (stem and first two stages frozen)
-        at 320 x 240 on 300 images (``cutpaste+pbr``: 150 cut-and-paste images and as many
-        train_pbr samples), 3 epochs, for CPU tests and the demo; ``full`` is the
+        at 320 x 240 on 300 images, 3 epochs, for CPU tests and the demo; ``full`` is the
         paper's schedule: SGD, 10,000 images at 512 x 384, EfficientNet-Lite2 on a GPU,
         Lite0 on a CPU, all but the stem trained. A ``backbone`` override brings its own
         normalisation unless ``norm`` is given too (quick ``tiny``: BatchNorm from scratch,
@@ -177,15 +176,13 @@ class TrainConfig:
             # The top two stages train (with the FPN and heads): on lmo-like, quick, test mask mAP@0.5
             # 0.19 vs 0.11 with only the last stage (val 0.46 vs 0.45; measured with the domain
             # randomisation on); the issue found training all but the stem transfers worse to photographs.
-            # cutpaste+pbr: half the samples of an epoch are train_pbr images (repeated when the dataset
-            # has few), half cut-and-paste, at the same samples per epoch as cutpaste alone. On lmo-like,
-            # quick, 3 epochs, val / test mask mAP@0.5: 0.470 / 0.275 vs 0.399 / 0.221 with 300
-            # cut-and-paste images and each train_pbr image once (a share 0.7 gave 0.496 / 0.241).
+            # pbr_share stays 0 (each train_pbr image once): 0.5 at the same samples per epoch raised
+            # val mAP on seed 0's data (lmo-like 0.317 vs 0.284 at the demo's size) but not the demo's
+            # AR (seed 0: 0.431 vs 0.461, seed 1: 0.497 vs 0.644; seed 1's ycbv-like val mAP 0.33 vs 0.76).
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
-            images = 150 if trainset == "cutpaste+pbr" else 300
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
-                       input_size=(320, 240), images=images, pbr_share=0.5,
+                       input_size=(320, 240), images=300,
                        epochs=3, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
                        fpn_channels=64, light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300,
                        rpn_post_nms_test=300, crops_per_object=60, pbr_images=300, scene_backgrounds=60,
@@ -221,7 +218,8 @@ class TrainConfig:
 
     def digest(self) -> str:
         """A short hash of the settings that change the result (not device or threads)."""
-        data = {k: v for k, v in self.to_dict().items() if k not in ("device", "threads")}
+        data = {k: v for k, v in self.to_dict().items()
+                if k not in ("device", "threads") and _ADDED_LATER.get(k, object()) != v}
         return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
 
     @property
@@ -241,6 +239,10 @@ class TrainConfig:
 
         return checkpoint_norm(self.weights) or "frozen_bn"
 
+
+#: Fields added after models were stored, at the value that trains as before: left out of the
+#: digest there, so that those models and checkpoints still match their settings.
+_ADDED_LATER = {"backbone_lr": 1.0}
 
 #: Fields a ``--param train.KEY=VALUE`` cannot set (they have options and meanings of their own).
 _NOT_PARAMS = ("detector", "trainset", "setting")

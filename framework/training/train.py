@@ -159,13 +159,14 @@ def param_groups(model, config: TrainConfig) -> list[dict[str, Any]]:
     """The trained parameters in two groups: the backbone's body at ``lr * backbone_lr``, the rest at ``lr``.
 
     The body is every parameter named ``backbone.body.*`` (torchvision's layout, which both
-    built-in architectures follow); a third party's network without one trains as one group.
-    Each group carries its ``lr_scale``, which the schedule multiplies in.
+    built-in architectures follow); a third party's network without one trains as one group,
+    and so does every network at ``backbone_lr`` 1 (as before the option existed, so that its
+    checkpoints resume). Each group carries its ``lr_scale``, which the schedule multiplies in.
     """
     body, rest = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
-            (body if name.startswith("backbone.body.") else rest).append(p)
+            (body if name.startswith("backbone.body.") and config.backbone_lr != 1.0 else rest).append(p)
     groups = [{"params": rest, "lr_scale": 1.0}]
     if body:
         groups.append({"params": body, "lr_scale": float(config.backbone_lr)})

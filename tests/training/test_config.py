@@ -1,6 +1,7 @@
 """Training settings: presets, overrides, validation, digests, learning-rate schedule."""
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -13,9 +14,6 @@ def test_presets():
     quick = TrainConfig.preset("quick", "maskrcnn")
     assert (quick.setting, quick.backbone, quick.input_size, quick.images) == (
         "quick", "efficientnet-lite0", (320, 240), 300)
-    # With train_pbr: half the cut-and-paste images, and train_pbr samples make at least half of an epoch.
-    pbr = TrainConfig.preset("quick", "maskrcnn", "cutpaste+pbr")
-    assert (pbr.setting, pbr.images, pbr.pbr_share) == ("quick", 150, 0.5)
     assert (quick.optimizer, quick.batch_size, quick.trainable_stages, quick.resolved_norm) == (
         "adamw", 2, 2, "frozen_bn")
     # Another backbone brings its own normalisation: tiny trains from scratch with BatchNorm.
@@ -55,6 +53,9 @@ def test_digest_and_round_trip():
     a = TrainConfig.preset("quick", "maskrcnn")
     assert a.digest() == TrainConfig.preset("quick", "maskrcnn", threads=1).digest()
     assert a.digest() != TrainConfig.preset("quick", "maskrcnn", lr=0.03).digest()
+    # A field added later is left out of the digest at its old behaviour's value, in it otherwise.
+    assert a.digest() == _digest_without(a, "backbone_lr")
+    assert a.digest() != TrainConfig.preset("quick", "maskrcnn", backbone_lr=0.5).digest()
     assert TrainConfig.from_dict(a.to_dict()) == a
     assert a.resolved_norm == "frozen_bn" and TrainConfig.preset("full", "maskrcnn").resolved_norm == "frozen_bn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
 
@@ -68,3 +69,10 @@ def test_learning_rate_schedule():
     assert lr_at(100, 100, cfg) == pytest.approx(0.001)
     # A warmup longer than a quarter of the run is shortened.
     assert lr_at(25, 100, TrainConfig("maskrcnn", lr=0.1, warmup_iters=1000)) == pytest.approx(0.1)
+
+
+def _digest_without(config, key):
+    import hashlib
+
+    data = {k: v for k, v in config.to_dict().items() if k not in ("device", "threads", key)}
+    return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]

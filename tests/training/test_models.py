@@ -118,6 +118,8 @@ def test_backbone_body_trains_at_its_own_learning_rate(detector):
     assert {id(p) for p in groups[0]["params"]} == rest and {id(p) for p in groups[1]["params"]} == body
     assert body and rest  # both non-empty, and every trained parameter in exactly one group
     assert sum(len(g["params"]) for g in groups) == sum(p.requires_grad for p in model.parameters())
-    # A network without a backbone.body: one group at the full rate.
+    # A network without a backbone.body, or the body at the full rate: one group, in the model's order.
     plain = torch.nn.Sequential(torch.nn.Linear(2, 2))
     assert [g["lr_scale"] for g in param_groups(plain, config)] == [1.0]
+    one = param_groups(model, TrainConfig.preset("quick", detector))
+    assert len(one) == 1 and one[0]["params"] == [p for p in model.parameters() if p.requires_grad]
