@@ -10,7 +10,12 @@ from typing import IO, Any
 
 from .errors import DatasetError, PosekitError
 
-__all__ = ["atomic_write", "load_json", "file_mode"]
+__all__ = ["atomic_write", "load_json", "file_mode", "cache_root"]
+
+
+def cache_root() -> Path:
+    """posekit's cache folder: ``$POSEKIT_CACHE``, else ``~/.cache/posekit`` (each user of it takes a subfolder)."""
+    return Path(os.environ.get("POSEKIT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "posekit"))
 
 
 def file_mode() -> int:

@@ -9,13 +9,18 @@ variation) with probability ``aug_prob``; validation items never do.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from ..errors import TrainingError
+from ..fileio import atomic_write, cache_root
 from .augment import Randomisation, Randomiser
 from .cutpaste import (
     BackgroundSource,
@@ -168,41 +173,24 @@ def cached_inputs(dataset, config, obj_ids: Sequence[int]) -> tuple[list[Crop], 
 
     The two take seconds (shaded renders of the models, inpainted scenes) and give the
     same result for every detector trained on a dataset with the same settings, and for a
-    resumed run; the selection trains several. The cache (``$POSEKIT_CACHE/training``,
-    else ``~/.cache/posekit/training``) is keyed by those settings and by the size and
+    resumed run; the selection trains several. The cache (``training/`` in
+    :func:`~posekit.fileio.cache_root`) is keyed by those settings and by the size and
     time of every file of the dataset's models and of its train_pbr and val annotations,
     so a regenerated dataset is never served stale crops.
     """
-    import hashlib
-    import json
-    import os
-    import pickle
-    from pathlib import Path
-
-    from ..fileio import atomic_write
-
-    def build() -> tuple[list[Crop], BackgroundSource]:
-        crops = collect_crops(dataset, obj_ids, config.crops, config.crops_per_object, config.seed,
-                              config.shaded_crops)
-        return crops, make_backgrounds(dataset, config, obj_ids)
-
     from .. import __version__
 
-    root = os.environ.get("POSEKIT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "posekit")
-
+    root = Path(dataset.root)
     stamp = []
-    for sub in ("models", "train_pbr", "val"):
-        folder = Path(dataset.root) / sub
-        if folder.is_dir():
-            files = [folder.glob("*")] if sub == "models" else [folder.glob("*/scene_*.json")]
-            for f in sorted(p for g in files for p in g if p.is_file()):
-                st = f.stat()
-                stamp.append([str(f.relative_to(dataset.root)), st.st_size, st.st_mtime_ns])
+    for sub, pattern in (("models", "*"), ("train_pbr", "*/scene_*.json"), ("val", "*/scene_*.json")):
+        for f in sorted(p for p in (root / sub).glob(pattern) if p.is_file()):
+            st = f.stat()
+            stamp.append([str(f.relative_to(root)), st.st_size, st.st_mtime_ns])
     fields = {k: getattr(config, k) for k in ("crops", "crops_per_object", "seed", "shaded_crops", "input_size",
                                               "scene_backgrounds", "scene_fraction", "distractors", "backgrounds")}
-    key = json.dumps([str(Path(dataset.root).resolve()), [int(o) for o in obj_ids], fields, stamp,
-                      _INPUTS_VERSION, __version__], sort_keys=True, default=str)
-    path = Path(root) / "training" / f"inputs-{hashlib.sha1(key.encode()).hexdigest()[:16]}.pkl"
+    key = json.dumps([str(root.resolve()), [int(o) for o in obj_ids], fields, stamp, _INPUTS_VERSION, __version__],
+                     sort_keys=True, default=str)
+    path = cache_root() / "training" / f"inputs-{hashlib.sha1(key.encode()).hexdigest()[:16]}.pkl"
     if path.is_file():
         try:
             with open(path, "rb") as fh:
@@ -211,7 +199,8 @@ def cached_inputs(dataset, config, obj_ids: Sequence[int]) -> tuple[list[Crop], 
                                            scene_fraction=config.scene_fraction, distractors=distractors)
         except Exception:  # a truncated or foreign file: make it again
             path.unlink(missing_ok=True)
-    crops, backgrounds = build()
+    crops = collect_crops(dataset, obj_ids, config.crops, config.crops_per_object, config.seed, config.shaded_crops)
+    backgrounds = make_backgrounds(dataset, config, obj_ids)
     try:
         atomic_write(path, lambda fh: pickle.dump((crops, backgrounds.scenes, backgrounds.distractors), fh,
                                                   protocol=pickle.HIGHEST_PROTOCOL), binary=True)

@@ -167,9 +167,7 @@ def param_groups(model, config: TrainConfig) -> list[dict[str, Any]]:
     for name, p in model.named_parameters():
         if p.requires_grad:
             (body if name.startswith("backbone.body.") and config.backbone_lr != 1.0 else rest).append(p)
-    groups = [{"params": rest, "lr_scale": 1.0}]
-    if body:
-        groups.append({"params": body, "lr_scale": float(config.backbone_lr)})
+    groups = [{"params": rest, "lr_scale": 1.0}, {"params": body, "lr_scale": float(config.backbone_lr)}]
     return [g for g in groups if g["params"]]
 
 

@@ -107,7 +107,7 @@ def test_backbone_body_trains_at_its_own_learning_rate(detector):
     spec = ModelSpec(detector, 3, levels=(3, 4, 5), **{**SMALL, "backbone": "efficientnet-lite0",
                                                         "norm": "frozen_bn"})
     model = build_model(spec)
-    for p in model.backbone.body.parameters():  # the body's lower half frozen, as the presets do
+    for p in model.backbone.body.parameters():  # a frozen body parameter belongs to no group
         p.requires_grad_(False)
         break
     config = TrainConfig.preset("quick", detector, backbone_lr=0.1)

@@ -15,14 +15,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from posekit.fileio import atomic_write
+from posekit.fileio import atomic_write, cache_root
 from posekit.types import Mesh, ObjectModel
 
 from .features import alpha_bin, dense_pair_geometry, feature_key, planar
@@ -67,8 +66,7 @@ class PPFParams:
 
 def cache_dir() -> Path:
     """Folder of cached model descriptions (``POSEKIT_CACHE``, else ~/.cache/posekit)."""
-    root = os.environ.get("POSEKIT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "posekit")
-    return Path(root) / "ppf"
+    return cache_root() / "ppf"
 
 
 def sample_surface(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
