@@ -24,6 +24,7 @@ PARAMS = ParamSpec(
     Param("cluster_angle_deg", 18.0, "pose clustering angle, degrees", above=0, max=180),
     Param("max_clusters", 12, "clusters formed and coarsely scored", min=1),
     Param("icp", True, "refine the best clusters by point-to-plane ICP"),
+    Param("icp_points", 1500, "scene points each pose's ICP uses at most (a seeded random sample beyond)", min=6),
     Param("icp_iterations", 15, "ICP iterations (coarse; the fine pass runs half as many)", min=1, max=1000),
     Param("support_tol", 0.03, "coarse point-based scoring tolerance, times the model diameter", above=0, max=1),
     Param("render_tol", 0.02, "final render-based scoring tolerance, times the model diameter", above=0, max=1),
@@ -48,6 +49,9 @@ PARAMS = ParamSpec(
     Param("searches_per_instance", 0, "pose searches per object at most N x the image's instance count of it "
           "(BOP 19 counts only the best inst_count estimates), best detections first (ppf-masked); 0 = no cap",
           min=0),
+    Param("score_bound", True, "skip a detection once its object has inst_count hypotheses scoring above the "
+          "detection's score (a hypothesis scores at most its detection's score; BOP 19 evaluates only the best "
+          "inst_count): the same evaluated estimates, fewer searches (ppf-masked; needs the image's instance counts)"),
     Param("max_detections", 0, "pose searches per image at most, best detections first (ppf-masked); 0 = all",
           min=0),
     Param("remove_plane", False, "drop the scene's dominant plane (a supporting table) before voting (ppf-full)"),

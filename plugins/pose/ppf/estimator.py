@@ -41,9 +41,6 @@ from .voting import vote
 __all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED", "search_caps",
            "select_detections"]
 
-#: Scene points ICP uses per pose at most (a seeded random subset beyond): plenty for 6 unknowns.
-_ICP_POINTS = 1500
-
 #: The clock of the stage timings (:attr:`PPFVoting.timings`); a profiler may set ``time.process_time``
 #: to count CPU seconds, which other processes on a busy machine do not inflate.
 CLOCK = time.perf_counter
@@ -87,6 +84,7 @@ class _Candidates:
     votes: torch.Tensor  # (k,) float64, the clusters' votes
     sparse: tuple[torch.Tensor, torch.Tensor]  # voting samples (points, normals)
     dense: tuple[torch.Tensor, torch.Tensor]  # the search's valid points
+    key: int = 0  # the search's number in its image: seeds its ICP samples, whatever else shares the batch
 
 
 def select_detections(detections: Sequence[Detection], min_score: float, nms_iou: float,
@@ -232,13 +230,60 @@ class PPFVoting(PoseEstimator):
                                        search_caps(frame, int(p["searches_per_instance"])))
             tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
             search = self._search_detection
-        found = [c for c in self._run(search, tasks) if c is not None]
-        if found and p["icp"]:
+        counts = frame.instances.caps(1) if detections is not None and p["score_bound"] else {}
+        hyps: list[PoseHypothesis] = []
+        todo, round_ = list(range(len(tasks))), 0
+        while todo:
+            batch, todo = self._next_round(todo, tasks, hyps, counts, round_) if counts else (todo, [])
+            hyps += self._searches(search, tasks, batch, clock)
+            round_ += 1
+        self.timings.update(timings)
+        return hyps
+
+    def _searches(self, search, tasks: list, batch: list[int], clock: _Clock) -> list[PoseHypothesis]:
+        """The searches ``tasks[i]`` for i in ``batch`` (side by side), their ICP in one batch, their scores."""
+        found = []
+        for i, c in zip(batch, self._run(search, [tasks[i] for i in batch])):
+            if c is not None:
+                c.key = i
+                found.append(c)
+        if found and self.params["icp"]:
             clock.t = CLOCK()  # the searches timed themselves
             self._icp(found, clock)
-        out = self._run(self._finish, [(c,) for c in found])
-        self.timings.update(timings)
-        return [h for hyps in out for h in hyps]
+        return [h for hyps in self._run(self._finish, [(c,) for c in found]) for h in hyps]
+
+    @staticmethod
+    def _next_round(todo: list[int], tasks: list, hyps: list[PoseHypothesis], counts: Mapping[int, int],
+                    round_: int) -> tuple[list[int], list[int]]:
+        """Which detections to search now, and which later; those that cannot matter are dropped.
+
+        A hypothesis scores its render score (at most 1) times its detection's score, and BOP 19
+        keeps only the best ``inst_count`` estimates of each object. Once an object has that many
+        hypotheses, a detection scoring below the lowest of them can only add one that is never
+        evaluated. Round r searches, per object, the next ``inst_count`` x 2^r detections (best
+        first) that could still matter; objects without a count are searched in the first round.
+        """
+        scores: dict[int, list[float]] = {}
+        for h in hyps:
+            scores.setdefault(h.obj_id, []).append(h.score)
+        floor = {}
+        for obj, k in counts.items():
+            got = sorted(scores.get(obj, []), reverse=True)
+            floor[obj] = got[k - 1] if len(got) >= k else -math.inf
+        now, later, taken = [], [], Counter()
+        for i in todo:  # in order of detection score, best first
+            det = tasks[i][2]
+            k = counts.get(det.obj_id)
+            if k is None:
+                now.append(i)
+            elif det.score < floor[det.obj_id]:
+                continue
+            elif taken[det.obj_id] < k * 2**round_:
+                now.append(i)
+                taken[det.obj_id] += 1
+            else:
+                later.append(i)
+        return now, later
 
     def _run(self, fn, tasks: list) -> list:
         """``fn(*task, clock)`` for every task, side by side when there are threads to spare."""
@@ -411,10 +456,10 @@ class PPFVoting(PoseEstimator):
     def _icp(self, found: list[_Candidates], clock: _Clock) -> None:
         """Point-to-plane ICP of every search's best clusters in one batch: coarse on the voting
         samples, then fine on denser ones (each pose on the points within 0.75 diameters of its model
-        centre, at most :data:`_ICP_POINTS` of them). Updates the candidates' poses."""
+        centre, at most ``icp_points`` of them). Updates the candidates' poses."""
         p = self.params
         iters = int(p["icp_iterations"])
-        gen = torch.Generator().manual_seed(int(p["seed"]))
+        gens = [torch.Generator().manual_seed(int(p["seed"]) * 1_000_003 + c.key) for c in found]
         index = {}
         for c in found:
             index.setdefault(c.model.obj_id, len(index))
@@ -428,9 +473,9 @@ class PPFVoting(PoseEstimator):
         for stage, n_it in (("coarse", iters), ("fine", max(1, iters // 2))):
             sets = [c.sparse for c in found] if stage == "coarse" else fine_sets
             parts, at = [], 0
-            for c, (sp, sn) in zip(found, sets):
+            for c, (sp, sn), gen in zip(found, sets, gens):
                 k = len(c.R)
-                parts.append(self._near_points(sp, sn, Rs[at:at + k], ts[at:at + k], c.model, gen))
+                parts.append(self._near_points(sp, sn, Rs[at:at + k], ts[at:at + k], c.model, gen, int(p["icp_points"])))
                 at += k
             q, qn, use = _pad_cat(parts)
             grids = self._grid_stack(stage, order, models)
@@ -467,13 +512,13 @@ class PPFVoting(PoseEstimator):
         return d_pts[keep], d_nrm[keep]
 
     @staticmethod
-    def _near_points(sp, sn, Rs, ts, model: PPFModel, gen):
+    def _near_points(sp, sn, Rs, ts, model: PPFModel, gen, max_points: int):
         """Each pose's scene points within 0.75 diameters of its model centre: (H, S, 3) points, normals, (H, S) use."""
         centre = model.dense_points.double().mean(0)
         c = (Rs @ centre.to(Rs.dtype)[:, None])[..., 0] + ts  # (H, 3)
         near = torch.cdist(c.to(sp.dtype), sp) < 0.75 * model.diameter  # (H, S)
         counts = near.sum(1)
-        S = min(int(counts.max()) if len(counts) else 0, _ICP_POINTS)
+        S = min(int(counts.max()) if len(counts) else 0, max_points)
         H = len(Rs)
         if S == 0:
             return sp[:0][None].expand(H, 0, 3), sn[:0][None].expand(H, 0, 3), near[:, :0]

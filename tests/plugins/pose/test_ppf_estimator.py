@@ -121,3 +121,58 @@ class TestFullContract(PoseEstimatorContract):
     @pytest.fixture
     def estimator(self):
         return PPFFull(ref_stride=10)
+
+
+def test_score_bound_skips_only_detections_that_cannot_reach_the_top():
+    """With the instance counts known, a detection scoring below its object's inst_count-th best hypothesis
+    gets no search (a hypothesis scores at most its detection's score); the best hypotheses stay the same."""
+    import dataclasses
+
+    mesh, pose = ycb_mesh(), DRILL_POSES[0]
+    model = object_model(1, mesh)
+    frame, inst = table_scene(mesh, pose, model.diameter)
+    frame = dataclasses.replace(frame, instances={1: 1})
+    true = Detection.from_mask(1, 0.9, inst == 0)
+    decoys = []
+    for (x, y), score in [((20, 20), 0.6), ((540, 20), 0.05 + 1e-3), ((20, 380), 0.2)]:
+        m = np.zeros_like(inst, dtype=bool)
+        m[y:y + 80, x:x + 80] = True  # patches of the table in three corners
+        decoys.append(Detection.from_mask(1, score, m & (inst == 1)))
+
+    def searched(**params):
+        est = PPFMasked(**params)
+        seen = []
+        real = est._search_detection
+        est._search_detection = lambda fr, d, det, m, clock: (seen.append(det.score), real(fr, d, det, m, clock))[1]
+        return est.estimate(frame, [decoys[1], true, decoys[0], decoys[2]], {1: model}), seen
+
+    everything, seen_all = searched(score_bound=False)
+    bounded, seen_bound = searched()
+    assert sorted(seen_all, reverse=True) == [0.9, 0.6, 0.2, 0.05 + 1e-3]
+    best = max(bounded, key=lambda h: h.score)
+    assert best.detection is true and best.pose.rotation_error_deg(pose) < 2.0
+    # Round 0 searches the best detection of the object (its inst_count is 1); the rest only where their
+    # score reaches that hypothesis's.
+    first = max(h.score for h in bounded if h.detection is true)
+    assert seen_bound == [0.9] + [s for s in (0.6, 0.2, 0.05 + 1e-3) if s >= first]
+    assert len(seen_bound) < 4
+    top = max(everything, key=lambda h: h.score)
+    assert top.detection is true and np.allclose(top.pose.matrix, best.pose.matrix, atol=1e-6)
+    # Without instance counts nothing is skipped.
+    frame = dataclasses.replace(frame, instances=None)
+    assert len(searched()[1]) == 4
+
+
+def test_score_bound_rounds_take_inst_count_times_two_to_the_round():
+    from posekit.types import PoseHypothesis
+
+    dets = [Detection.from_mask(o, s, np.ones((4, 4), bool)) for o, s in
+            [(1, 0.9), (2, 0.8), (1, 0.7), (1, 0.6), (2, 0.5), (1, 0.4), (3, 0.3), (1, 0.2)]]
+    tasks = [(None, None, d, None) for d in dets]
+    counts = {1: 1, 2: 2}  # object 3: no count, searched at once
+    now, later = PPFMasked._next_round(list(range(8)), tasks, [], counts, 0)
+    assert now == [0, 1, 4, 6] and later == [2, 3, 5, 7]
+    # Object 1 has a hypothesis at 0.5: its detections below 0.5 cannot matter; round 1 takes two more.
+    hyps = [PoseHypothesis(1, Pose(np.eye(3), np.zeros(3)), 0.5, dets[0])]
+    now, later = PPFMasked._next_round(later, tasks, hyps, counts, 1)
+    assert now == [2, 3] and later == []
