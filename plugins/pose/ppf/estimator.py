@@ -233,7 +233,7 @@ class PPFVoting(PoseEstimator):
         counts = frame.instances.caps(1) if detections is not None and p["score_bound"] else {}
         hyps: list[PoseHypothesis] = []
         todo, round_ = list(range(len(tasks))), 0
-        while todo:
+        while todo:  # at most two rounds (see _next_round)
             batch, todo = self._next_round(todo, tasks, hyps, counts, round_) if counts else (todo, [])
             hyps += self._searches(search, tasks, batch, clock)
             round_ += 1
@@ -260,8 +260,8 @@ class PPFVoting(PoseEstimator):
         A hypothesis scores its render score (at most 1) times its detection's score, and BOP 19
         keeps only the best ``inst_count`` estimates of each object. Once an object has that many
         hypotheses, a detection scoring below the lowest of them can only add one that is never
-        evaluated. Round r searches, per object, the next ``inst_count`` x 2^r detections (best
-        first) that could still matter; objects without a count are searched in the first round.
+        evaluated. Round 0 searches the best ``inst_count`` detections of each object; round 1 the
+        others that could still matter. Objects without a count are searched in round 0.
         """
         scores: dict[int, list[float]] = {}
         for h in hyps:
@@ -278,7 +278,7 @@ class PPFVoting(PoseEstimator):
                 now.append(i)
             elif det.score < floor[det.obj_id]:
                 continue
-            elif taken[det.obj_id] < k * 2**round_:
+            elif round_ > 0 or taken[det.obj_id] < k:
                 now.append(i)
                 taken[det.obj_id] += 1
             else:

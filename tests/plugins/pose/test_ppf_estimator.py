@@ -163,7 +163,7 @@ def test_score_bound_skips_only_detections_that_cannot_reach_the_top():
     assert len(searched()[1]) == 4
 
 
-def test_score_bound_rounds_take_inst_count_times_two_to_the_round():
+def test_score_bound_round_0_takes_inst_count_per_object_round_1_what_can_still_matter():
     from posekit.types import PoseHypothesis
 
     dets = [Detection.from_mask(o, s, np.ones((4, 4), bool)) for o, s in
@@ -172,7 +172,10 @@ def test_score_bound_rounds_take_inst_count_times_two_to_the_round():
     counts = {1: 1, 2: 2}  # object 3: no count, searched at once
     now, later = PPFMasked._next_round(list(range(8)), tasks, [], counts, 0)
     assert now == [0, 1, 4, 6] and later == [2, 3, 5, 7]
-    # Object 1 has a hypothesis at 0.5: its detections below 0.5 cannot matter; round 1 takes two more.
+    # Object 1 has a hypothesis at 0.5: its detections below 0.5 cannot matter; round 1 takes the others.
     hyps = [PoseHypothesis(1, Pose(np.eye(3), np.zeros(3)), 0.5, dets[0])]
     now, later = PPFMasked._next_round(later, tasks, hyps, counts, 1)
     assert now == [2, 3] and later == []
+    # Object 2 (two instances) has one hypothesis only: no floor yet, all of its detections go on.
+    hyps.append(PoseHypothesis(2, Pose(np.eye(3), np.zeros(3)), 0.7, dets[1]))
+    assert PPFMasked._next_round([4], tasks, hyps, counts, 1) == ([4], [])
