@@ -230,13 +230,14 @@ class PPFVoting(PoseEstimator):
                                        search_caps(frame, int(p["searches_per_instance"])))
             tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
             search = self._search_detection
-        counts = frame.instances.caps(1) if detections is not None and p["score_bound"] else {}
-        hyps: list[PoseHypothesis] = []
-        todo, round_ = list(range(len(tasks))), 0
-        while todo:  # at most two rounds (see _next_round)
-            batch, todo = self._next_round(todo, tasks, hyps, counts, round_) if counts else (todo, [])
-            hyps += self._searches(search, tasks, batch, clock)
-            round_ += 1
+        everything = list(range(len(tasks)))
+        counts = search_caps(frame, 1) if detections is not None and p["score_bound"] else {}
+        if counts:  # two rounds (see _next_round)
+            now, later = self._next_round(everything, tasks, [], counts, 0)
+            hyps = self._searches(search, tasks, now, clock)
+            hyps += self._searches(search, tasks, self._next_round(later, tasks, hyps, counts, 1)[0], clock)
+        else:
+            hyps = self._searches(search, tasks, everything, clock)
         self.timings.update(timings)
         return hyps
 
@@ -458,7 +459,7 @@ class PPFVoting(PoseEstimator):
         samples, then fine on denser ones (each pose on the points within 0.75 diameters of its model
         centre, at most ``icp_points`` of them). Updates the candidates' poses."""
         p = self.params
-        iters = int(p["icp_iterations"])
+        iters, max_points = int(p["icp_iterations"]), int(p["icp_points"])
         gens = [torch.Generator().manual_seed(int(p["seed"]) * 1_000_003 + c.key) for c in found]
         index = {}
         for c in found:
@@ -475,7 +476,7 @@ class PPFVoting(PoseEstimator):
             parts, at = [], 0
             for c, (sp, sn), gen in zip(found, sets, gens):
                 k = len(c.R)
-                parts.append(self._near_points(sp, sn, Rs[at:at + k], ts[at:at + k], c.model, gen, int(p["icp_points"])))
+                parts.append(self._near_points(sp, sn, Rs[at:at + k], ts[at:at + k], c.model, gen, max_points))
                 at += k
             q, qn, use = _pad_cat(parts)
             grids = self._grid_stack(stage, order, models)
