@@ -22,6 +22,12 @@ FEATUREPOINT_PARAMS = ParamSpec(
     # 3.87 -> 1.72 s per image at the same AR (0.454); icbin-like (5-9 instances per object) unchanged.
     Param("verify_per_instance", 1, "... and at most N x the image's instance count of the object (BOP 19 scores "
           "only the best inst_count estimates); 0 = no such cap", min=0),
+    # 48 by measurement (issue 16: ycbv-like hybrid, demo seeds 0/1/2, first 10 test images): verifier
+    # 2.00/3.04/1.32 -> 0.54/0.56/0.42 s per image, AR 0.402/0.733/0.803 -> 0.421/0.730/0.803.
+    Param("views", 48, "viewpoints of a keypoint database built once per object, which ranks every symmetric pose "
+          "without rendering it; 0 = no database: render max_symmetries representatives per hypothesis", min=0),
+    Param("shortlist", 2, "with the database: render only its N best symmetric poses besides the input and decide "
+          "from the renders; 0 = decide from the database alone", min=0),
     Param("refine", True, "then render every symmetric pose of the best cell"),
     Param("reproj_tol_px", 5.0, "a match is consistent when it reprojects within max(this, ...) pixels", min=0),
     Param("reproj_tol", 0.03, "... this times the projected diameter", min=0, max=1),

@@ -16,6 +16,13 @@ and lets one render score a whole cell of nearby symmetric poses, so only
 ``max_symmetries`` representatives are rendered (one batched ray cast) while
 every symmetry of the list is scored.
 
+With ``views`` > 0 (the default) even those renders are mostly spared: a
+keypoint database of the textured model, built once per object from ``views``
+viewpoints (:mod:`.views`, cached on disk), ranks every symmetric pose from
+the scene crop's keypoints alone, and only the ``shortlist`` best of them and
+the input pose are rendered and scored as above (3 renders instead of ~30 per
+hypothesis). Objects with no more symmetric poses than that are rendered as before.
+
 Only symmetries the texture breaks are candidates: geometric ones that differ
 by one of the evaluation's (texture-aware) symmetries look the same and count once.
 Hypotheses pass unchanged when the object has no symmetry (geometric_symmetries
@@ -47,7 +54,8 @@ from .defaults import FEATUREPOINT_PARAMS
 from .evidence import Crop, EvidenceScorer
 from .features import Features, make_detector
 from .raycast import TexturedRaycaster, pixel_grid
-from .symmetry_search import CandidateSet, distinct_modulo
+from .symmetry_search import CandidateSet, distinct_modulo, transform_distance
+from .views import ViewDatabase
 
 __all__ = ["FeaturePointVerifier"]
 
@@ -63,6 +71,7 @@ class _ObjectPrep:
     candidates: CandidateSet | None  # None: nothing to resolve
     raycaster: TexturedRaycaster | None
     reason: str = ""
+    views: ViewDatabase | None = None  # the keypoint database, when ``views`` > 0
 
 
 @dataclass
@@ -82,7 +91,8 @@ class FeaturePointVerifier(Verifier):
 
     Parameters (``self.params``; types, ranges and meanings in
     ``posekit.plugins.verifiers.defaults.FEATUREPOINT_PARAMS``): detector, matching,
-    ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, verify_per_instance, refine,
+    ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, verify_per_instance, views,
+    shortlist, refine,
     reproj_tol_px, reproj_tol, crop_margin, max_crop, border_px, support, max_features,
     sift_contrast, render_blur, symmetry_tolerance, threads.
     """
@@ -216,7 +226,18 @@ class FeaturePointVerifier(Verifier):
             prep = _ObjectPrep(model.mesh, None, None, "no texture")
         else:
             cands = CandidateSet.build(syms, int(self.params["max_symmetries"]), radius)
-            prep = _ObjectPrep(model.mesh, cands, TexturedRaycaster(model.mesh))
+            raycaster = TexturedRaycaster(model.mesh)
+            views = None
+            p = self.params
+            # A database pays only when it spares renders: not for a shortlist as long as the list itself.
+            if int(p["views"]) > 0 and (int(p["shortlist"]) == 0 or len(cands.transforms) > int(p["shortlist"]) + 1):
+                detector = self._scorer_here().detector
+                key = f"{p['detector']}:{type(detector).__name__}:{p['max_features']}:{p['sift_contrast']}"
+                views = ViewDatabase.cached(raycaster, detector, model.mesh, model.diameter, detector_key=key,
+                                            views=int(p["views"]), size=int(p["max_crop"]),
+                                            render_blur=float(p["render_blur"]), border_px=int(p["border_px"]),
+                                            support=float(p["support"]), ambient=raycaster.ambient)
+            prep = _ObjectPrep(model.mesh, cands, raycaster, views=views)
         self._objects[model.obj_id] = prep
         self.timings["prep"] += CLOCK() - t0  # under the lock already
         return prep
@@ -239,8 +260,13 @@ class FeaturePointVerifier(Verifier):
         ctx = _Context(frame, hyp, crop, self._scene_features(crop, hyp, scene_cache), prep.raycaster,
                        self._tolerance(frame, hyp, model))
         cands = prep.candidates
-        # Stage 1: render the representatives; each scores every symmetry of its cell.
         hard, soft = np.zeros(len(cands.transforms), np.int64), np.zeros(len(cands.transforms))
+        if prep.views is not None:
+            if not self._score_by_views(ctx, cands, prep.views, hard, soft):
+                self._count("too few keypoints")
+                return hyp
+            return self._decide(hyp, cands, hard, soft)
+        # Stage 1: render the representatives; each scores every symmetry of its cell.
         if not self._score(ctx, cands, cands.reps, [cands.members(r) for r in range(len(cands.reps))], hard, soft,
                            describe_all=False):
             self._count("too few keypoints")
@@ -252,7 +278,11 @@ class FeaturePointVerifier(Verifier):
             members = members[~np.isin(members, cands.reps)]  # stage 1 scored the representative with its own render
             if len(members):
                 self._score(ctx, cands, members, [np.array([j]) for j in members], hard, soft)
-            best = int(np.argmax(soft))
+        return self._decide(hyp, cands, hard, soft)
+
+    def _decide(self, hyp: PoseHypothesis, cands: CandidateSet, hard: np.ndarray, soft: np.ndarray) -> PoseHypothesis:
+        """The best-supported symmetric pose, when it beats the input clearly enough; else the input."""
+        best = int(np.argmax(soft))
         # Moving within the identity's cell is a small correction; elsewhere it must beat the input clearly.
         margin = 0.0 if cands.cell[best] == 0 else float(self.params["min_margin"])
         if best == 0 or hard[best] < int(self.params["min_matches"]) or soft[best] < soft[0] + margin:
@@ -261,6 +291,42 @@ class FeaturePointVerifier(Verifier):
         self._count("changed")
         pose = Pose.from_matrix(hyp.pose.matrix @ cands.transforms[best])
         return PoseHypothesis(hyp.obj_id, pose, hyp.score, hyp.detection)
+
+    def _score_by_views(self, ctx: _Context, cands: CandidateSet, views: ViewDatabase, hard: np.ndarray,
+                        soft: np.ndarray) -> bool:
+        """Rank every symmetric pose by the keypoint database; then render the ``shortlist`` best, if any.
+
+        Returns False when the scene crop has fewer than ``min_matches`` keypoints
+        (or, with a shortlist, every render has).
+        """
+        if len(ctx.scene) < int(self.params["min_matches"]):
+            return False
+        cam, crop = ctx.frame.camera, ctx.crop
+        t0 = CLOCK()
+        h, s = views.score(ctx.scene, crop.to_image(ctx.scene.pts), ctx.hyp.pose.matrix, cands.transforms, cam.K,
+                           ctx.tol, ratio=float(self.params["guided_ratio"]), binary=self._scorer.binary)
+        self._time("views", CLOCK() - t0)
+        n = int(self.params["shortlist"])
+        if n == 0:
+            hard[:], soft[:] = h, s
+            return True
+        picks = self._shortlist(cands, s, n)
+        ids = np.concatenate([[0], picks]).astype(np.int64)
+        return self._score(ctx, cands, ids, [np.array([j]) for j in ids], hard, soft)
+
+    @staticmethod
+    def _shortlist(cands: CandidateSet, soft: np.ndarray, n: int) -> np.ndarray:
+        """Up to ``n`` best-supported symmetric poses (not the input), each farther than the cells' spacing
+        from the input and from those picked before (non-maximum suppression)."""
+        picked: list[int] = []
+        order = [int(j) for j in np.argsort(-soft, kind="stable") if j != 0 and soft[j] > 0]
+        for j in order:
+            if len(picked) == n:
+                break
+            others = cands.transforms[[0] + picked]
+            if transform_distance(cands.transforms[j][None], others, cands.radius).min() > cands.spacing:
+                picked.append(j)
+        return np.array(picked, np.int64)
 
     def _tolerance(self, frame: Frame, hyp: PoseHypothesis, model: ObjectModel) -> float:
         """Reprojection tolerance in image pixels: a floor, or a fraction of the projected diameter."""

@@ -68,12 +68,14 @@ class CandidateSet:
         reps: (R,) int indices into ``transforms`` of the representatives, identity (0) first.
         cell: (K,) int, the position in ``reps`` of each transform's nearest representative.
         spacing: largest distance (mm, see :func:`transform_distance`) from a transform to its representative.
+        radius: the object's radius (mm) the distances were measured with.
     """
 
     transforms: np.ndarray
     reps: np.ndarray
     cell: np.ndarray
     spacing: float
+    radius: float = 1.0
 
     @classmethod
     def build(cls, transforms: np.ndarray, max_reps: int, radius: float) -> CandidateSet:
@@ -92,7 +94,7 @@ class CandidateSet:
         reps_arr = np.array(reps, np.int64)
         cell = np.argmin(dist[:, reps_arr], axis=1)
         cell[reps_arr] = np.arange(len(reps_arr))  # a representative is in its own cell (ties)
-        return cls(T, reps_arr, cell, float(nearest.max()))
+        return cls(T, reps_arr, cell, float(nearest.max()), float(radius))
 
     def members(self, r: int) -> np.ndarray:
         """Indices into ``transforms`` of the cell of representative number ``r``."""

@@ -1,0 +1,214 @@
+"""A per-object keypoint database: the texture's evidence computed once per object, not once per render.
+
+Rendering the textured model at each candidate symmetric pose and detecting
+keypoints in every render costs ~15 ms per render and ~20-30 renders per
+hypothesis. Instead, the model is rendered once (in :class:`ViewDatabase.build`)
+from viewpoints spread over the sphere; each render's keypoints are kept with
+their model point and the direction they were seen from. A hypothesis then
+costs one descriptor comparison of its scene keypoints against the database
+and, per candidate ``S_j``, a projection: a scene keypoint supports ``pose @ S_j``
+when a database keypoint with an agreeing descriptor, seen from about the
+direction ``pose @ S_j`` looks at it from, projects onto it.
+
+This ranks every symmetric pose of the list at once (no cells), so the
+verifier can render only the few best ones to decide with the full evidence
+(``shortlist``), or decide from the database alone (``shortlist`` 0).
+
+A database is cached on disk (``$POSEKIT_CACHE/views``), keyed by the mesh,
+its texture, the settings and the OpenCV version: worker processes and later
+runs load it instead of rendering it again.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from posekit.fileio import atomic_write, cache_root
+from posekit.types import Mesh
+
+from .features import Features, detect_features, distances
+from .raycast import TexturedRaycaster, pixel_grid
+from .symmetry_search import project
+
+__all__ = ["ViewDatabase", "sphere_directions", "look_at", "cache_file"]
+
+#: Bump when the database's contents change for the same inputs.
+_VERSION = 1
+
+
+def cache_file(mesh: Mesh, diameter: float, settings: dict[str, Any]) -> Path:
+    """Where the database of ``mesh`` built with ``settings`` (JSON-able) is cached."""
+    h = hashlib.sha1()
+    for part in (mesh.vertices, mesh.faces, mesh.uv, mesh.texture, mesh.vertex_colors):
+        h.update(b"-" if part is None else np.ascontiguousarray(part).tobytes())
+    h.update(json.dumps([settings, float(diameter), cv2.__version__, _VERSION], sort_keys=True).encode())
+    return cache_root() / "views" / f"{h.hexdigest()[:20]}.npz"
+
+
+def sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * i
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def look_at(centre: np.ndarray, directions: np.ndarray, distance: float) -> np.ndarray:
+    """(n, 4, 4) object-to-camera transforms of cameras at ``centre + distance * d``, looking at ``centre``."""
+    d = np.asarray(directions, np.float64)
+    z_cam = -d  # the camera's optical axis, in model coordinates
+    helper = np.where(np.abs(z_cam[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    x_cam = np.cross(helper, z_cam)
+    x_cam /= np.linalg.norm(x_cam, axis=1, keepdims=True)
+    y_cam = np.cross(z_cam, x_cam)
+    R = np.stack([x_cam, y_cam, z_cam], axis=1)  # rows: camera axes in model coordinates (model -> camera)
+    eye = np.asarray(centre, np.float64)[None] + distance * d
+    T = np.tile(np.eye(4), (len(d), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = -np.einsum("nij,nj->ni", R, eye)
+    return T
+
+
+@dataclass(frozen=True)
+class ViewDatabase:
+    """Keypoints of the textured model seen from many directions.
+
+    Attributes:
+        points: (M, 3) float64 model points (mm) behind the keypoints.
+        desc: (M, D) descriptors.
+        seen_from: (M, 3) unit vectors, model coordinates: from each point towards the camera that saw it.
+        views: how many viewpoints were rendered.
+    """
+
+    points: np.ndarray
+    desc: np.ndarray | None
+    seen_from: np.ndarray
+    views: int
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @classmethod
+    def cached(cls, raycaster: TexturedRaycaster, detector: Any, mesh: Mesh, diameter: float, *,
+               detector_key: str, use_cache: bool = True, **settings: Any) -> ViewDatabase:
+        """:meth:`build`, or its result from the disk cache (``detector_key`` names the detector's settings)."""
+        path = cache_file(mesh, diameter, {**settings, "detector": detector_key})
+        if use_cache and path.exists():
+            try:
+                with np.load(path) as data:
+                    desc = data["desc"] if data["desc"].size else None
+                    return cls(data["points"], desc, data["seen_from"], int(data["views"]))
+            except Exception:  # a stale or truncated cache file: build again
+                path.unlink(missing_ok=True)
+        db = cls.build(raycaster, detector, mesh.vertices, diameter, **settings)
+        if use_cache:
+            desc = db.desc if db.desc is not None else np.zeros((0, 0), np.float32)
+            atomic_write(path, lambda fh: np.savez(fh, points=db.points, desc=desc, seen_from=db.seen_from,
+                                                   views=np.int64(db.views)), binary=True)
+        return db
+
+    @classmethod
+    def build(cls, raycaster: TexturedRaycaster, detector: Any, vertices: np.ndarray, diameter: float, *,
+              views: int, size: int, render_blur: float, border_px: int, support: float,
+              ambient: float | None = None) -> ViewDatabase:
+        """Render ``views`` viewpoints (the model's diameter ~0.85 ``size`` px across) and keep their keypoints.
+
+        Keypoints whose descriptor support reaches the silhouette (closer than
+        ``border_px`` or ``support`` times their size) are dropped: their
+        descriptors see the render's background, which no scene shares.
+        ``ambient``, when given, must be the raycaster's own (it is part of the cache key).
+        """
+        if ambient is not None and abs(ambient - raycaster.ambient) > 1e-12:
+            raise ValueError(f"ambient {ambient} is not the raycaster's ({raycaster.ambient})")
+        vertices = np.asarray(vertices, np.float64)
+        centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+        distance = 3.0 * diameter
+        f = 0.85 * size * distance / diameter
+        c = (size - 1) / 2.0
+        u, v = pixel_grid(0, 0, size, size)
+        dirs = sphere_directions(views)
+        poses = look_at(centre, dirs, distance)
+        renders = raycaster.render(f, f, c, c, u, v, poses)
+        pts, desc, seen = [], [], []
+        for k in range(views):
+            hit = renders.hit[k]
+            if not hit.any():
+                continue
+            rgb = renders.rgb[k]
+            if render_blur > 0:
+                rgb = cv2.GaussianBlur(rgb, (0, 0), render_blur)
+            gray = cv2.cvtColor(np.ascontiguousarray(np.where(hit[..., None], rgb, 128).astype(np.uint8)),
+                                cv2.COLOR_RGB2GRAY)
+            inside = cv2.distanceTransform(hit.astype(np.uint8), cv2.DIST_L2, 3)
+            feats = detect_features(detector, gray, inside >= max(border_px, 1))
+            if len(feats) == 0:
+                continue
+            xi = np.clip(np.round(feats.pts[:, 0]).astype(np.int64), 0, size - 1)
+            yi = np.clip(np.round(feats.pts[:, 1]).astype(np.int64), 0, size - 1)
+            keep = inside[yi, xi] >= np.maximum(max(border_px, 1), support * feats.shape[:, 0])
+            if not keep.any():
+                continue
+            p = renders.points[k][yi[keep], xi[keep]].astype(np.float64)
+            eye = centre + distance * dirs[k]
+            to_eye = eye[None] - p
+            pts.append(p)
+            desc.append(feats.desc[keep])
+            seen.append(to_eye / np.linalg.norm(to_eye, axis=1, keepdims=True))
+        if not pts:
+            return cls(np.zeros((0, 3)), None, np.zeros((0, 3)), views)
+        return cls(np.concatenate(pts), np.concatenate(desc), np.concatenate(seen), views)
+
+    def score(self, scene: Features, scene_img: np.ndarray, pose: np.ndarray, transforms: np.ndarray,
+              K: np.ndarray, tol: float, *, ratio: float, binary: bool, nearest: int = 8,
+              max_angle_deg: float = 50.0) -> tuple[np.ndarray, np.ndarray]:
+        """Evidence for every candidate ``pose @ transforms[j]`` from the scene keypoints.
+
+        Args:
+            scene: the scene crop's keypoints; scene_img: (Ns, 2) their image pixels.
+            pose: (4, 4) the hypothesis (mm); transforms: (J, 4, 4) symmetry transforms.
+            K: (3, 3) camera intrinsics; tol: reprojection tolerance, image pixels.
+            ratio: a database keypoint agrees with a scene keypoint when their descriptor
+                distance is under ``ratio`` times the scene keypoint's median distance to
+                the database (weight ``1 - d / (ratio * median)``).
+            binary: Hamming descriptors.
+            nearest: per scene keypoint, its ``nearest`` closest database descriptors are candidates.
+            max_angle_deg: a database keypoint counts only under poses that view it within this
+                angle of the direction it was seen from (visibility, and the descriptor's validity).
+
+        Returns:
+            (J,) int counts of supporting scene keypoints and (J,) float soft counts (each
+            keypoint adds its best ``agreement * (1 - (e / tol)^2)``).
+        """
+        J = len(transforms)
+        hard, soft = np.zeros(J, np.int64), np.zeros(J)
+        if len(self) == 0 or len(scene) == 0 or J == 0:
+            return hard, soft
+        d = distances(scene.desc, self.desc, binary)  # (Ns, M)
+        ref = np.median(d, axis=1)
+        k = min(int(nearest), d.shape[1])
+        nn = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.tile(np.arange(d.shape[1]),
+                                                                                       (len(d), 1))
+        agree = np.clip(1.0 - np.take_along_axis(d, nn, axis=1) / np.maximum(ratio * ref[:, None], 1e-9), 0.0, 1.0)
+        si, ki = np.nonzero(agree > 0)
+        if len(si) == 0:
+            return hard, soft
+        db = nn[si, ki]
+        X, seen, a = self.points[db], self.seen_from[db], agree[si, ki]
+        T = pose[None] @ np.asarray(transforms, np.float64)
+        uv, z = project(T, X, K)  # (J, P, 2), (J, P)
+        err = np.linalg.norm(uv - scene_img[si][None], axis=-1)
+        eye = -np.einsum("jki,jk->ji", T[:, :3, :3], T[:, :3, 3])  # camera centres, model coordinates
+        to_eye = eye[:, None] - X[None]
+        cos = np.einsum("jpi,pi->jp", to_eye, seen) / np.maximum(np.linalg.norm(to_eye, axis=-1), 1e-9)
+        ok = (err < tol) & (z > 0) & (cos >= np.cos(np.radians(max_angle_deg)))
+        w = np.where(ok, a[None] * (1.0 - (err / tol) ** 2), 0.0)
+        best = np.zeros((J, len(scene)))
+        np.maximum.at(best, (np.repeat(np.arange(J), len(si)), np.tile(si, J)), w.reshape(-1))
+        return (best > 0).sum(axis=1), best.sum(axis=1)

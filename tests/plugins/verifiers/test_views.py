@@ -1,0 +1,156 @@
+"""The featurepoint verifier's keypoint database (``views``): geometry, evidence, cache, and the verifier with it."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posekit.manager import get_plugin
+from posekit.plugins.verifiers.features import make_detector
+from posekit.plugins.verifiers.raycast import TexturedRaycaster
+from posekit.plugins.verifiers.symmetry_search import CandidateSet
+from posekit.plugins.verifiers.views import ViewDatabase, cache_file, look_at, sphere_directions
+from posekit.types import Pose
+
+from .scenes import CAN_STEP_DEG, about_z, base_pose, can_model, cylinder, hypothesis, render_scene, rotation_error_deg
+
+Z_MM = 560.0
+
+
+def _flip_x() -> np.ndarray:
+    return np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _database(model, views: int = 32) -> ViewDatabase:
+    detector, _ = make_detector("sift", 0, 0.02)
+    return ViewDatabase.build(TexturedRaycaster(model.mesh), detector, model.mesh.vertices, model.diameter,
+                              views=views, size=160, render_blur=0.7, border_px=3, support=0.5)
+
+
+def test_sphere_directions_cover_the_sphere_evenly():
+    d = sphere_directions(200)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(d.mean(axis=0), 0.0, atol=0.02)
+    # every direction of a fine random set is within ~15 degrees of a lattice direction (4 pi / 200 sr each)
+    probe = np.random.default_rng(0).normal(size=(2000, 3))
+    probe /= np.linalg.norm(probe, axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip((probe @ d.T).max(axis=1), -1, 1))).max() < 15.0
+
+
+def test_look_at_puts_the_camera_on_the_direction_looking_at_the_centre():
+    centre = np.array([3.0, -2.0, 5.0])
+    dirs = sphere_directions(12)
+    T = look_at(centre, dirs, 250.0)
+    for Tk, d in zip(T, dirs):
+        np.testing.assert_allclose(Tk[:3, :3] @ Tk[:3, :3].T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(Tk[:3, :3]) == pytest.approx(1.0)
+        eye = centre + 250.0 * d
+        np.testing.assert_allclose(Tk[:3, :3] @ eye + Tk[:3, 3], 0.0, atol=1e-9)  # the camera's origin
+        np.testing.assert_allclose(Tk[:3, :3] @ centre + Tk[:3, 3], [0.0, 0.0, 250.0], atol=1e-9)  # on its axis
+
+
+def test_database_keypoints_lie_on_the_surface_and_faced_their_camera():
+    model = can_model()
+    db = _database(model)
+    assert len(db) > 200 and db.desc.shape == (len(db), 128)
+    r, z = np.hypot(db.points[:, 0], db.points[:, 1]), db.points[:, 2]
+    on_side, on_cap = np.abs(r - 30.0) < 1.0, np.abs(np.abs(z) - 40.0) < 1.0
+    assert (on_side | on_cap).all()  # the can's radius 30 mm, its caps at +-40 mm (48-gon: within 1 mm)
+    normal = np.where(on_side[:, None], np.column_stack([db.points[:, :2] / r[:, None], np.zeros(len(db))]),
+                      np.column_stack([np.zeros((len(db), 2)), np.sign(z)]))
+    assert ((normal * db.seen_from).sum(axis=1) > 0).all()  # seen from outside: front faces only
+    np.testing.assert_allclose(np.linalg.norm(db.seen_from, axis=1), 1.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("true_sym", [about_z(97.0), _flip_x() @ about_z(212.0), about_z(300.0)])
+def test_database_ranks_the_true_symmetric_pose_first(true_sym):
+    model = can_model()
+    db = _database(model)
+    wrong = base_pose(Z_MM)
+    truth = Pose.from_matrix(wrong.matrix @ true_sym)
+    frame, mask = render_scene(model, truth)
+    verifier = get_plugin("verifier", "featurepoint")
+    crop = verifier._crop(frame, hypothesis(model, wrong, mask), model)
+    scene = verifier._scorer.scene_features(crop)
+    cands = CandidateSet.build(model.geometric_symmetries, 24, model.diameter / 2)
+    hard, soft = db.score(scene, crop.to_image(scene.pts), wrong.matrix, cands.transforms, frame.camera.K, 5.0,
+                          ratio=0.7, binary=False)
+    best = int(np.argmax(soft))
+    assert rotation_error_deg((wrong.matrix @ cands.transforms[best])[:3, :3], truth.R) <= CAN_STEP_DEG + 0.5
+    assert hard[best] >= 10 and soft[best] > 3 * soft[0]  # the wrong label barely supports the input pose
+
+
+def test_flat_coloured_can_keeps_its_input_pose_with_the_database(tmp_path, monkeypatch):
+    # one colour: the only keypoints are where the shading changes (the rim, the facets), alike under every turn
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+    model = can_model(mesh=cylinder(colour=(170, 120, 60)))
+    wrong = base_pose(Z_MM)
+    frame, mask = render_scene(model, Pose.from_matrix(wrong.matrix @ about_z(97.0)))
+    verifier = get_plugin("verifier", "featurepoint", views=16)
+    hyp = hypothesis(model, wrong, mask)
+    (out,) = verifier.verify(frame, [hyp], {model.obj_id: model})
+    np.testing.assert_allclose(out.pose.matrix, wrong.matrix, atol=1e-12)
+    assert verifier.stats["kept"] + verifier.stats["too few keypoints"] == 1
+
+
+def test_database_is_cached_on_disk_and_keyed_by_the_texture(tmp_path, monkeypatch):
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+    model = can_model()
+    detector, _ = make_detector("sift", 0, 0.02)
+    settings = dict(views=8, size=120, render_blur=0.7, border_px=3, support=0.5)
+    ray = TexturedRaycaster(model.mesh)
+    first = ViewDatabase.cached(ray, detector, model.mesh, model.diameter, detector_key="sift", **settings)
+    path = cache_file(model.mesh, model.diameter, {**settings, "detector": "sift"})
+    assert path.exists() and path.parent == tmp_path / "views"
+    again = ViewDatabase.cached(ray, None, model.mesh, model.diameter, detector_key="sift", **settings)  # no detector:
+    np.testing.assert_array_equal(again.points, first.points)  # it must come from the file
+    np.testing.assert_array_equal(again.desc, first.desc)
+    other = can_model(mesh=cylinder(texture=np.flipud(model.mesh.texture).copy()))
+    assert cache_file(other.mesh, model.diameter, {**settings, "detector": "sift"}) != path
+    assert cache_file(model.mesh, model.diameter, {**settings, "views": 9, "detector": "sift"}) != path
+    path.write_bytes(b"truncated")  # a broken file is built again, not an error
+    rebuilt = ViewDatabase.cached(ray, detector, model.mesh, model.diameter, detector_key="sift", **settings)
+    np.testing.assert_array_equal(rebuilt.points, first.points)
+
+
+@pytest.mark.parametrize("shortlist", [0, 2])
+@pytest.mark.parametrize("true_sym", [about_z(97.0), _flip_x() @ about_z(212.0)])
+def test_verifier_with_the_database_resolves_the_can(shortlist, true_sym, tmp_path, monkeypatch):
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+    model = can_model()
+    wrong = base_pose(Z_MM)
+    truth = Pose.from_matrix(wrong.matrix @ true_sym)
+    frame, mask = render_scene(model, truth)
+    verifier = get_plugin("verifier", "featurepoint", views=32, shortlist=shortlist)
+    hyp = hypothesis(model, wrong, mask)
+    (out,) = verifier.verify(frame, [hyp], {model.obj_id: model})
+    assert rotation_error_deg(out.pose.R, truth.R) <= CAN_STEP_DEG + 0.5
+    assert out.score == hyp.score and out.detection is hyp.detection
+    assert verifier.stats["changed"] == 1
+    assert verifier.timings["views"] > 0 and ("render" in verifier.timings) == (shortlist > 0)
+
+
+def test_verifier_with_the_database_keeps_a_correct_pose(tmp_path, monkeypatch):
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+    model = can_model()
+    truth = base_pose(Z_MM)
+    frame, mask = render_scene(model, truth)
+    verifier = get_plugin("verifier", "featurepoint", views=32)
+    (out,) = verifier.verify(frame, [hypothesis(model, truth, mask)], {model.obj_id: model})
+    np.testing.assert_allclose(out.pose.matrix, truth.matrix, atol=1e-9)
+    assert verifier.stats["kept"] == 1
+
+
+def test_shortlist_suppresses_neighbours_of_picked_poses():
+    model = can_model()
+    cands = CandidateSet.build(model.geometric_symmetries, 24, model.diameter / 2)
+    soft = np.zeros(len(cands.transforms))
+    angle = {j: np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
+             for j, T in enumerate(cands.transforms)}
+    near_id = min((j for j in angle if 0 < angle[j] < 6), key=lambda j: angle[j])  # 5 degrees from the input
+    far = max(angle, key=lambda j: angle[j])  # the flip
+    soft[near_id], soft[far] = 9.0, 5.0
+    neighbour = int(np.argsort(np.linalg.norm(cands.transforms - cands.transforms[far], axis=(1, 2)))[1])
+    soft[neighbour] = 4.0
+    picks = get_plugin("verifier", "featurepoint")._shortlist(cands, soft, 3)
+    assert near_id not in picks  # within the spacing of the input: rendered anyway
+    assert list(picks[:1]) == [far] and neighbour not in picks
