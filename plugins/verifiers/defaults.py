@@ -28,7 +28,11 @@ FEATUREPOINT_PARAMS = ParamSpec(
           "without rendering it; 0 = no database: render max_symmetries representatives per hypothesis", min=0),
     Param("shortlist", 2, "with the database: render only its N best symmetric poses besides the input and decide "
           "from the renders; 0 = decide from the database alone", min=0),
-    Param("refine", True, "then render every symmetric pose of the best cell"),
+    # off by measurement (ycbv-like hybrid, demo seeds 0/1/2, 10 test images): AR 0.421/0.730/0.803 ->
+    # 0.419/0.730/0.822, verifier 0.54/0.56/0.42 -> 0.62/0.80/0.47 s per image.
+    Param("climb", False, "with the database: then render the best pose's two nearest symmetric poses, while one "
+          "of them wins (at most 3 times)"),
+    Param("refine", True, "without the database: then render every symmetric pose of the best cell"),
     Param("reproj_tol_px", 5.0, "a match is consistent when it reprojects within max(this, ...) pixels", min=0),
     Param("reproj_tol", 0.03, "... this times the projected diameter", min=0, max=1),
     Param("crop_margin", 8, "pixels around the model's projection", min=0),

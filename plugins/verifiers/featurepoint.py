@@ -92,7 +92,7 @@ class FeaturePointVerifier(Verifier):
     Parameters (``self.params``; types, ranges and meanings in
     ``posekit.plugins.verifiers.defaults.FEATUREPOINT_PARAMS``): detector, matching,
     ratio, guided_ratio, min_matches, min_margin, max_symmetries, max_per_object, verify_per_instance, views,
-    shortlist, refine,
+    shortlist, climb, refine,
     reproj_tol_px, reproj_tol, crop_margin, max_crop, border_px, support, max_features,
     sift_contrast, render_blur, symmetry_tolerance, threads.
     """
@@ -312,7 +312,32 @@ class FeaturePointVerifier(Verifier):
             return True
         picks = self._shortlist(cands, s, n)
         ids = np.concatenate([[0], picks]).astype(np.int64)
-        return self._score(ctx, cands, ids, [np.array([j]) for j in ids], hard, soft)
+        if not self._score(ctx, cands, ids, [np.array([j]) for j in ids], hard, soft):
+            return False
+        if self.params["climb"]:
+            self._climb(ctx, cands, ids, hard, soft)
+        return True
+
+    def _climb(self, ctx: _Context, cands: CandidateSet, rendered: np.ndarray, hard: np.ndarray,
+               soft: np.ndarray, steps: int = 3) -> None:
+        """Render the two nearest symmetric poses of the best one so far, while one of them wins (``steps`` times).
+
+        The database ranks poses only to within a few of the list's steps; the
+        renders tell neighbours apart.
+        """
+        done = set(int(j) for j in rendered)
+        for _ in range(steps):
+            best = int(np.argmax(soft))
+            if best == 0:
+                return
+            dist = transform_distance(cands.transforms[best][None], cands.transforms, cands.radius)[0]
+            near = [int(j) for j in np.argsort(dist, kind="stable") if int(j) not in done][:2]
+            if not near:
+                return
+            done.update(near)
+            self._score(ctx, cands, np.array(near), [np.array([j]) for j in near], hard, soft)
+            if int(np.argmax(soft)) == best:
+                return
 
     @staticmethod
     def _shortlist(cands: CandidateSet, soft: np.ndarray, n: int) -> np.ndarray:

@@ -6,9 +6,11 @@ whose texture breaks its shape's symmetries gets one hypothesis at a wrong
 symmetric pose (its true pose times a random one of its symmetries) with its
 true visible mask. The verifier must turn each back. Printed, per setting
 (``views`` 0: render ~30 symmetric poses per hypothesis; 48: rank them by the
-database and render the 2 best and the input): seconds per hypothesis and per
-stage, the database's build time per object (uncached), and how many
-hypotheses come back within 10 degrees of the truth (modulo the evaluation's
+database and render the 2 best and the input; ``climb``: then the best one's
+neighbours): seconds per hypothesis and per stage, the setup time per object
+(the database's build for the first database setting; later ones load it
+from the disk cache), and how many hypotheses come back within 10 degrees
+of the truth (modulo the evaluation's
 symmetries). Timings are wall-clock seconds of this process on one thread; on
 a shared machine they are only comparable within one run.
 """
@@ -23,7 +25,8 @@ from posekit.plugins.verifiers.featurepoint import FeaturePointVerifier
 from posekit.types import Detection, Pose, PoseHypothesis
 
 IMAGES = 4
-SETTINGS = {"renders (views 0)": {"views": 0}, "database (views 48)": {"views": 48}}
+SETTINGS = {"renders (views 0)": {"views": 0}, "database (views 48)": {"views": 48},
+            "database + climb": {"views": 48, "climb": True}}
 
 
 @pytest.fixture(scope="module")

@@ -154,3 +154,33 @@ def test_shortlist_suppresses_neighbours_of_picked_poses():
     picks = get_plugin("verifier", "featurepoint")._shortlist(cands, soft, 3)
     assert near_id not in picks  # within the spacing of the input: rendered anyway
     assert list(picks[:1]) == [far] and neighbour not in picks
+
+
+def test_climb_renders_the_nearest_neighbours_of_the_best_pose(tmp_path, monkeypatch):
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+    model = can_model()
+    wrong = base_pose(Z_MM)
+    truth = Pose.from_matrix(wrong.matrix @ about_z(97.0))
+    frame, mask = render_scene(model, truth)
+    verifier = get_plugin("verifier", "featurepoint", views=32, climb=True)
+    rendered = []
+    score = verifier._score
+
+    def recording(ctx, cands, render_ids, *args, **kwargs):
+        rendered.append([int(j) for j in render_ids])
+        return score(ctx, cands, render_ids, *args, **kwargs)
+
+    monkeypatch.setattr(verifier, "_score", recording)
+    (out,) = verifier.verify(frame, [hypothesis(model, wrong, mask)], {model.obj_id: model})
+    assert rotation_error_deg(out.pose.R, truth.R) <= CAN_STEP_DEG + 0.5
+    first, climbs = rendered[0], rendered[1:]
+    assert first[0] == 0 and len(first) == 3  # the input and the shortlist's 2
+    assert 1 <= len(climbs) <= 3 and all(len(c) == 2 for c in climbs)
+    T = verifier._objects[model.obj_id].candidates.transforms
+    seen = set(first)
+    for ids in climbs:
+        assert not seen & set(ids)  # never the same pose twice
+        seen |= set(ids)
+        for j in ids:  # each a neighbour: one or two of the list's 5-degree steps from a pose rendered before
+            step = min(rotation_error_deg(T[j][:3, :3], T[i][:3, :3]) for i in seen - set(ids))
+            assert step <= 2 * CAN_STEP_DEG + 0.5
