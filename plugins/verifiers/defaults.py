@@ -32,6 +32,8 @@ FEATUREPOINT_PARAMS = ParamSpec(
     # 0.419/0.730/0.822, verifier 0.54/0.56/0.42 -> 0.62/0.80/0.47 s per image.
     Param("climb", False, "with the database: then render the best pose's two nearest symmetric poses, while one "
           "of them wins (at most 3 times)"),
+    Param("fallback", False, "with the database: when no shortlisted pose beats the input, render the "
+          "representatives as without it"),
     Param("refine", True, "without the database: then render every symmetric pose of the best cell"),
     Param("reproj_tol_px", 5.0, "a match is consistent when it reprojects within max(this, ...) pixels", min=0),
     Param("reproj_tol", 0.03, "... this times the projected diameter", min=0, max=1),

@@ -265,7 +265,10 @@ class FeaturePointVerifier(Verifier):
             if not self._score_by_views(ctx, cands, prep.views, hard, soft):
                 self._count("too few keypoints")
                 return hyp
-            return self._decide(hyp, cands, hard, soft)
+            if not (self.params["fallback"] and self._keeps(cands, hard, soft)):
+                return self._decide(hyp, cands, hard, soft)
+            self._count("database undecided")
+            hard[:], soft[:] = 0, 0.0
         # Stage 1: render the representatives; each scores every symmetry of its cell.
         if not self._score(ctx, cands, cands.reps, [cands.members(r) for r in range(len(cands.reps))], hard, soft,
                            describe_all=False):
@@ -280,16 +283,22 @@ class FeaturePointVerifier(Verifier):
                 self._score(ctx, cands, members, [np.array([j]) for j in members], hard, soft)
         return self._decide(hyp, cands, hard, soft)
 
+    def _keeps(self, cands: CandidateSet, hard: np.ndarray, soft: np.ndarray) -> bool:
+        """Whether :meth:`_decide` keeps the input pose.
+
+        Moving within the identity's cell is a small correction; elsewhere it must beat the input clearly.
+        """
+        best = int(np.argmax(soft))
+        margin = 0.0 if cands.cell[best] == 0 else float(self.params["min_margin"])
+        return best == 0 or hard[best] < int(self.params["min_matches"]) or soft[best] < soft[0] + margin
+
     def _decide(self, hyp: PoseHypothesis, cands: CandidateSet, hard: np.ndarray, soft: np.ndarray) -> PoseHypothesis:
         """The best-supported symmetric pose, when it beats the input clearly enough; else the input."""
-        best = int(np.argmax(soft))
-        # Moving within the identity's cell is a small correction; elsewhere it must beat the input clearly.
-        margin = 0.0 if cands.cell[best] == 0 else float(self.params["min_margin"])
-        if best == 0 or hard[best] < int(self.params["min_matches"]) or soft[best] < soft[0] + margin:
+        if self._keeps(cands, hard, soft):
             self._count("kept")
             return hyp
         self._count("changed")
-        pose = Pose.from_matrix(hyp.pose.matrix @ cands.transforms[best])
+        pose = Pose.from_matrix(hyp.pose.matrix @ cands.transforms[int(np.argmax(soft))])
         return PoseHypothesis(hyp.obj_id, pose, hyp.score, hyp.detection)
 
     def _score_by_views(self, ctx: _Context, cands: CandidateSet, views: ViewDatabase, hard: np.ndarray,

@@ -184,3 +184,23 @@ def test_climb_renders_the_nearest_neighbours_of_the_best_pose(tmp_path, monkeyp
         for j in ids:  # each a neighbour: one or two of the list's 5-degree steps from a pose rendered before
             step = min(rotation_error_deg(T[j][:3, :3], T[i][:3, :3]) for i in seen - set(ids))
             assert step <= 2 * CAN_STEP_DEG + 0.5
+
+
+@pytest.mark.parametrize("fallback", [False, True])
+def test_fallback_renders_the_representatives_when_the_database_keeps_the_input(fallback, tmp_path, monkeypatch):
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+    model = can_model()
+    wrong = base_pose(Z_MM)
+    truth = Pose.from_matrix(wrong.matrix @ about_z(140.0))
+    frame, mask = render_scene(model, truth)
+    # a database without evidence: nothing is shortlisted, so the input is all that is rendered
+    monkeypatch.setattr(ViewDatabase, "score", lambda self, scene, img, pose, transforms, *a, **k:
+                        (np.zeros(len(transforms), np.int64), np.zeros(len(transforms))))
+    verifier = get_plugin("verifier", "featurepoint", views=16, fallback=fallback)
+    (out,) = verifier.verify(frame, [hypothesis(model, wrong, mask)], {model.obj_id: model})
+    if fallback:
+        assert verifier.stats["database undecided"] == 1 and verifier.stats["changed"] == 1
+        assert rotation_error_deg(out.pose.R, truth.R) <= CAN_STEP_DEG + 0.5
+    else:
+        assert verifier.stats["kept"] == 1
+        np.testing.assert_allclose(out.pose.matrix, wrong.matrix, atol=1e-12)
