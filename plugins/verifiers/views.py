@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,8 +111,12 @@ class ViewDatabase:
         db = cls.build(raycaster, detector, mesh.vertices, diameter, **settings)
         if use_cache:
             desc = db.desc if db.desc is not None else np.zeros((0, 0), np.float32)
-            atomic_write(path, lambda fh: np.savez(fh, points=db.points, desc=desc, seen_from=db.seen_from,
-                                                   views=np.int64(db.views)), binary=True)
+            try:
+                atomic_write(path, lambda fh: np.savez(fh, points=db.points, desc=desc, seen_from=db.seen_from,
+                                                       views=np.int64(db.views)), binary=True)
+            except OSError as exc:  # a read-only or full cache: the run goes on, building it each time
+                warnings.warn(f"featurepoint verifier: cannot cache the keypoint database in {path.parent} "
+                              f"({exc}); set POSEKIT_CACHE to a writable folder to reuse it", stacklevel=2)
         return db
 
     @classmethod

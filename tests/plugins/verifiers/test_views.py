@@ -204,3 +204,21 @@ def test_fallback_renders_the_representatives_when_the_database_keeps_the_input(
     else:
         assert verifier.stats["kept"] == 1
         np.testing.assert_allclose(out.pose.matrix, wrong.matrix, atol=1e-12)
+
+
+def test_an_unwritable_cache_warns_and_the_database_still_works(tmp_path, monkeypatch):
+    import posekit.plugins.verifiers.views as views
+
+    monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
+
+    def refuse(path, content, binary=None):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(views, "atomic_write", refuse)
+    model = can_model()
+    detector, _ = make_detector("sift", 0, 0.02)
+    with pytest.warns(UserWarning, match=r"cannot cache the keypoint database in .*views.*POSEKIT_CACHE"):
+        db = ViewDatabase.cached(TexturedRaycaster(model.mesh), detector, model.mesh, model.diameter,
+                                 detector_key="sift", views=8, size=120, render_blur=0.7, border_px=3, support=0.5)
+    assert len(db) > 0
+    assert not list(tmp_path.rglob("*.npz"))
