@@ -136,7 +136,8 @@ class EvidenceScorer:
     def scene_features(self, crop: Crop) -> Features:
         return detect_features(self.detector, crop.gray, crop.region)
 
-    def _render(self, crop: Crop, renders: BatchRender, k: int) -> _Rendered:
+    def render_keypoints(self, crop: Crop, renders: BatchRender, k: int) -> _Rendered:
+        """Keypoints of render k composited over the scene crop, away from its silhouette, with their model points."""
         hit = renders.hit[k] & crop.region
         rgb = renders.rgb[k]
         if self.render_blur > 0:
@@ -159,7 +160,7 @@ class EvidenceScorer:
         Returns False, scoring nothing, when the scene or every render has fewer than
         ``min_keypoints`` keypoints.
         """
-        rendered = [self._render(crop, renders, k) for k in range(len(render_ids))]
+        rendered = [self.render_keypoints(crop, renders, k) for k in range(len(render_ids))]
         if len(scene) < min_keypoints or max(len(r.feats) for r in rendered) < min_keypoints:
             return False
         for js in scored:

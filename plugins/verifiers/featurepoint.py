@@ -231,12 +231,10 @@ class FeaturePointVerifier(Verifier):
             p = self.params
             # A database pays only when it spares renders: not for a shortlist as long as the list itself.
             if int(p["views"]) > 0 and (int(p["shortlist"]) == 0 or len(cands.transforms) > int(p["shortlist"]) + 1):
-                detector = self._scorer_here().detector
-                key = f"{p['detector']}:{type(detector).__name__}:{p['max_features']}:{p['sift_contrast']}"
-                views = ViewDatabase.cached(raycaster, detector, model.mesh, model.diameter, detector_key=key,
-                                            views=int(p["views"]), size=int(p["max_crop"]),
-                                            render_blur=float(p["render_blur"]), border_px=int(p["border_px"]),
-                                            support=float(p["support"]), ambient=raycaster.ambient)
+                scorer = self._scorer_here()
+                key = f"{p['detector']}:{type(scorer.detector).__name__}:{p['max_features']}:{p['sift_contrast']}"
+                views = ViewDatabase.cached(raycaster, scorer, model.mesh, model.diameter, detector_key=key,
+                                            views=int(p["views"]), size=int(p["max_crop"]))
             prep = _ObjectPrep(model.mesh, cands, raycaster, views=views)
         self._objects[model.obj_id] = prep
         self.timings["prep"] += CLOCK() - t0  # under the lock already

@@ -33,7 +33,8 @@ import numpy as np
 from posekit.fileio import atomic_write, cache_root
 from posekit.types import Mesh
 
-from .features import Features, detect_features, distances
+from .evidence import Crop, EvidenceScorer
+from .features import Features, distances
 from .raycast import TexturedRaycaster, pixel_grid
 from .symmetry_search import project
 
@@ -97,10 +98,12 @@ class ViewDatabase:
         return len(self.points)
 
     @classmethod
-    def cached(cls, raycaster: TexturedRaycaster, detector: Any, mesh: Mesh, diameter: float, *,
-               detector_key: str, use_cache: bool = True, **settings: Any) -> ViewDatabase:
+    def cached(cls, raycaster: TexturedRaycaster, scorer: EvidenceScorer, mesh: Mesh, diameter: float, *,
+               detector_key: str, views: int, size: int, use_cache: bool = True) -> ViewDatabase:
         """:meth:`build`, or its result from the disk cache (``detector_key`` names the detector's settings)."""
-        path = cache_file(mesh, diameter, {**settings, "detector": detector_key})
+        settings = dict(views=views, size=size, render_blur=scorer.render_blur, border_px=scorer.border_px,
+                        support=scorer.support, ambient=raycaster.ambient, detector=detector_key)
+        path = cache_file(mesh, diameter, settings)
         if use_cache and path.exists():
             try:
                 with np.load(path) as data:
@@ -108,7 +111,7 @@ class ViewDatabase:
                     return cls(data["points"], desc, data["seen_from"], int(data["views"]))
             except Exception:  # a stale or truncated cache file: build again
                 path.unlink(missing_ok=True)
-        db = cls.build(raycaster, detector, mesh.vertices, diameter, **settings)
+        db = cls.build(raycaster, scorer, mesh.vertices, diameter, views=views, size=size)
         if use_cache:
             desc = db.desc if db.desc is not None else np.zeros((0, 0), np.float32)
             try:
@@ -120,18 +123,15 @@ class ViewDatabase:
         return db
 
     @classmethod
-    def build(cls, raycaster: TexturedRaycaster, detector: Any, vertices: np.ndarray, diameter: float, *,
-              views: int, size: int, render_blur: float, border_px: int, support: float,
-              ambient: float | None = None) -> ViewDatabase:
+    def build(cls, raycaster: TexturedRaycaster, scorer: EvidenceScorer, vertices: np.ndarray, diameter: float, *,
+              views: int, size: int) -> ViewDatabase:
         """Render ``views`` viewpoints (the model's diameter ~0.85 ``size`` px across) and keep their keypoints.
 
-        Keypoints whose descriptor support reaches the silhouette (closer than
-        ``border_px`` or ``support`` times their size) are dropped: their
-        descriptors see the render's background, which no scene shares.
-        ``ambient``, when given, must be the raycaster's own (it is part of the cache key).
+        Each view's keypoints are the scorer's (:meth:`EvidenceScorer.render_keypoints`,
+        the render composited over mid gray): those whose descriptor support reaches
+        the silhouette are dropped, since they see the render's background, which no
+        scene shares.
         """
-        if ambient is not None and abs(ambient - raycaster.ambient) > 1e-12:
-            raise ValueError(f"ambient {ambient} is not the raycaster's ({raycaster.ambient})")
         vertices = np.asarray(vertices, np.float64)
         centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
         distance = 3.0 * diameter
@@ -139,32 +139,17 @@ class ViewDatabase:
         c = (size - 1) / 2.0
         u, v = pixel_grid(0, 0, size, size)
         dirs = sphere_directions(views)
-        poses = look_at(centre, dirs, distance)
-        renders = raycaster.render(f, f, c, c, u, v, poses)
+        renders = raycaster.render(f, f, c, c, u, v, look_at(centre, dirs, distance))
+        grey = np.full((size, size, 3), 128, np.uint8)
+        canvas = Crop((0, 0, size, size), u, v, grey, grey[..., 0], np.ones((size, size), bool))
         pts, desc, seen = [], [], []
         for k in range(views):
-            hit = renders.hit[k]
-            if not hit.any():
+            rendered = scorer.render_keypoints(canvas, renders, k)
+            if len(rendered.feats) == 0:
                 continue
-            rgb = renders.rgb[k]
-            if render_blur > 0:
-                rgb = cv2.GaussianBlur(rgb, (0, 0), render_blur)
-            gray = cv2.cvtColor(np.ascontiguousarray(np.where(hit[..., None], rgb, 128).astype(np.uint8)),
-                                cv2.COLOR_RGB2GRAY)
-            inside = cv2.distanceTransform(hit.astype(np.uint8), cv2.DIST_L2, 3)
-            feats = detect_features(detector, gray, inside >= max(border_px, 1))
-            if len(feats) == 0:
-                continue
-            xi = np.clip(np.round(feats.pts[:, 0]).astype(np.int64), 0, size - 1)
-            yi = np.clip(np.round(feats.pts[:, 1]).astype(np.int64), 0, size - 1)
-            keep = inside[yi, xi] >= np.maximum(max(border_px, 1), support * feats.shape[:, 0])
-            if not keep.any():
-                continue
-            p = renders.points[k][yi[keep], xi[keep]].astype(np.float64)
-            eye = centre + distance * dirs[k]
-            to_eye = eye[None] - p
-            pts.append(p)
-            desc.append(feats.desc[keep])
+            to_eye = (centre + distance * dirs[k])[None] - rendered.points
+            pts.append(rendered.points)
+            desc.append(rendered.feats.desc)
             seen.append(to_eye / np.linalg.norm(to_eye, axis=1, keepdims=True))
         if not pts:
             return cls(np.zeros((0, 3)), None, np.zeros((0, 3)), views)

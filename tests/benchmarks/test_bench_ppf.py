@@ -21,6 +21,8 @@ from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams
 from posekit.plugins.pose.ppf.profile import format_profile, profile_split
 
+pytestmark = pytest.mark.usefixtures("private_cache")
+
 PROFILES = {"lmo-like": 4, "icbin-like": 2}  # test images per profile
 
 
@@ -34,19 +36,6 @@ def datasets(tmp_path_factory):
         generate(name, root, seed=1, sizes={"test": SplitSize(1, n)}, progress=False)
         out[name] = BopDataset(root)
     return out
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _cache(tmp_path_factory):
-    import os
-
-    old = os.environ.get("POSEKIT_CACHE")
-    os.environ["POSEKIT_CACHE"] = str(tmp_path_factory.mktemp("ppf-cache"))
-    yield
-    if old is None:
-        os.environ.pop("POSEKIT_CACHE", None)
-    else:
-        os.environ["POSEKIT_CACHE"] = old
 
 
 def test_model_build_per_object(benchmark, datasets):

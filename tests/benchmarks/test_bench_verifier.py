@@ -24,6 +24,8 @@ from posekit.datasets import BopDataset
 from posekit.plugins.verifiers.featurepoint import FeaturePointVerifier
 from posekit.types import Detection, Pose, PoseHypothesis
 
+pytestmark = pytest.mark.usefixtures("private_cache")
+
 IMAGES = 4
 SETTINGS = {"renders (views 0)": {"views": 0}, "database (views 48)": {"views": 48},
             "database + climb": {"views": 48, "climb": True}}
@@ -36,19 +38,6 @@ def split(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench-verifier") / "ycbv-like"
     generate("ycbv-like", root, seed=1, sizes={"test": SplitSize(1, IMAGES)}, progress=False)
     return BopDataset(root).split("test")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _cache(tmp_path_factory):
-    import os
-
-    old = os.environ.get("POSEKIT_CACHE")
-    os.environ["POSEKIT_CACHE"] = str(tmp_path_factory.mktemp("verifier-cache"))
-    yield
-    if old is None:
-        os.environ.pop("POSEKIT_CACHE", None)
-    else:
-        os.environ["POSEKIT_CACHE"] = old
 
 
 def _angle_mod(R: np.ndarray, truth: np.ndarray, symmetries: np.ndarray) -> float:

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from posekit.manager import get_plugin
+from posekit.plugins.verifiers.evidence import EvidenceScorer
 from posekit.plugins.verifiers.features import make_detector
 from posekit.plugins.verifiers.raycast import TexturedRaycaster
 from posekit.plugins.verifiers.symmetry_search import CandidateSet
@@ -20,10 +21,16 @@ def _flip_x() -> np.ndarray:
     return np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+def _scorer(detector=True) -> EvidenceScorer:
+    """The verifier's default evidence settings, with SIFT (or the given detector: None builds nothing)."""
+    detector = make_detector("sift", 0, 0.02)[0] if detector is True else detector
+    return EvidenceScorer(detector, False, ratio=0.9, guided_ratio=0.7, matching="both", border_px=3, support=0.5,
+                          render_blur=0.7)
+
+
 def _database(model, views: int = 32) -> ViewDatabase:
-    detector, _ = make_detector("sift", 0, 0.02)
-    return ViewDatabase.build(TexturedRaycaster(model.mesh), detector, model.mesh.vertices, model.diameter,
-                              views=views, size=160, render_blur=0.7, border_px=3, support=0.5)
+    return ViewDatabase.build(TexturedRaycaster(model.mesh), _scorer(), model.mesh.vertices, model.diameter,
+                              views=views, size=160)
 
 
 def test_sphere_directions_cover_the_sphere_evenly():
@@ -95,20 +102,20 @@ def test_flat_coloured_can_keeps_its_input_pose_with_the_database(tmp_path, monk
 def test_database_is_cached_on_disk_and_keyed_by_the_texture(tmp_path, monkeypatch):
     monkeypatch.setenv("POSEKIT_CACHE", str(tmp_path))
     model = can_model()
-    detector, _ = make_detector("sift", 0, 0.02)
-    settings = dict(views=8, size=120, render_blur=0.7, border_px=3, support=0.5)
     ray = TexturedRaycaster(model.mesh)
-    first = ViewDatabase.cached(ray, detector, model.mesh, model.diameter, detector_key="sift", **settings)
-    path = cache_file(model.mesh, model.diameter, {**settings, "detector": "sift"})
+    key = dict(views=8, size=120, render_blur=0.7, border_px=3, support=0.5, ambient=ray.ambient, detector="sift")
+    first = ViewDatabase.cached(ray, _scorer(), model.mesh, model.diameter, detector_key="sift", views=8, size=120)
+    path = cache_file(model.mesh, model.diameter, key)
     assert path.exists() and path.parent == tmp_path / "views"
-    again = ViewDatabase.cached(ray, None, model.mesh, model.diameter, detector_key="sift", **settings)  # no detector:
+    again = ViewDatabase.cached(ray, _scorer(None), model.mesh, model.diameter, detector_key="sift", views=8,
+                                size=120)  # no detector:
     np.testing.assert_array_equal(again.points, first.points)  # it must come from the file
     np.testing.assert_array_equal(again.desc, first.desc)
     other = can_model(mesh=cylinder(texture=np.flipud(model.mesh.texture).copy()))
-    assert cache_file(other.mesh, model.diameter, {**settings, "detector": "sift"}) != path
-    assert cache_file(model.mesh, model.diameter, {**settings, "views": 9, "detector": "sift"}) != path
+    assert cache_file(other.mesh, model.diameter, key) != path
+    assert cache_file(model.mesh, model.diameter, {**key, "views": 9}) != path
     path.write_bytes(b"truncated")  # a broken file is built again, not an error
-    rebuilt = ViewDatabase.cached(ray, detector, model.mesh, model.diameter, detector_key="sift", **settings)
+    rebuilt = ViewDatabase.cached(ray, _scorer(), model.mesh, model.diameter, detector_key="sift", views=8, size=120)
     np.testing.assert_array_equal(rebuilt.points, first.points)
 
 
@@ -216,9 +223,8 @@ def test_an_unwritable_cache_warns_and_the_database_still_works(tmp_path, monkey
 
     monkeypatch.setattr(views, "atomic_write", refuse)
     model = can_model()
-    detector, _ = make_detector("sift", 0, 0.02)
     with pytest.warns(UserWarning, match=r"cannot cache the keypoint database in .*views.*POSEKIT_CACHE"):
-        db = ViewDatabase.cached(TexturedRaycaster(model.mesh), detector, model.mesh, model.diameter,
-                                 detector_key="sift", views=8, size=120, render_blur=0.7, border_px=3, support=0.5)
+        db = ViewDatabase.cached(TexturedRaycaster(model.mesh), _scorer(), model.mesh, model.diameter,
+                                 detector_key="sift", views=8, size=120)
     assert len(db) > 0
     assert not list(tmp_path.rglob("*.npz"))
