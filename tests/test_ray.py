@@ -193,7 +193,8 @@ def test_driver_sigkilled_mid_run_resumes_to_the_same_file(ray_cluster, tiny_lmo
     first = journal.read_text().count("#done")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert f"{3 - first} images processed, {first} already done" in proc.stdout
+    left = 3 - first
+    assert f"{left} image{'' if left == 1 else 's'} processed, {first} already done" in proc.stdout
     same_rows(ref, out)
 
 
