@@ -32,6 +32,7 @@ from posekit.types import Detection, Frame, ObjectModel, Pose, PoseHypothesis
 
 from .clustering import Cluster, cluster_poses, symmetric_distance
 from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED, PARAMS_FULL, PARAMS_MASKED
+from .kernels import use_kernels, warm_kernels
 from .model import PPFModel, PPFParams, voxel_downsample_index
 from .neighbours import GridStack
 from .refine import consistency_scores, icp_batch, render_scores
@@ -171,6 +172,8 @@ class PPFVoting(PoseEstimator):
         for obj_id in tqdm(sorted(models), desc="PPF models", unit="obj", leave=False):
             self.model_for(models[obj_id])
             self._raycaster.warm(obj_id)
+        if use_kernels(str(self.params["kernels"]), self.device):
+            warm_kernels()  # compiled (or loaded from numba's cache) now, not inside the first image's time
 
     def export_state(self) -> dict[str, Any] | None:
         """The built model descriptions (on the CPU), for workers of a distributed run."""
@@ -389,7 +392,7 @@ class PPFVoting(PoseEstimator):
         stage_times: dict[str, float] = {}
         R, t, votes = vote(model, s_pts, s_nrm, refs, peaks_per_ref=int(p["peaks_per_ref"]),
                            max_bucket=int(p["max_bucket"]), max_partners=int(p["max_partners"]),
-                           seed=int(p["seed"]), timings=stage_times)
+                           seed=int(p["seed"]), timings=stage_times, kernels=str(p["kernels"]))
         clock("vote")  # the remainder not attributed to peaks
         clock.timings["vote"] -= stage_times.get("peaks", 0.0)
         clock.timings["peaks"] += stage_times.get("peaks", 0.0)
@@ -482,7 +485,7 @@ class PPFVoting(PoseEstimator):
             grids = self._grid_stack(stage, order, models)
             dist = torch.tensor([m.icp_distances[0 if stage == "coarse" else 1] for m in (models[o] for o in order)],
                                 dtype=torch.float64, device=self.device)[which]
-            Rs, ts, _ = icp_batch(Rs, ts, q, qn, use, grids, which, dist, n_it)
+            Rs, ts, _ = icp_batch(Rs, ts, q, qn, use, grids, which, dist, n_it, kernels=str(p["kernels"]))
         at = 0
         for c in found:
             k = len(c.R)

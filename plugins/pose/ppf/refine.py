@@ -9,6 +9,7 @@ import torch
 from posekit._open3d import open3d
 from posekit.types import CameraIntrinsics
 
+from .kernels import icp_cpu, use_kernels
 from .neighbours import GridStack
 
 __all__ = ["icp_refine", "icp_batch", "consistency_scores", "render_scores"]
@@ -81,8 +82,9 @@ def icp_batch(
     iterations: int,
     max_normal_angle_deg: float = 60.0,
     tolerance: float = 1e-4,
+    kernels: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Point-to-plane ICP of H poses at once: scene points onto each model's surface (torch).
+    """Point-to-plane ICP of H poses at once: scene points onto each model's surface (torch, or compiled).
 
     Each scene point, moved into the model's frame by the current pose, takes
     the model sample its :class:`ClosestPointGrid` cell stores as its
@@ -105,6 +107,9 @@ def icp_batch(
             less than ``tolerance`` (radians of rotation, and mm of translation times 1e-2), and
             the poses still moving go on without it (smaller batches, and only as many scene
             columns as the widest of them uses).
+        kernels: "auto" runs the loop as one compiled CPU kernel (:func:`.kernels.icp_cpu`, the same
+            arithmetic, its 6x6 sums in float64) when the poses are on the CPU and numba imports;
+            "torch" always runs the torch code below (the CUDA path).
 
     Returns:
         The refined R (H, 3, 3), t (H, 3), and (H,) the fraction of usable scene points matched.
@@ -134,6 +139,8 @@ def icp_batch(
     # Columns each pose needs: up to its last usable scene point (rows padded with unused points).
     cols = torch.arange(1, q.shape[1] + 1, device=dev)
     width = (use * cols).amax(1) if use is not None else torch.full((H,), q.shape[1], device=dev)
+    if use_kernels(kernels, dev):
+        return icp_cpu(R, t, q, qn, use, grids, which, reach2[:, 0], n_use, cos_lim, iterations, tolerance)
     R, t = R.clone(), t.clone()
     active = torch.arange(H, device=dev)
     shared = q.shape[0] == 1

@@ -16,6 +16,7 @@ import torch
 
 from .features import alpha_bin, feature_key, pair_geometry, planar
 from .geometry import align_to_x, rot_x
+from .kernels import use_kernels, vote_peaks_cpu
 from .model import PPFModel
 from .neighbours import VoxelHash
 
@@ -66,6 +67,7 @@ def vote(
     max_accumulator: int = 8_000_000,
     grid: VoxelHash | None = None,
     timings: MutableMapping[str, float] | None = None,
+    kernels: str = "torch",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Vote for every reference point and return its best (m_r, alpha) peaks as poses.
 
@@ -87,6 +89,9 @@ def vote(
         grid: a :class:`VoxelHash` of ``points`` with cell :func:`voting_radius` (built if None
             and the problem is large).
         timings: if given, seconds are added under "vote" and "peaks".
+        kernels: "auto": on the CPU (numba importing), the votes are added and the peaks read by one
+            compiled kernel per chunk (:func:`.kernels.vote_peaks_cpu`; the same peaks, up to the
+            order of equal vote counts), the pairs still found here; "torch": torch code only.
 
     Returns:
         R (P, 3, 3), t (P, 3) object-to-camera poses and their votes (P,) float.
@@ -110,6 +115,18 @@ def vote(
     out_R, out_t, out_v = [], [], []
     for start in range(0, len(ref_index), chunk):
         refs = ref_index[start:start + chunk]
+        if use_kernels(kernels, dev):
+            pairs = _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen)
+            clock.lap("vote")
+            if pairs is None:
+                continue
+            r_i, m_r, a, val = vote_peaks_cpu(*pairs, model.entry_code, len(refs), n_model, n_alpha, peaks_per_ref)
+            R, t, v = _poses(model, points[refs], normals[refs], r_i, m_r, a, val)
+            clock.lap("peaks")  # votes and peaks in one kernel: its time counts here
+            out_R.append(R)
+            out_t.append(t)
+            out_v.append(v)
+            continue
         got = _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
                            max_votes_per_chunk)
         clock.lap("vote")
@@ -163,12 +180,12 @@ def radius_pairs(points: torch.Tensor, refs: torch.Tensor, radius: float, grid: 
     return torch.nonzero((d * d).sum(-1) < radius * radius, as_tuple=True)
 
 
-def _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
-                 max_votes) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """The int32 accumulator (c, n_model, 2 * n_alpha) of the chunk's voting references, and which they are."""
+def _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """The chunk's voting scene pairs: (reference position in ``refs``, scene alpha bin, first entry of
+    the feature's bucket of model pairs, bucket size), every bucket non-empty; None if no pair votes."""
     dev = points.device
     n_alpha = model.params.alpha_bins
-    n_model = len(model.points)
     r_local, j = radius_pairs(points, refs, radius, grid)
     keep = (j != refs[r_local])
     r_local, j = r_local[keep], j[keep]
@@ -211,6 +228,19 @@ def _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket,
     lo, count, r_local, a_s = lo[nz], count[nz], r_local[nz], a_s[nz]
     if len(count) == 0:
         return None
+    return r_local, a_s, lo, count
+
+
+def _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
+                 max_votes) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The int32 accumulator (c, n_model, 2 * n_alpha) of the chunk's voting references, and which they are."""
+    got = _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen)
+    if got is None:
+        return None
+    r_local, a_s, lo, count = got
+    dev = points.device
+    n_alpha = model.params.alpha_bins
+    n_model = len(model.points)
     # Only reference points with at least one vote get an accumulator (on tables and
     # walls most have none once coplanar pairs are skipped).
     active, r_local = torch.unique(r_local, return_inverse=True)
@@ -282,7 +312,12 @@ def _peaks(model: PPFModel, acc: torch.Tensor, ref_pts: torch.Tensor, ref_nrm: t
     rank = torch.cumsum(is_max.int(), 1)
     keep = is_max & (rank <= peaks_per_ref)
     r_i, k_i = torch.nonzero(keep, as_tuple=True)
-    m_r, a, val = m_r[r_i, k_i], a[r_i, k_i], val[r_i, k_i]
+    return _poses(model, ref_pts, ref_nrm, r_i, m_r[r_i, k_i], a[r_i, k_i], val[r_i, k_i])
+
+
+def _poses(model: PPFModel, ref_pts, ref_nrm, r_i, m_r, a, val):
+    """Poses of the peaks (reference r_i, model point m_r, alpha bin a) with their votes ``val``."""
+    n_alpha = model.params.alpha_bins
     # Bin b holds a_s - a_m = b (mod n): alpha = theta_s - theta_m ~ b bin widths.
     alpha = a.to(ref_pts.dtype) * (2.0 * math.pi / n_alpha)
     R_s = align_to_x(ref_nrm[r_i])

@@ -22,6 +22,9 @@ from posekit.render import ModelRaycaster
 from posekit.types import Detection, Frame, Pose
 from tests.plugins.pose.conftest import CAM, DRILL_POSES, object_model, rot, table_scene, ycb_mesh
 
+#: ICP runs as the compiled CPU kernel ("auto", numba) or as torch code (the CUDA path): both are tested.
+KERNELS = ["auto", "torch"]
+
 
 def _cloud(n=400, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -165,7 +168,8 @@ def _perturbed(pose, deg, mm, axis):
     return (torch.tensor(pose.R) @ dR)[None], torch.tensor(pose.t + mm * np.asarray(axis) / np.linalg.norm(axis))[None]
 
 
-def test_batched_icp_recovers_perturbed_poses_at_once():
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_batched_icp_recovers_perturbed_poses_at_once(kernels):
     model, ppm = _drill_surface()
     truth = Pose(rot([0.3, 1, 0.1], 50), np.array([15.0, -10.0, 650.0]))
     q, qn = _scene_of(ppm, truth, noise=0.3)
@@ -174,8 +178,8 @@ def test_batched_icp_recovers_perturbed_poses_at_once():
     R0 = torch.cat([s[0] for s in starts])
     t0 = torch.cat([s[1] for s in starts])
     d_coarse, d_fine = ppm.icp_distances
-    R, t, _ = icp_batch(R0, t0, q, qn, None, GridStack([ppm.coarse_grid]), None, d_coarse, 30)
-    R, t, frac = icp_batch(R, t, q, qn, None, GridStack([ppm.fine_grid]), None, d_fine, 30)
+    R, t, _ = icp_batch(R0, t0, q, qn, None, GridStack([ppm.coarse_grid]), None, d_coarse, 30, kernels=kernels)
+    R, t, frac = icp_batch(R, t, q, qn, None, GridStack([ppm.fine_grid]), None, d_fine, 30, kernels=kernels)
     for i in range(3):
         est = Pose(R[i].numpy(), t[i].numpy())
         assert est.rotation_error_deg(truth) < 0.5 and est.translation_error(truth) < 0.5
@@ -183,14 +187,16 @@ def test_batched_icp_recovers_perturbed_poses_at_once():
     assert (frac > 0.8).all()
 
 
-def test_batched_icp_matches_the_open3d_reference():
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_batched_icp_matches_the_open3d_reference(kernels):
     model, ppm = _drill_surface()
     truth = Pose(rot([1, 0.2, 0.5], 120), np.array([-20.0, 5.0, 720.0]))
     q, qn = _scene_of(ppm, truth, noise=0.5, seed=2)
     R0, t0 = _perturbed(truth, 4.0, 4.0, [0, 1, 0.3])
     d_fine = ppm.icp_distances[1]
-    R, t, _ = icp_batch(R0, t0, q, qn, None, GridStack([ppm.coarse_grid]), None, ppm.icp_distances[0], 30)
-    R, t, _ = icp_batch(R, t, q, qn, None, GridStack([ppm.fine_grid]), None, d_fine, 30)
+    R, t, _ = icp_batch(R0, t0, q, qn, None, GridStack([ppm.coarse_grid]), None, ppm.icp_distances[0], 30,
+                        kernels=kernels)
+    R, t, _ = icp_batch(R, t, q, qn, None, GridStack([ppm.fine_grid]), None, d_fine, 30, kernels=kernels)
     Ro, to, _ = icp_refine(R0[0].numpy(), t0[0].numpy(), ppm.points.double().numpy(), ppm.normals.double().numpy(),
                            q.double().numpy(), qn.double().numpy(), ppm.icp_distances[0], 30)
     Ro, to, _ = icp_refine(Ro, to, ppm.dense_points.double().numpy(), ppm.dense_normals.double().numpy(),
@@ -200,7 +206,8 @@ def test_batched_icp_matches_the_open3d_reference():
     assert ours.rotation_error_deg(truth) < 0.5
 
 
-def test_each_icp_pose_is_refined_as_if_alone():
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_each_icp_pose_is_refined_as_if_alone(kernels):
     # A pose stops when its own update is below the tolerance; the others go on without it, over only
     # the columns they use. So a batch gives each pose what a batch of that pose alone gives.
     model, ppm = _drill_surface()
@@ -217,9 +224,10 @@ def test_each_icp_pose_is_refined_as_if_alone():
     grids = GridStack([ppm.fine_grid])
     d = 2 * ppm.icp_distances[1]
     # A coarse tolerance, so that the poses stop at different iterations.
-    R, t, frac = icp_batch(R0, t0, q, qn, use, grids, None, d, 25, tolerance=3e-3)
+    R, t, frac = icp_batch(R0, t0, q, qn, use, grids, None, d, 25, tolerance=3e-3, kernels=kernels)
     for i in range(3):
-        Ri, ti, fi = icp_batch(R0[i:i + 1], t0[i:i + 1], q, qn, use[i:i + 1], grids, None, d, 25, tolerance=3e-3)
+        Ri, ti, fi = icp_batch(R0[i:i + 1], t0[i:i + 1], q, qn, use[i:i + 1], grids, None, d, 25, tolerance=3e-3,
+                               kernels=kernels)
         np.testing.assert_allclose(R[i].numpy(), Ri[0].numpy(), atol=1e-7)  # float32 sums of other shapes
         np.testing.assert_allclose(t[i].numpy(), ti[0].numpy(), atol=1e-4)
         assert float(frac[i]) == pytest.approx(float(fi[0]))
@@ -227,7 +235,8 @@ def test_each_icp_pose_is_refined_as_if_alone():
         assert Pose(R[i].numpy(), t[i].numpy()).rotation_error_deg(truth) < 1.0
 
 
-def test_icp_uses_only_the_points_each_pose_may_use():
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_icp_uses_only_the_points_each_pose_may_use(kernels):
     model, ppm = _drill_surface()
     truth = Pose(rot([0, 1, 0], 30), np.array([0.0, 0.0, 600.0]))
     q, qn = _scene_of(ppm, truth)
@@ -235,10 +244,56 @@ def test_icp_uses_only_the_points_each_pose_may_use():
     use = torch.zeros(2, len(q), dtype=torch.bool)
     use[0] = True  # pose 0 sees every point, pose 1 none: it must not move
     R, t, frac = icp_batch(R0.repeat(2, 1, 1), t0.repeat(2, 1), q, qn, use, GridStack([ppm.fine_grid]), None,
-                           3 * ppm.icp_distances[1], 20)
+                           3 * ppm.icp_distances[1], 20, kernels=kernels)
     assert Pose(R[0].numpy(), t[0].numpy()).rotation_error_deg(truth) < 0.5
     assert torch.allclose(R[1], R0[0], atol=1e-9) and torch.allclose(t[1], t0[0], atol=1e-9)
     assert float(frac[1]) == 0.0
+
+
+def test_compiled_icp_kernel_matches_the_torch_code():
+    # Two objects in one batch (a stacked grid each), each pose with its own points and usable prefix: the
+    # compiled kernel and the torch code do the same arithmetic (the kernel sums its 6x6 systems in float64,
+    # torch in float32), so converging poses end at the same place and match the same points.
+    from posekit.plugins.pose.ppf.kernels import available
+
+    if not available():
+        pytest.skip("numba does not import here")
+    _, drill = _drill_surface()
+    can = PPFModel.build(object_model(2, ycb_mesh("006_mustard_bottle")), PPFParams(), use_cache=False)
+    truths = [Pose(rot([0.3, 1, 0.1], 50), np.array([15.0, -10.0, 650.0])),
+              Pose(rot([1, 0, 0.4], 70), np.array([-40.0, 20.0, 700.0]))]
+    scenes = [_scene_of(m, p, noise=0.3, seed=i) for i, (m, p) in enumerate(zip((drill, can), truths))]
+    starts = [(0, 6.0, 5.0, [1, 0, 0]), (0, -4.0, 3.0, [0, 1, 1]), (1, 5.0, -4.0, [1, 1, 0]), (1, 0.0, 0.0, [0, 0, 1])]
+    S = max(len(q) for q, _ in scenes)
+    q = torch.zeros(len(starts), S, 3)
+    qn = torch.zeros(len(starts), S, 3)
+    use = torch.zeros(len(starts), S, dtype=torch.bool)
+    R0, t0 = [], []
+    for h, (obj, deg, mm, axis) in enumerate(starts):
+        pts, nrm = scenes[obj]
+        keep = int(len(pts) * (0.6 + 0.1 * h))
+        q[h, :len(pts)], qn[h, :len(pts)], use[h, :keep] = pts, nrm, True
+        R, t = _perturbed(truths[obj], deg, mm, axis)
+        R0.append(R)
+        t0.append(t)
+    R0, t0 = torch.cat(R0).double(), torch.cat(t0).double()
+    which = torch.tensor([0, 0, 1, 1])
+    grids = GridStack([drill.fine_grid, can.fine_grid])
+    dist = torch.tensor([drill.icp_distances[1], drill.icp_distances[1], can.icp_distances[1], can.icp_distances[1]])
+    Rk, tk, fk = icp_batch(R0, t0, q, qn, use, grids, which, 2 * dist, 25, kernels="auto")
+    Rt, tt, ft = icp_batch(R0, t0, q, qn, use, grids, which, 2 * dist, 25, kernels="torch")
+    np.testing.assert_allclose(Rk.numpy(), Rt.numpy(), atol=1e-5)
+    np.testing.assert_allclose(tk.numpy(), tt.numpy(), atol=1e-3)  # mm
+    np.testing.assert_allclose(fk.numpy(), ft.numpy(), atol=2e-3)
+    for h, (obj, *_) in enumerate(starts):
+        est = Pose(Rk[h].numpy(), tk[h].numpy())
+        assert est.rotation_error_deg(truths[obj]) < 1.0 and est.translation_error(truths[obj]) < 1.0
+        assert np.allclose(Rk[h].numpy() @ Rk[h].numpy().T, np.eye(3), atol=1e-9)
+    # Too few matches (nothing usable): the pose stays, with fraction 0, on both paths.
+    none = torch.zeros_like(use)
+    for kernels in KERNELS:
+        R, t, f = icp_batch(R0, t0, q, qn, none, grids, which, dist, 10, kernels=kernels)
+        assert torch.allclose(R, R0, atol=1e-9) and torch.allclose(t, t0, atol=1e-9) and float(f.abs().max()) == 0.0
 
 
 def _random_poses(n, seed):

@@ -197,3 +197,89 @@ def test_partners_at_the_edge_of_the_distance_range_do_not_break_voting():
     nrm = nrm / nrm.norm(dim=1, keepdim=True)
     R, t, votes = vote(ppm, pts, nrm, torch.tensor([0]), peaks_per_ref=1)
     assert torch.isfinite(votes).all() and len(votes) <= 1
+
+
+def _needs_numba():
+    from posekit.plugins.pose.ppf.kernels import available
+
+    if not available():
+        pytest.skip("numba does not import here")
+
+
+def test_compiled_voting_kernel_adds_votes_and_reads_peaks_as_worked_out_by_hand():
+    # Two model points, 4 alpha bins: entry code m * 8 + (4 - alpha_m). Pairs of reference 0 vote
+    # 3x (m0, bin 0), 1x (m0, bin 1), 2x (m1, bin 2); reference 1 has none; reference 2 votes once
+    # (m1, bin 3). Folded counts of reference 0: m0 [3, 1, 0, 0], m1 [0, 0, 2, 0]; the 3-bin circular
+    # sums: m0 [4, 4, 1, 3], m1 [0, 2, 2, 2]. Its best cells are (m0, 0) and (m0, 1), both 4 and
+    # both local maxima (a plateau); reference 2's sums are 1 at m1 bins 2, 3, 0, the lowest cell first.
+    _needs_numba()
+    from posekit.plugins.pose.ppf.kernels import vote_peaks_cpu
+
+    entry_code = torch.tensor([0 * 8 + 4, 1 * 8 + 4], dtype=torch.int32)  # (m0, alpha_m 0), (m1, alpha_m 0)
+    pairs = [(0, 0, 0)] * 3 + [(0, 1, 0)] + [(0, 2, 1)] * 2 + [(2, 3, 1)]  # (reference, alpha_s, entry)
+    r_local = torch.tensor([p[0] for p in pairs])
+    a_s = torch.tensor([p[1] for p in pairs])
+    lo = torch.tensor([p[2] for p in pairs])
+    count = torch.ones(len(pairs), dtype=torch.int64)
+    r, m, a, v = vote_peaks_cpu(r_local, a_s, lo, count, entry_code, 3, 2, 4, 2)
+    assert list(zip(r.tolist(), m.tolist(), a.tolist(), v.tolist())) == [(0, 0, 0, 4.0), (0, 0, 1, 4.0),
+                                                                        (2, 1, 0, 1.0), (2, 1, 2, 1.0)]
+    r, m, a, v = vote_peaks_cpu(r_local, a_s, lo, count, entry_code, 3, 2, 4, 1)
+    assert list(zip(r.tolist(), m.tolist(), a.tolist(), v.tolist())) == [(0, 0, 0, 4.0), (2, 1, 0, 1.0)]
+    # One pair naming a bucket of both entries (alpha_s 1) votes (m0, bin 1) and (m1, bin 1): sums of 1 at
+    # bins 0, 1, 2 of each, every one a local maximum.
+    r, m, a, v = vote_peaks_cpu(torch.tensor([0]), torch.tensor([1]), torch.tensor([0]), torch.tensor([2]),
+                                entry_code, 1, 2, 4, 8)
+    assert list(zip(m.tolist(), a.tolist(), v.tolist())) == [(0, 0, 1.0), (0, 1, 1.0), (0, 2, 1.0),
+                                                             (1, 0, 1.0), (1, 1, 1.0), (1, 2, 1.0)]
+
+
+@pytest.mark.parametrize("max_partners", [0, 40])
+def test_compiled_voting_gives_the_torch_votes(max_partners):
+    # The same pairs vote (found by the same torch code, the same seeded partner sample); the kernel
+    # gives every reference the same peak counts, and where a count is not tied the same pose.
+    _needs_numba()
+    model = object_model(1, ycb_mesh())
+    ppm = PPFModel.build(model, PPFParams(), use_cache=False)
+    truth = rot([0.3, 1, 0.1], 50)
+    pts = ppm.points.double() @ torch.from_numpy(truth).T + torch.tensor([15.0, -10.0, 650.0], dtype=torch.float64)
+    nrm = ppm.normals.double() @ torch.from_numpy(truth).T
+    pts, nrm = pts.float(), nrm.float()
+    refs = torch.arange(0, len(pts), 7)
+    got = {k: vote(ppm, pts, nrm, refs, peaks_per_ref=3, max_partners=max_partners, seed=3, kernels=k)
+           for k in ("auto", "torch")}
+    (Ra, ta, va), (Rt, tt, vt) = got["auto"], got["torch"]
+    assert len(va) == len(vt) > 0
+    assert torch.equal(torch.sort(va.float()).values, torch.sort(vt.float()).values)
+    # And the best peaks are near the truth.
+    for R, v in ((Ra, va), (Rt, vt)):
+        best = R[torch.argmax(v)].double()
+        cos = ((torch.from_numpy(truth).T @ best).trace() - 1) / 2
+        assert math.degrees(math.acos(float(cos.clamp(-1, 1)))) < 12.0
+    if max_partners:
+        return
+    # The kernel's peaks, cell by cell, against the peak rule applied here to the torch accumulator
+    # (folded counts, 3-bin circular sums, best 4 x 3 cells with the lower cell first among equal
+    # counts, the first 3 local maxima along alpha).
+    from posekit.plugins.pose.ppf.kernels import vote_peaks_cpu
+    from posekit.plugins.pose.ppf.voting import _chunk_pairs, vote_accumulator, voting_radius
+
+    acc = vote_accumulator(ppm, pts, nrm, refs).numpy().astype(np.int64)
+    smooth = acc + np.roll(acc, 1, axis=2) + np.roll(acc, -1, axis=2)
+    n_alpha = ppm.params.alpha_bins
+    expected = []
+    for r in range(len(refs)):
+        flat = smooth[r].reshape(-1)
+        order = np.lexsort((np.arange(len(flat)), -flat))[:12]
+        kept = 0
+        for c in order:
+            m, b = divmod(int(c), n_alpha)
+            v = flat[c]
+            if v > 0 and v >= smooth[r, m, (b - 1) % n_alpha] and v >= smooth[r, m, (b + 1) % n_alpha]:
+                expected.append((r, m, b, float(v)))
+                kept += 1
+                if kept == 3:
+                    break
+    pairs = _chunk_pairs(ppm, pts, nrm, refs, None, voting_radius(ppm), True, 0, 0, torch.Generator())
+    got = vote_peaks_cpu(*pairs, ppm.entry_code, len(refs), len(ppm.points), n_alpha, 3)
+    assert list(zip(*(x.tolist() for x in got))) == expected
