@@ -76,6 +76,37 @@ def test_stage_profile_both_variants(benchmark, datasets, profile):
     print(f"full / masked per image: {full / max(masked, 1e-9):.1f}x")
 
 
+@pytest.mark.parametrize("profile", list(PROFILES))
+def test_compiled_kernels_against_torch(benchmark, datasets, profile):
+    """ppf-masked (true masks) with the compiled CPU kernels ("auto") and with torch code only, same frames:
+    seconds per stage and per instance, and AR (BOP19) of each."""
+    from posekit.plugins.pose.ppf.profile import STAGES
+
+    ds = datasets[profile]
+    held = {}
+
+    def run():
+        for kernels in ("torch", "auto"):
+            held[kernels] = profile_split(ds, "test", variants=("masked",), masked_params={"kernels": kernels})
+
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    from posekit.metrics import evaluate
+
+    n_img = len(held["auto"].images["masked"])
+    print(f"\nppf-masked on {profile} ({n_img} images): s per image by stage")
+    print(f"{'stage':<10}" + "".join(f"{k:>10}" for k in ("torch", "auto")))
+    for stage in STAGES:
+        vals = [sum(im.stages.get(stage, 0.0) for im in held[k].images["masked"]) / n_img for k in ("torch", "auto")]
+        print(f"{stage:<10}" + "".join(f"{v:>10.4f}" for v in vals))
+    for k in ("torch", "auto"):
+        ims = held[k].images["masked"]
+        per_inst = [im.seconds / im.instances for im in ims if im.instances]
+        ar = evaluate(ds, "test", held[k].rows["masked"], progress=False).ar
+        print(f"{k:<6} s/image {np.median([im.seconds for im in ims]):.3f} (max {max(im.seconds for im in ims):.3f}), "
+              f"ms/instance median {1000 * np.median(per_inst):.1f}, AR {ar:.3f}")
+        benchmark.extra_info[f"{k}_s_per_instance"] = float(np.median(per_inst))
+
+
 def test_voting_time_against_scene_points(benchmark, datasets):
     """Votes of one object against growing windows of one frame: how time grows with scene points."""
     from posekit.plugins.pose.ppf.model import voxel_downsample_index

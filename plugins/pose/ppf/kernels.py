@@ -23,10 +23,16 @@ __all__ = ["available", "icp_cpu", "use_kernels", "vote_peaks_cpu", "warm_kernel
 
 @lru_cache(maxsize=1)
 def available() -> bool:
-    """Whether numba imports here."""
+    """Whether the kernels can run here: numba imports, and it has somewhere to cache them (else the
+    kernels' module raises on import, and torch runs instead, with a warning)."""
     try:
-        import numba  # noqa: F401
-    except Exception:  # noqa: BLE001 - any failure to import means: use torch
+        from . import _numba  # noqa: F401
+    except Exception as error:  # noqa: BLE001 - any failure to import means: use torch
+        if not isinstance(error, ImportError):
+            import warnings
+
+            warnings.warn(f"posekit: the compiled PPF kernels are off ({error}); torch code runs instead. "
+                          "Set NUMBA_CACHE_DIR to a writable folder to use them.", stacklevel=2)
         return False
     return True
 

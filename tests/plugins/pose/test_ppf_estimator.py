@@ -30,25 +30,27 @@ def mssd(est: Pose, gt: Pose, vertices, syms) -> float:
     return best
 
 
+@pytest.mark.parametrize("kernels", ["auto", "torch"])
 @pytest.mark.parametrize("pose", DRILL_POSES)
-def test_masked_recovers_known_pose_noise_free(pose):
+def test_masked_recovers_known_pose_noise_free(pose, kernels):
     mesh = ycb_mesh()
     model = object_model(1, mesh)
     frame, inst = table_scene(mesh, pose, model.diameter)
     det = Detection.from_mask(1, 1.0, inst == 0)
-    (hyp,) = PPFMasked().estimate(frame, [det], {1: model})
+    (hyp,) = PPFMasked(kernels=kernels).estimate(frame, [det], {1: model})
     assert hyp.detection is det
     assert hyp.pose.rotation_error_deg(pose) < 2.0
     assert hyp.pose.translation_error(pose) < 2.0
     assert hyp.score > 0.3
 
 
-def test_full_scene_finds_the_object_among_clutter():
+@pytest.mark.parametrize("kernels", ["auto", "torch"])
+def test_full_scene_finds_the_object_among_clutter(kernels):
     mesh, pose = ycb_mesh(), DRILL_POSES[0]
     model = object_model(1, mesh)
     box = (plate(120.0, 60.0), Pose(rot([1, 1, 0], 25), np.array([150.0, 80.0, 700.0])))
     frame, _ = table_scene(mesh, pose, model.diameter, extra=[box])
-    hyps = PPFFull(ref_stride=8).estimate(frame, None, {1: model})
+    hyps = PPFFull(ref_stride=8, kernels=kernels).estimate(frame, None, {1: model})
     assert 1 <= len(hyps) <= 5
     best = max(hyps, key=lambda h: h.score)
     assert best.pose.rotation_error_deg(pose) < 2.0 and best.pose.translation_error(pose) < 2.0

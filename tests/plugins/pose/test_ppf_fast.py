@@ -296,6 +296,21 @@ def test_compiled_icp_kernel_matches_the_torch_code():
         assert torch.allclose(R, R0, atol=1e-9) and torch.allclose(t, t0, atol=1e-9) and float(f.abs().max()) == 0.0
 
 
+def test_without_the_kernels_auto_runs_the_torch_code(monkeypatch):
+    # Where numba cannot run (not installed, no cache folder), "auto" is the torch code, result for result.
+    import posekit.plugins.pose.ppf.kernels as kernels_module
+
+    _, ppm = _drill_surface()
+    truth = Pose(rot([0.3, 1, 0.1], 50), np.array([15.0, -10.0, 650.0]))
+    q, qn = _scene_of(ppm, truth, noise=0.3)
+    R0, t0 = _perturbed(truth, 6.0, 5.0, [1, 0, 0])
+    grids = GridStack([ppm.fine_grid])
+    torch_out = icp_batch(R0, t0, q, qn, None, grids, None, ppm.icp_distances[1], 10, kernels="torch")
+    monkeypatch.setattr(kernels_module, "available", lambda: False)
+    auto_out = icp_batch(R0, t0, q, qn, None, grids, None, ppm.icp_distances[1], 10, kernels="auto")
+    assert all(torch.equal(a, b) for a, b in zip(torch_out, auto_out))
+
+
 def _random_poses(n, seed):
     g = torch.Generator().manual_seed(seed)
     base = [torch.from_numpy(rot(a, d)).float() for a, d in (([1, 0, 0], 10), ([0, 1, 0], 100), ([1, 1, 0], 200))]

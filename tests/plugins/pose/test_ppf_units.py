@@ -248,7 +248,7 @@ def test_compiled_voting_gives_the_torch_votes(max_partners):
     refs = torch.arange(0, len(pts), 7)
     got = {k: vote(ppm, pts, nrm, refs, peaks_per_ref=3, max_partners=max_partners, seed=3, kernels=k)
            for k in ("auto", "torch")}
-    (Ra, ta, va), (Rt, tt, vt) = got["auto"], got["torch"]
+    (Ra, _, va), (Rt, _, vt) = got["auto"], got["torch"]
     assert len(va) == len(vt) > 0
     assert torch.equal(torch.sort(va.float()).values, torch.sort(vt.float()).values)
     # And the best peaks are near the truth.
