@@ -57,9 +57,9 @@ def vote_peaks_cpu(r_local: torch.Tensor, a_s: torch.Tensor, lo: torch.Tensor, c
     """
     from ._numba import vote_peaks
 
-    got = vote_peaks(r_local.to(torch.int64).numpy(), a_s.to(torch.int64).numpy(), lo.to(torch.int64).numpy(),
-                     count.to(torch.int64).numpy(), entry_code.to(torch.int32).contiguous().numpy(), int(n_refs), int(n_model),
-                     int(n_alpha), int(peaks_per_ref))
+    as64 = [x.to(torch.int64).contiguous().numpy() for x in (r_local, a_s, lo, count)]
+    got = vote_peaks(*as64, entry_code.to(torch.int32).contiguous().numpy(), int(n_refs), int(n_model), int(n_alpha),
+                     int(peaks_per_ref))
     r, m, a, v = (torch.from_numpy(x) for x in got)
     return r, m, a, v.to(torch.float32)
 

@@ -82,7 +82,7 @@ def icp_batch(
     iterations: int,
     max_normal_angle_deg: float = 60.0,
     tolerance: float = 1e-4,
-    kernels: str = "auto",
+    kernels: str = "torch",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Point-to-plane ICP of H poses at once: scene points onto each model's surface (torch, or compiled).
 
@@ -109,7 +109,8 @@ def icp_batch(
             columns as the widest of them uses).
         kernels: "auto" runs the loop as one compiled CPU kernel (:func:`.kernels.icp_cpu`, the same
             arithmetic, its 6x6 sums in float64) when the poses are on the CPU and numba imports;
-            "torch" always runs the torch code below (the CUDA path).
+            "torch" (the default here; the estimators pass their ``kernels`` parameter) always
+            runs the torch code below (the CUDA path).
 
     Returns:
         The refined R (H, 3, 3), t (H, 3), and (H,) the fraction of usable scene points matched.
@@ -128,19 +129,19 @@ def icp_batch(
         q, qn = q[None], qn[None]
     if which is None:
         which = torch.zeros(H, dtype=torch.int64, device=dev)
-    surface = grids.surface.to(pt)
     cos_lim = math.cos(math.radians(max_normal_angle_deg))
     reach = torch.minimum(torch.as_tensor(max_distance, dtype=dt, device=dev).expand(H), grids.reach[which].to(dt))
     reach2 = (reach * reach)[:, None].to(pt)
+    n_use = use.sum(1).to(dt).clamp_min(1.0) if use is not None else torch.full((H,), float(q.shape[1]), dtype=dt, device=dev)
+    if use_kernels(kernels, dev):
+        return icp_cpu(R, t, q, qn, use, grids, which, reach2[:, 0], n_use, cos_lim, iterations, tolerance)
+    surface = grids.surface.to(pt)
     damping = 1e-9 * torch.eye(6, dtype=dt, device=dev)
     eye3 = torch.eye(3, dtype=dt, device=dev)
-    n_use = use.sum(1).to(dt).clamp_min(1.0) if use is not None else torch.full((H,), float(q.shape[1]), dtype=dt, device=dev)
     frac = torch.zeros(H, dtype=dt, device=dev)
     # Columns each pose needs: up to its last usable scene point (rows padded with unused points).
     cols = torch.arange(1, q.shape[1] + 1, device=dev)
     width = (use * cols).amax(1) if use is not None else torch.full((H,), q.shape[1], device=dev)
-    if use_kernels(kernels, dev):
-        return icp_cpu(R, t, q, qn, use, grids, which, reach2[:, 0], n_use, cos_lim, iterations, tolerance)
     R, t = R.clone(), t.clone()
     active = torch.arange(H, device=dev)
     shared = q.shape[0] == 1

@@ -112,29 +112,27 @@ def vote(
     cells_per_ref = n_model * 2 * n_alpha
     if chunk <= 0:
         chunk = max(1, max_accumulator // cells_per_ref)
+    compiled = use_kernels(kernels, dev)
     out_R, out_t, out_v = [], [], []
     for start in range(0, len(ref_index), chunk):
         refs = ref_index[start:start + chunk]
-        if use_kernels(kernels, dev):
+        if compiled:
             pairs = _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen)
             clock.lap("vote")
             if pairs is None:
                 continue
-            r_i, m_r, a, val = vote_peaks_cpu(*pairs, model.entry_code, len(refs), n_model, n_alpha, peaks_per_ref)
-            R, t, v = _poses(model, points[refs], normals[refs], r_i, m_r, a, val)
+            peaks = vote_peaks_cpu(*pairs, model.entry_code, len(refs), n_model, n_alpha, peaks_per_ref)
+            R, t, v = _poses(model, points[refs], normals[refs], *peaks)
             clock.lap("peaks")  # votes and peaks in one kernel: its time counts here
-            out_R.append(R)
-            out_t.append(t)
-            out_v.append(v)
-            continue
-        got = _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
-                           max_votes_per_chunk)
-        clock.lap("vote")
-        if got is None:
-            continue
-        acc, active = got
-        R, t, v = _peaks(model, acc, points[refs[active]], normals[refs[active]], peaks_per_ref)
-        clock.lap("peaks")
+        else:
+            got = _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
+                               max_votes_per_chunk)
+            clock.lap("vote")
+            if got is None:
+                continue
+            acc, active = got
+            R, t, v = _peaks(model, acc, points[refs[active]], normals[refs[active]], peaks_per_ref)
+            clock.lap("peaks")
         out_R.append(R)
         out_t.append(t)
         out_v.append(v)
