@@ -159,6 +159,11 @@ def _limit_threads(threads: int) -> None:
         import torch
 
         torch.set_num_threads(threads)
+    try:
+        import cv2
+    except ImportError:
+        return
+    cv2.setNumThreads(threads)  # OpenCV's own pool (SIFT, resizing): one thread per core otherwise
 
 
 class Executor(ABC):

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._open3d import open3d
+from .threads import budget
 from .types import CameraIntrinsics, Mesh, Pose
 
 __all__ = ["Light", "RenderOutput", "Renderer", "ModelRaycaster", "render_depth", "pixel_rays", "projected_window"]
@@ -132,7 +133,7 @@ class Renderer:
         if x1 <= x0 or y1 <= y0:
             return RenderOutput(depth, instance, normals, rgb)
         rays = pixel_rays(camera, (x0, y0, x1, y1))
-        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=budget())
         t = hit["t_hit"].numpy()
         geom = hit["geometry_ids"].numpy()
         ok = np.isfinite(t) & (geom != _INVALID)
@@ -264,7 +265,7 @@ class ModelRaycaster:
         R = np.asarray(pose.R, np.float64)
         rays[..., :3] = (-(R.T @ pose.t)).astype(np.float32)
         rays[..., 3:] = rays[..., 3:] @ R.astype(np.float32)  # rows d -> R^T d
-        t_hit = self.scene(key).cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))["t_hit"].numpy()
+        t_hit = self.scene(key).cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)), nthreads=budget())["t_hit"].numpy()
         self.renders += 1
         return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
 
@@ -286,7 +287,7 @@ class ModelRaycaster:
         if not parts:
             return []
         flat = np.concatenate([r.reshape(-1, 6) for r in parts])
-        t_hit = self.scene(key).cast_rays(o3d.core.Tensor(flat))["t_hit"].numpy()
+        t_hit = self.scene(key).cast_rays(o3d.core.Tensor(flat), nthreads=budget())["t_hit"].numpy()
         self.renders += len(parts)
         t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
         out, at = [], 0

@@ -21,3 +21,13 @@ def add(state, task):
     if what == "always-die":
         os._exit(3)
     return value + state["offset"], state["pid"], state["calls"]
+
+
+def threads(state, task):
+    """The CPU threads this worker's libraries may use: torch's, OpenCV's and posekit's budget."""
+    import cv2
+    import torch
+
+    from posekit.threads import budget
+
+    return torch.get_num_threads(), cv2.getNumThreads(), budget()

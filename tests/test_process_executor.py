@@ -94,3 +94,14 @@ def test_map_runs_here_with_the_local_executor(tmp_path):
     assert [o.index for o in outcomes] == [0, 1, 2, 3]
     assert outcomes[0].value[1] == os.getpid() and [o.value[2] for o in outcomes if o.ok] == [1, 3, 4]
     assert isinstance(outcomes[1].error, ValueError)
+
+
+def test_a_one_thread_worker_keeps_every_library_to_one_thread():
+    """torch, OpenCV and what ONNX Runtime and open3d are given (posekit.threads.budget) agree: two
+    one-thread workers on two cores do not start a pool per core each."""
+    outcomes = list(ProcessExecutor(workers=1, threads=1).map(tasks_mod.threads, [0], init=tasks_mod.start,
+                                                               init_args=(0,)))
+    assert outcomes[0].result() == (1, 1, 1)
+    outcomes = list(ProcessExecutor(workers=1, threads=2).map(tasks_mod.threads, [0], init=tasks_mod.start,
+                                                               init_args=(0,)))
+    assert outcomes[0].result() == (2, 2, 2)

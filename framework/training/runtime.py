@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import PluginError
+from ..threads import budget
 from ..types import Detection
 from .store import ONNX_FILE, WEIGHTS_FILE, load_meta
 
@@ -79,6 +80,7 @@ class _OnnxBackend:
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
+        threads = threads or budget()  # a one-thread worker's session runs on one thread, not one per core
         if threads:
             opts.intra_op_num_threads = threads
         opts.log_severity_level = 3

@@ -14,6 +14,7 @@ import numpy as np
 
 from posekit._open3d import open3d
 from posekit.render import ModelRaycaster
+from posekit.threads import budget
 from posekit.types import Mesh
 
 __all__ = ["TexturedRaycaster", "BatchRender", "pixel_grid"]
@@ -97,7 +98,7 @@ class TexturedRaycaster:
         origins = -np.einsum("kji,kj->ki", R, t)  # R^T (0 - t)
         local = np.matmul(dirs[None], R)  # rows R^T d: z = 1 in the camera, so t_hit = depth (BLAS, not einsum)
         rays = np.concatenate([np.broadcast_to(origins[:, None], local.shape), local], axis=-1)
-        hit = self._scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)))
+        hit = self._scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)), nthreads=budget())
         t_hit = hit["t_hit"].numpy()
         ok = np.isfinite(t_hit)
         depth = np.where(ok, t_hit, 0.0).astype(np.float32)

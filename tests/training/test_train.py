@@ -154,6 +154,16 @@ def test_gray_dataset_trains_a_one_channel_network(tmp_path):
     for runtime in ("onnx", "torch"):
         dets = DetectorRuntime(tmp_path / "m", runtime).detect(frame.rgb, score_threshold=0.0)
         assert all(d.mask.shape == (48, 64) and d.obj_id == 1 for d in dets)
+    # threads 0: ONNX Runtime gets torch's thread count (a one-thread worker's), not a thread per core.
+    import torch
+
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        session = DetectorRuntime(tmp_path / "m", "onnx")._run.session
+        assert session.get_session_options().intra_op_num_threads == 1
+    finally:
+        torch.set_num_threads(previous)
 
 
 def test_crop_sources(tiny_root, tmp_path):

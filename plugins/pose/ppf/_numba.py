@@ -6,7 +6,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["icp", "vote_peaks"]
+__all__ = ["cluster_assign", "icp", "vote_peaks"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -233,3 +233,48 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
                 if kept == peaks_per_ref:
                     break
     return out_r[:n_out], out_m[:n_out], out_a[:n_out], out_v[:n_out]
+
+
+@numba.njit(cache=True, nogil=True)
+def cluster_assign(q_var, t_var, cos_half, dist_thresh, max_clusters):
+    """The greedy assignment of :func:`.clustering.cluster_poses`, one pass per cluster over the free poses.
+
+    q_var: (P, K, 4) quaternions of each pose's symmetric variants, t_var: (P, K, 3) their translations,
+    poses in seeding order (most votes first). The first free pose seeds a cluster of every free pose whose
+    best-aligned variant (largest |q . q_seed|) is within the angle (``cos_half``) and ``dist_thresh``.
+    Returns (P,) cluster index (-1: none), (P,) the member's best variant, (P,) its quaternion sign.
+    """
+    P, K = q_var.shape[0], q_var.shape[1]
+    ids = np.full(P, -1, dtype=np.int64)
+    best = np.zeros(P, dtype=np.int64)
+    sign = np.ones(P, dtype=q_var.dtype)
+    n_clusters = 0
+    seed = 0
+    while n_clusters < max_clusters:
+        while seed < P and ids[seed] >= 0:
+            seed += 1
+        if seed == P:
+            break
+        q0 = q_var[seed, 0]
+        t0 = t_var[seed, 0]
+        for j in range(seed, P):
+            if ids[j] >= 0:
+                continue
+            kb = 0
+            db = q_var[j, 0, 0] * q0[0] + q_var[j, 0, 1] * q0[1] + q_var[j, 0, 2] * q0[2] + q_var[j, 0, 3] * q0[3]
+            for k in range(1, K):
+                d = q_var[j, k, 0] * q0[0] + q_var[j, k, 1] * q0[1] + q_var[j, k, 2] * q0[2] + q_var[j, k, 3] * q0[3]
+                if abs(d) > abs(db):
+                    db = d
+                    kb = k
+            if abs(db) <= cos_half:
+                continue
+            dx = t_var[j, kb, 0] - t0[0]
+            dy = t_var[j, kb, 1] - t0[1]
+            dz = t_var[j, kb, 2] - t0[2]
+            if math.sqrt(dx * dx + dy * dy + dz * dz) < dist_thresh:
+                ids[j] = n_clusters
+                best[j] = kb
+                sign[j] = -1.0 if db < 0 else 1.0
+        n_clusters += 1
+    return ids, best, sign

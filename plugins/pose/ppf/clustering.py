@@ -114,6 +114,24 @@ def _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
     return [Cluster(Rm[c], tm[c], float(v), sizes[c]) for c, v in enumerate(w_sum.tolist())]
 
 
+def _cluster_compiled(q_var, t_var, votes, cos_half, dist_thresh, max_clusters) -> list[Cluster]:
+    """The greedy assignment in one compiled pass (numba), then the same vote-weighted means."""
+    from .kernels import cluster_assign_cpu
+
+    ids, best, sign = cluster_assign_cpu(q_var, t_var, cos_half, dist_thresh, max_clusters)
+    m = torch.nonzero(ids >= 0).squeeze(1)
+    ids_t, b, sign = ids[m], best[m], sign[m]
+    C = int(ids_t.max()) + 1 if len(m) else 0
+    w = votes[m]
+    q_sum = torch.zeros(C, 4, dtype=q_var.dtype).index_add_(0, ids_t, q_var[m, b] * (sign * w)[:, None])
+    t_sum = torch.zeros(C, 3, dtype=t_var.dtype).index_add_(0, ids_t, t_var[m, b] * w[:, None])
+    w_sum = torch.zeros(C, dtype=votes.dtype).index_add_(0, ids_t, w)
+    sizes = torch.bincount(ids_t, minlength=C).tolist()
+    Rm = quaternion_to_matrix(q_sum)
+    tm = t_sum / w_sum[:, None]
+    return [Cluster(Rm[c], tm[c], float(v), sizes[c]) for c, v in enumerate(w_sum.tolist())]
+
+
 def cluster_poses(
     R: torch.Tensor,
     t: torch.Tensor,
@@ -124,6 +142,7 @@ def cluster_poses(
     angle_thresh_deg: float = 18.0,
     max_clusters: int = 30,
     max_poses: int = 4000,
+    kernel: bool = False,
 ) -> list[Cluster]:
     """Greedy clustering: the best remaining pose seeds a cluster of all poses near it.
 
@@ -134,7 +153,8 @@ def cluster_poses(
 
     Every pose's symmetric variants are computed once, as quaternions
     ``q(R S_k) = q(R) q(S_k)`` and translations ``t + R s_k``: each cluster then
-    costs one (P, K) product against its seed.
+    costs one (P, K) product against its seed. ``kernel``: the assignment runs as one
+    compiled pass on the CPU (:func:`.kernels.cluster_assign_cpu`), the same greedy rule.
     """
     if len(votes) == 0:
         return []
@@ -146,7 +166,9 @@ def cluster_poses(
     t_var = t[:, None] + (R[:, None] @ syms[None, :, :3, 3, None])[..., 0]  # (P, K, 3)
     cos_half = math.cos(math.radians(angle_thresh_deg) / 2.0)
     P, K = q_var.shape[:2]
-    if P * P * K <= _ALL_PAIRS:
+    if kernel:
+        clusters = _cluster_compiled(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
+    elif P * P * K <= _ALL_PAIRS:
         clusters = _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
     else:
         clusters = _cluster_greedy(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)

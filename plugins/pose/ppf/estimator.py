@@ -235,10 +235,11 @@ class PPFVoting(PoseEstimator):
             search = self._search_detection
         everything = list(range(len(tasks)))
         counts = search_caps(frame, 1) if detections is not None and p["score_bound"] else {}
-        if counts:  # two rounds (see _next_round)
-            now, later = self._next_round(everything, tasks, [], counts, 0)
-            hyps = self._searches(search, tasks, now, clock)
-            hyps += self._searches(search, tasks, self._next_round(later, tasks, hyps, counts, 1)[0], clock)
+        if counts:  # rounds, each raising the floor the next must reach (see _next_round)
+            hyps, later = [], everything
+            while later:
+                now, later = self._next_round(later, tasks, hyps, counts)
+                hyps += self._searches(search, tasks, now, clock)
         else:
             hyps = self._searches(search, tasks, everything, clock)
         self.timings.update(timings)
@@ -257,15 +258,18 @@ class PPFVoting(PoseEstimator):
         return [h for hyps in self._run(self._finish, [(c,) for c in found]) for h in hyps]
 
     @staticmethod
-    def _next_round(todo: list[int], tasks: list, hyps: list[PoseHypothesis], counts: Mapping[int, int],
-                    round_: int) -> tuple[list[int], list[int]]:
+    def _next_round(todo: list[int], tasks: list, hyps: list[PoseHypothesis],
+                    counts: Mapping[int, int]) -> tuple[list[int], list[int]]:
         """Which detections to search now, and which later; those that cannot matter are dropped.
 
         A hypothesis scores its render score (at most 1) times its detection's score, and BOP 19
         keeps only the best ``inst_count`` estimates of each object. Once an object has that many
         hypotheses, a detection scoring below the lowest of them can only add one that is never
-        evaluated. Round 0 searches the best ``inst_count`` detections of each object; round 1 the
-        others that could still matter. Objects without a count are searched in round 0.
+        evaluated. Each round searches, per object, the next best ``inst_count`` detections that
+        could still matter; the hypotheses it finds raise the floor for the next round, so a
+        detection is searched only while it could still enter the object's best ``inst_count``
+        (the same evaluated estimates as searching all, fewer searches). Objects without a count
+        are all searched in round 0.
         """
         scores: dict[int, list[float]] = {}
         for h in hyps:
@@ -282,7 +286,7 @@ class PPFVoting(PoseEstimator):
                 now.append(i)
             elif det.score < floor[det.obj_id]:
                 continue
-            elif round_ > 0 or taken[det.obj_id] < k:
+            elif taken[det.obj_id] < k:
                 now.append(i)
                 taken[det.obj_id] += 1
             else:
@@ -398,7 +402,8 @@ class PPFVoting(PoseEstimator):
         clock.timings["peaks"] += stage_times.get("peaks", 0.0)
         clusters = cluster_poses(R, t, votes, model.symmetries.to(R.dtype),
                                  dist_thresh=p["cluster_dist"] * model.diameter,
-                                 angle_thresh_deg=p["cluster_angle_deg"], max_clusters=int(p["max_clusters"]))
+                                 angle_thresh_deg=p["cluster_angle_deg"], max_clusters=int(p["max_clusters"]),
+                                 kernel=use_kernels(str(p["kernels"]), R.device))
         clock("cluster")
         return clusters
 

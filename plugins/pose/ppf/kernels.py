@@ -18,7 +18,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-__all__ = ["available", "icp_cpu", "use_kernels", "vote_peaks_cpu", "warm_kernels"]
+__all__ = ["available", "cluster_assign_cpu", "icp_cpu", "use_kernels", "vote_peaks_cpu", "warm_kernels"]
 
 
 @lru_cache(maxsize=1)
@@ -64,6 +64,19 @@ def vote_peaks_cpu(r_local: torch.Tensor, a_s: torch.Tensor, lo: torch.Tensor, c
     return r, m, a, v.to(torch.float32)
 
 
+def cluster_assign_cpu(q_var: torch.Tensor, t_var: torch.Tensor, cos_half: float, dist_thresh: float,
+                       max_clusters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`~.clustering.cluster_poses`'s greedy assignment in one compiled pass (see ``_numba.cluster_assign``).
+
+    Returns (P,) int64 cluster index (-1: in none), (P,) int64 best symmetric variant, (P,) quaternion sign.
+    """
+    from ._numba import cluster_assign
+
+    ids, best, sign = cluster_assign(q_var.detach().contiguous().numpy(), t_var.detach().contiguous().numpy(),
+                                     float(cos_half), float(dist_thresh), int(max_clusters))
+    return torch.from_numpy(ids), torch.from_numpy(best), torch.from_numpy(sign)
+
+
 def warm_kernels() -> None:
     """Compile the kernels (or load them from numba's cache) with a tiny problem, so that no image pays for it."""
     from types import SimpleNamespace
@@ -76,6 +89,8 @@ def warm_kernels() -> None:
             torch.zeros(1, dtype=torch.int64), torch.ones(1), torch.ones(1, dtype=torch.float64), 0.5, 1, 1e-4)
     one = torch.zeros(1, dtype=torch.int64)
     vote_peaks_cpu(one, one, one, one + 1, torch.zeros(8, dtype=torch.int32), 1, 2, 4, 1)
+    for dtype in (torch.float32, torch.float64):  # masked searches cluster float32 poses, others float64
+        cluster_assign_cpu(torch.ones(1, 1, 4, dtype=dtype), torch.zeros(1, 1, 3, dtype=dtype), 0.9, 1.0, 1)
 
 
 def icp_cpu(R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, qn: torch.Tensor, use: torch.Tensor | None,

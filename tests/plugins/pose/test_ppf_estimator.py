@@ -165,19 +165,26 @@ def test_score_bound_skips_only_detections_that_cannot_reach_the_top():
     assert len(searched()[1]) == 4
 
 
-def test_score_bound_round_0_takes_inst_count_per_object_round_1_what_can_still_matter():
+def test_score_bound_rounds_take_inst_count_per_object_while_it_can_still_matter():
     from posekit.types import PoseHypothesis
 
     dets = [Detection.from_mask(o, s, np.ones((4, 4), bool)) for o, s in
             [(1, 0.9), (2, 0.8), (1, 0.7), (1, 0.6), (2, 0.5), (1, 0.4), (3, 0.3), (1, 0.2)]]
     tasks = [(None, None, d, None) for d in dets]
     counts = {1: 1, 2: 2}  # object 3: no count, searched at once
-    now, later = PPFMasked._next_round(list(range(8)), tasks, [], counts, 0)
+    now, later = PPFMasked._next_round(list(range(8)), tasks, [], counts)
     assert now == [0, 1, 4, 6] and later == [2, 3, 5, 7]
-    # Object 1 has a hypothesis at 0.5: its detections below 0.5 cannot matter; round 1 takes the others.
+    # Object 1 has a hypothesis at 0.5: its detections below 0.5 cannot matter; of the others the next
+    # round takes the best (inst_count 1), the rest wait for the floor that one sets.
     hyps = [PoseHypothesis(1, Pose(np.eye(3), np.zeros(3)), 0.5, dets[0])]
-    now, later = PPFMasked._next_round(later, tasks, hyps, counts, 1)
-    assert now == [2, 3] and later == []
+    now, later = PPFMasked._next_round(later, tasks, hyps, counts)
+    assert now == [2] and later == [3]
+    # Detection 2 (0.7) gave a hypothesis at 0.65: detection 3 (0.6) can no longer reach the top.
+    hyps.append(PoseHypothesis(1, Pose(np.eye(3), np.zeros(3)), 0.65, dets[2]))
+    assert PPFMasked._next_round(later, tasks, hyps, counts) == ([], [])
+    # ... had it found one at 0.55 only, detection 3 would still be searched.
+    hyps[-1] = PoseHypothesis(1, Pose(np.eye(3), np.zeros(3)), 0.55, dets[2])
+    assert PPFMasked._next_round(later, tasks, hyps, counts) == ([3], [])
     # Object 2 (two instances) has one hypothesis only: no floor yet, all of its detections go on.
     hyps.append(PoseHypothesis(2, Pose(np.eye(3), np.zeros(3)), 0.7, dets[1]))
-    assert PPFMasked._next_round([4], tasks, hyps, counts, 1) == ([4], [])
+    assert PPFMasked._next_round([4], tasks, hyps, counts) == ([4], [])

@@ -337,6 +337,14 @@ def test_clustering_all_pairs_and_greedy_paths_agree(monkeypatch):
     for a, b in zip(fast, slow):
         assert a.votes == pytest.approx(b.votes)
         assert torch.allclose(a.R, b.R, atol=1e-5) and torch.allclose(a.t, b.t, atol=1e-4)
+    # The compiled assignment (the CPU default) forms the same clusters, in float32 and float64.
+    for dtype in (torch.float32, torch.float64):
+        compiled = cluster_poses(R.to(dtype), t.to(dtype), v.to(dtype), syms.to(dtype), dist_thresh=15.0,
+                                 angle_thresh_deg=18.0, max_clusters=10, kernel=True)
+        assert [c.size for c in compiled] == [c.size for c in slow]
+        for a, b in zip(compiled, slow):
+            assert a.votes == pytest.approx(b.votes)
+            assert torch.allclose(a.R.float(), b.R, atol=1e-5) and torch.allclose(a.t.float(), b.t, atol=1e-3)
 
 
 def _det(obj_id, score, box):

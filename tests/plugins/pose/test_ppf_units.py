@@ -150,16 +150,35 @@ def test_voting_on_the_model_itself_peaks_at_identity():
     assert (torch.rad2deg(ang) < 12.0).all() and (dist < 0.05 * model.diameter).all()
 
 
-def test_clustering_merges_symmetric_equivalents():
+@pytest.mark.parametrize("kernel", [False, True], ids=["torch", "compiled"])
+def test_clustering_merges_symmetric_equivalents(kernel):
     # Two poses that differ by the object's 180-degree symmetry about z are one cluster.
     S = torch.eye(4).repeat(2, 1, 1)
     S[1, :3, :3] = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
     R0 = torch.from_numpy(rot([0, 1, 1], 30)).float()
     R = torch.stack([R0, R0 @ S[1, :3, :3], torch.from_numpy(rot([1, 0, 0], 90)).float() @ R0])
     t = torch.tensor([[0.0, 0, 500], [1.0, 0, 500], [0.0, 0, 500]])
-    clusters = cluster_poses(R, t, torch.tensor([5.0, 4.0, 3.0]), S, dist_thresh=10.0, angle_thresh_deg=15.0)
+    clusters = cluster_poses(R, t, torch.tensor([5.0, 4.0, 3.0]), S, dist_thresh=10.0, angle_thresh_deg=15.0,
+                             kernel=kernel)
     assert [c.size for c in clusters] == [2, 1]
     assert clusters[0].votes == 9.0 and torch.allclose(clusters[0].R, R0, atol=1e-5)
+    # The member is aligned through the symmetry: t of the mean is the vote-weighted mean, (4 * 1 + 5 * 0) / 9.
+    assert torch.allclose(clusters[0].t, torch.tensor([4.0 / 9.0, 0.0, 500.0]), atol=1e-4)
+    assert clusters[1].votes == 3.0 and torch.allclose(clusters[1].t, t[2])
+
+
+@pytest.mark.parametrize("kernel", [False, True], ids=["torch", "compiled"])
+def test_clustering_seeds_by_votes_and_stops_at_max_clusters(kernel):
+    # Poses 0 and 2 are 8 mm apart (within 10), pose 1 is 30 mm away; pose 3 is 12 degrees from pose 0 but
+    # 30 mm from it: four poses, two clusters at most.
+    R0 = torch.eye(3)
+    R = torch.stack([R0, R0, R0, torch.from_numpy(rot([0, 0, 1], 12)).float()])
+    t = torch.tensor([[0.0, 0, 500], [30.0, 0, 500], [8.0, 0, 500], [0.0, 30, 500]])
+    v = torch.tensor([4.0, 3.0, 2.0, 1.0])
+    got = cluster_poses(R, t, v, torch.eye(4)[None], dist_thresh=10.0, angle_thresh_deg=15.0, max_clusters=2,
+                        kernel=kernel)
+    assert [(c.size, c.votes) for c in got] == [(2, 6.0), (1, 3.0)]
+    assert torch.allclose(got[0].t, torch.tensor([(4 * 0.0 + 2 * 8.0) / 6.0, 0.0, 500.0]), atol=1e-4)
 
 
 def test_organised_normals_of_a_tilted_plane():
