@@ -178,7 +178,7 @@ def plot_ar_vs_time(comp: Comparison, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+    fig, ax = plt.subplots(figsize=(8.2, 4.5), dpi=120)
     colors = plt.cm.tab10(np.linspace(0, 1, 10))
     for i, (name, methods) in enumerate(comp.datasets.items()):
         b, h = methods["baseline"].result, methods["hybrid"].result
@@ -197,7 +197,7 @@ def plot_ar_vs_time(comp: Comparison, path: str | Path) -> Path:
     ax.set_ylim(0, 1)
     ax.grid(True, which="both", alpha=0.3)
     ax.set_title("hybrid (stars) vs full-scene PPF voting (circles)")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # never over a point
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
