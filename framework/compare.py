@@ -162,6 +162,11 @@ def compare(
             csv = out_dir / results_filename(pipeline.method, dataset.name, split)
             summary = run_split(dataset, split, pipeline, csv, keys=keys, progress=progress, executor=executor,
                                 fresh=fresh)
+            if keys and summary.n_images + summary.n_resumed == 0:  # no AR or time to compare: say why
+                first = summary.skipped[0] if summary.skipped else None
+                why = f"; the first: {first.stage}: {first.error}" if first is not None else ""
+                raise PosekitError(f"{method} {pipeline.label} on {dataset.name}: none of the {len(keys)} images "
+                                   f"could be processed ({len(summary.skipped)} skipped{why}); see {csv}.run.json")
             result = evaluate(dataset, split, read_results(csv), progress=progress, keys=keys)
             comp.datasets[dataset.name][method] = MethodScores(pipeline.label, result, csv, summary)
     return comp

@@ -354,15 +354,72 @@ def _posekit_env() -> dict[str, str]:
 _STATE: Any = None
 
 
-def _process_init(threads: int, sys_path: list[str], preload: Sequence[str], init: Callable | None,
-                  init_args: tuple) -> None:
-    """Initialiser of a :class:`ProcessExecutor` worker: thread limits first, then the state."""
+#: A spawned worker's start-up data travels through a pipe that the parent writes in full before the
+#: child runs: beyond the pipe's buffer the parent blocks, and never returns if the child dies while
+#: starting (multiprocessing keeps the pipe's read end open until the write is done). Bigger per-worker
+#: state goes through a temporary file instead.
+_INLINE_STATE_BYTES = 16_000
+
+_MAIN_GUARD = ("a posekit worker process is running the main script {main!r} again while it starts: spawned "
+               "workers import the main module, so code that runs posekit work (run, compare, select, an "
+               "executor) must sit under `if __name__ == \"__main__\":` in a script")
+
+
+def check_not_bootstrapping() -> None:
+    """Raise :class:`ExecutorError` in a spawned worker that is still importing the main script.
+
+    Without an ``if __name__ == "__main__":`` guard, each worker would start the whole job again (and its
+    own workers); this says so at once, in the worker, instead.
+    """
+    import multiprocessing
+
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        module = sys.modules.get("__mp_main__") or sys.modules.get("__main__")  # the script being re-run
+        main = getattr(module, "__file__", None) or "__main__"
+        raise ExecutorError(_MAIN_GUARD.format(main=str(main)))
+
+
+class _StateFile:
+    """A worker's ``(init, init_args)``, pickled to a file that the driver removes when the map ends."""
+
+    def __init__(self, payload: bytes) -> None:
+        import tempfile
+
+        fd, self.path = tempfile.mkstemp(prefix="posekit-worker-", suffix=".pkl")
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(payload)
+
+    def __reduce__(self):
+        return (_load_state_file, (self.path,))
+
+    def remove(self) -> None:
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+
+
+def _load_state_file(path: str) -> tuple:
+    import pickle
+
+    with open(path, "rb") as fh:
+        return pickle.load(fh)
+
+
+def _process_init(threads: int, sys_path: list[str], preload: Sequence[str], state: bytes | tuple) -> None:
+    """Initialiser of a :class:`ProcessExecutor` worker: thread limits first, then the state.
+
+    ``state``: pickled ``(init, init_args)``, or those two loaded already (from a :class:`_StateFile`).
+    """
+    import pickle
+
     global _STATE
     for path in reversed(sys_path):
         if path not in sys.path:
             sys.path.insert(0, path)
     _limit_threads(threads)
     _preload(preload)
+    init, init_args = pickle.loads(state) if isinstance(state, bytes) else state
     _STATE = init(*init_args) if init is not None else None
 
 
@@ -396,11 +453,16 @@ class ProcessExecutor(Executor):
     def map(self, fn, tasks, *, init=None, init_args=(), preload=()):
         from concurrent.futures import FIRST_COMPLETED, wait
 
+        import pickle
+
+        check_not_bootstrapping()
         tasks = list(tasks)
         if not tasks:
             return
         t0 = time.perf_counter()
-        initargs = (self.threads, [p for p in sys.path if p], tuple(preload), init, _resolve_args(init_args))
+        payload = pickle.dumps((init, _resolve_args(init_args)), protocol=pickle.HIGHEST_PROTOCOL)
+        state_file = _StateFile(payload) if len(payload) > _INLINE_STATE_BYTES else None
+        initargs = (self.threads, [p for p in sys.path if p], tuple(preload), state_file or payload)
         n = max(1, min(self.workers, len(tasks)))
         queue, attempts = deque(range(len(tasks))), {}
         pool = self._pool(n, initargs)
@@ -422,6 +484,8 @@ class ProcessExecutor(Executor):
                     pool = self._pool(n, initargs)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            if state_file is not None:
+                state_file.remove()
 
     def _collect(self, done, running: dict, tasks: list, attempts: dict, queue: deque,
                  broken: list) -> Iterator[TaskOutcome]:

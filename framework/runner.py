@@ -185,8 +185,9 @@ def run_split(
     """
     from tqdm import tqdm
 
-    from .executors import LocalExecutor
+    from .executors import LocalExecutor, check_not_bootstrapping
 
+    check_not_bootstrapping()  # a spawned worker re-running an unguarded script: say so, before any lock is taken
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
         raise PosekitError(f"limit {limit!r}: give a number of images >= 1 (or none for all)")
     executor = executor if executor is not None else LocalExecutor()

@@ -31,3 +31,8 @@ def threads(state, task):
     from posekit.threads import budget
 
     return torch.get_num_threads(), cv2.getNumThreads(), budget()
+
+
+def start_big(blob):
+    """Per-worker state from a large argument (more than a spawn pipe's buffer)."""
+    return {"offset": len(blob), "pid": os.getpid(), "calls": 0}

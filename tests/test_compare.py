@@ -36,3 +36,25 @@ def test_compare_cli_table_json_plot(tiny_lmo, tmp_path):
         assert len(keys) <= 2
     assert (out / "ar.png").stat().st_size > 10_000
     assert len(list((out / "overlays").glob("overlay_lmo-like_*.png"))) == 1
+
+
+def test_compare_stops_when_a_method_processed_no_image(tiny_lmo, tmp_path, monkeypatch):
+    """No AR or time to compare (every image skipped, e.g. workers that die on start): an error naming the
+    method, the dataset and the first reason, not a table of zeros."""
+    import pytest
+
+    import posekit.compare as cmp
+    from posekit.errors import PosekitError
+    from posekit.registry import Registry
+    from posekit.pipeline import Skipped
+    from posekit.runner import RunSummary
+
+    def nothing_done(dataset, split, pipeline, csv, keys, **kw):
+        return RunSummary(csv, skipped=[Skipped(k, "worker", "lost 3 times with its worker") for k in keys])
+
+    monkeypatch.setattr(cmp, "run_split", nothing_done)
+    registry = tmp_path / "registry.toml"
+    registry.write_text('[defaults]\ndetector = "oracle"\n')
+    with pytest.raises(PosekitError, match=r"baseline ppf-full on lmo-like: none of the 2 images could be "
+                                           r"processed \(2 skipped; the first: worker: lost 3 times"):
+        cmp.compare([tiny_lmo], tmp_path / "out", registry=Registry.load(registry), limit=2, progress=False)

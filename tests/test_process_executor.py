@@ -105,3 +105,42 @@ def test_a_one_thread_worker_keeps_every_library_to_one_thread():
     outcomes = list(ProcessExecutor(workers=1, threads=2).map(tasks_mod.threads, [0], init=tasks_mod.start,
                                                                init_args=(0,)))
     assert outcomes[0].result() == (2, 2, 2)
+
+
+def test_large_worker_state_goes_through_a_file_that_is_removed(tmp_path, monkeypatch):
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    blob = b"x" * 300_000  # beyond a pipe's buffer: not written into the spawn pipe
+    outcomes = list(ProcessExecutor(workers=2).map(tasks_mod.add, [("add", 1, ""), ("add", 2, "")],
+                                                   init=tasks_mod.start_big, init_args=(blob,)))
+    assert sorted(o.result()[0] for o in outcomes) == [300_001, 300_002]
+    assert not list(tmp_path.glob("posekit-worker-*"))
+
+
+UNGUARDED = """
+import sys
+sys.path[:0] = {path!r}
+from posekit.executors import ProcessExecutor
+from tests import _executor_tasks as t
+out = list(ProcessExecutor(workers=1, max_attempts=2).map(t.add, [("add", 1, "")], init=t.start_big,
+                                                         init_args=(b"x" * 300_000,)))
+print("lost:", out[0].lost)
+"""
+
+
+def test_a_script_without_a_main_guard_fails_fast_and_says_why(tmp_path):
+    """Spawned workers import the main script: without `if __name__ == "__main__":` each would start the job
+    again. The worker says so and dies; the driver reports the task lost (it used to hang, writing a large
+    state into the pipe of a worker that had died)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED.format(path=[root] + [p for p in sys.path if p]))
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "lost: lost 2 times with its worker" in proc.stdout
+    assert 'must sit under `if __name__ == "__main__":`' in proc.stderr and str(script) in proc.stderr
