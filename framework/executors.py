@@ -451,9 +451,8 @@ class ProcessExecutor(Executor):
                                    initializer=_process_init, initargs=initargs)
 
     def map(self, fn, tasks, *, init=None, init_args=(), preload=()):
-        from concurrent.futures import FIRST_COMPLETED, wait
-
         import pickle
+        from concurrent.futures import FIRST_COMPLETED, wait
 
         check_not_bootstrapping()
         tasks = list(tasks)
@@ -465,10 +464,11 @@ class ProcessExecutor(Executor):
         initargs = (self.threads, [p for p in sys.path if p], tuple(preload), state_file or payload)
         n = max(1, min(self.workers, len(tasks)))
         queue, attempts = deque(range(len(tasks))), {}
-        pool = self._pool(n, initargs)
-        self.startup_seconds = time.perf_counter() - t0
-        running: dict[Any, int] = {}  # future -> task index; at most one per worker
+        pool = None
         try:
+            pool = self._pool(n, initargs)
+            self.startup_seconds = time.perf_counter() - t0
+            running: dict[Any, int] = {}  # future -> task index; at most one per worker
             while queue or running:
                 while queue and len(running) < n:  # only what the workers run: a broken pool loses no more
                     index = queue.popleft()
@@ -483,7 +483,8 @@ class ProcessExecutor(Executor):
                     pool.shutdown(wait=False, cancel_futures=True)
                     pool = self._pool(n, initargs)
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
             if state_file is not None:
                 state_file.remove()
 

@@ -101,17 +101,8 @@ def _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
         mem.append(members)
     dev = votes.device
     ids_t, seed_t, m = (torch.from_numpy(np.concatenate(a)).to(dev) for a in (ids, seeds, mem))
-    b = best[seed_t, m]
     sign = torch.where(d_best[seed_t, m] < 0, -1.0, 1.0).to(q_var.dtype)  # q and -q are one rotation
-    w = votes[m]
-    C = len(seeds)
-    q_sum = torch.zeros(C, 4, dtype=q_var.dtype, device=dev).index_add_(0, ids_t, q_var[m, b] * (sign * w)[:, None])
-    t_sum = torch.zeros(C, 3, dtype=t_var.dtype, device=dev).index_add_(0, ids_t, t_var[m, b] * w[:, None])
-    w_sum = torch.zeros(C, dtype=votes.dtype, device=dev).index_add_(0, ids_t, w)
-    Rm = quaternion_to_matrix(q_sum)
-    tm = t_sum / w_sum[:, None]
-    sizes = [len(a) for a in mem]
-    return [Cluster(Rm[c], tm[c], float(v), sizes[c]) for c, v in enumerate(w_sum.tolist())]
+    return _weighted_means(q_var, t_var, votes, m, ids_t, best[seed_t, m], sign, len(seeds))
 
 
 def _cluster_compiled(q_var, t_var, votes, cos_half, dist_thresh, max_clusters) -> list[Cluster]:
@@ -120,13 +111,20 @@ def _cluster_compiled(q_var, t_var, votes, cos_half, dist_thresh, max_clusters) 
 
     ids, best, sign = cluster_assign_cpu(q_var, t_var, cos_half, dist_thresh, max_clusters)
     m = torch.nonzero(ids >= 0).squeeze(1)
-    ids_t, b, sign = ids[m], best[m], sign[m]
-    C = int(ids_t.max()) + 1 if len(m) else 0
+    n_clusters = int(ids[m].max()) + 1 if len(m) else 0
+    return _weighted_means(q_var, t_var, votes, m, ids[m], best[m], sign[m], n_clusters)
+
+
+def _weighted_means(q_var, t_var, votes, m, ids, best, sign, n_clusters: int) -> list[Cluster]:
+    """Clusters from an assignment: pose ``m[i]`` joins cluster ``ids[i]`` through its variant ``best[i]``
+    (quaternion sign ``sign[i]``); vote-weighted mean rotation and translation of each."""
+    dev = votes.device
     w = votes[m]
-    q_sum = torch.zeros(C, 4, dtype=q_var.dtype).index_add_(0, ids_t, q_var[m, b] * (sign * w)[:, None])
-    t_sum = torch.zeros(C, 3, dtype=t_var.dtype).index_add_(0, ids_t, t_var[m, b] * w[:, None])
-    w_sum = torch.zeros(C, dtype=votes.dtype).index_add_(0, ids_t, w)
-    sizes = torch.bincount(ids_t, minlength=C).tolist()
+    q_sum = torch.zeros(n_clusters, 4, dtype=q_var.dtype, device=dev).index_add_(
+        0, ids, q_var[m, best] * (sign * w)[:, None])
+    t_sum = torch.zeros(n_clusters, 3, dtype=t_var.dtype, device=dev).index_add_(0, ids, t_var[m, best] * w[:, None])
+    w_sum = torch.zeros(n_clusters, dtype=votes.dtype, device=dev).index_add_(0, ids, w)
+    sizes = torch.bincount(ids, minlength=n_clusters).tolist()
     Rm = quaternion_to_matrix(q_sum)
     tm = t_sum / w_sum[:, None]
     return [Cluster(Rm[c], tm[c], float(v), sizes[c]) for c, v in enumerate(w_sum.tolist())]
