@@ -78,8 +78,9 @@ def provenance(dataset: BopDataset, split: str, pipeline: Pipeline) -> dict[str,
 
 
 def _flatten(value: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
-    """Every leaf of ``value`` by its exact key path (a key "" and a key "params" stay apart)."""
-    if isinstance(value, Mapping):
+    """Every leaf of ``value`` by its exact key path (a key "" and a key "params" stay apart); an empty
+    mapping is a leaf of its own, so that a header without it differs from one with it."""
+    if isinstance(value, Mapping) and value:
         out: dict[tuple[str, ...], Any] = {}
         for k, v in value.items():
             out.update(_flatten(v, (*path, str(k))))

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomlkit
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from posekit.datasets import BopDataset
@@ -225,6 +225,8 @@ PROV = {"posekit_version": "0.1.0", "dataset": "/data/lmo", "split": "test", "de
 @given(st.one_of(mutated(PROV).map(lambda d: "#posekit-run " + json.dumps(d)),
                  st.text(max_size=120).map(lambda t: "#posekit-run " + t),
                  st.text(max_size=120), st.binary(max_size=120).map(lambda b: b.decode("latin-1"))))
+# found by the fuzzer: a header without the empty verifier parameters passed as the same provenance
+@example("#posekit-run " + json.dumps({**PROV, "params": {k: v for k, v in PROV["params"].items() if k != "verifier"}}))
 def test_journal_header_is_checked_or_refused_naming_the_file(tmp_path_factory, first):
     from posekit.journal import ResumeError
 
