@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import sys
 
-__all__ = ["budget"]
+__all__ = ["budget", "keep_freed_memory"]
 
 
 def budget() -> int:
@@ -24,3 +24,31 @@ def budget() -> int:
         return max(0, int(os.environ.get("OMP_NUM_THREADS", "0")))
     except ValueError:
         return 0
+
+
+_MALLOPT = {"M_TRIM_THRESHOLD": -1, "M_TOP_PAD": -2, "M_MMAP_THRESHOLD": -3}  # glibc's malloc.h
+_KEEP = {"M_MMAP_THRESHOLD": 32 << 20, "M_TRIM_THRESHOLD": 1 << 30, "M_TOP_PAD": 256 << 20}
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc's malloc keep freed memory for reuse instead of giving it back to the kernel.
+
+    A CPU training step allocates and frees the same feature-map-sized buffers (several MB
+    each) hundreds of times; by default glibc serves many from fresh ``mmap`` pages and
+    returns them on free, so those buffers are page-faulted and zeroed again each time
+    (keeping them made a light Mask R-CNN step on one thread 10-15 % faster). With blocks
+    up to 32 MB taken from the heap, and up to 1 GB of free heap kept, the pages stay mapped;
+    the resident size then stays near its peak. Affects the whole process; a no-op (False)
+    where the C library is not glibc.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return all(mallopt(_MALLOPT[name], value) == 1 for name, value in _KEEP.items())

@@ -22,11 +22,11 @@ from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.ops import MultiScaleRoIAlign
 
 from ..errors import PluginError
 from .anchors import ASPECT_RATIOS
 from .backbones import BACKBONES
+from .roi_pool import BagRoIAlign
 
 __all__ = ["ModelSpec", "Architecture", "architecture", "build_model", "anchor_generator", "mask_branch"]
 
@@ -191,14 +191,14 @@ def anchor_generator(spec: ModelSpec) -> AnchorGenerator:
     return AnchorGenerator(spec.anchor_sizes, (spec.aspect_ratios,) * len(spec.levels))
 
 
-def mask_branch(spec: ModelSpec) -> tuple[MultiScaleRoIAlign, nn.Module, nn.Module]:
+def mask_branch(spec: ModelSpec) -> tuple[BagRoIAlign, nn.Module, nn.Module]:
     """Mask R-CNN's mask branch on the body's FPN levels: RoIAlign (14 x 14), conv head, 28 x 28 predictor.
 
     Returns:
         (roi pool, head, predictor); the predictor has ``spec.num_classes + 1`` outputs.
     """
     names = [str(lv) for lv in spec.backbone_levels]
-    pool = MultiScaleRoIAlign(featmap_names=names, output_size=14, sampling_ratio=2)
+    pool = BagRoIAlign(featmap_names=names, output_size=14, sampling_ratio=2)
     width = spec.fpn_channels
     layers = (width, width) if spec.light_heads else (width,) * 4
     # No normalisation on RoI batches: GroupNorm there exports to an ONNX Reshape that

@@ -25,6 +25,7 @@ import torch
 from ..errors import TrainingError
 from ..fileio import atomic_write
 from ..manager import get_trainable
+from ..threads import keep_freed_memory
 from ..types import Detection, bbox_from_mask
 from .anchors import box_sizes, plan_anchors
 from .config import TrainConfig, lr_at
@@ -180,6 +181,8 @@ def _optimizer(params, config: TrainConfig) -> torch.optim.Optimizer:
 def _setup_torch(config: TrainConfig) -> None:
     if config.threads:
         torch.set_num_threads(config.threads)
+    if not config.device.startswith("cuda"):
+        keep_freed_memory()  # freshly mapped buffers cost 10-15 % of a CPU step
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainingError("device cuda asked for, but torch finds no CUDA GPU; use --device cpu")
 

@@ -11,10 +11,10 @@ from torch import Tensor, nn
 from torchvision.models.detection import MaskRCNN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.image_list import ImageList
-from torchvision.ops import MultiScaleRoIAlign
 
 from posekit.training.backbones import build_backbone, transform_args
 from posekit.training.models import Architecture, ModelSpec, anchor_generator, mask_branch
+from posekit.training.roi_pool import BagRoIAlign
 
 __all__ = ["MaskRCNNArchitecture", "ARCHITECTURE", "build_maskrcnn"]
 
@@ -24,7 +24,7 @@ def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
     backbone = build_backbone(spec, extra="pool")
     names = [str(lv) for lv in spec.backbone_levels]
     rep = 128 if spec.light_heads else 1024
-    box_pool = MultiScaleRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
+    box_pool = BagRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
     box_head = TwoMLPHead(spec.fpn_channels * 49, rep)
     mask_pool, mask_head, mask_predictor = mask_branch(spec)
     pre_train = max(spec.rpn_post_nms_train, 600)

@@ -1,0 +1,110 @@
+"""RoIAlign for training as one weighted gather (``embedding_bag``) over all FPN levels.
+
+torchvision's CPU ``roi_align`` backward walks every RoI, channel and sample in a scalar
+loop; in a CPU training step of a light Mask R-CNN it was a fifth of the time (forward,
+backward and the per-level scatter together). Here each output bin is the weighted sum
+of ``4 * sampling_ratio**2`` feature rows (four bilinear corners per sample point): one
+:func:`torch.nn.functional.embedding_bag` over a channels-last table of every level,
+whose forward and backward run vectorised over the channels, on CPU and CUDA alike.
+
+It computes torchvision's ``roi_align(..., aligned=False)`` with a fixed
+``sampling_ratio`` (the same sample points, the same border rule: a sample more than one
+pixel outside the map counts zero, one inside that margin takes the border value), so
+a network trained with it runs unchanged through torchvision's op at inference and in
+its ONNX export (the ``RoiAlign`` operator). Outside training it *is* torchvision's op.
+"""
+from __future__ import annotations
+
+import torch
+import torchvision
+from torch import Tensor
+from torch.nn import functional as F
+from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import poolers
+
+__all__ = ["BagRoIAlign", "roi_align_bag"]
+
+
+def _axis(start: Tensor, length: Tensor, size: Tensor, steps: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per RoI and sample along one axis: low and high cell, and their bilinear weights (0 outside)."""
+    c = start[:, None] + length[:, None] * steps[None, :]
+    size = size[:, None].to(c.dtype)
+    valid = ((c >= -1) & (c <= size)).to(c.dtype)
+    c = c.clamp(min=0)
+    lo = torch.minimum(c.floor(), size - 1)
+    c = torch.where(lo >= size - 1, lo, c)
+    hi = torch.minimum(lo + 1, size - 1)
+    frac = c - lo
+    return lo.long(), hi.long(), (1 - frac) * valid, frac * valid
+
+
+def roi_align_bag(features: list[Tensor], rois: Tensor, levels: Tensor, scales: list[float],
+                  output_size: tuple[int, int], sampling_ratio: int) -> Tensor:
+    """RoIAlign of ``rois`` on ``features[levels[i]]``, as torchvision's with ``aligned=False``.
+
+    Args:
+        features: per level, ``[B, C, H_l, W_l]`` (the same C and dtype).
+        rois: ``[N, 5]``: batch index, x1, y1, x2, y2 in image coordinates.
+        levels: ``[N]`` level index of each RoI.
+        scales: per level, feature size over image size.
+        output_size: (height, width) of the output bins.
+        sampling_ratio: sample points per bin along each axis (> 0).
+
+    Returns:
+        ``[N, C, output_size[0], output_size[1]]``; gradients flow to ``features`` only.
+    """
+    if sampling_ratio <= 0:
+        raise ValueError(f"sampling_ratio must be > 0 for this RoIAlign, got {sampling_ratio}")
+    ph, pw = output_size
+    rois = rois.detach()
+    n, channels = rois.shape[0], features[0].shape[1]
+    device, dtype = rois.device, features[0].dtype
+    heights = torch.tensor([f.shape[2] for f in features], device=device)
+    widths = torch.tensor([f.shape[3] for f in features], device=device)
+    rows = torch.tensor([0] + [f.shape[0] * f.shape[2] * f.shape[3] for f in features], device=device)
+    offsets = rows.cumsum(0)[:-1]
+    scale = torch.tensor(scales, dtype=dtype, device=device)[levels]
+    h, w, off = heights[levels], widths[levels], offsets[levels]
+
+    x1, y1 = rois[:, 1].to(dtype) * scale, rois[:, 2].to(dtype) * scale
+    rw = (rois[:, 3].to(dtype) * scale - x1).clamp(min=1.0)
+    rh = (rois[:, 4].to(dtype) * scale - y1).clamp(min=1.0)
+    sy, sx = ph * sampling_ratio, pw * sampling_ratio
+    ylo, yhi, wylo, wyhi = _axis(y1, rh, h, (torch.arange(sy, device=device, dtype=dtype) + 0.5) / sy)
+    xlo, xhi, wxlo, wxhi = _axis(x1, rw, w, (torch.arange(sx, device=device, dtype=dtype) + 0.5) / sx)
+
+    # Four corners per sample point: (ylo, xlo), (ylo, xhi), (yhi, xlo), (yhi, xhi).
+    iy = torch.stack((ylo, ylo, yhi, yhi), -1)[:, :, None, :]
+    ix = torch.stack((xlo, xhi, xlo, xhi), -1)[:, None, :, :]
+    wy = torch.stack((wylo, wylo, wyhi, wyhi), -1)[:, :, None, :]
+    wx = torch.stack((wxlo, wxhi, wxlo, wxhi), -1)[:, None, :, :]
+    base = off + rois[:, 0].long() * h * w
+    index = base[:, None, None, None] + iy * w[:, None, None, None] + ix          # [N, sy, sx, 4]
+    weight = wy * wx / (sampling_ratio * sampling_ratio)
+    r = sampling_ratio  # group the samples of each bin: [N, ph, r, pw, r, 4] -> [N * ph * pw, r * r * 4]
+    index = index.reshape(n, ph, r, pw, r, 4).permute(0, 1, 3, 2, 4, 5).reshape(n * ph * pw, r * r * 4)
+    weight = weight.reshape(n, ph, r, pw, r, 4).permute(0, 1, 3, 2, 4, 5).reshape(n * ph * pw, r * r * 4)
+    table = torch.cat([f.permute(0, 2, 3, 1).reshape(-1, channels) for f in features])
+    out = F.embedding_bag(index, table, per_sample_weights=weight, mode="sum")
+    return out.reshape(n, ph, pw, channels).permute(0, 3, 1, 2)
+
+
+class BagRoIAlign(MultiScaleRoIAlign):
+    """torchvision's :class:`~torchvision.ops.MultiScaleRoIAlign`, pooled by :func:`roi_align_bag` in training.
+
+    In eval mode, and while tracing for export, it is the parent unchanged.
+    """
+
+    def forward(self, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]) -> Tensor:
+        if not self.training or torchvision._is_tracing() or torch.jit.is_scripting() or self.sampling_ratio <= 0:
+            return super().forward(x, boxes, image_shapes)
+        feats = [v for k, v in x.items() if k in self.featmap_names]
+        if self.scales is None or self.map_levels is None:
+            self.scales, self.map_levels = poolers._setup_scales(feats, image_shapes, self.canonical_scale,
+                                                                 self.canonical_level)
+        rois = poolers._convert_to_roi_format(boxes)
+        if len(feats) == 1:
+            levels = torch.zeros(rois.shape[0], dtype=torch.long, device=rois.device)
+        else:
+            levels = self.map_levels(boxes)
+        return roi_align_bag(feats, rois, levels, self.scales, tuple(self.output_size), self.sampling_ratio)
