@@ -20,7 +20,7 @@ from typing import Any
 
 from .candidates import DetectorCandidate
 
-__all__ = ["RACE_FILE", "race_record", "write_race_record", "prune"]
+__all__ = ["RACE_FILE", "TIE_MARGIN", "race_record", "write_race_record", "prune"]
 
 RACE_FILE = "race.json"
 
@@ -44,17 +44,30 @@ def write_race_record(folder: Path, digest: str, epochs: int, map50: float, box_
         "scored_on": scored_on, "date": datetime.datetime.now().isoformat(timespec="seconds")}, indent=2) + "\n")
 
 
-def prune(candidates: Sequence[DetectorCandidate], keep: int) -> list[DetectorCandidate]:
+#: Mask mAP@0.5 differences up to this count as ties. A race scores on a few validation images
+#: after one epoch, where 0.000 against 0.005 says nothing; a tie goes to the earlier candidate
+#: (the order of ``--detectors``: Mask R-CNN, the paper's detector and the cheaper to train, first).
+TIE_MARGIN = 0.01
+
+
+def prune(candidates: Sequence[DetectorCandidate], keep: int, tie: float = TIE_MARGIN) -> list[DetectorCandidate]:
     """The ``keep`` scored candidates of best (mask, box) mAP@0.5; the others get their ``pruned`` reason.
 
-    Ties keep the earlier candidate (the order of ``--detectors`` and ``--trainsets``).
+    Candidates whose mask mAP@0.5 is within ``tie`` of the best remaining one tie with it,
+    and ties keep the earlier candidate (the order of ``--detectors`` and ``--trainsets``).
     """
-    scored = [c for c in candidates if not c.skipped]
-    ranked = sorted(scored, key=lambda c: c.rank_key, reverse=True)  # stable: ties keep their order
+    remaining = [c for c in candidates if not c.skipped]
+    ranked: list[DetectorCandidate] = []
+    while remaining:
+        best = max(remaining, key=lambda c: c.rank_key)  # max: the first of equal keys
+        pick = next(c for c in remaining if c is best or (tie > 0 and c.map50 >= best.map50 - tie))
+        ranked.append(pick)
+        remaining.remove(pick)
     survivors = ranked[:keep]
     if survivors:
         cut = survivors[-1]
         for c in ranked[keep:]:
-            c.pruned = (f"mask mAP@0.5 {c.map50:.3f} below the {keep} best (cut at {cut.label}: "
+            why = f"tied (within {tie}) with" if tie > 0 and c.map50 >= cut.map50 - tie else "below"
+            c.pruned = (f"mask mAP@0.5 {c.map50:.3f} {why} the {keep} best (cut at {cut.label}: "
                         f"{cut.map50:.3f})")
     return survivors

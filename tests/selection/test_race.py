@@ -6,7 +6,7 @@ import json
 import pytest
 
 from posekit.selection.candidates import DetectorCandidate
-from posekit.selection.race import prune, race_record, write_race_record
+from posekit.selection.race import TIE_MARGIN, prune, race_record, write_race_record
 
 from ._helpers import TINY
 
@@ -15,16 +15,34 @@ def _cand(det, ts, m, b, skipped=""):
     return DetectorCandidate("r", "d", det, ts, map50=m, box_map50=b, skipped=skipped)
 
 
-def test_prune_keeps_the_best_by_mask_then_box_map():
+def test_prune_keeps_the_best_by_mask_then_box_map_without_a_tie_margin():
     cands = [_cand("a", "x", 0.5, 0.4), _cand("b", "x", 0.7, 0.1), _cand("c", "x", 0.5, 0.6),
              _cand("d", "x", 0.9, 0.9, skipped="no model")]
-    survivors = prune(cands, 2)
+    survivors = prune(cands, 2, tie=0.0)
     assert [c.detector for c in survivors] == ["b", "c"]
     assert cands[0].pruned == "mask mAP@0.5 0.500 below the 2 best (cut at c/x: 0.500)"
     assert not cands[1].pruned and not cands[2].pruned and not cands[3].pruned  # skipped ones are not pruned
-    assert [c.detector for c in prune(cands, 10)] == ["b", "c", "a"]
-    # Ties keep the order of the candidates.
+    assert [c.detector for c in prune(cands, 10, tie=0.0)] == ["b", "c", "a"]
+    # Exact ties keep the order of the candidates.
     assert [c.detector for c in prune([_cand("a", "x", 0.5, 0.5), _cand("b", "x", 0.5, 0.5)], 1)] == ["a"]
+
+
+def test_prune_counts_near_equal_mask_map_as_a_tie_for_the_earlier_candidate():
+    assert TIE_MARGIN == 0.01
+    # A one-epoch race on few images: 0.000 against 0.005 is noise; the first detector goes on.
+    first, second = _cand("maskrcnn", "x", 0.000, 0.010), _cand("retinamask", "x", 0.005, 0.013)
+    assert prune([first, second], 1) == [first]
+    assert second.pruned == "mask mAP@0.5 0.005 tied (within 0.01) with the 1 best (cut at maskrcnn/x: 0.000)"
+    # A clear lead wins whatever the order.
+    first, second = _cand("maskrcnn", "x", 0.012, 0.019), _cand("retinamask", "x", 0.047, 0.053)
+    assert prune([first, second], 1) == [second]
+    assert first.pruned == "mask mAP@0.5 0.012 below the 1 best (cut at retinamask/x: 0.047)"
+    # Box mAP breaks no near tie: within the margin, the order decides.
+    cands = [_cand("a", "x", 0.5, 0.4), _cand("b", "x", 0.7, 0.1), _cand("c", "x", 0.505, 0.6)]
+    assert [c.detector for c in prune(cands, 3)] == ["b", "a", "c"]
+    # Ties are taken from the best remaining one, so a chain of small steps cannot drag the pick down.
+    chain = [_cand("a", "x", 0.30, 0), _cand("b", "x", 0.308, 0), _cand("c", "x", 0.316, 0)]
+    assert [c.detector for c in prune(chain, 3)] == ["b", "c", "a"]
 
 
 def test_race_records_match_digest_and_epochs(tmp_path):
