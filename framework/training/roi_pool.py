@@ -59,19 +59,20 @@ def roi_align_bag(features: list[Tensor], rois: Tensor, levels: Tensor, scales: 
     rois = rois.detach()
     n, channels = rois.shape[0], features[0].shape[1]
     device, dtype = rois.device, features[0].dtype
+    cdtype = torch.promote_types(dtype, torch.float32)  # coordinates: never in half precision
     heights = torch.tensor([f.shape[2] for f in features], device=device)
     widths = torch.tensor([f.shape[3] for f in features], device=device)
     rows = torch.tensor([0] + [f.shape[0] * f.shape[2] * f.shape[3] for f in features], device=device)
     offsets = rows.cumsum(0)[:-1]
-    scale = torch.tensor(scales, dtype=dtype, device=device)[levels]
+    scale = torch.tensor(scales, dtype=cdtype, device=device)[levels]
     h, w, off = heights[levels], widths[levels], offsets[levels]
 
-    x1, y1 = rois[:, 1].to(dtype) * scale, rois[:, 2].to(dtype) * scale
-    rw = (rois[:, 3].to(dtype) * scale - x1).clamp(min=1.0)
-    rh = (rois[:, 4].to(dtype) * scale - y1).clamp(min=1.0)
+    x1, y1 = rois[:, 1].to(cdtype) * scale, rois[:, 2].to(cdtype) * scale
+    rw = (rois[:, 3].to(cdtype) * scale - x1).clamp(min=1.0)
+    rh = (rois[:, 4].to(cdtype) * scale - y1).clamp(min=1.0)
     sy, sx = ph * sampling_ratio, pw * sampling_ratio
-    ylo, yhi, wylo, wyhi = _axis(y1, rh, h, (torch.arange(sy, device=device, dtype=dtype) + 0.5) / sy)
-    xlo, xhi, wxlo, wxhi = _axis(x1, rw, w, (torch.arange(sx, device=device, dtype=dtype) + 0.5) / sx)
+    ylo, yhi, wylo, wyhi = _axis(y1, rh, h, (torch.arange(sy, device=device, dtype=cdtype) + 0.5) / sy)
+    xlo, xhi, wxlo, wxhi = _axis(x1, rw, w, (torch.arange(sx, device=device, dtype=cdtype) + 0.5) / sx)
 
     # Four corners per sample point: (ylo, xlo), (ylo, xhi), (yhi, xlo), (yhi, xhi).
     iy = torch.stack((ylo, ylo, yhi, yhi), -1)[:, :, None, :]
@@ -85,7 +86,7 @@ def roi_align_bag(features: list[Tensor], rois: Tensor, levels: Tensor, scales: 
     index = index.reshape(n, ph, r, pw, r, 4).permute(0, 1, 3, 2, 4, 5).reshape(n * ph * pw, r * r * 4)
     weight = weight.reshape(n, ph, r, pw, r, 4).permute(0, 1, 3, 2, 4, 5).reshape(n * ph * pw, r * r * 4)
     table = torch.cat([f.permute(0, 2, 3, 1).reshape(-1, channels) for f in features])
-    out = F.embedding_bag(index, table, per_sample_weights=weight, mode="sum")
+    out = F.embedding_bag(index, table, per_sample_weights=weight.to(dtype), mode="sum")
     return out.reshape(n, ph, pw, channels).permute(0, 3, 1, 2)
 
 

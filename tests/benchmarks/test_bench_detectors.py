@@ -110,3 +110,34 @@ def test_training_step_images_per_second(benchmark, bench_model):
     model.eval()
     if benchmark.stats is not None:  # None with --benchmark-disable
         benchmark.extra_info["images_per_s"] = round(len(batch) / benchmark.stats.stats.mean, 3)
+
+
+@pytest.mark.parametrize("pool", ["torchvision", "bag"])
+@pytest.mark.parametrize("output_size,rois", [(7, 64), (14, 16)], ids=["box-7x7", "mask-14x14"])
+def test_training_roi_align_forward_backward(benchmark, pool, output_size, rois):
+    """RoIAlign forward and backward of one quick-setting training step (2 images at 320 x 240, FPN P2-P4 of 64
+    channels): torchvision's op against posekit's training pool (:mod:`posekit.training.roi_pool`)."""
+    from collections import OrderedDict
+
+    from torchvision.ops import MultiScaleRoIAlign
+
+    from posekit.training.roi_pool import BagRoIAlign
+
+    torch.set_num_threads(THREADS)
+    gen = torch.Generator().manual_seed(0)
+    feats = OrderedDict((str(lv), torch.randn(2, 64, 240 // 2 ** lv, 320 // 2 ** lv, generator=gen, requires_grad=True))
+                        for lv in (2, 3, 4))
+    boxes = []
+    for _ in range(2):
+        xy = torch.rand(rois, 2, generator=gen) * torch.tensor([280.0, 200.0])
+        boxes.append(torch.cat([xy, xy + torch.rand(rois, 2, generator=gen) * 120 + 8], 1))
+    module = (MultiScaleRoIAlign if pool == "torchvision" else BagRoIAlign)(list(feats), output_size, 2).train()
+    grad = torch.randn(2 * rois, 64, output_size, output_size, generator=gen)
+
+    def step():
+        out = module(feats, boxes, [(240, 320)] * 2)
+        torch.autograd.grad(out, list(feats.values()), grad)
+
+    step()
+    benchmark.extra_info.update(pool=pool, rois=2 * rois, output_size=output_size)
+    benchmark.pedantic(step, rounds=10, iterations=1)

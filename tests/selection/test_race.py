@@ -69,7 +69,10 @@ def test_a_real_race_in_two_processes_finishes_only_the_leader(tiny_root, tmp_pa
     races = {d: json.loads((f / "race.json").read_text()) for d, f in folders.items()}
     metas = {d: json.loads((f / "meta.json").read_text()) for d, f in folders.items()}
     assert all(r["epochs"] == 1 and 0.0 <= r["map50"] <= 1.0 and r["scored_on"] == "val split" for r in races.values())
-    leader = max(races, key=lambda d: (races[d]["map50"], races[d]["box_map50"]))
+    # The leader as prune picks it: the best, unless the earlier detector is within the tie margin of it.
+    best = max(races, key=lambda d: (races[d]["map50"], races[d]["box_map50"]))
+    leader = next(d for d in ("maskrcnn", "retinamask")
+                  if d == best or races[d]["map50"] >= races[best]["map50"] - TIE_MARGIN)
     loser = ({"maskrcnn", "retinamask"} - {leader}).pop()
     assert metas[leader]["complete"] is True and metas[leader]["epochs_run"] == 2
     assert metas[loser]["complete"] is False and metas[loser]["epochs_run"] == 1
