@@ -36,7 +36,8 @@ def keep_freed_memory() -> bool:
     A CPU training step allocates and frees the same feature-map-sized buffers (several MB
     each) hundreds of times; by default glibc serves many from fresh ``mmap`` pages and
     returns them on free, so those buffers are page-faulted and zeroed again each time
-    (keeping them made a light Mask R-CNN step on one thread 10-15 % faster). With blocks
+    (23 steps of a light Mask R-CNN on one thread: 460k minor page faults by default,
+    167k with this; system time 2.3 -> 1.1 s). With blocks
     up to 32 MB taken from the heap, and up to 1 GB of free heap kept, the pages stay mapped;
     the resident size then stays near its peak. Affects the whole process; a no-op (False)
     where the C library is not glibc.

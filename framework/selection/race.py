@@ -56,18 +56,21 @@ def prune(candidates: Sequence[DetectorCandidate], keep: int, tie: float = TIE_M
     Candidates whose mask mAP@0.5 is within ``tie`` of the best remaining one tie with it,
     and ties keep the earlier candidate (the order of ``--detectors`` and ``--trainsets``).
     """
+    def ties(c: DetectorCandidate, other: DetectorCandidate) -> bool:
+        return tie > 0 and c.map50 >= other.map50 - tie
+
     remaining = [c for c in candidates if not c.skipped]
     ranked: list[DetectorCandidate] = []
     while remaining:
         best = max(remaining, key=lambda c: c.rank_key)  # max: the first of equal keys
-        pick = next(c for c in remaining if c is best or (tie > 0 and c.map50 >= best.map50 - tie))
+        pick = next(c for c in remaining if c is best or ties(c, best))
         ranked.append(pick)
         remaining.remove(pick)
     survivors = ranked[:keep]
     if survivors:
         cut = survivors[-1]
         for c in ranked[keep:]:
-            why = f"tied (within {tie}) with" if tie > 0 and c.map50 >= cut.map50 - tie else "below"
+            why = f"tied (within {tie}) with" if ties(c, cut) else "below"
             c.pruned = (f"mask mAP@0.5 {c.map50:.3f} {why} the {keep} best (cut at {cut.label}: "
                         f"{cut.map50:.3f})")
     return survivors

@@ -82,9 +82,13 @@ def roi_align_bag(features: list[Tensor], rois: Tensor, levels: Tensor, scales: 
     base = off + rois[:, 0].long() * h * w
     index = base[:, None, None, None] + iy * w[:, None, None, None] + ix          # [N, sy, sx, 4]
     weight = wy * wx / (sampling_ratio * sampling_ratio)
-    r = sampling_ratio  # group the samples of each bin: [N, ph, r, pw, r, 4] -> [N * ph * pw, r * r * 4]
-    index = index.reshape(n, ph, r, pw, r, 4).permute(0, 1, 3, 2, 4, 5).reshape(n * ph * pw, r * r * 4)
-    weight = weight.reshape(n, ph, r, pw, r, 4).permute(0, 1, 3, 2, 4, 5).reshape(n * ph * pw, r * r * 4)
+    r = sampling_ratio
+
+    def by_bin(t: Tensor) -> Tensor:
+        """The samples of each bin together: [N, ph, r, pw, r, 4] -> [N * ph * pw, r * r * 4]."""
+        return t.reshape(n, ph, r, pw, r, 4).permute(0, 1, 3, 2, 4, 5).reshape(n * ph * pw, r * r * 4)
+
+    index, weight = by_bin(index), by_bin(weight)
     table = torch.cat([f.permute(0, 2, 3, 1).reshape(-1, channels) for f in features])
     out = F.embedding_bag(index, table, per_sample_weights=weight.to(dtype), mode="sum")
     return out.reshape(n, ph, pw, channels).permute(0, 3, 1, 2)
@@ -99,7 +103,7 @@ class BagRoIAlign(MultiScaleRoIAlign):
     def forward(self, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]) -> Tensor:
         if not self.training or torchvision._is_tracing() or torch.jit.is_scripting() or self.sampling_ratio <= 0:
             return super().forward(x, boxes, image_shapes)
-        feats = [v for k, v in x.items() if k in self.featmap_names]
+        feats = poolers._filter_input(x, self.featmap_names)
         if self.scales is None or self.map_levels is None:
             self.scales, self.map_levels = poolers._setup_scales(feats, image_shapes, self.canonical_scale,
                                                                  self.canonical_level)

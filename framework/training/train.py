@@ -182,7 +182,7 @@ def _setup_torch(config: TrainConfig) -> None:
     if config.threads:
         torch.set_num_threads(config.threads)
     if not config.device.startswith("cuda"):
-        keep_freed_memory()  # freshly mapped buffers cost 10-15 % of a CPU step
+        keep_freed_memory()  # no page faults for each step's freshly freed feature maps
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainingError("device cuda asked for, but torch finds no CUDA GPU; use --device cpu")
 
