@@ -70,6 +70,8 @@ class TrainConfig:
         box_batch, mask_batch, rpn_post_nms_train, rpn_post_nms_test: RoI sampling sizes
             (see :class:`~posekit.training.models.ModelSpec`).
         score_floor: detections below this score are dropped inside the exported network.
+        max_detections: detections the network keeps per image, best first (its mask head runs
+            on these only; the detector plugins' ``max_detections`` takes at most this many).
         seed: seeds the image generation, the split and the initialisation.
         device: ``"cpu"`` or ``"cuda"``.
         threads: torch CPU threads (0: torch's default).
@@ -122,6 +124,9 @@ class TrainConfig:
     rpn_post_nms_train: int = 2000
     rpn_post_nms_test: int = 1000
     score_floor: float = 0.05
+    # 30, as the detector plugins keep: at 100, a light quick Mask R-CNN's ONNX inference computed
+    # masks for 70 detections that were thrown away (320x240, 1 thread: 95 -> 55 ms per image).
+    max_detections: int = 30
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
@@ -146,6 +151,7 @@ class TrainConfig:
         check("images", self.images >= 10, "at least 10")
         check("val_fraction", 0.0 < self.val_fraction < 1.0, "a fraction in (0, 1)")
         check("max_objects", 1 <= self.max_objects <= 100, "1 to 100 (the paper: 20)")
+        check("max_detections", 1 <= self.max_detections <= 1000, "1 to 1000")
         check("epochs", self.epochs >= 1, "at least 1")
         check("batch_size", self.batch_size >= 1, "at least 1")
         check("lr", self.lr > 0, "positive")
@@ -242,7 +248,7 @@ class TrainConfig:
 
 #: Fields added after models were stored, at the value that trains as before: left out of the
 #: digest there, so that those models and checkpoints still match their settings.
-_ADDED_LATER = {"backbone_lr": 1.0}
+_ADDED_LATER = {"backbone_lr": 1.0, "max_detections": 100}
 
 #: Fields a ``--param train.KEY=VALUE`` cannot set (they have options and meanings of their own).
 _NOT_PARAMS = ("detector", "trainset", "setting")

@@ -11,7 +11,9 @@ It computes torchvision's ``roi_align(..., aligned=False)`` with a fixed
 ``sampling_ratio`` (the same sample points, the same border rule: a sample more than one
 pixel outside the map counts zero, one inside that margin takes the border value), so
 a network trained with it runs unchanged through torchvision's op at inference and in
-its ONNX export (the ``RoiAlign`` operator). Outside training it *is* torchvision's op.
+its ONNX export (the ``RoiAlign`` operator). Outside training it *is* torchvision's op,
+except that the exported graph puts the levels' results back in RoI order with one
+gather instead of torchvision's per-level scatter of the whole output (:func:`merge_levels`).
 """
 from __future__ import annotations
 
@@ -19,10 +21,10 @@ import torch
 import torchvision
 from torch import Tensor
 from torch.nn import functional as F
-from torchvision.ops import MultiScaleRoIAlign
+from torchvision.ops import MultiScaleRoIAlign, roi_align
 from torchvision.ops import poolers
 
-__all__ = ["BagRoIAlign", "roi_align_bag"]
+__all__ = ["BagRoIAlign", "roi_align_bag", "merge_levels"]
 
 
 def _axis(start: Tensor, length: Tensor, size: Tensor, steps: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -94,14 +96,34 @@ def roi_align_bag(features: list[Tensor], rois: Tensor, levels: Tensor, scales: 
     return out.reshape(n, ph, pw, channels).permute(0, 3, 1, 2)
 
 
+def merge_levels(features: list[Tensor], rois: Tensor, levels: Tensor, scales: list[float],
+                 output_size: tuple[int, int], sampling_ratio: int) -> Tensor:
+    """torchvision's ``roi_align`` of each level's RoIs, put back in RoI order by one gather.
+
+    The same values as :class:`~torchvision.ops.MultiScaleRoIAlign`; its traced graph
+    instead zero-fills the output and scatters every level's result into it, with an
+    index expanded to every channel and bin, which was a sixth of a light Mask R-CNN's
+    ONNX Runtime inference (two pools, about 20 of 128 ms on a 320x240 image).
+    """
+    parts, order = [], []
+    for level, (feature, scale) in enumerate(zip(features, scales)):
+        idx = torch.where(levels == level)[0]
+        parts.append(roi_align(feature, rois[idx], list(output_size), spatial_scale=scale,
+                               sampling_ratio=sampling_ratio).to(features[0].dtype))
+        order.append(idx)
+    return torch.cat(parts)[torch.argsort(torch.cat(order))]
+
+
 class BagRoIAlign(MultiScaleRoIAlign):
     """torchvision's :class:`~torchvision.ops.MultiScaleRoIAlign`, pooled by :func:`roi_align_bag` in training.
 
-    In eval mode, and while tracing for export, it is the parent unchanged.
+    In eval mode it is the parent unchanged; while tracing for export, the levels are merged
+    by :func:`merge_levels` (the same values, a cheaper graph).
     """
 
     def forward(self, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]) -> Tensor:
-        if not self.training or torchvision._is_tracing() or torch.jit.is_scripting() or self.sampling_ratio <= 0:
+        tracing = torchvision._is_tracing()
+        if (not self.training and not tracing) or torch.jit.is_scripting() or self.sampling_ratio <= 0:
             return super().forward(x, boxes, image_shapes)
         feats = poolers._filter_input(x, self.featmap_names)
         if self.scales is None or self.map_levels is None:
@@ -112,4 +134,5 @@ class BagRoIAlign(MultiScaleRoIAlign):
             levels = torch.zeros(rois.shape[0], dtype=torch.long, device=rois.device)
         else:
             levels = self.map_levels(boxes)
-        return roi_align_bag(feats, rois, levels, self.scales, tuple(self.output_size), self.sampling_ratio)
+        pool = merge_levels if tracing else roi_align_bag
+        return pool(feats, rois, levels, self.scales, tuple(self.output_size), self.sampling_ratio)

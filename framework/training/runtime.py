@@ -11,6 +11,7 @@ neither torch nor torchvision.
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -145,15 +146,28 @@ class DetectorRuntime:
                               "with `posekit train-detector`")
         backend = _OnnxBackend if runtime == "onnx" else _TorchBackend
         self._run = backend(file, device, threads)
+        self._warned = False
 
     def raw(self, rgb: np.ndarray) -> RawOutput:
         """The graph's outputs for one (H, W, 3) uint8 frame, in input-size pixels."""
         return self._run(preprocess(rgb, self.input_size, self.in_channels))
 
     def detect(self, rgb: np.ndarray, *, score_threshold: float = 0.3, mask_threshold: float = 0.5,
-               max_detections: int = 100) -> list[Detection]:
-        """Detections in an (H, W, 3) uint8 frame, masks at its size, sorted by score."""
+               max_detections: int | None = None) -> list[Detection]:
+        """Detections in an (H, W, 3) uint8 frame, masks at its size, sorted by score.
+
+        ``max_detections``: the best that many; None: all the network keeps (its spec's
+        ``max_detections``, fixed at training; asking for more warns once).
+        """
         height, width = rgb.shape[:2]
+        kept = int(self.meta.get("spec", {}).get("max_detections", 100))
+        if max_detections is None:
+            max_detections = kept
+        elif max_detections > kept and not self._warned:
+            self._warned = True
+            warnings.warn(f"{self.path}: the network keeps at most {kept} detections per image (trained with "
+                          f"max_detections={kept}), fewer than the {max_detections} asked for; train with "
+                          f"--param train.max_detections={max_detections} for more", stacklevel=2)
         boxes, labels, scores, masks = self.raw(rgb)
         keep = np.flatnonzero(scores >= score_threshold)
         keep = keep[np.argsort(-scores[keep], kind="stable")][:max_detections]

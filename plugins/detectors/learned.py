@@ -39,8 +39,8 @@ LEARNED_PARAMS = ParamSpec(
     # lmo-like (val mAP 0.21): AR 0.35 at 0.25, 0.43 at 0.05.
     Param("score_threshold", 0.05, "detections scoring lower are dropped", min=0, max=1),
     Param("mask_threshold", 0.5, "mask probability threshold after pasting", above=0, below=1),
-    Param("max_detections", 30, "most detections per image, best first (each costs the pose stage a search)",
-          min=1),
+    Param("max_detections", 30, "most detections per image, best first (each costs the pose stage a search); "
+          "at most the network's own (train.max_detections, 30 by default)", min=1),
     Param("threads", 0, "intra-op threads of the runtime; 0 = its default", min=0),
 )
 

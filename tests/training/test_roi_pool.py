@@ -7,7 +7,7 @@ import pytest
 import torch
 from torchvision.ops import MultiScaleRoIAlign, roi_align
 
-from posekit.training.roi_pool import BagRoIAlign, roi_align_bag
+from posekit.training.roi_pool import BagRoIAlign, merge_levels, roi_align_bag
 
 
 def _rois(gen: torch.Generator, n: int, batch: int, width: float, height: float) -> torch.Tensor:
@@ -46,7 +46,8 @@ def test_gradient_by_finite_differences():
     assert torch.autograd.gradcheck(lambda f: roi_align_bag([f], rois, levels, [0.5], (3, 3), 2), (feat,))
 
 
-def test_multilevel_module_matches_torchvision_in_training_and_is_torchvision_in_eval():
+def _levels_case():
+    """Three FPN levels of three images (the third with no box), boxes on every level."""
     gen = torch.Generator().manual_seed(3)
     size = (128, 160)  # image (h, w); levels at strides 4, 8, 16
     feats = OrderedDict((str(k), torch.randn(2, 8, size[0] // s, size[1] // s, generator=gen, requires_grad=True))
@@ -59,7 +60,11 @@ def test_multilevel_module_matches_torchvision_in_training_and_is_torchvision_in
     boxes[0][0] = torch.tensor([-20.0, -40.0, 230.0, 210.0])  # area over 224^2: P4
     boxes.append(torch.zeros(0, 4))  # a third image with no box
     feats = OrderedDict((k, torch.cat([v, v[:1]])) for k, v in feats.items())
-    shapes = [size] * 3
+    return gen, feats, boxes, [size] * 3
+
+
+def test_multilevel_module_matches_torchvision_in_training_and_is_torchvision_in_eval():
+    gen, feats, boxes, shapes = _levels_case()
     ref_pool = MultiScaleRoIAlign(list(feats), 7, 2)
     ours_pool = BagRoIAlign(list(feats), 7, 2)
     ours_pool.train()
@@ -84,3 +89,50 @@ def test_no_rois_and_bad_ratio():
     assert out.shape == (0, 3, 2, 2)
     with pytest.raises(ValueError, match="sampling_ratio"):
         roi_align_bag([feat], torch.zeros(1, 5), torch.zeros(1, dtype=torch.long), [1.0], (2, 2), 0)
+
+
+def test_merge_levels_is_torchvision_multilevel_pool():
+    _, feats, boxes, shapes = _levels_case()
+    ref_pool = MultiScaleRoIAlign(list(feats), 7, 2)
+    with torch.no_grad():
+        ref = ref_pool(feats, boxes, shapes)
+        rois = torch.cat([torch.cat([torch.full((len(b), 1), float(i)), b], 1) for i, b in enumerate(boxes)])
+        levels = ref_pool.map_levels(boxes)
+        ours = merge_levels(list(feats.values()), rois, levels, ref_pool.scales, (7, 7), 2)
+    assert torch.equal(ours, ref)
+    # A level with no RoI, and no RoI at all.
+    with torch.no_grad():
+        only = levels == 0
+        assert torch.equal(merge_levels(list(feats.values()), rois[only], levels[only], ref_pool.scales, (7, 7), 2),
+                           ref[only])
+        assert merge_levels(list(feats.values()), rois[:0], levels[:0], ref_pool.scales, (7, 7), 2).shape == \
+            (0, 8, 7, 7)
+
+
+def test_exported_pool_gathers_instead_of_scattering(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    ort = pytest.importorskip("onnxruntime")
+    _, feats, boxes, shapes = _levels_case()
+    names = list(feats)
+
+    class Pool(torch.nn.Module):  # one image's boxes as the graph input, as in a detector's export
+        def __init__(self):
+            super().__init__()
+            self.pool = BagRoIAlign(names, 7, 2)
+
+        def forward(self, f2, f3, f4, b):
+            return self.pool(OrderedDict(zip(names, (f2, f3, f4))), [b], shapes[:1])
+
+    pool = Pool().eval()
+    args = tuple(v[:1].detach() for v in feats.values()) + (boxes[0],)
+    path = tmp_path / "pool.onnx"
+    torch.onnx.export(pool, args, str(path), dynamo=False, opset_version=17,
+                      input_names=["f2", "f3", "f4", "b"], dynamic_axes={"b": {0: "n"}})
+    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    assert "RoiAlign" in ops and "ScatterElements" not in ops
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for b in (boxes[0], boxes[0][::3]):  # another box count than the traced one
+        feed = {k: v.numpy() for k, v in zip(["f2", "f3", "f4"], args[:3])} | {"b": b.numpy()}
+        with torch.no_grad():
+            want = MultiScaleRoIAlign(names, 7, 2)(OrderedDict(zip(names, args[:3])), [b], shapes[:1])
+        torch.testing.assert_close(torch.from_numpy(sess.run(None, feed)[0]), want, atol=1e-5, rtol=1e-5)

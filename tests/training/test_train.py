@@ -33,6 +33,28 @@ def test_training_writes_a_complete_model_folder(trained, tmp_path_factory):
     assert store.find("tiny", detector, "cutpaste").path == store.entry_dir("tiny", detector, "cutpaste")
 
 
+def test_the_network_keeps_train_max_detections(trained):
+    import warnings
+
+    from posekit.training.runtime import DetectorRuntime
+
+    _, folder = trained
+    meta = json.loads((folder / "meta.json").read_text())
+    assert meta["config"]["max_detections"] == 30 and meta["spec"]["max_detections"] == 30
+    rgb = BopDataset(meta["dataset_root"]).split("test").frame(1, 0).rgb
+    rt = DetectorRuntime(folder, "onnx")
+    boxes = rt.raw(rgb)[0]
+    assert 0 < len(boxes) <= 30  # score floor 0: the graph stops at 30, not torchvision's 100
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rt.detect(rgb, score_threshold=0.0, max_detections=30)  # within the network's: no warning
+    with pytest.warns(UserWarning, match=r"keeps at most 30 detections.*train.max_detections=50"):
+        assert len(rt.detect(rgb, score_threshold=0.0, max_detections=50)) <= 30
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rt.detect(rgb, score_threshold=0.0, max_detections=50)  # once per runtime
+
+
 def test_rerun_resumes_a_finished_run(trained, tiny_root, tmp_path):
     from posekit.training.train import train_detector
 
