@@ -26,7 +26,10 @@ FEATUREPOINT_PARAMS = ParamSpec(
     # 2.00/3.04/1.32 -> 0.54/0.56/0.42 s per image, AR 0.402/0.733/0.803 -> 0.421/0.730/0.803.
     Param("views", 48, "viewpoints of a keypoint database built once per object, which ranks every symmetric pose "
           "without rendering it; 0 = no database: render max_symmetries representatives per hypothesis", min=0),
-    Param("shortlist", 2, "with the database: render only its N best symmetric poses besides the input and decide "
+    # 1 by measurement (issue 16: ycbv-like hybrid, demo seeds 0/1/2, trained detectors, 20 test images, 2 worker
+    # processes): AR 0.477/0.607/0.724 at 2 -> 0.474/0.599/0.736, verifier 0.35/0.49/0.38 -> 0.20/0.40/0.28 s per
+    # image.
+    Param("shortlist", 1, "with the database: render only its N best symmetric poses besides the input and decide "
           "from the renders; 0 = decide from the database alone", min=0),
     # off by measurement (ycbv-like hybrid, demo seeds 0/1/2, 10 test images): AR 0.421/0.730/0.803 ->
     # 0.419/0.730/0.822, verifier 0.54/0.56/0.42 -> 0.62/0.80/0.47 s per image.

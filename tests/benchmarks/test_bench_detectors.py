@@ -2,7 +2,8 @@
 
 Networks are randomly initialised (timing does not depend on the weights, except
 through the number of detections: with a score floor of 0 every image gives the
-most detections, 100, all pasted: the worst case). Each detector with each backbone
+most detections a trained network keeps, ``train.max_detections`` (30), all pasted:
+the worst case). Each detector with each backbone
 (``tiny``, ``efficientnet-lite0`` with its ImageNet weights, frozen BatchNorm and the
 preset's frozen stages, ``resnet18``) at the quick setting's size (320 x 240, light
 heads) and the full setting's (512 x 384, full heads). ``POSEKIT_BENCH_THREADS`` sets
@@ -48,7 +49,9 @@ def _model_dir(tmp_path_factory, detector: str, setting: str, backbone: str):
     kw = dict(SETTINGS[setting], **_backbone_args(backbone, setting))
     if detector == "retinamask":
         kw["levels"] = tuple(lv for lv in kw["levels"] if lv >= 3) + ((7,) if setting == "full" else ())
-    spec = ModelSpec(detector, 8, score_floor=0.0, **kw)
+    from posekit.training.config import TrainConfig
+
+    spec = ModelSpec(detector, 8, score_floor=0.0, max_detections=TrainConfig("maskrcnn").max_detections, **kw)
     torch.manual_seed(0)
     model = build_model(spec).eval()
     folder = tmp_path_factory.mktemp(f"bench-{detector}-{setting}-{backbone}")

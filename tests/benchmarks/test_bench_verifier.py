@@ -6,8 +6,8 @@ whose texture breaks its shape's symmetries gets one hypothesis at a wrong
 symmetric pose (its true pose times a random one of its symmetries) with its
 true visible mask. The verifier must turn each back. Printed, per setting
 (``views`` 0: render ~30 symmetric poses per hypothesis; 48: rank them by the
-database and render the 2 best and the input; ``climb``: then the best one's
-neighbours): seconds per hypothesis and per stage, the setup time per object
+database and render the best (``shortlist`` 1, the default, or the 2 best) and the
+input; ``climb``: then the best one's neighbours): seconds per hypothesis and per stage, the setup time per object
 (the database's build for the first database setting; later ones load it
 from the disk cache), and how many hypotheses come back within 10 degrees
 of the truth (modulo the evaluation's
@@ -28,7 +28,7 @@ pytestmark = pytest.mark.usefixtures("private_cache")
 
 IMAGES = 4
 SETTINGS = {"renders (views 0)": {"views": 0}, "database (views 48)": {"views": 48},
-            "database + climb": {"views": 48, "climb": True}}
+            "database, shortlist 2": {"views": 48, "shortlist": 2}, "database + climb": {"views": 48, "climb": True}}
 
 
 @pytest.fixture(scope="module")

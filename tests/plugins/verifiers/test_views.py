@@ -169,7 +169,7 @@ def test_climb_renders_the_nearest_neighbours_of_the_best_pose(tmp_path, monkeyp
     wrong = base_pose(Z_MM)
     truth = Pose.from_matrix(wrong.matrix @ about_z(97.0))
     frame, mask = render_scene(model, truth)
-    verifier = get_plugin("verifier", "featurepoint", views=32, climb=True)
+    verifier = get_plugin("verifier", "featurepoint", views=32, climb=True, shortlist=2)
     rendered = []
     score = verifier._score
 
