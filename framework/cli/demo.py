@@ -40,7 +40,8 @@ def _csv(value: str) -> list[str]:
                  env=["POSEKIT_STORE", "POSEKIT_CACHE", "POSEKIT_DISABLE_PLUGIN_AUTOLOAD"])
 @out_dir_option(default="demo-out", help="Folder for everything the demo writes (data, models, caches, results).")
 @click.option("--profiles", default=",".join(PROFILES), help="Synthetic profiles to run.")
-@click.option("--images", type=click.IntRange(min=1), default=2,
+# 4: on 2 images per profile the AR of one profile moved by +-0.3 between seeds; 2 more cost about 20 s.
+@click.option("--images", type=click.IntRange(min=1), default=4,
               help="Test images per dataset on which baseline and hybrid are compared.")
 @click.option("--detectors", default="", metavar="A,B,...", show_default="every installed trainable detector",
               help="Trainable detectors raced on each dataset.")
