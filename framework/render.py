@@ -270,16 +270,17 @@ class ModelRaycaster:
         return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
 
     def depth_many(self, key: Hashable, poses: Sequence[Pose], camera: CameraIntrinsics,
-                   windows: Sequence[Window], step: int = 1) -> list[np.ndarray]:
+                   windows: Sequence[Window], step: int | Sequence[int] = 1) -> list[np.ndarray]:
         """:meth:`depth` of several poses in one ray cast, each in its window, every ``step``-th pixel.
 
         Returns one (ceil(h / step), ceil(w / step)) float32 depth array (mm, 0 = background)
-        per pose: pixels (x0 + step * i, y0 + step * j) of its window.
+        per pose: pixels (x0 + step * i, y0 + step * j) of its window. ``step`` may be one per pose.
         """
         o3d = open3d()
+        steps = [int(step)] * len(poses) if isinstance(step, (int, np.integer)) else [int(s) for s in step]
         parts = []
-        for pose, win in zip(poses, windows):
-            rays = pixel_rays(camera, win, step)
+        for pose, win, st in zip(poses, windows, steps):
+            rays = pixel_rays(camera, win, st)
             R = np.asarray(pose.R, np.float64)
             rays[..., :3] = (-(R.T @ pose.t)).astype(np.float32)
             rays[..., 3:] = rays[..., 3:] @ R.astype(np.float32)

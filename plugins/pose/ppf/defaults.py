@@ -30,6 +30,13 @@ PARAMS = ParamSpec(
     Param("render_tol", 0.02, "final render-based scoring tolerance, times the model diameter", above=0, max=1),
     Param("render_step", 1, "final scoring renders every N-th pixel of the pose's window in each direction",
           min=1, max=8),
+    # 16384 (a 128 x 128 window) by measurement (issue 16: demo seeds 0/1/2, trained detectors, 20 test images per
+    # profile, 2 workers): AR unchanged on all 12 profile runs; only big ycbv-like windows are thinned (ycbv-like
+    # seed 0: pose 0.50 -> 0.44 s per image, the rest within noise). 8192 also thins lmo-like's and cost AR (lmo-like
+    # seed 0 0.617 -> 0.606, ycbv-like seed 2 0.736 -> 0.722); render_step 2 everywhere cost more (lmo-like seed 0
+    # 0.617 -> 0.585).
+    Param("render_rays", 16384, "final scoring renders a window of more pixels than this every N-th pixel, N the "
+          "smallest that fits (big objects near the camera); 0 = no cap", min=0),
     Param("min_score", 0.1, "hypotheses scoring lower are dropped", min=0, max=1),
     Param("device", "cpu", "torch device of the voting", type="device"),
     Param("kernels", "auto", "auto: compiled CPU kernels (numba) add the votes, read the peaks and run ICP on the "

@@ -436,7 +436,7 @@ class PPFVoting(PoseEstimator):
                                                  model.dense_normals.cpu().numpy().astype(np.float64))
         scores = torch.from_numpy(render_scores(
             self._raycaster, model.obj_id, poses, np.asarray(c.frame.depth), c.frame.camera,
-            p["render_tol"] * model.diameter, mask, surface, int(p["render_step"]),
+            p["render_tol"] * model.diameter, mask, surface, int(p["render_step"]), int(p["render_rays"]),
         ))
         clock("render")
         if det is None:

@@ -262,6 +262,7 @@ def render_scores(
     mask: np.ndarray | None = None,
     surface: tuple[np.ndarray, np.ndarray] | None = None,
     step: int = 1,
+    max_rays: int = 0,
 ) -> np.ndarray:
     """Scores in [0, 1] of poses from their rendered depth against the observed depth.
 
@@ -292,6 +293,8 @@ def render_scores(
         step: render and compare every ``step``-th pixel of each window in each direction
             (all poses in one ray cast); the scores are ratios, so a regular subsample
             estimates them with 1/step^2 of the rays.
+        max_rays: > 0: a window with more pixels than this is rendered with the smallest
+            larger step that fits (big objects near the camera), small ones at ``step``.
     """
     out = np.zeros(len(poses))
     mask_box = None
@@ -311,15 +314,24 @@ def render_scores(
             win = (min(win[0], mask_box[0]), min(win[1], mask_box[1]), max(win[2], mask_box[2]), max(win[3], mask_box[3]))
         todo.append(i)
         windows.append(win)
-    renders = raycaster.depth_many(key, [poses[i] for i in todo], camera, windows, step)
-    for i, win, rendered in zip(todo, windows, renders):
+    steps = [_window_step(win, step, max_rays) for win in windows]
+    renders = raycaster.depth_many(key, [poses[i] for i in todo], camera, windows, steps)
+    for i, win, st, rendered in zip(todo, windows, steps, renders):
         x0, y0, x1, y1 = win
-        observed = depth[y0:y1:step, x0:x1:step]
+        observed = depth[y0:y1:st, x0:x1:st]
         if mask is not None:
-            out[i] = _mask_score(rendered, observed, mask[y0:y1:step, x0:x1:step], tolerance)
+            out[i] = _mask_score(rendered, observed, mask[y0:y1:st, x0:x1:st], tolerance)
         else:
-            out[i] = _surface_score(rendered, observed, win, poses[i], camera, surface, tolerance, step)
+            out[i] = _surface_score(rendered, observed, win, poses[i], camera, surface, tolerance, st)
     return np.clip(out, 0.0, 1.0)
+
+
+def _window_step(win, step: int, max_rays: int) -> int:
+    """``step``, or with ``max_rays`` > 0 the smallest larger one that renders at most that many of ``win``'s pixels."""
+    if max_rays <= 0:
+        return step
+    area = (win[2] - win[0]) * (win[3] - win[1])
+    return max(step, math.ceil(math.sqrt(area / max_rays)))
 
 
 def _mask_score(rendered, observed, m, tolerance) -> float:

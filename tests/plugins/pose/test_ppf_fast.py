@@ -15,7 +15,7 @@ from posekit.plugins.pose.ppf.features import alpha_bin, dense_pair_features, fe
 from posekit.plugins.pose.ppf.geometry import align_to_x
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample_index
 from posekit.plugins.pose.ppf.neighbours import ClosestPointGrid, GridStack, VoxelHash
-from posekit.plugins.pose.ppf.refine import icp_batch, icp_refine
+from posekit.plugins.pose.ppf.refine import _window_step, icp_batch, icp_refine, render_scores
 from posekit.plugins.pose.ppf.scene import dominant_plane
 from posekit.plugins.pose.ppf.voting import radius_pairs, vote_accumulator, voting_radius
 from posekit.render import ModelRaycaster
@@ -433,6 +433,37 @@ def test_depth_many_equals_one_render_at_a_time():
     strided = rc.depth_many(1, poses, CAM, wins, step=2)
     for w, d, full in zip(wins, strided, many):
         np.testing.assert_array_equal(d, full[::2, ::2])
+    mixed = rc.depth_many(1, poses, CAM, wins, step=[1, 3])  # a step per pose
+    np.testing.assert_array_equal(mixed[0], many[0])
+    np.testing.assert_array_equal(mixed[1], many[1][::3, ::3])
+
+
+def test_window_step_caps_the_rays_of_big_windows_only():
+    assert _window_step((0, 0, 100, 100), 1, 0) == 1  # no cap
+    assert _window_step((0, 0, 100, 100), 1, 10000) == 1  # 10,000 pixels fit
+    assert _window_step((0, 0, 101, 100), 1, 10000) == 2
+    assert _window_step((10, 20, 310, 320), 1, 16384) == 3  # 90,000 pixels: 2 gives 22,500, 3 gives 10,000
+    assert _window_step((0, 0, 50, 50), 2, 16384) == 2  # never finer than the step asked for
+
+
+def test_render_scores_with_a_ray_cap_estimate_the_full_scores():
+    mesh = ycb_mesh()
+    model = object_model(1, mesh)
+    truth = DRILL_POSES[0]
+    frame, inst = table_scene(mesh, truth, model.diameter)
+    rc = ModelRaycaster({1: mesh})
+    mask = inst == 0
+    off = Pose(truth.R, truth.t + np.array([0.04, 0.0, 0.0]) * model.diameter)
+    far = Pose(truth.R, truth.t + np.array([0.3, 0.0, 0.0]) * model.diameter)
+    depth = np.asarray(frame.depth)
+    tol = 0.02 * model.diameter
+    area = (lambda w: (w[2] - w[0]) * (w[3] - w[1]))(rc.window(1, truth, CAM))
+    full = render_scores(rc, 1, [truth, off, far], depth, CAM, tol, mask)
+    capped = render_scores(rc, 1, [truth, off, far], depth, CAM, tol, mask, max_rays=area // 6)  # step 3
+    assert full[0] > 0.9 and full[0] > full[1] > full[2]
+    np.testing.assert_allclose(capped, full, atol=0.03)
+    assert capped[0] > capped[1] > capped[2]
+    assert np.array_equal(render_scores(rc, 1, [truth, off], depth, CAM, tol, mask, max_rays=10 * area), full[:2])
 
 
 def test_voxel_downsample_keeps_the_two_faces_of_a_thin_wall():
