@@ -102,8 +102,8 @@ def merge_levels(features: list[Tensor], rois: Tensor, levels: Tensor, scales: l
 
     The same values as :class:`~torchvision.ops.MultiScaleRoIAlign`; its traced graph
     instead zero-fills the output and scatters every level's result into it, with an
-    index expanded to every channel and bin, which was a sixth of a light Mask R-CNN's
-    ONNX Runtime inference (two pools, about 20 of 128 ms on a 320x240 image).
+    index expanded to every channel and bin. In a light Mask R-CNN's ONNX Runtime inference
+    (320x240, 1 thread) the two pools' scatters took 21 of 128 ms, and the gather saved 16 ms.
     """
     parts, order = [], []
     for level, (feature, scale) in enumerate(zip(features, scales)):
