@@ -146,6 +146,8 @@ class DetectorRuntime:
                               "with `posekit train-detector`")
         backend = _OnnxBackend if runtime == "onnx" else _TorchBackend
         self._run = backend(file, device, threads)
+        #: Detections the network keeps per image (its spec's ``max_detections``, fixed at training).
+        self.max_detections = int(self.meta.get("spec", {}).get("max_detections", 100))
         self._warned = False
 
     def raw(self, rgb: np.ndarray) -> RawOutput:
@@ -160,7 +162,7 @@ class DetectorRuntime:
         ``max_detections``, fixed at training; asking for more warns once).
         """
         height, width = rgb.shape[:2]
-        kept = int(self.meta.get("spec", {}).get("max_detections", 100))
+        kept = self.max_detections
         if max_detections is None:
             max_detections = kept
         elif max_detections > kept and not self._warned:
