@@ -16,7 +16,8 @@ from ._open3d import open3d
 from .threads import budget
 from .types import CameraIntrinsics, Mesh, Pose
 
-__all__ = ["Light", "RenderOutput", "Renderer", "ModelRaycaster", "render_depth", "pixel_rays", "projected_window"]
+__all__ = ["Light", "RenderOutput", "Renderer", "ModelRaycaster", "render_depth", "pixel_rays", "projected_window",
+           "hull_vertices"]
 
 _INVALID = np.uint32(0xFFFFFFFF)
 
@@ -191,11 +192,30 @@ def render_depth(mesh: Mesh, pose: Pose, camera: CameraIntrinsics,
 Window = tuple[int, int, int, int]
 
 
+def hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """The vertices on the convex hull of ``vertices`` (all of them if the hull is degenerate).
+
+    :func:`projected_window` of the hull's vertices is the window of all of them: depth is linear
+    and each image coordinate x/z, y/z linear-fractional in a point, so over the hull their extremes
+    are at its vertices. A mesh of thousands of vertices has tens to hundreds on its hull.
+    """
+    v = np.asarray(vertices, np.float64)
+    if len(v) < 5:
+        return v
+    try:
+        from scipy.spatial import ConvexHull, QhullError
+
+        return v[np.sort(ConvexHull(v).vertices)]
+    except (QhullError, ValueError):  # flat or degenerate: no 3-D hull
+        return v
+
+
 def projected_window(vertices: np.ndarray, pose: Pose, camera: CameraIntrinsics) -> Window | None:
     """(x0, y0, x1, y1), exclusive ends, of the pixels a posed model can cover; None if none.
 
     Every projected triangle lies in the box of the projected vertices; a model
-    reaching behind the camera gets the whole image.
+    reaching behind the camera gets the whole image. :func:`hull_vertices` of the
+    mesh give the same window, faster.
     """
     pts = np.asarray(vertices, np.float64) @ pose.R.T + pose.t
     if (pts[:, 2] <= 1e-6).any():
@@ -221,11 +241,13 @@ class ModelRaycaster:
     def __init__(self, meshes: Mapping[Hashable, Mesh] | None = None) -> None:
         self._meshes: dict[Hashable, Mesh] = dict(meshes or {})
         self._scenes: dict[Hashable, object] = {}
+        self._hulls: dict[Hashable, np.ndarray] = {}
         self.renders = 0
 
     def add_mesh(self, key: Hashable, mesh: Mesh) -> None:
         self._meshes[key] = mesh
         self._scenes.pop(key, None)
+        self._hulls.pop(key, None)
 
     def __contains__(self, key: Hashable) -> bool:
         return key in self._meshes
@@ -234,8 +256,9 @@ class ModelRaycaster:
         return self._meshes[key].vertices
 
     def warm(self, key: Hashable) -> None:
-        """Build ``key``'s acceleration structure now (and import open3d), not at the first render."""
+        """Build ``key``'s acceleration structure and hull now (and import open3d), not at the first render."""
         self.scene(key)
+        self._hull(key)
 
     def scene(self, key: Hashable):
         """The open3d ``RaycastingScene`` of ``key``'s mesh in its own frame (mm), built once and kept.
@@ -253,7 +276,13 @@ class ModelRaycaster:
         return self._scenes[key]
 
     def window(self, key: Hashable, pose: Pose, camera: CameraIntrinsics) -> Window | None:
-        return projected_window(self._meshes[key].vertices, pose, camera)
+        return projected_window(self._hull(key), pose, camera)
+
+    def _hull(self, key: Hashable) -> np.ndarray:
+        hull = self._hulls.get(key)
+        if hull is None:
+            hull = self._hulls[key] = hull_vertices(self._meshes[key].vertices)
+        return hull
 
     def depth(self, key: Hashable, pose: Pose, camera: CameraIntrinsics, window: Window | None = None) -> np.ndarray:
         """(h, w) float32 depth in mm (0 = background) of the model at ``pose`` inside ``window``.

@@ -86,7 +86,8 @@ def icp(R, t, q, qn, use, has_use, which, reach2, n_use, origin, inv_res, high, 
                 kf = max(k, 0)
                 if surface[kf, 3] * n0 + surface[kf, 4] * n1 + surface[kf, 5] * n2 < 0:
                     k = index[1, key]  # the other face's sample
-                k = max(k, 0)  # none stored: sample 0, rejected by distance
+                if k < 0:  # no sample stored near this cell: no correspondence
+                    continue
                 e0 = x0 - surface[k, 0]
                 e1 = x1 - surface[k, 1]
                 e2 = x2 - surface[k, 2]
@@ -154,6 +155,15 @@ def icp(R, t, q, qn, use, has_use, which, reach2, n_use, origin, inv_res, high, 
                 break
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _smoothed(acc, row, b, n_alpha):
+    """The folded, 3-bin circular sum at alpha bin ``b`` of the accumulator row starting at ``row``."""
+    left = b - 1 if b > 0 else n_alpha - 1
+    right = b + 1 if b < n_alpha - 1 else 0
+    return (acc[row + left] + acc[row + left + n_alpha] + acc[row + b] + acc[row + b + n_alpha]
+            + acc[row + right] + acc[row + right + n_alpha])
+
+
 @numba.njit(cache=True, nogil=True)
 def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, peaks_per_ref):
     """Votes of each reference into its own (n_model, 2 n_alpha) accumulator, and its best local maxima.
@@ -176,7 +186,7 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
         fill[r_local[i]] += 1
     K = min(n_model * n_alpha, 4 * peaks_per_ref)
     acc = np.zeros(n_model * n2, dtype=np.int32)
-    smooth = np.empty(n_model * n_alpha, dtype=np.int32)
+    fold = np.empty(n_alpha + 2, dtype=np.int32)  # one row folded, padded circularly by one bin each side
     top_v = np.empty(K, dtype=np.int32)
     top_i = np.empty(K, dtype=np.int64)
     out_r = np.empty(n_refs * peaks_per_ref, dtype=np.int64)
@@ -193,28 +203,30 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
             base = a_s[i]
             for e in range(lo[i], lo[i] + count[i]):
                 acc[entry_code[e] + base] += 1
+        # Cells in order (row-major), each smoothed as it is reached: the candidates' order is
+        # the same as a scan of the whole smoothed accumulator.
+        n_top = 0
         for m in range(n_model):
             row = m * n2
             for b in range(n_alpha):
-                left = b - 1 if b > 0 else n_alpha - 1
-                right = b + 1 if b < n_alpha - 1 else 0
-                smooth[m * n_alpha + b] = (acc[row + left] + acc[row + left + n_alpha] + acc[row + b]
-                                           + acc[row + b + n_alpha] + acc[row + right] + acc[row + right + n_alpha])
-        n_top = 0
-        for c in range(n_model * n_alpha):
-            v = smooth[c]
-            if v <= 0 or (n_top == K and v <= top_v[K - 1]):
-                continue
-            j = n_top if n_top < K else K - 1
-            while j > 0 and top_v[j - 1] < v:  # after equal counts: the lower cell stays first
-                if j < K:
-                    top_v[j] = top_v[j - 1]
-                    top_i[j] = top_i[j - 1]
-                j -= 1
-            top_v[j] = v
-            top_i[j] = c
-            if n_top < K:
-                n_top += 1
+                fold[b + 1] = acc[row + b] + acc[row + b + n_alpha]
+            fold[0] = fold[n_alpha]
+            fold[n_alpha + 1] = fold[1]
+            for b in range(n_alpha):
+                v = fold[b] + fold[b + 1] + fold[b + 2]
+                if v <= 0 or (n_top == K and v <= top_v[K - 1]):
+                    continue
+                c = m * n_alpha + b
+                j = n_top if n_top < K else K - 1
+                while j > 0 and top_v[j - 1] < v:  # after equal counts: the lower cell stays first
+                    if j < K:
+                        top_v[j] = top_v[j - 1]
+                        top_i[j] = top_i[j - 1]
+                    j -= 1
+                top_v[j] = v
+                top_i[j] = c
+                if n_top < K:
+                    n_top += 1
         kept = 0
         for k in range(n_top):
             c = top_i[k]
@@ -223,7 +235,7 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
             left = b - 1 if b > 0 else n_alpha - 1
             right = b + 1 if b < n_alpha - 1 else 0
             v = top_v[k]
-            if v >= smooth[m * n_alpha + left] and v >= smooth[m * n_alpha + right]:
+            if v >= _smoothed(acc, m * n2, left, n_alpha) and v >= _smoothed(acc, m * n2, right, n_alpha):
                 out_r[n_out] = r
                 out_m[n_out] = m
                 out_a[n_out] = b
@@ -278,3 +290,366 @@ def cluster_assign(q_var, t_var, cos_half, dist_thresh, max_clusters):
                 sign[j] = -1.0 if db < 0 else 1.0
         n_clusters += 1
     return ids, best, sign
+
+
+@numba.njit(cache=True, nogil=True)
+def voxel_pick(points, normals, step):
+    """:func:`.model.voxel_downsample_index` in one pass: the kept indices, in (cell key, side) order.
+
+    Per occupied cell, its points split by the sign of their normal against the cell's first
+    point's; of each side, the point nearest the side's mean (float32 sums in point order, as
+    torch's ``index_add_``), the lowest index on ties.
+    """
+    n = points.shape[0]
+    cell = np.empty((n, 3), dtype=np.int64)
+    for i in range(n):
+        for k in range(3):
+            cell[i, k] = np.int64(math.floor(points[i, k] / step))
+    lo = np.empty(3, dtype=np.int64)
+    dims = np.empty(3, dtype=np.int64)
+    for k in range(3):
+        lo[k] = cell[:, k].min()
+        dims[k] = cell[:, k].max() - lo[k] + 1
+    key = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        key[i] = ((cell[i, 0] - lo[0]) * dims[1] + (cell[i, 1] - lo[1])) * dims[2] + (cell[i, 2] - lo[2])
+    order = np.argsort(key, kind="mergesort")  # stable: a cell's points in index order
+    out = np.empty(n, dtype=np.int64)
+    n_out = 0
+    sums = np.zeros((2, 3), dtype=np.float32)
+    counts = np.zeros(2, dtype=np.float32)
+    a = 0
+    while a < n:
+        b = a
+        while b < n and key[order[b]] == key[order[a]]:
+            b += 1
+        first = order[a]
+        sums[:, :] = 0
+        counts[:] = 0
+        for p in range(a, b):
+            i = order[p]
+            side = 1 if (normals[i, 0] * normals[first, 0] + normals[i, 1] * normals[first, 1]
+                         + normals[i, 2] * normals[first, 2]) < 0 else 0
+            counts[side] += np.float32(1.0)
+            for k in range(3):
+                sums[side, k] += points[i, k]
+        for side in range(2):
+            if counts[side] == 0:
+                continue
+            m0 = sums[side, 0] / counts[side]
+            m1 = sums[side, 1] / counts[side]
+            m2 = sums[side, 2] / counts[side]
+            best = np.float32(np.inf)
+            pick = -1
+            for p in range(a, b):
+                i = order[p]
+                s = 1 if (normals[i, 0] * normals[first, 0] + normals[i, 1] * normals[first, 1]
+                          + normals[i, 2] * normals[first, 2]) < 0 else 0
+                if s != side:
+                    continue
+                d0, d1, d2 = points[i, 0] - m0, points[i, 1] - m1, points[i, 2] - m2
+                d = d0 * d0 + d1 * d1 + d2 * d2  # squared, float32, in the torch code's order
+                if d < best:  # the lowest index of the nearest (order is by index within a cell)
+                    best = d
+                    pick = i
+            out[n_out] = pick
+            n_out += 1
+        a = b
+    return out[:n_out]
+
+
+@numba.njit(cache=True, nogil=True)
+def consistency(R, t, mp, mn, depth, normals, normal_valid, region, has_region, fx, fy, cx, cy, tol, cos_lim,
+                x0, y0, out):
+    """:func:`.refine.consistency_scores` per pose (float32 arithmetic), into ``out`` (H,)."""
+    H_img, W_img = depth.shape
+    h_win, w_win = normal_valid.shape
+    for h in range(R.shape[0]):
+        facing_in = 0
+        supported = 0
+        violating = 0
+        for m in range(mp.shape[0]):
+            px = mp[m, 0] * R[h, 0, 0] + mp[m, 1] * R[h, 0, 1] + mp[m, 2] * R[h, 0, 2] + t[h, 0]
+            py = mp[m, 0] * R[h, 1, 0] + mp[m, 1] * R[h, 1, 1] + mp[m, 2] * R[h, 1, 2] + t[h, 1]
+            pz = mp[m, 0] * R[h, 2, 0] + mp[m, 1] * R[h, 2, 1] + mp[m, 2] * R[h, 2, 2] + t[h, 2]
+            nx = mn[m, 0] * R[h, 0, 0] + mn[m, 1] * R[h, 0, 1] + mn[m, 2] * R[h, 0, 2]
+            ny = mn[m, 0] * R[h, 1, 0] + mn[m, 1] * R[h, 1, 1] + mn[m, 2] * R[h, 1, 2]
+            nz = mn[m, 0] * R[h, 2, 0] + mn[m, 1] * R[h, 2, 1] + mn[m, 2] * R[h, 2, 2]
+            if not (nx * px + ny * py + nz * pz < 0) or not (pz > 0):
+                continue
+            z = max(pz, np.float32(1e-6))
+            u = np.int64(np.rint(px / z * fx + cx))
+            v = np.int64(np.rint(py / z * fy + cy))
+            if u < 0 or u >= W_img or v < 0 or v >= H_img:
+                continue
+            facing_in += 1
+            z_obs = depth[v, u]
+            if not (z_obs > 0):
+                continue
+            diff = pz - z_obs
+            if diff < -tol:
+                violating += 1
+                continue
+            if not (abs(diff) < tol):
+                continue
+            un, vn = u - x0, v - y0
+            if un < 0 or un >= w_win or vn < 0 or vn >= h_win:
+                continue
+            if not normal_valid[vn, un]:
+                continue
+            if has_region and not region[vn, un]:
+                continue
+            if normals[vn, un, 0] * nx + normals[vn, un, 1] * ny + normals[vn, un, 2] * nz > cos_lim:
+                supported += 1
+        score = np.float32(supported - violating) / np.float32(max(facing_in, 1))
+        out[h] = min(max(score, np.float32(0.0)), np.float32(1.0))
+
+
+@numba.njit(cache=True, nogil=True)
+def scene_pairs(points, normals, refs, ref_R, radius2, sin_tol, cos_tol, skip_planar):
+    """The voting pairs of :func:`.voting._chunk_pairs` (dense search) and their geometry, in one pass.
+
+    Pairs (reference position r, point j != refs[r]) closer than the radius, in row-major order, as
+    torch's ``nonzero`` lists them; ``pos`` numbers them among all such pairs (``total``), which is
+    what the seeded partner sample draws over. Kept: non-zero distance and (with ``skip_planar``) not
+    near-coplanar. The float32 arithmetic of :func:`.features.pair_geometry`, term by term.
+    Returns (r, pos, dist, c1, c2, c3, y, z, total).
+    """
+    R = refs.shape[0]
+    S = points.shape[0]
+    cap = 1024
+    r_out = np.empty(cap, dtype=np.int64)
+    pos_out = np.empty(cap, dtype=np.int64)
+    geo = np.empty((cap, 6), dtype=np.float32)
+    n = 0
+    total = 0
+    one = np.float32(1.0)
+    tiny = np.float32(1e-9)
+    for r in range(R):
+        i = refs[r]
+        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+        n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+        for j in range(S):
+            d0 = points[j, 0] - p0
+            d1 = points[j, 1] - p1
+            d2 = points[j, 2] - p2
+            dd = d0 * d0 + d1 * d1 + d2 * d2
+            if not (dd < radius2) or j == i:
+                continue
+            pos = total
+            total += 1
+            dist = np.float32(math.sqrt(dd))
+            if not (dist > 0):
+                continue
+            inv = one / max(dist, tiny)
+            c1 = (n0 * d0 + n1 * d1 + n2 * d2) * inv
+            c2 = (normals[j, 0] * d0 + normals[j, 1] * d1 + normals[j, 2] * d2) * inv
+            c3 = n0 * normals[j, 0] + n1 * normals[j, 1] + n2 * normals[j, 2]
+            if skip_planar and abs(c1) < sin_tol and abs(c2) < sin_tol and c3 > cos_tol:
+                continue
+            if n == cap:
+                cap *= 2
+                r_out = _grow_i(r_out, cap)
+                pos_out = _grow_i(pos_out, cap)
+                geo = _grow_f(geo, cap)
+            r_out[n] = r
+            pos_out[n] = pos
+            geo[n, 0] = dist
+            geo[n, 1] = c1
+            geo[n, 2] = c2
+            geo[n, 3] = c3
+            geo[n, 4] = ref_R[r, 1, 0] * d0 + ref_R[r, 1, 1] * d1 + ref_R[r, 1, 2] * d2
+            geo[n, 5] = ref_R[r, 2, 0] * d0 + ref_R[r, 2, 1] * d1 + ref_R[r, 2, 2] * d2
+            n += 1
+    return r_out[:n], pos_out[:n], geo[:n], total
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow_i(a, cap):
+    b = np.empty(cap, dtype=a.dtype)
+    b[:len(a)] = a
+    return b
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow_f(a, cap):
+    b = np.empty((cap, a.shape[1]), dtype=a.dtype)
+    b[:len(a)] = a
+    return b
+
+
+@numba.njit(cache=True, nogil=True)
+def organised(z_raw, x0, y0, fx, fy, cx, cy, smooth_radius, normal_radius, max_jump):
+    """:func:`.scene.organised_cloud` of a float32 depth window in one pass: (h, w, 3) points, normals, (h, w) ok.
+
+    The torch code's float32 arithmetic in its order: box sums along rows then columns (zero padded),
+    the valid-weighted mean and variance, the smoothing rule, back-projection, then normals from
+    central differences, term by term.
+    """
+    h, w = z_raw.shape
+    f32 = np.float32
+    zero = f32(0.0)
+    z = z_raw.copy()
+    if smooth_radius > 0:
+        r = smooth_radius
+        rows = np.zeros((3, h + 2 * r, w), dtype=np.float32)
+        for i in range(-r, h + r):
+            for j in range(w):
+                a0 = zero
+                a1 = zero
+                a2 = zero
+                for k in range(-r, r + 1):
+                    jj = j + k
+                    if i < 0 or i >= h or jj < 0 or jj >= w:
+                        v0 = zero
+                        v1 = zero
+                        v2 = zero
+                    else:
+                        zz = z_raw[i, jj]
+                        ok = zz > 0
+                        v0 = zz if ok else zero
+                        v1 = f32(1.0) if ok else zero
+                        v2 = zz * zz if ok else zero
+                    if k == -r:
+                        a0, a1, a2 = v0, v1, v2
+                    else:
+                        a0 += v0
+                        a1 += v1
+                        a2 += v2
+                rows[0, i + r, j] = a0
+                rows[1, i + r, j] = a1
+                rows[2, i + r, j] = a2
+        for i in range(h):
+            for j in range(w):
+                s0 = rows[0, i, j]
+                s1 = rows[1, i, j]
+                s2 = rows[2, i, j]
+                for k in range(1, 2 * r + 1):
+                    s0 += rows[0, i + k, j]
+                    s1 += rows[1, i + k, j]
+                    s2 += rows[2, i + k, j]
+                n = max(s1, f32(1.0))
+                mean = s0 / n
+                var = max(s2 / n - mean * mean, zero)
+                zz = z_raw[i, j]
+                if zz > 0 and f32(math.sqrt(var)) < max_jump * zz * f32(0.5):
+                    z[i, j] = mean
+    pts = np.empty((h, w, 3), dtype=np.float32)
+    for i in range(h):
+        fv = (f32(y0 + i) - cy) / fy
+        for j in range(w):
+            pts[i, j, 0] = (f32(x0 + j) - cx) / fx * z[i, j]
+            pts[i, j, 1] = fv * z[i, j]
+            pts[i, j, 2] = z[i, j]
+    normals = np.zeros((h, w, 3), dtype=np.float32)
+    good = np.zeros((h, w), dtype=np.bool_)
+    r = normal_radius
+    if h > 2 * r and w > 2 * r:
+        for i in range(r, h - r):
+            for j in range(r, w - r):
+                zc = z[i, j]
+                if not (z_raw[i, j] > 0):
+                    continue
+                lim = max_jump * zc
+                bad = False
+                for zn in (z[i, j + r], z[i, j - r], z[i + r, j], z[i - r, j]):
+                    if not (zn > 0) or not (abs(zn - zc) < lim):
+                        bad = True
+                if bad:
+                    continue
+                du0 = pts[i, j + r, 0] - pts[i, j - r, 0]
+                du1 = pts[i, j + r, 1] - pts[i, j - r, 1]
+                du2 = pts[i, j + r, 2] - pts[i, j - r, 2]
+                dv0 = pts[i + r, j, 0] - pts[i - r, j, 0]
+                dv1 = pts[i + r, j, 1] - pts[i - r, j, 1]
+                dv2 = pts[i + r, j, 2] - pts[i - r, j, 2]
+                n0 = dv1 * du2 - dv2 * du1
+                n1 = dv2 * du0 - dv0 * du2
+                n2 = dv0 * du1 - dv1 * du0
+                length = f32(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2))
+                if not (length > 0):
+                    continue
+                inv = max(length, f32(1e-12))
+                n0 = n0 / inv
+                n1 = n1 / inv
+                n2 = n2 / inv
+                if n0 * pts[i, j, 0] + n1 * pts[i, j, 1] + n2 * pts[i, j, 2] > 0:
+                    n0, n1, n2 = -n0, -n1, -n2
+                normals[i, j, 0] = n0
+                normals[i, j, 1] = n1
+                normals[i, j, 2] = n2
+                good[i, j] = True
+    return pts, normals, good
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _angle32(c):
+    """:func:`.features._angle` of one float32 cosine."""
+    c = min(max(c, np.float32(-1.0)), np.float32(1.0))
+    s2 = max(np.float32(1.0) - c * c, np.float32(0.0))
+    return np.float32(math.atan2(math.sqrt(np.float64(s2)), np.float64(c)))
+
+
+@numba.njit(cache=True, nogil=True)
+def pair_keys(r_local, geo, dist_step, angle_step, n_angle, n_alpha, n_keys, offsets, max_bucket, dedupe):
+    """The rest of :func:`.voting._chunk_pairs` for pairs' geometry (dist, c1, c2, c3, y, z float32 rows):
+    features, their keys (:func:`.features.feature_key`) and alpha bins (:func:`.features.alpha_bin`) in
+    the torch code's float32 arithmetic, keys past the table dropped, one vote per (reference, key, alpha
+    bin) with ``dedupe`` (in sorted order, as ``torch.unique``), then each key's bucket: the pairs with a
+    non-empty one (of at most ``max_bucket`` entries when > 0). Returns (r_local, a_s, lo, count) int64.
+    """
+    n = len(r_local)
+    f32 = np.float32
+    top = f32(n_angle - 1)
+    na = f32(n_angle)
+    pi = f32(math.pi)
+    two_pi = f32(2.0 * math.pi)
+    nal = f32(n_alpha)
+    zero = f32(0.0)
+    rs = np.empty(n, dtype=np.int64)
+    ks = np.empty(n, dtype=np.int64)
+    als = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        q1 = min(max(f32(math.floor(_angle32(geo[i, 1]) / angle_step)), zero), top)
+        q2 = min(max(f32(math.floor(_angle32(geo[i, 2]) / angle_step)), zero), top)
+        q3 = min(max(f32(math.floor(_angle32(geo[i, 3]) / angle_step)), zero), top)
+        key = f32(math.floor(geo[i, 0] / dist_step)) * na + q1
+        key = (key * na + q2) * na + q3
+        k = np.int64(key)
+        if k >= n_keys:
+            continue
+        theta = f32(math.atan2(np.float64(geo[i, 5]), np.float64(geo[i, 4])))
+        a = np.int64(math.floor((theta + pi) / two_pi * nal))
+        a = min(max(a, 0), n_alpha - 1)
+        rs[m] = r_local[i]
+        ks[m] = k
+        als[m] = a
+        m += 1
+    if dedupe:
+        combo = np.empty(m, dtype=np.int64)
+        for i in range(m):
+            combo[i] = (rs[i] * n_keys + ks[i]) * n_alpha + als[i]
+        uniq = np.unique(combo)
+        m = len(uniq)
+        for i in range(m):
+            u = uniq[i]
+            als[i] = u % n_alpha
+            ks[i] = (u // n_alpha) % n_keys
+            rs[i] = u // (n_alpha * n_keys)
+    out_r = np.empty(m, dtype=np.int64)
+    out_a = np.empty(m, dtype=np.int64)
+    out_lo = np.empty(m, dtype=np.int64)
+    out_c = np.empty(m, dtype=np.int64)
+    o = 0
+    for i in range(m):
+        lo = offsets[ks[i]]
+        c = offsets[ks[i] + 1] - lo
+        if c <= 0 or (max_bucket > 0 and c > max_bucket):
+            continue
+        out_r[o] = rs[i]
+        out_a[o] = als[i]
+        out_lo[o] = lo
+        out_c[o] = c
+        o += 1
+    return out_r[:o], out_a[:o], out_lo[:o], out_c[:o]

@@ -219,7 +219,7 @@ class PPFVoting(PoseEstimator):
         clock = _Clock(timings, self.device)
         depth = torch.from_numpy(np.array(frame.depth)).to(self.device)
         if detections is None:
-            cloud = organised_cloud(depth, frame.camera, clock=clock)
+            cloud = organised_cloud(depth, frame.camera, clock=clock, kernels=str(p["kernels"]))
             pts, nrm = cloud.points[cloud.valid], cloud.normals[cloud.valid]
             targets = [self.model_for(models[o]) for o in sorted(models)]
             if targets:
@@ -319,7 +319,7 @@ class PPFVoting(PoseEstimator):
         """Thin the cloud once for every object (half the finest step) and drop the supporting plane."""
         p = self.params
         finest = min(m.step for m in targets)
-        keep = voxel_downsample_index(pts, nrm, 0.5 * finest)
+        keep = voxel_downsample_index(pts, nrm, 0.5 * finest, str(p["kernels"]))
         pts, nrm = pts[keep], nrm[keep]
         clock("sample")
         if p["remove_plane"]:
@@ -332,7 +332,7 @@ class PPFVoting(PoseEstimator):
     def _search_full(self, scene: _Scene, model: PPFModel, clock: _Clock) -> _Candidates | None:
         if len(scene.pts) < 10:
             return None
-        keep = voxel_downsample_index(scene.pts, scene.nrm, model.step)
+        keep = voxel_downsample_index(scene.pts, scene.nrm, model.step, str(self.params["kernels"]))
         s_pts, s_nrm = scene.pts[keep], scene.nrm[keep]
         clock("sample")
         refs = self._references(torch.arange(len(s_pts), device=s_pts.device))
@@ -361,14 +361,14 @@ class PPFVoting(PoseEstimator):
             region_np = cv2.dilate(core_np.astype(np.uint8), kernel).astype(bool)
         else:
             region_np = core_np
-        cloud = organised_cloud(depth, frame.camera, (x0, y0, x1, y1), clock=clock)
+        cloud = organised_cloud(depth, frame.camera, (x0, y0, x1, y1), clock=clock, kernels=str(p["kernels"]))
         region = torch.from_numpy(region_np).to(self.device)
         core = torch.from_numpy(core_np).to(self.device)
         valid = cloud.valid & region
         pts, nrm = cloud.points[valid], cloud.normals[valid]
         if len(pts) < 10:
             return None
-        keep = voxel_downsample_index(pts, nrm, model.step)
+        keep = voxel_downsample_index(pts, nrm, model.step, str(p["kernels"]))
         s_pts, s_nrm = pts[keep], nrm[keep]
         candidates = torch.nonzero(core[valid][keep]).squeeze(1)
         clock("sample")
@@ -420,7 +420,7 @@ class PPFVoting(PoseEstimator):
         surf_p, surf_n = (model.points, model.normals) if det is not None else (model.dense_points, model.dense_normals)
         coarse = consistency_scores(Rs.float(), ts.float(), surf_p, surf_n, depth,
                                     cloud.normals, cloud.valid, frame.camera, tol, region=region,
-                                    normals_origin=(cloud.x0, cloud.y0))
+                                    normals_origin=(cloud.x0, cloud.y0), kernels=str(p["kernels"]))
         top = torch.argsort(coarse, descending=True)[: int(p["refine_top"])]
         votes = torch.tensor([clusters[i].votes for i in top.tolist()], dtype=torch.float64)
         clock("score")
@@ -469,16 +469,16 @@ class PPFVoting(PoseEstimator):
         p = self.params
         iters, max_points = int(p["icp_iterations"]), int(p["icp_points"])
         gens = [torch.Generator().manual_seed(int(p["seed"]) * 1_000_003 + c.key) for c in found]
-        index = {}
+        models = dict(self._models)
         for c in found:
-            index.setdefault(c.model.obj_id, len(index))
-        models = {c.model.obj_id: c.model for c in found}
-        order = sorted(index, key=index.get)
+            models.setdefault(c.model.obj_id, c.model)
+        order = sorted(models)  # every object's grid in one stack, built once per set of models
+        index = {o: i for i, o in enumerate(order)}
         which = torch.cat([torch.full((len(c.R),), index[c.model.obj_id], dtype=torch.int64) for c in found])
         which = which.to(self.device)
         Rs = torch.cat([c.R for c in found])
         ts = torch.cat([c.t for c in found])
-        fine_sets = [self._fine_points(c) for c in found]
+        fine_sets = [self._fine_points(c, str(p["kernels"])) for c in found]
         for stage, n_it in (("coarse", iters), ("fine", max(1, iters // 2))):
             sets = [c.sparse for c in found] if stage == "coarse" else fine_sets
             parts, at = [], 0
@@ -488,8 +488,7 @@ class PPFVoting(PoseEstimator):
                 at += k
             q, qn, use = _pad_cat(parts)
             grids = self._grid_stack(stage, order, models)
-            dist = torch.tensor([m.icp_distances[0 if stage == "coarse" else 1] for m in (models[o] for o in order)],
-                                dtype=torch.float64, device=self.device)[which]
+            dist = grids.icp_distance[which]
             Rs, ts, _ = icp_batch(Rs, ts, q, qn, use, grids, which, dist, n_it, kernels=str(p["kernels"]))
         at = 0
         for c in found:
@@ -504,20 +503,22 @@ class PPFVoting(PoseEstimator):
             stack = self._stacks.get(key)
             if stack is None:
                 stack = GridStack([models[o].coarse_grid if stage == "coarse" else models[o].fine_grid for o in order])
+                stack.icp_distance = torch.tensor([models[o].icp_distances[0 if stage == "coarse" else 1] for o in order],
+                                                  dtype=torch.float64, device=self.device)
                 if len(self._stacks) > 64:
                     self._stacks.clear()
                 self._stacks[key] = stack
         return stack
 
     @staticmethod
-    def _fine_points(c: _Candidates):
+    def _fine_points(c: _Candidates, kernels: str = "torch"):
         """The search's valid points near any of its poses, thinned to half the voting step."""
         model = c.model
         centre = model.dense_points.double().mean(0)
         cen = ((c.R @ centre[:, None])[..., 0] + c.t).to(c.dense[0].dtype)
         near_any = (torch.cdist(c.dense[0], cen) < 0.75 * model.diameter).any(1)
         d_pts, d_nrm = c.dense[0][near_any], c.dense[1][near_any]
-        keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step)
+        keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step, kernels)
         return d_pts[keep], d_nrm[keep]
 
     @staticmethod

@@ -53,16 +53,21 @@ class PairGeometry:
                               for v in (self.dist, self.c1, self.c2, self.c3, self.y, self.z)))
 
     def features(self) -> PairFeatures:
-        return PairFeatures(self.dist, _angle(self.c1), _angle(self.c2), _angle(self.c3), torch.atan2(self.z, self.y))
+        theta = torch.atan2(self.z.double(), self.y.double()).to(self.z.dtype)
+        return PairFeatures(self.dist, _angle(self.c1), _angle(self.c2), _angle(self.c3), theta)
 
 
 def _angle(cos: torch.Tensor) -> torch.Tensor:
+    # The square root and atan2 in float64, rounded once: the same float32 angle as the compiled CPU pass
+    # (``_numba.pair_keys``) wherever two libraries' float64 atan2 agree to float32, i.e. all but never.
     cos = cos.clamp(-1.0, 1.0)
-    return torch.atan2(torch.sqrt((1.0 - cos * cos).clamp_min(0.0)), cos)
+    sin2 = (1.0 - cos * cos).clamp_min(0.0)
+    return torch.atan2(torch.sqrt(sin2.double()), cos.double()).to(cos.dtype)
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.linalg.vecdot(a, b)
+    # Term by term (no fused or reordered sum): the compiled CPU pass (``_numba.scene_pairs``) rounds alike.
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def pair_geometry(ref_p, ref_n, ref_R, P, N) -> PairGeometry:
@@ -74,7 +79,7 @@ def pair_geometry(ref_p, ref_n, ref_R, P, N) -> PairGeometry:
         P, N: (K, 3) partner points and unit normals.
     """
     d = P - ref_p
-    dist = torch.sqrt(_dot(d, d))
+    dist = torch.sqrt(_dot(d, d).double()).to(d.dtype)  # correctly rounded, as the compiled pass
     inv = 1.0 / dist.clamp_min(1e-9)
     return PairGeometry(dist, _dot(ref_n, d) * inv, _dot(N, d) * inv, _dot(ref_n, N),
                         _dot(ref_R[:, 1, :], d), _dot(ref_R[:, 2, :], d))

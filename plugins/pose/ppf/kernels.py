@@ -18,7 +18,8 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-__all__ = ["available", "cluster_assign_cpu", "icp_cpu", "use_kernels", "vote_peaks_cpu", "warm_kernels"]
+__all__ = ["available", "cluster_assign_cpu", "consistency_cpu", "icp_cpu", "use_kernels", "voxel_pick_cpu",
+           "vote_peaks_cpu", "warm_kernels"]
 
 
 @lru_cache(maxsize=1)
@@ -77,6 +78,35 @@ def cluster_assign_cpu(q_var: torch.Tensor, t_var: torch.Tensor, cos_half: float
     return torch.from_numpy(ids), torch.from_numpy(best), torch.from_numpy(sign)
 
 
+def voxel_pick_cpu(points: torch.Tensor, normals: torch.Tensor, step: float) -> torch.Tensor:
+    """:func:`.model.voxel_downsample_index` of CPU float32 points in one compiled pass (``_numba.voxel_pick``)."""
+    from ._numba import voxel_pick
+
+    if len(points) == 0:
+        return torch.zeros(0, dtype=torch.int64)
+    return torch.from_numpy(voxel_pick(points.detach().to(torch.float32).contiguous().numpy(),
+                                       normals.detach().to(torch.float32).contiguous().numpy(),
+                                       np.float32(step)))
+
+
+def consistency_cpu(R: torch.Tensor, t: torch.Tensor, model_points: torch.Tensor, model_normals: torch.Tensor,
+                    depth: torch.Tensor, normals: torch.Tensor, normal_valid: torch.Tensor, camera, tolerance: float,
+                    cos_lim: float, region: torch.Tensor | None, normals_origin: tuple[int, int]) -> torch.Tensor:
+    """:func:`~.refine.consistency_scores` on the CPU in one compiled pass (float32, as the torch code)."""
+    from ._numba import consistency
+
+    f32 = np.float32
+    out = np.zeros(len(R), dtype=np.float32)
+    has_region = region is not None
+    reg = region.contiguous().numpy() if has_region else np.zeros((1, 1), dtype=np.bool_)
+    consistency(R.detach().to(torch.float32).contiguous().numpy(), t.detach().to(torch.float32).contiguous().numpy(),
+                model_points.to(torch.float32).contiguous().numpy(), model_normals.to(torch.float32).contiguous().numpy(),
+                depth.to(torch.float32).contiguous().numpy(), normals.to(torch.float32).contiguous().numpy(),
+                normal_valid.contiguous().numpy(), reg, has_region, f32(camera.fx), f32(camera.fy), f32(camera.cx),
+                f32(camera.cy), f32(tolerance), f32(cos_lim), int(normals_origin[0]), int(normals_origin[1]), out)
+    return torch.from_numpy(out)
+
+
 def warm_kernels() -> None:
     """Compile the kernels (or load them from numba's cache) with a tiny problem, so that no image pays for it."""
     from types import SimpleNamespace
@@ -91,6 +121,20 @@ def warm_kernels() -> None:
     vote_peaks_cpu(one, one, one, one + 1, torch.zeros(8, dtype=torch.int32), 1, 2, 4, 1)
     for dtype in (torch.float32, torch.float64):  # masked searches cluster float32 poses, others float64
         cluster_assign_cpu(torch.ones(1, 1, 4, dtype=dtype), torch.zeros(1, 1, 3, dtype=dtype), 0.9, 1.0, 1)
+    from . import _numba as nb
+
+    f32 = np.float32
+    pts = np.array([[0.0, 0.0, 500.0], [3.0, 0.0, 500.0], [0.0, 3.0, 501.0]], np.float32)
+    nrm = np.array([[0.0, 0.0, -1.0], [0.0, 0.6, -0.8], [0.6, 0.0, -0.8]], np.float32)
+    nb.voxel_pick(pts, nrm, f32(1.0))
+    r, pos, geo, total = nb.scene_pairs(pts, nrm, np.zeros(1, np.int64), np.eye(3, dtype=np.float32)[None], f32(100.0),
+                                        f32(0.2), f32(0.98), True)
+    nb.pair_keys(np.ascontiguousarray(r), np.ascontiguousarray(geo), f32(1.0), f32(0.2), 16, 4, 8 * 16**3, np.zeros(8 * 16**3 + 1, np.int64), 0, True)
+    nb.organised(np.full((8, 8), 500.0, np.float32), 0, 0, f32(500.0), f32(500.0), f32(4.0), f32(4.0), 2, 2, f32(0.03))
+    out = np.zeros(1, np.float32)
+    nb.consistency(np.eye(3, dtype=np.float32)[None], pts[:1], pts, nrm, np.full((8, 8), 500.0, np.float32),
+                   np.zeros((8, 8, 3), np.float32), np.zeros((8, 8), np.bool_), np.zeros((1, 1), np.bool_), False,
+                   f32(500.0), f32(500.0), f32(4.0), f32(4.0), f32(1.0), f32(0.8), 0, 0, out)
 
 
 def icp_cpu(R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, qn: torch.Tensor, use: torch.Tensor | None,

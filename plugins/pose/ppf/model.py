@@ -26,11 +26,12 @@ from posekit.types import Mesh, ObjectModel
 
 from .features import alpha_bin, dense_pair_geometry, feature_key, planar
 from .geometry import align_to_x
+from .kernels import use_kernels, voxel_pick_cpu
 from .neighbours import ClosestPointGrid
 
 __all__ = ["PPFParams", "PPFModel", "sample_surface", "voxel_downsample", "voxel_downsample_index", "cache_dir"]
 
-_VERSION = 9  # bump when the table layout or sampling changes (invalidates caches)
+_VERSION = 10  # bump when the table layout or sampling changes (invalidates caches)
 
 #: ICP correspondence distances of the coarse and the fine pass, times the sampling step.
 ICP_COARSE, ICP_FINE = 1.5, 0.5
@@ -100,12 +101,19 @@ def voxel_downsample(points: torch.Tensor, normals: torch.Tensor, step: float) -
     return points[idx], normals[idx]
 
 
-def voxel_downsample_index(points: torch.Tensor, normals: torch.Tensor, step: float) -> torch.Tensor:
-    """Indices of the points :func:`voxel_downsample` keeps, in cell order."""
+def voxel_downsample_index(points: torch.Tensor, normals: torch.Tensor, step: float, kernels: str = "torch"
+                           ) -> torch.Tensor:
+    """Indices of the points :func:`voxel_downsample` keeps, in cell order.
+
+    ``kernels`` "auto": float32 points on the CPU go through one compiled pass
+    (:func:`.kernels.voxel_pick_cpu`, the same indices), not a dozen small torch operations.
+    """
     dev = points.device
     n = len(points)
     if n == 0:
         return torch.zeros(0, dtype=torch.int64, device=dev)
+    if points.dtype == torch.float32 and use_kernels(kernels, dev):
+        return voxel_pick_cpu(points, normals, step)
     cell = torch.floor(points / step).to(torch.int64)
     cell = cell - cell.min(0).values
     dims = cell.max(0).values + 1
@@ -119,7 +127,10 @@ def voxel_downsample_index(points: torch.Tensor, normals: torch.Tensor, step: fl
     count = torch.zeros(n_group, dtype=points.dtype, device=dev).index_add_(0, group, torch.ones_like(points[:, 0]))
     mean = torch.zeros(n_group, 3, dtype=points.dtype, device=dev).index_add_(0, group, points)
     mean = mean / count.clamp_min(1.0)[:, None]
-    dist = (points - mean[group]).norm(dim=1)
+    d = points - mean[group]
+    # Squared distance, term by term: the same float32 roundings as the compiled pass (a 2-point side's two
+    # points are equally far from its mean, so rounding alone picks one).
+    dist = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
     best = torch.full((n_group,), float("inf"), dtype=points.dtype, device=dev).scatter_reduce_(
         0, group, dist, reduce="amin")
     is_best = torch.nonzero(dist <= best[group]).squeeze(1)

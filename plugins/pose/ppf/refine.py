@@ -9,7 +9,7 @@ import torch
 from posekit._open3d import open3d
 from posekit.types import CameraIntrinsics
 
-from .kernels import icp_cpu, use_kernels
+from .kernels import consistency_cpu, icp_cpu, use_kernels
 from .neighbours import GridStack
 
 __all__ = ["icp_refine", "icp_batch", "consistency_scores", "render_scores"]
@@ -153,10 +153,11 @@ def icp_batch(
         Rf, tf = Ra.to(pt), ta.to(pt)
         x = (qa - tf[:, None, :]) @ Rf  # (Ha, S, 3): R^T (q - t), the model frame
         xn = qna @ Rf  # the scene normals in the model frame
-        mn = surface[grids.lookup(x, xn, wa).clamp_min(0)]  # -1 (none) reads sample 0, rejected below
+        found = grids.lookup(x, xn, wa)  # -1: no sample stored near the point's cell
+        mn = surface[found.clamp_min(0)]
         diff = x - mn[..., :3]
         n = mn[..., 3:]
-        ok = (diff * diff).sum(-1) < ra
+        ok = (found >= 0) & ((diff * diff).sum(-1) < ra)
         ok &= (n * xn).sum(-1) > cos_lim  # same side of the surface
         if ua is not None:
             ok &= ua
@@ -204,6 +205,7 @@ def consistency_scores(
     max_normal_angle_deg: float = 35.0,
     region: torch.Tensor | None = None,
     normals_origin: tuple[int, int] = (0, 0),
+    kernels: str = "torch",
 ) -> torch.Tensor:
     """Scores in [0, 1] of poses (H, 3, 3), (H, 3) against the observed depth.
 
@@ -222,7 +224,13 @@ def consistency_scores(
         normals, normal_valid: (h, w, 3) scene normals and their validity, of the image
             window whose top-left pixel is ``normals_origin`` = (x0, y0) (the whole image by default).
         region: (h, w) bool, same window.
+        kernels: "auto": on the CPU, one compiled pass per pose (:func:`.kernels.consistency_cpu`,
+            the same float32 arithmetic) instead of (H, M) temporaries.
     """
+    cos_lim = math.cos(math.radians(max_normal_angle_deg))
+    if use_kernels(kernels, depth.device) and depth.dtype == torch.float32:
+        return consistency_cpu(R, t, model_points, model_normals, depth, normals, normal_valid, camera, tolerance,
+                               cos_lim, region, normals_origin)
     H, W = depth.shape
     p = model_points[None] @ R.transpose(1, 2) + t[:, None, :]  # (H, M, 3)
     n = model_normals[None] @ R.transpose(1, 2)
@@ -235,7 +243,6 @@ def consistency_scores(
     z_obs = depth[vc, uc]
     has = inside & (z_obs > 0)
     diff = p[..., 2] - z_obs
-    cos_lim = math.cos(math.radians(max_normal_angle_deg))
     x0, y0 = normals_origin
     h, w = normal_valid.shape
     un, vn = uc - x0, vc - y0
@@ -299,10 +306,12 @@ def render_scores(
     out = np.zeros(len(poses))
     mask_box = None
     if mask is not None:
-        ys, xs = np.nonzero(mask)
-        if len(xs) == 0:
+        import cv2
+
+        x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
+        if w == 0:
             return out
-        mask_box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+        mask_box = (x, y, x + w, y + h)
     elif surface is None:
         raise ValueError("render_scores needs the model surface samples when there is no mask")
     todo, windows = [], []

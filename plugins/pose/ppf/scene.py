@@ -3,10 +3,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from posekit.types import CameraIntrinsics
+
+from .kernels import use_kernels
 
 __all__ = ["SceneCloud", "organised_cloud", "dominant_plane"]
 
@@ -32,9 +35,32 @@ class SceneCloud:
 
 
 def _box(x: torch.Tensor, r: int) -> torch.Tensor:
-    """Sum over (2r+1)^2 windows of (C, h, w), zero padded."""
-    k = 2 * r + 1
-    return F.avg_pool2d(x[None], k, stride=1, padding=r, count_include_pad=True)[0] * (k * k)
+    """Sum over (2r+1)^2 windows of (C, h, w), zero padded: along rows, then columns, term by term
+    (the compiled pass, ``_numba.organised``, adds in the same order)."""
+    h, w = x.shape[-2:]
+    pad = F.pad(x, (r, r, r, r))
+    rows = pad[..., :, 0:w].clone()
+    for k in range(1, 2 * r + 1):
+        rows += pad[..., :, k:k + w]
+    out = rows[..., 0:h, :].clone()
+    for k in range(1, 2 * r + 1):
+        out += rows[..., k:k + h, :]
+    return out
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a x b of (..., 3), term by term (as the compiled pass)."""
+    return torch.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                        a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
+
+
+def _sqrt(x: torch.Tensor) -> torch.Tensor:
+    """The correctly rounded float32 square root (torch's own float32 one may be off by an ulp on the CPU)."""
+    return torch.sqrt(x.double()).to(x.dtype)
+
+
+def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def organised_cloud(
@@ -45,6 +71,7 @@ def organised_cloud(
     normal_radius: int = 2,
     max_jump: float = 0.03,
     clock=None,
+    kernels: str = "torch",
 ) -> SceneCloud:
     """Points and normals of ``depth`` (H, W) mm inside ``roi`` = (x0, y0, x1, y1).
 
@@ -53,12 +80,22 @@ def organised_cloud(
     are the cross product of central differences ``normal_radius`` pixels
     apart, invalid where a neighbour is missing or the depth jumps by more than
     ``max_jump`` times the depth. ``clock``, if given, is called with "cloud" after
-    the back-projection and with "normals" at the end (stage timing).
+    the back-projection and with "normals" at the end (stage timing). ``kernels``
+    "auto": on the CPU, one compiled pass does both (the same float32 arithmetic).
     """
     H, W = depth.shape
     x0, y0, x1, y1 = roi if roi is not None else (0, 0, W, H)
     x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
     z = depth[y0:y1, x0:x1].float()
+    if use_kernels(kernels, z.device):
+        from ._numba import organised
+
+        pts, normals, ok = organised(np.ascontiguousarray(z.numpy()), x0, y0, np.float32(camera.fx),
+                                     np.float32(camera.fy), np.float32(camera.cx), np.float32(camera.cy),
+                                     int(smooth_radius), int(normal_radius), np.float32(max_jump))
+        if clock is not None:
+            clock("cloud")
+        return SceneCloud(torch.from_numpy(pts), torch.from_numpy(normals), torch.from_numpy(ok), z, x0, y0)
     valid = z > 0
     if smooth_radius > 0:
         vz = torch.stack([z * valid, valid.float(), z * z * valid])
@@ -67,7 +104,7 @@ def organised_cloud(
         mean = s[0] / n
         var = (s[2] / n - mean * mean).clamp_min(0)
         # Smooth only where the window is one surface (std small relative to depth).
-        flat = var.sqrt() < max_jump * z * 0.5
+        flat = _sqrt(var) < max_jump * z * 0.5
         z = torch.where(valid & flat, mean, z)
     h, w = z.shape
     v, u = torch.meshgrid(torch.arange(y0, y1, device=z.device, dtype=z.dtype),
@@ -82,10 +119,10 @@ def organised_cloud(
         c = pts[r:-r, r:-r]
         du = pts[r:-r, 2 * r:] - pts[r:-r, : -2 * r]
         dv = pts[2 * r:, r:-r] - pts[: -2 * r, r:-r]
-        nrm = torch.linalg.cross(dv, du, dim=-1)
-        length = nrm.norm(dim=-1)
+        nrm = _cross(dv, du)
+        length = _sqrt(_dot3(nrm, nrm))
         nrm = nrm / length.clamp_min(1e-12)[..., None]
-        nrm = torch.where(((nrm * c).sum(-1) > 0)[..., None], -nrm, nrm)  # face the camera
+        nrm = torch.where((_dot3(nrm, c) > 0)[..., None], -nrm, nrm)  # face the camera
         zc = z[r:-r, r:-r]
         neigh = torch.stack([z[r:-r, 2 * r:], z[r:-r, : -2 * r], z[2 * r:, r:-r], z[: -2 * r, r:-r]])
         good = valid[r:-r, r:-r] & (neigh > 0).all(0) & ((neigh - zc).abs() < max_jump * zc).all(0)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import MutableMapping
 
+import numpy as np
 import torch
 
 from .features import alpha_bin, feature_key, pair_geometry, planar
@@ -117,7 +118,8 @@ def vote(
     for start in range(0, len(ref_index), chunk):
         refs = ref_index[start:start + chunk]
         if compiled:
-            pairs = _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen)
+            pairs = _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
+                                 compiled=True)
             clock.lap("vote")
             if pairs is None:
                 continue
@@ -175,15 +177,50 @@ def radius_pairs(points: torch.Tensor, refs: torch.Tensor, radius: float, grid: 
     if grid is not None:
         return grid.pairs(points[refs], radius)
     d = points[None] - points[refs][:, None]
-    return torch.nonzero((d * d).sum(-1) < radius * radius, as_tuple=True)
+    d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]  # as pair_geometry's |d|^2
+    return torch.nonzero(d2 < radius * radius, as_tuple=True)
 
 
-def _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen):
+    """:func:`_chunk_pairs` by two compiled passes: the pairs and their geometry (``_numba.scene_pairs``),
+    then, after the seeded partner sample, their keys, alpha bins and buckets (``_numba.pair_keys``). The
+    same float32 arithmetic, the same sample, the same result."""
+    from ._numba import pair_keys, scene_pairs
+
+    tol = model.params.skip_planar_deg
+    ref_R = align_to_x(normals[refs])
+    r_np, pos_np, geo_np, total = scene_pairs(
+        points.contiguous().numpy(), normals.contiguous().numpy(), refs.contiguous().numpy(),
+        ref_R.contiguous().numpy(), np.float32(radius * radius), np.float32(math.sin(math.radians(tol))),
+        np.float32(math.cos(math.radians(tol))), tol > 0)
+    if len(r_np) == 0:
+        return None
+    r_local, geo = torch.from_numpy(r_np), torch.from_numpy(geo_np)
+    if max_partners > 0:
+        n_ok = torch.bincount(r_local, minlength=len(refs)).clamp_min(1)
+        keep_p = (max_partners / n_ok.float()).clamp(max=1.0)[r_local]
+        sel = torch.rand(int(total), generator=gen)[torch.from_numpy(pos_np)] < keep_p
+        idx = torch.nonzero(sel).squeeze(1)
+        if len(idx) == 0:
+            return None
+        r_local, geo = r_local[idx], geo[idx]
+    got = pair_keys(r_local.numpy(), geo.contiguous().numpy(), np.float32(model.dist_step), np.float32(model.angle_step),
+                    int(model.n_angle), int(model.params.alpha_bins), int(model.n_keys),
+                    model.offsets.to(torch.int64).contiguous().numpy(), int(max_bucket), bool(dedupe))
+    if len(got[0]) == 0:
+        return None
+    return tuple(torch.from_numpy(x) for x in got)
+
+
+def _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
+                 compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
     """The chunk's voting scene pairs: (reference position in ``refs``, scene alpha bin, first entry of
-    the feature's bucket of model pairs, bucket size), every bucket non-empty; None if no pair votes."""
+    the feature's bucket of model pairs, bucket size), every bucket non-empty; None if no pair votes.
+    ``compiled``: on the CPU, a dense search runs as two compiled passes (:func:`_compiled_pairs`, the same result)."""
     dev = points.device
     n_alpha = model.params.alpha_bins
+    if compiled and grid is None and points.dtype == torch.float32:
+        return _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen)
     r_local, j = radius_pairs(points, refs, radius, grid)
     keep = (j != refs[r_local])
     r_local, j = r_local[keep], j[keep]

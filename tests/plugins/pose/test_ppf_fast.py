@@ -250,6 +250,30 @@ def test_icp_uses_only_the_points_each_pose_may_use(kernels):
     assert float(frac[1]) == 0.0
 
 
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_icp_finds_no_match_where_its_own_grid_stores_no_sample(kernels):
+    # Two patches in one stack: A's around the origin (its sample 0 there), B's 100 mm away. Scene points at the
+    # origin, posed as B: every one falls outside B's grid (an empty cell), so B has no correspondence at all.
+    # They are within reach of A's sample 0, the stack's global sample 0: it must not stand in for "none".
+    xy = torch.stack(torch.meshgrid(torch.arange(-20.0, 21.0, 2.0), torch.arange(-20.0, 21.0, 2.0), indexing="ij"), -1)
+    patch = torch.cat([xy.reshape(-1, 2), torch.zeros(len(xy.reshape(-1, 2)), 1)], 1)
+    patch = torch.cat([torch.zeros(1, 3), patch[(patch != 0).any(1)]])  # sample 0 at the origin
+    up = torch.tensor([0.0, 0.0, 1.0]).expand_as(patch).contiguous()
+    a = ClosestPointGrid(patch, up, 1.0, 3.0)
+    b = ClosestPointGrid(patch + torch.tensor([120.0, 0.0, 0.0]), up, 1.0, 3.0)
+    grids = GridStack([a, b])
+    g = torch.Generator().manual_seed(0)
+    q = (torch.rand(1, 50, 3, generator=g) - 0.5) * torch.tensor([2.0, 2.0, 0.5])
+    qn = up[:50][None].clone()
+    R0, t0 = torch.eye(3, dtype=torch.float64)[None], torch.tensor([[0.0, 0.0, 0.3]], dtype=torch.float64)
+    R, t, frac = icp_batch(R0, t0, q, qn, None, grids, torch.tensor([1]), torch.tensor([5.0]), 10, kernels=kernels)
+    assert float(frac[0]) == 0.0
+    assert torch.equal(R, R0) and torch.equal(t, t0)
+    # Posed as A, the same points match A's patch and pull the pose onto it (t_z 0.3 -> 0).
+    R, t, frac = icp_batch(R0, t0, q, qn, None, grids, torch.tensor([0]), torch.tensor([5.0]), 10, kernels=kernels)
+    assert float(frac[0]) > 0.9 and abs(float(t[0, 2])) < 0.05
+
+
 def test_compiled_icp_kernel_matches_the_torch_code():
     # Two objects in one batch (a stacked grid each), each pose with its own points and usable prefix: the
     # compiled kernel and the torch code do the same arithmetic (the kernel sums its 6x6 systems in float64,

@@ -302,3 +302,105 @@ def test_compiled_voting_gives_the_torch_votes(max_partners):
     pairs = _chunk_pairs(ppm, pts, nrm, refs, None, voting_radius(ppm), True, 0, 0, torch.Generator())
     got = vote_peaks_cpu(*pairs, ppm.entry_code, len(refs), len(ppm.points), n_alpha, 3)
     assert list(zip(*(x.tolist() for x in got))) == expected
+
+
+def test_compiled_voxel_sampling_keeps_the_torch_points():
+    # Random clouds, some with duplicated points (a 2-point side's points are equally far from its mean:
+    # only rounding picks one, so both paths must round alike), every cell size: the same indices, in order.
+    _needs_numba()
+    from posekit.plugins.pose.ppf.model import voxel_downsample_index
+
+    g = torch.Generator().manual_seed(0)
+    for trial in range(60):
+        n = int(torch.randint(1, 2000, (1,), generator=g))
+        pts = torch.rand(n, 3, generator=g) * 100 - 30
+        if trial % 3 == 0:
+            pts = torch.round(pts / 2) * 2
+        nrm = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=1)
+        step = float(torch.rand(1, generator=g) * 10 + 0.5)
+        expected = voxel_downsample_index(pts, nrm, step)
+        assert torch.equal(voxel_downsample_index(pts, nrm, step, "auto"), expected)
+    # Worked by hand: one cell (step 10) holding a point, a second on the same side and a third on the
+    # other (normal flipped). The first side's mean is (1.5, 0, 0): its points tie, the lower index stays.
+    pts = torch.tensor([[1.0, 0, 0], [2.0, 0, 0], [5.0, 5, 5], [15.0, 0, 0]])
+    nrm = torch.tensor([[0.0, 0, 1], [0.0, 0, 1], [0.0, 0, -1], [0.0, 0, 1]])
+    for kernels in ("auto", "torch"):
+        assert voxel_downsample_index(pts, nrm, 10.0, kernels).tolist() == [0, 2, 3]
+
+
+def test_compiled_consistency_scores_equal_the_torch_scores():
+    # A sphere's visible points are the observed depth (with noise) and normals; poses near and far from
+    # it, with and without a region: the compiled pass does the torch code's float32 arithmetic exactly.
+    _needs_numba()
+    from posekit.plugins.pose.ppf.refine import consistency_scores
+
+    g = torch.Generator().manual_seed(1)
+    mp = torch.nn.functional.normalize(torch.randn(800, 3, generator=g), dim=1) * 40
+    mn = torch.nn.functional.normalize(mp, dim=1)
+    t0 = torch.tensor([10.0, -5.0, 700.0])
+    p, vis = mp + t0, ((mn * (mp + t0)).sum(1) < 0)
+    u = torch.round(p[:, 0] / p[:, 2] * CAM.fx + CAM.cx).long()
+    v = torch.round(p[:, 1] / p[:, 2] * CAM.fy + CAM.cy).long()
+    depth = torch.zeros(CAM.height, CAM.width)
+    depth[v[vis], u[vis]] = p[vis, 2] + torch.randn(int(vis.sum()), generator=g)
+    x0, y0 = int(u.min()) - 5, int(v.min()) - 5
+    h, w = int(v.max()) - y0 + 6, int(u.max()) - x0 + 6
+    normals, valid = torch.zeros(h, w, 3), torch.zeros(h, w, dtype=torch.bool)
+    normals[v[vis] - y0, u[vis] - x0], valid[v[vis] - y0, u[vis] - x0] = mn[vis], True
+    seen = set()
+    for trial in range(24):
+        region = (torch.rand(h, w, generator=g) < 0.8) if trial % 2 else None
+        q = torch.nn.functional.normalize(
+            torch.cat([torch.ones(16, 1), torch.randn(16, 3, generator=g) * 0.1 * (trial % 4)], 1), dim=1)
+        R = quaternion_to_matrix(q).float()
+        t = (t0 + torch.randn(16, 3, generator=g) * (trial % 5)).float()
+        args = (R, t, mp, mn, depth, normals, valid, CAM, 3.0)
+        expected = consistency_scores(*args, region=region, normals_origin=(x0, y0))
+        got = consistency_scores(*args, region=region, normals_origin=(x0, y0), kernels="auto")
+        assert torch.equal(got, expected)
+        seen.update(round(float(s), 1) for s in expected)
+    assert min(seen) <= 0.1 and max(seen) >= 0.8  # the poses cover bad to good scores
+
+
+@pytest.mark.parametrize("noise", [0.0, 1.5])
+def test_compiled_organised_cloud_equals_the_torch_cloud(noise):
+    # A drill on a plate (depth jumps, missing depth at the edges, noise): the compiled pass gives the
+    # torch code's points, normals and validity bit for bit, for the whole image and for windows,
+    # including windows cut at the image border and windows too thin for normals.
+    _needs_numba()
+    from tests.plugins.pose.conftest import DRILL_POSES, table_scene
+
+    frame, _ = table_scene(ycb_mesh(), DRILL_POSES[0], 200.0, noise=noise)
+    depth = torch.from_numpy(np.array(frame.depth)).float()
+    depth[100:110, 150:160] = 0.0  # a hole
+    for roi in (None, (100, 60, 260, 200), (-5, -5, 40, 30), (CAM.width - 30, CAM.height - 20, CAM.width + 9, CAM.height),
+                (50, 50, 53, 90)):
+        expected = organised_cloud(depth, CAM, roi)
+        got = organised_cloud(depth, CAM, roi, kernels="auto")
+        assert torch.equal(got.points, expected.points)
+        assert torch.equal(got.normals, expected.normals)
+        assert torch.equal(got.valid, expected.valid)
+        assert (got.x0, got.y0) == (expected.x0, expected.y0) and torch.equal(got.depth, expected.depth)
+        if roi is None:
+            assert float(expected.valid.float().mean()) > 0.3  # a real cloud, not an empty one
+
+
+@pytest.mark.parametrize("max_partners", [0, 25])
+def test_compiled_scene_pairs_give_the_torch_pairs(max_partners):
+    # The compiled pair search returns the torch code's voting pairs: the same references, alpha bins,
+    # buckets (the same float32 features) and, with a partner cap, the same seeded sample.
+    _needs_numba()
+    from posekit.plugins.pose.ppf.voting import _chunk_pairs, voting_radius
+
+    ppm = PPFModel.build(object_model(1, ycb_mesh()), PPFParams(), use_cache=False)
+    g = torch.Generator().manual_seed(0)
+    for trial in range(6):
+        truth = torch.from_numpy(rot([0.3, 1, 0.1], 25 * trial))
+        pts = (ppm.points.double() @ truth.T + torch.tensor([15.0, -10.0, 650.0], dtype=torch.float64)).float()
+        pts = pts + torch.randn(pts.shape, generator=g) * 0.5
+        nrm = (ppm.normals.double() @ truth.T).float()
+        refs = torch.randperm(len(pts), generator=g)[:20]
+        got = [_chunk_pairs(ppm, pts, nrm, refs, None, voting_radius(ppm), True, 0, max_partners,
+                            torch.Generator().manual_seed(5), compiled=compiled) for compiled in (False, True)]
+        assert len(got[0][0]) > 100
+        assert all(torch.equal(a, b) for a, b in zip(*got))
