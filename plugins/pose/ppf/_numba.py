@@ -187,6 +187,7 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
     K = min(n_model * n_alpha, 4 * peaks_per_ref)
     acc = np.zeros(n_model * n2, dtype=np.int32)
     fold = np.empty(n_alpha + 2, dtype=np.int32)  # one row folded, padded circularly by one bin each side
+    sums = np.empty(n_alpha, dtype=np.int32)
     top_v = np.empty(K, dtype=np.int32)
     top_i = np.empty(K, dtype=np.int64)
     out_r = np.empty(n_refs * peaks_per_ref, dtype=np.int64)
@@ -212,8 +213,15 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
                 fold[b + 1] = acc[row + b] + acc[row + b + n_alpha]
             fold[0] = fold[n_alpha]
             fold[n_alpha + 1] = fold[1]
-            for b in range(n_alpha):
+            row_max = 0
+            for b in range(n_alpha):  # the row's sums first (vectorised); most rows cannot enter the best K
                 v = fold[b] + fold[b + 1] + fold[b + 2]
+                sums[b] = v
+                row_max = max(row_max, v)
+            if row_max <= 0 or (n_top == K and row_max <= top_v[K - 1]):
+                continue
+            for b in range(n_alpha):
+                v = sums[b]
                 if v <= 0 or (n_top == K and v <= top_v[K - 1]):
                     continue
                 c = m * n_alpha + b
@@ -653,3 +661,155 @@ def pair_keys(r_local, geo, dist_step, angle_step, n_angle, n_alpha, n_keys, off
         out_c[o] = c
         o += 1
     return out_r[:o], out_a[:o], out_lo[:o], out_c[:o]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mat_quat(m, q):
+    """``geometry.matrix_to_quaternion`` of one 3x3 rotation (float64) into q (w, x, y, z), w >= 0."""
+    t = m[0, 0] + m[1, 1] + m[2, 2]
+    best = 0
+    top = t
+    for k in range(3):
+        if m[k, k] > top:
+            top = m[k, k]
+            best = k + 1
+    if best == 0:
+        q[0], q[1], q[2], q[3] = 1 + t, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
+    elif best == 1:
+        q[0], q[1], q[2], q[3] = m[2, 1] - m[1, 2], 1 + 2 * m[0, 0] - t, m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]
+    elif best == 2:
+        q[0], q[1], q[2], q[3] = m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 + 2 * m[1, 1] - t, m[1, 2] + m[2, 1]
+    else:
+        q[0], q[1], q[2], q[3] = m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 + 2 * m[2, 2] - t
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    s = 1.0 / n if q[0] >= 0 else -1.0 / n
+    for k in range(4):
+        q[k] *= s
+
+
+@numba.njit(cache=True, nogil=True)
+def cluster_full(R, t, votes, syms, cos_half, dist_thresh, max_clusters):
+    """:func:`.clustering.cluster_poses` of poses already in seeding order (most votes first), in float64.
+
+    Each pose's symmetric variants (quaternion ``q(R) q(S_k)``, translation ``t + R s_k``), the greedy
+    assignment of :func:`cluster_assign`, then each cluster's vote-weighted mean of its members'
+    sign-aligned best variants, as a rotation. Returns (C, 3, 3) R, (C, 3) t, (C,) votes, (C,) sizes.
+    """
+    P = R.shape[0]
+    K = syms.shape[0]
+    q_var = np.empty((P, K, 4))
+    t_var = np.empty((P, K, 3))
+    qs = np.empty((K, 4))
+    m = np.empty((3, 3))
+    q = np.empty(4)
+    for k in range(K):
+        for i in range(3):
+            for j in range(3):
+                m[i, j] = syms[k, i, j]
+        _mat_quat(m, q)
+        qs[k] = q
+    for p in range(P):
+        for i in range(3):
+            for j in range(3):
+                m[i, j] = R[p, i, j]
+        _mat_quat(m, q)
+        aw, ax, ay, az = q[0], q[1], q[2], q[3]
+        for k in range(K):
+            bw, bx, by, bz = qs[k, 0], qs[k, 1], qs[k, 2], qs[k, 3]
+            q_var[p, k, 0] = aw * bw - ax * bx - ay * by - az * bz
+            q_var[p, k, 1] = aw * bx + ax * bw + ay * bz - az * by
+            q_var[p, k, 2] = aw * by - ax * bz + ay * bw + az * bx
+            q_var[p, k, 3] = aw * bz + ax * by - ay * bx + az * bw
+            for i in range(3):
+                t_var[p, k, i] = (t[p, i] + m[i, 0] * syms[k, 0, 3] + m[i, 1] * syms[k, 1, 3]
+                                  + m[i, 2] * syms[k, 2, 3])
+    ids, best, sign = cluster_assign(q_var, t_var, cos_half, dist_thresh, max_clusters)
+    C = 0
+    for p in range(P):
+        C = max(C, ids[p] + 1)
+    q_sum = np.zeros((C, 4))
+    t_sum = np.zeros((C, 3))
+    w_sum = np.zeros(C)
+    sizes = np.zeros(C, dtype=np.int64)
+    for p in range(P):
+        c = ids[p]
+        if c < 0:
+            continue
+        w = np.float64(votes[p])
+        b = best[p]
+        for i in range(4):
+            q_sum[c, i] += q_var[p, b, i] * sign[p] * w
+        for i in range(3):
+            t_sum[c, i] += t_var[p, b, i] * w
+        w_sum[c] += w
+        sizes[c] += 1
+    R_out = np.empty((C, 3, 3))
+    t_out = np.empty((C, 3))
+    for c in range(C):
+        n = math.sqrt(q_sum[c, 0] ** 2 + q_sum[c, 1] ** 2 + q_sum[c, 2] ** 2 + q_sum[c, 3] ** 2)
+        w, x, y, z = q_sum[c, 0] / n, q_sum[c, 1] / n, q_sum[c, 2] / n, q_sum[c, 3] / n
+        R_out[c, 0, 0], R_out[c, 0, 1], R_out[c, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        R_out[c, 1, 0], R_out[c, 1, 1], R_out[c, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        R_out[c, 2, 0], R_out[c, 2, 1], R_out[c, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        for i in range(3):
+            t_out[c, i] = t_sum[c, i] / w_sum[c]
+    return R_out, t_out, w_sum, sizes
+
+
+@numba.njit(cache=True, nogil=True)
+def near_any(points, centres, reach2):
+    """(N,) bool: which float32 points lie closer than sqrt(reach2) to any of the centres (term-by-term squares)."""
+    n = points.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for c in range(centres.shape[0]):
+            d0 = points[i, 0] - centres[c, 0]
+            d1 = points[i, 1] - centres[c, 1]
+            d2 = points[i, 2] - centres[c, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 < reach2:
+                out[i] = True
+                break
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def near_sample(points, normals, centres, reach2, prio, max_points):
+    """Each pose's scene points near its model centre, a seeded sample of at most ``max_points``.
+
+    Pose h takes the points closer than sqrt(reach2) to ``centres[h]``, ordered by ``prio[h]`` (uniform
+    draws; a stable sort), the first ``max_points`` of them. Returns (H, S, 3) points, normals and (H, S)
+    use, S the most any pose takes; a pose's unused columns are zero.
+    """
+    H = centres.shape[0]
+    n = points.shape[0]
+    near = np.zeros((H, n), dtype=np.bool_)
+    counts = np.zeros(H, dtype=np.int64)
+    for h in range(H):
+        for i in range(n):
+            d0 = points[i, 0] - centres[h, 0]
+            d1 = points[i, 1] - centres[h, 1]
+            d2 = points[i, 2] - centres[h, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 < reach2:
+                near[h, i] = True
+                counts[h] += 1
+    S = 0
+    for h in range(H):
+        S = max(S, min(counts[h], max_points))
+    q = np.zeros((H, S, 3), dtype=np.float32)
+    qn = np.zeros((H, S, 3), dtype=np.float32)
+    use = np.zeros((H, S), dtype=np.bool_)
+    for h in range(H):
+        idx = np.empty(counts[h], dtype=np.int64)
+        k = 0
+        for i in range(n):
+            if near[h, i]:
+                idx[k] = i
+                k += 1
+        order = np.argsort(prio[h, idx], kind="mergesort")
+        for s in range(min(counts[h], S)):
+            i = idx[order[s]]
+            for c in range(3):
+                q[h, s, c] = points[i, c]
+                qn[h, s, c] = normals[i, c]
+            use[h, s] = True
+    return q, qn, use

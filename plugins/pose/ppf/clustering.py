@@ -115,6 +115,22 @@ def _cluster_compiled(q_var, t_var, votes, cos_half, dist_thresh, max_clusters) 
     return _weighted_means(q_var, t_var, votes, m, ids[m], best[m], sign[m], n_clusters)
 
 
+def _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters) -> list[Cluster]:
+    """Variants, greedy assignment and means in one compiled float64 pass (``_numba.cluster_full``)."""
+    from ._numba import cluster_full
+
+    dt = R.dtype
+    Rm, tm, w, sizes = cluster_full(R.detach().to(torch.float64).contiguous().numpy(),
+                                    t.detach().to(torch.float64).contiguous().numpy(),
+                                    votes.detach().to(torch.float64).contiguous().numpy(),
+                                    syms.detach().to(torch.float64).contiguous().numpy(),
+                                    math.cos(math.radians(angle_thresh_deg) / 2.0), float(dist_thresh), int(max_clusters))
+    Rt, tt = torch.from_numpy(Rm).to(dt), torch.from_numpy(tm).to(dt)
+    clusters = [Cluster(Rt[c], tt[c], float(w[c]), int(sizes[c])) for c in range(len(w))]
+    clusters.sort(key=lambda c: -c.votes)
+    return clusters
+
+
 def _weighted_means(q_var, t_var, votes, m, ids, best, sign, n_clusters: int) -> list[Cluster]:
     """Clusters from an assignment: pose ``m[i]`` joins cluster ``ids[i]`` through its variant ``best[i]``
     (quaternion sign ``sign[i]``); vote-weighted mean rotation and translation of each."""
@@ -159,6 +175,8 @@ def cluster_poses(
     order = torch.argsort(votes, descending=True)[:max_poses]
     R, t, votes = R[order], t[order], votes[order]
     dt = R.dtype
+    if kernel and R.device.type == "cpu":
+        return _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters)
     syms = syms.to(dt)
     q_var = _quat_mul(matrix_to_quaternion(R)[:, None], matrix_to_quaternion(syms[:, :3, :3])[None])  # (P, K, 4)
     t_var = t[:, None] + (R[:, None] @ syms[None, :, :3, 3, None])[..., 0]  # (P, K, 3)

@@ -484,7 +484,8 @@ class PPFVoting(PoseEstimator):
             parts, at = [], 0
             for c, (sp, sn), gen in zip(found, sets, gens):
                 k = len(c.R)
-                parts.append(self._near_points(sp, sn, Rs[at:at + k], ts[at:at + k], c.model, gen, max_points))
+                parts.append(self._near_points(sp, sn, Rs[at:at + k], ts[at:at + k], c.model, gen, max_points,
+                                               str(p["kernels"])))
                 at += k
             q, qn, use = _pad_cat(parts)
             grids = self._grid_stack(stage, order, models)
@@ -514,29 +515,52 @@ class PPFVoting(PoseEstimator):
     def _fine_points(c: _Candidates, kernels: str = "torch"):
         """The search's valid points near any of its poses, thinned to half the voting step."""
         model = c.model
-        centre = model.dense_points.double().mean(0)
-        cen = ((c.R @ centre[:, None])[..., 0] + c.t).to(c.dense[0].dtype)
-        near_any = (torch.cdist(c.dense[0], cen) < 0.75 * model.diameter).any(1)
-        d_pts, d_nrm = c.dense[0][near_any], c.dense[1][near_any]
+        cen = ((c.R @ model.centre.to(c.R.dtype)[:, None])[..., 0] + c.t).to(c.dense[0].dtype)
+        reach2 = (0.75 * model.diameter) ** 2
+        pts = c.dense[0]
+        if use_kernels(kernels, pts.device) and pts.dtype == torch.float32:
+            from ._numba import near_any
+
+            near = torch.from_numpy(near_any(pts.contiguous().numpy(), cen.contiguous().numpy(), np.float32(reach2)))
+        else:
+            near = (_sq_dist(pts[:, None], cen[None]) < reach2).any(1)
+        d_pts, d_nrm = pts[near], c.dense[1][near]
         keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step, kernels)
         return d_pts[keep], d_nrm[keep]
 
     @staticmethod
-    def _near_points(sp, sn, Rs, ts, model: PPFModel, gen, max_points: int):
-        """Each pose's scene points within 0.75 diameters of its model centre: (H, S, 3) points, normals, (H, S) use."""
-        centre = model.dense_points.double().mean(0)
-        c = (Rs @ centre.to(Rs.dtype)[:, None])[..., 0] + ts  # (H, 3)
-        near = torch.cdist(c.to(sp.dtype), sp) < 0.75 * model.diameter  # (H, S)
+    def _near_points(sp, sn, Rs, ts, model: PPFModel, gen, max_points: int, kernels: str = "torch"):
+        """Each pose's scene points within 0.75 diameters of its model centre: (H, S, 3) points, normals, (H, S) use.
+
+        A pose with more takes a seeded random sample of ``max_points`` (uniform priorities, a stable
+        sort); ``kernels`` "auto" does it in one compiled CPU pass (the same points, the same order).
+        """
+        c = ((Rs @ model.centre.to(Rs.dtype)[:, None])[..., 0] + ts).to(sp.dtype)  # (H, 3)
+        reach2 = (0.75 * model.diameter) ** 2
+        prio = torch.rand((len(Rs), len(sp)), generator=gen).to(sp.device)
+        if use_kernels(kernels, sp.device) and sp.dtype == torch.float32:
+            from ._numba import near_sample
+
+            q, qn, use = near_sample(sp.contiguous().numpy(), sn.contiguous().numpy(), c.contiguous().numpy(),
+                                     np.float32(reach2), prio.contiguous().numpy(), int(max_points))
+            return torch.from_numpy(q), torch.from_numpy(qn), torch.from_numpy(use)
+        near = _sq_dist(c[:, None], sp[None]) < reach2  # (H, S)
         counts = near.sum(1)
         S = min(int(counts.max()) if len(counts) else 0, max_points)
         H = len(Rs)
         if S == 0:
             return sp[:0][None].expand(H, 0, 3), sn[:0][None].expand(H, 0, 3), near[:, :0]
-        # Random priorities, near points first: each pose's first S columns are a sample of its near points.
-        prio = torch.rand(near.shape, generator=gen).to(sp.device) + (~near).to(sp.dtype) * 2.0
-        idx = torch.argsort(prio, dim=1)[:, :S]
+        # Near points first, each pose's in the order of its priorities: its first S columns are a sample of them.
+        idx = torch.argsort(prio + (~near).to(sp.dtype) * 2.0, dim=1, stable=True)[:, :S]
         use = torch.gather(near, 1, idx)
-        return sp[idx], sn[idx], use
+        q, qn = sp[idx], sn[idx]
+        return torch.where(use[..., None], q, 0.0), torch.where(use[..., None], qn, 0.0), use
+
+
+def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared distances of broadcast (..., 3) points, term by term (as the compiled passes)."""
+    d = a - b
+    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
 
 def _pad_cat(parts):

@@ -131,6 +131,9 @@ def warm_kernels() -> None:
                                         f32(0.2), f32(0.98), True)
     nb.pair_keys(np.ascontiguousarray(r), np.ascontiguousarray(geo), f32(1.0), f32(0.2), 16, 4, 8 * 16**3, np.zeros(8 * 16**3 + 1, np.int64), 0, True)
     nb.organised(np.full((8, 8), 500.0, np.float32), 0, 0, f32(500.0), f32(500.0), f32(4.0), f32(4.0), 2, 2, f32(0.03))
+    nb.cluster_full(np.eye(3)[None], np.zeros((1, 3)), np.ones(1), np.eye(4)[None], 0.9, 1.0, 1)
+    nb.near_any(pts, pts[:1], f32(10.0))
+    nb.near_sample(pts, nrm, pts[:2], f32(10.0), np.zeros((2, 3), np.float32), 2)
     out = np.zeros(1, np.float32)
     nb.consistency(np.eye(3, dtype=np.float32)[None], pts[:1], pts, nrm, np.full((8, 8), 500.0, np.float32),
                    np.zeros((8, 8, 3), np.float32), np.zeros((8, 8), np.bool_), np.zeros((1, 1), np.bool_), False,

@@ -178,13 +178,21 @@ class PPFModel:
         return self.points.device
 
     @property
+    def centre(self) -> torch.Tensor:
+        """(3,) float64 mean of the dense samples (mm): where a pose puts the object, computed once."""
+        got = self.__dict__.get("_centre")
+        if got is None or got.device != self.dense_points.device:
+            got = self.__dict__["_centre"] = self.dense_points.double().mean(0)
+        return got
+
+    @property
     def icp_distances(self) -> tuple[float, float]:
         """Correspondence distances (mm) of the coarse and the fine ICP pass."""
         return ICP_COARSE * self.step, ICP_FINE * self.step
 
     def to(self, device: str | torch.device) -> PPFModel:
         fields = {k: (v.to(device) if isinstance(v, (torch.Tensor, ClosestPointGrid)) else v)
-                  for k, v in self.__dict__.items()}
+                  for k, v in self.__dict__.items() if not k.startswith("_")}  # not the cached centre
         return PPFModel(**fields)
 
     # -- building ---------------------------------------------------------------

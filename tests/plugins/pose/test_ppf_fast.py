@@ -516,3 +516,29 @@ def test_threads_give_the_same_hypotheses(cls):
     for a, b in zip(one, two):
         assert a.obj_id == b.obj_id and a.score == pytest.approx(b.score, abs=1e-6)
         np.testing.assert_allclose(a.pose.matrix, b.pose.matrix, atol=1e-4)
+
+
+def test_icp_samples_the_same_points_compiled_and_in_torch():
+    # Each pose's near scene points and its seeded sample of at most max_points (a stable order of uniform
+    # priorities), and the fine pass's points near any pose: the compiled passes pick what the torch code does.
+    from posekit.plugins.pose.ppf.estimator import PPFVoting, _Candidates
+    from posekit.plugins.pose.ppf.kernels import available
+
+    if not available():
+        pytest.skip("numba does not import here")
+    _, ppm = _drill_surface()
+    truth = Pose(rot([0, 1, 0], 30), np.array([0.0, 0.0, 600.0]))
+    q, qn = _scene_of(ppm, truth)
+    q, qn = q.float(), qn.float()
+    Rs = torch.from_numpy(np.stack([truth.R, rot([1, 0, 0], 20) @ truth.R, truth.R])).double()
+    ts = torch.tensor([[0.0, 0.0, 600.0], [30.0, 0.0, 610.0], [900.0, 0.0, 600.0]], dtype=torch.float64)  # 3rd: none
+    for max_points in (50, 100000):
+        got = [PPFVoting._near_points(q, qn, Rs, ts, ppm, torch.Generator().manual_seed(4), max_points, k)
+               for k in ("auto", "torch")]
+        (qa, na, ua), (qt, nt, ut) = got
+        assert torch.equal(ua, ut) and torch.equal(qa, qt) and torch.equal(na, nt)
+        counts = ua.sum(1).tolist()
+        assert counts[2] == 0 and min(counts[:2]) == min(max_points, min(counts[:2])) and max(counts) > 40
+    cand = _Candidates(None, ppm, None, Rs, ts, torch.ones(3), (q, qn), (q, qn))
+    fa, ft = PPFVoting._fine_points(cand, "auto"), PPFVoting._fine_points(cand, "torch")
+    assert torch.equal(fa[0], ft[0]) and torch.equal(fa[1], ft[1]) and 0 < len(fa[0]) < len(q)
