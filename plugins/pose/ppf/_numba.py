@@ -813,3 +813,67 @@ def near_sample(points, normals, centres, reach2, prio, max_points):
                 qn[h, s, c] = normals[i, c]
             use[h, s] = True
     return q, qn, use
+
+
+@numba.njit(cache=True, nogil=True)
+def window_rays(windows, steps, R, origins, fx, fy, cx, cy):
+    """Rays of every pose's window (``render.pixel_rays`` at its step), moved into the object's frame.
+
+    windows: (P, 4) x0, y0, x1, y1; steps: (P,); R: (P, 3, 3) float32 object-to-camera rotations; origins:
+    (P, 3) float32 ray origins ``-R^T t``. Returns (N, 6) float32 rays, pose after pose, row-major in each.
+    """
+    P = windows.shape[0]
+    n = 0
+    for p in range(P):
+        s = steps[p]
+        n += ((windows[p, 2] - windows[p, 0] + s - 1) // s) * ((windows[p, 3] - windows[p, 1] + s - 1) // s)
+    rays = np.empty((n, 6), dtype=np.float32)
+    k = 0
+    for p in range(P):
+        s = steps[p]
+        for y in range(windows[p, 1], windows[p, 3], s):
+            dy = (np.float32(y) - cy) / fy
+            for x in range(windows[p, 0], windows[p, 2], s):
+                dx = (np.float32(x) - cx) / fx
+                rays[k, 0] = origins[p, 0]
+                rays[k, 1] = origins[p, 1]
+                rays[k, 2] = origins[p, 2]
+                for j in range(3):  # R^T d
+                    rays[k, 3 + j] = dx * R[p, 0, j] + dy * R[p, 1, j] + R[p, 2, j]
+                k += 1
+    return rays
+
+
+@numba.njit(cache=True, nogil=True)
+def mask_scores(t_hit, windows, steps, depth, mask, tol):
+    """:func:`.refine._mask_score` of every pose from its rendered window (``t_hit`` as :func:`window_rays` lays it)."""
+    P = windows.shape[0]
+    out = np.zeros(P)
+    k = 0
+    for p in range(P):
+        s = steps[p]
+        n_r = 0
+        with_depth = 0
+        agree = 0
+        violate = 0
+        for y in range(windows[p, 1], windows[p, 3], s):
+            for x in range(windows[p, 0], windows[p, 2], s):
+                r = t_hit[k]
+                k += 1
+                if not np.isfinite(r):
+                    r = np.float32(0.0)
+                o = depth[y, x]
+                m = mask[y, x]
+                if m and o > 0:
+                    with_depth += 1
+                if r > 0:
+                    n_r += 1
+                    if o > 0:
+                        diff = r - o
+                        if m and abs(diff) < tol:
+                            agree += 1
+                        if diff < -tol:
+                            violate += 1
+        if n_r > 0 and with_depth > 0:
+            out[p] = min(max(agree / with_depth * (1.0 - violate / n_r), 0.0), 1.0)
+    return out

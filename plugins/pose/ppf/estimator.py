@@ -437,6 +437,7 @@ class PPFVoting(PoseEstimator):
         scores = torch.from_numpy(render_scores(
             self._raycaster, model.obj_id, poses, np.asarray(c.frame.depth), c.frame.camera,
             p["render_tol"] * model.diameter, mask, surface, int(p["render_step"]), int(p["render_rays"]),
+            "auto" if use_kernels(str(p["kernels"]), self.device) else "torch",
         ))
         clock("render")
         if det is None:

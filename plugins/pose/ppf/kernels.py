@@ -134,6 +134,9 @@ def warm_kernels() -> None:
     nb.cluster_full(np.eye(3)[None], np.zeros((1, 3)), np.ones(1), np.eye(4)[None], 0.9, 1.0, 1)
     nb.near_any(pts, pts[:1], f32(10.0))
     nb.near_sample(pts, nrm, pts[:2], f32(10.0), np.zeros((2, 3), np.float32), 2)
+    win, st = np.array([[0, 0, 2, 2]], np.int64), np.ones(1, np.int64)
+    rays = nb.window_rays(win, st, np.eye(3, dtype=np.float32)[None], pts[:1], f32(500.0), f32(500.0), f32(1.0), f32(1.0))
+    nb.mask_scores(rays[:, 2].copy(), win, st, np.ones((2, 2), np.float32), np.ones((2, 2), np.bool_), f32(1.0))
     out = np.zeros(1, np.float32)
     nb.consistency(np.eye(3, dtype=np.float32)[None], pts[:1], pts, nrm, np.full((8, 8), 500.0, np.float32),
                    np.zeros((8, 8, 3), np.float32), np.zeros((8, 8), np.bool_), np.zeros((1, 1), np.bool_), False,

@@ -7,9 +7,10 @@ import numpy as np
 import torch
 
 from posekit._open3d import open3d
+from posekit.threads import budget
 from posekit.types import CameraIntrinsics
 
-from .kernels import consistency_cpu, icp_cpu, use_kernels
+from .kernels import available, consistency_cpu, icp_cpu, use_kernels
 from .neighbours import GridStack
 
 __all__ = ["icp_refine", "icp_batch", "consistency_scores", "render_scores"]
@@ -270,6 +271,7 @@ def render_scores(
     surface: tuple[np.ndarray, np.ndarray] | None = None,
     step: int = 1,
     max_rays: int = 0,
+    kernels: str = "torch",
 ) -> np.ndarray:
     """Scores in [0, 1] of poses from their rendered depth against the observed depth.
 
@@ -302,6 +304,8 @@ def render_scores(
             estimates them with 1/step^2 of the rays.
         max_rays: > 0: a window with more pixels than this is rendered with the smallest
             larger step that fits (big objects near the camera), small ones at ``step``.
+        kernels: "auto": with a mask, the rays are made and the renders scored by compiled passes
+            (``_numba.window_rays``, ``_numba.mask_scores``: the same windows and counts), in one cast.
     """
     out = np.zeros(len(poses))
     mask_box = None
@@ -324,6 +328,10 @@ def render_scores(
         todo.append(i)
         windows.append(win)
     steps = [_window_step(win, step, max_rays) for win in windows]
+    if mask is not None and todo and kernels == "auto" and available():
+        out[todo] = _mask_scores_compiled(raycaster, key, [poses[i] for i in todo], windows, steps, depth, mask,
+                                          camera, tolerance)
+        return np.clip(out, 0.0, 1.0)
     renders = raycaster.depth_many(key, [poses[i] for i in todo], camera, windows, steps)
     for i, win, st, rendered in zip(todo, windows, steps, renders):
         x0, y0, x1, y1 = win
@@ -333,6 +341,24 @@ def render_scores(
         else:
             out[i] = _surface_score(rendered, observed, win, poses[i], camera, surface, tolerance, st)
     return np.clip(out, 0.0, 1.0)
+
+
+def _mask_scores_compiled(raycaster, key, poses, windows, steps, depth, mask, camera, tolerance) -> np.ndarray:
+    from ._numba import mask_scores, window_rays
+
+    o3d = open3d()
+    R = np.stack([np.asarray(p.R, np.float64) for p in poses])
+    t = np.stack([np.asarray(p.t, np.float64) for p in poses])
+    origins = -np.einsum("pji,pj->pi", R, t)  # R^T (0 - t)
+    f32 = np.float32
+    win = np.asarray(windows, np.int64)
+    st = np.asarray(steps, np.int64)
+    rays = window_rays(win, st, R.astype(np.float32), origins.astype(np.float32), f32(camera.fx), f32(camera.fy),
+                       f32(camera.cx), f32(camera.cy))
+    t_hit = raycaster.scene(key).cast_rays(o3d.core.Tensor(rays), nthreads=budget())["t_hit"].numpy()
+    raycaster.renders += len(poses)
+    return mask_scores(t_hit, win, st, np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(mask, np.bool_),
+                       f32(tolerance))
 
 
 def _window_step(win, step: int, max_rays: int) -> int:

@@ -490,6 +490,31 @@ def test_render_scores_with_a_ray_cap_estimate_the_full_scores():
     assert np.array_equal(render_scores(rc, 1, [truth, off], depth, CAM, tol, mask, max_rays=10 * area), full[:2])
 
 
+def test_compiled_mask_scores_equal_the_numpy_scores():
+    # The compiled rays and counts (one cast for every pose, windows at their own steps) score as the numpy
+    # path: the truth near 1, a shifted pose lower, a far one lower still, a pose outside the image 0.
+    from posekit.plugins.pose.ppf.kernels import available
+
+    if not available():
+        pytest.skip("numba does not import here")
+    mesh = ycb_mesh()
+    model = object_model(1, mesh)
+    truth = DRILL_POSES[0]
+    frame, inst = table_scene(mesh, truth, model.diameter, noise=1.0)
+    rc = ModelRaycaster({1: mesh})
+    mask = inst == 0
+    shifts = [0.0, 0.03, 0.1, 0.3, 40.0]
+    poses = [Pose(rot([0, 0, 1], 8 * i) @ truth.R, truth.t + np.array([d, 0.0, 0.0]) * model.diameter)
+             for i, d in enumerate(shifts)]
+    depth = np.asarray(frame.depth)
+    tol = 0.02 * model.diameter
+    for step, max_rays in ((1, 0), (2, 0), (1, 3000)):
+        expected = render_scores(rc, 1, poses, depth, CAM, tol, mask, step=step, max_rays=max_rays)
+        got = render_scores(rc, 1, poses, depth, CAM, tol, mask, step=step, max_rays=max_rays, kernels="auto")
+        np.testing.assert_allclose(got, expected, atol=1e-3)
+        assert expected[0] > 0.85 and expected[0] > expected[1] > expected[2] and expected[4] == 0.0
+
+
 def test_voxel_downsample_keeps_the_two_faces_of_a_thin_wall():
     xy = torch.rand(4000, 2, generator=torch.Generator().manual_seed(0)) * 20
     pts = torch.cat([torch.cat([xy, torch.full((4000, 1), 0.5)], 1), torch.cat([xy, torch.full((4000, 1), 1.0)], 1)])
