@@ -197,6 +197,13 @@ def plot_ar_vs_time(comp: Comparison, path: str | Path) -> Path:
         ax.scatter([avg.time_per_image], [avg.ar], marker=marker, color="black", s=140 if marker == "*" else 60,
                    label=f"{method} (average)")
     ax.set_xscale("log")
+    # Plain seconds on the major and minor ticks (matplotlib's default "3x10^-1" minor labels run together).
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    plain = FuncFormatter(lambda x, _: f"{x:g}")
+    ax.xaxis.set_major_formatter(plain)
+    ax.xaxis.set_minor_locator(LogLocator(base=10, subs=(2.0, 3.0, 5.0)))
+    ax.xaxis.set_minor_formatter(plain)
     ax.set_xlabel("time per image [s] (log scale)")
     ax.set_ylabel("BOP average recall (AR)")
     ax.set_ylim(0, 1)

@@ -39,8 +39,9 @@ PARAMS = ParamSpec(
           "smallest that fits (big objects near the camera); 0 = no cap", min=0),
     Param("min_score", 0.1, "hypotheses scoring lower are dropped", min=0, max=1),
     Param("device", "cpu", "torch device of the voting", type="device"),
-    Param("kernels", "auto", "auto: compiled CPU kernels (numba) add the votes, read the peaks and run ICP on the "
-          "CPU; torch: torch code only (what CUDA runs)", choices=("auto", "torch")),
+    Param("kernels", "auto", "auto: on the CPU, compiled kernels (numba) run every per-search step (cloud, sampling, "
+          "pairs, votes and peaks, clustering, scores, ICP); torch: torch code only (what CUDA runs)",
+          choices=("auto", "torch")),
     Param("seed", 0, "seeds the choice of reference points and partners", min=0),
     Param("use_detections", True, "vote inside each detection's mask (ppf-masked) or over the whole scene"),
     Param("ref_stride", 5, "every N-th scene point (in random order) is a reference point", min=1),
