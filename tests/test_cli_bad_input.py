@@ -516,10 +516,12 @@ def test_ctrl_c_says_what_was_saved_and_how_to_resume(plugin_site, tiny_lmo, tmp
     proc = subprocess.Popen([sys.executable, "-m", "posekit.cli", *argv], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     journal = ResultsJournal(out).path
+    hanging = Path(f"{tmp_path / 'log'}.hang{keys[1][1]}")  # the fake writes it as it starts to hang
     deadline = time.time() + 120
-    while time.time() < deadline and not (journal.exists() and "#done" in journal.read_text()):
+    while time.time() < deadline and not (hanging.exists() and journal.exists() and "#done" in journal.read_text()):
         time.sleep(0.05)
-    time.sleep(0.3)  # into the hanging second image
+    assert hanging.exists(), "the run did not reach its second image within 120 s"
+    time.sleep(0.3)  # well inside the hang
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
