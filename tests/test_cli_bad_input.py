@@ -513,8 +513,11 @@ def test_ctrl_c_says_what_was_saved_and_how_to_resume(plugin_site, tiny_lmo, tmp
     env.pop("POSEKIT_REGISTRY", None)
     argv = ["run", "--dataset", str(tiny_lmo), "--registry", empty_registry(tmp_path), *FAKES, "--quiet",
             "--param", f"pose.hang_im={keys[1][1]}", "--param", f"pose.log={tmp_path / 'log'}", "--out", str(out)]
+    # A shell's background job starts with SIGINT ignored, and a child inherits that: give it Ctrl-C's default
+    # (Python then turns SIGINT into KeyboardInterrupt), as an interactive terminal does.
     proc = subprocess.Popen([sys.executable, "-m", "posekit.cli", *argv], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     journal = ResultsJournal(out).path
     hanging = Path(f"{tmp_path / 'log'}.hang{keys[1][1]}")  # the fake writes it as it starts to hang
     deadline = time.time() + 120
