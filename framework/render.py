@@ -298,6 +298,14 @@ class ModelRaycaster:
         self.renders += 1
         return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
 
+    def cast(self, key: Hashable, rays: np.ndarray, renders: int = 1) -> np.ndarray:
+        """(N,) float32 ray parameters (inf: a miss) of ``key``'s mesh for (N, 6) float32 rays already in its
+        frame (see :meth:`scene`); ``renders`` poses' worth, counted in :attr:`renders`."""
+        t_hit = self.scene(key).cast_rays(open3d().core.Tensor(np.ascontiguousarray(rays, np.float32)),
+                                          nthreads=budget())["t_hit"].numpy()
+        self.renders += renders
+        return t_hit
+
     def depth_many(self, key: Hashable, poses: Sequence[Pose], camera: CameraIntrinsics,
                    windows: Sequence[Window], step: int | Sequence[int] = 1) -> list[np.ndarray]:
         """:meth:`depth` of several poses in one ray cast, each in its window, every ``step``-th pixel.
@@ -305,7 +313,6 @@ class ModelRaycaster:
         Returns one (ceil(h / step), ceil(w / step)) float32 depth array (mm, 0 = background)
         per pose: pixels (x0 + step * i, y0 + step * j) of its window. ``step`` may be one per pose.
         """
-        o3d = open3d()
         steps = [int(step)] * len(poses) if isinstance(step, (int, np.integer)) else [int(s) for s in step]
         parts = []
         for pose, win, st in zip(poses, windows, steps):
@@ -316,9 +323,7 @@ class ModelRaycaster:
             parts.append(rays)
         if not parts:
             return []
-        flat = np.concatenate([r.reshape(-1, 6) for r in parts])
-        t_hit = self.scene(key).cast_rays(o3d.core.Tensor(flat), nthreads=budget())["t_hit"].numpy()
-        self.renders += len(parts)
+        t_hit = self.cast(key, np.concatenate([r.reshape(-1, 6) for r in parts]), len(parts))
         t_hit = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
         out, at = [], 0
         for r in parts:

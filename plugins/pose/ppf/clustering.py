@@ -105,16 +105,6 @@ def _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
     return _weighted_means(q_var, t_var, votes, m, ids_t, best[seed_t, m], sign, len(seeds))
 
 
-def _cluster_compiled(q_var, t_var, votes, cos_half, dist_thresh, max_clusters) -> list[Cluster]:
-    """The greedy assignment in one compiled pass (numba), then the same vote-weighted means."""
-    from .kernels import cluster_assign_cpu
-
-    ids, best, sign = cluster_assign_cpu(q_var, t_var, cos_half, dist_thresh, max_clusters)
-    m = torch.nonzero(ids >= 0).squeeze(1)
-    n_clusters = int(ids[m].max()) + 1 if len(m) else 0
-    return _weighted_means(q_var, t_var, votes, m, ids[m], best[m], sign[m], n_clusters)
-
-
 def _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters) -> list[Cluster]:
     """Variants, greedy assignment and means in one compiled float64 pass (``_numba.cluster_full``)."""
     from ._numba import cluster_full
@@ -167,8 +157,8 @@ def cluster_poses(
 
     Every pose's symmetric variants are computed once, as quaternions
     ``q(R S_k) = q(R) q(S_k)`` and translations ``t + R s_k``: each cluster then
-    costs one (P, K) product against its seed. ``kernel``: the assignment runs as one
-    compiled pass on the CPU (:func:`.kernels.cluster_assign_cpu`), the same greedy rule.
+    costs one (P, K) product against its seed. ``kernel``: on the CPU, variants, the
+    greedy assignment and the means run as one compiled float64 pass (``_numba.cluster_full``), the same rule.
     """
     if len(votes) == 0:
         return []
@@ -182,9 +172,7 @@ def cluster_poses(
     t_var = t[:, None] + (R[:, None] @ syms[None, :, :3, 3, None])[..., 0]  # (P, K, 3)
     cos_half = math.cos(math.radians(angle_thresh_deg) / 2.0)
     P, K = q_var.shape[:2]
-    if kernel:
-        clusters = _cluster_compiled(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
-    elif P * P * K <= _ALL_PAIRS:
+    if P * P * K <= _ALL_PAIRS:
         clusters = _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
     else:
         clusters = _cluster_greedy(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)

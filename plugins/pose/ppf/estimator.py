@@ -32,6 +32,7 @@ from posekit.types import Detection, Frame, ObjectModel, Pose, PoseHypothesis
 
 from .clustering import Cluster, cluster_poses, symmetric_distance
 from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED, PARAMS_FULL, PARAMS_MASKED
+from .features import dot3
 from .kernels import use_kernels, warm_kernels
 from .model import PPFModel, PPFParams, voxel_downsample_index
 from .neighbours import GridStack
@@ -437,7 +438,7 @@ class PPFVoting(PoseEstimator):
         scores = torch.from_numpy(render_scores(
             self._raycaster, model.obj_id, poses, np.asarray(c.frame.depth), c.frame.camera,
             p["render_tol"] * model.diameter, mask, surface, int(p["render_step"]), int(p["render_rays"]),
-            "auto" if use_kernels(str(p["kernels"]), self.device) else "torch",
+            str(p["kernels"]),
         ))
         clock("render")
         if det is None:
@@ -470,9 +471,7 @@ class PPFVoting(PoseEstimator):
         p = self.params
         iters, max_points = int(p["icp_iterations"]), int(p["icp_points"])
         gens = [torch.Generator().manual_seed(int(p["seed"]) * 1_000_003 + c.key) for c in found]
-        models = dict(self._models)
-        for c in found:
-            models.setdefault(c.model.obj_id, c.model)
+        models = self._models  # every search's model is one of them (model_for)
         order = sorted(models)  # every object's grid in one stack, built once per set of models
         index = {o: i for i, o in enumerate(order)}
         which = torch.cat([torch.full((len(c.R),), index[c.model.obj_id], dtype=torch.int64) for c in found])
@@ -524,7 +523,8 @@ class PPFVoting(PoseEstimator):
 
             near = torch.from_numpy(near_any(pts.contiguous().numpy(), cen.contiguous().numpy(), np.float32(reach2)))
         else:
-            near = (_sq_dist(pts[:, None], cen[None]) < reach2).any(1)
+            d = pts[:, None] - cen[None]
+            near = (dot3(d, d) < reach2).any(1)
         d_pts, d_nrm = pts[near], c.dense[1][near]
         keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step, kernels)
         return d_pts[keep], d_nrm[keep]
@@ -545,7 +545,8 @@ class PPFVoting(PoseEstimator):
             q, qn, use = near_sample(sp.contiguous().numpy(), sn.contiguous().numpy(), c.contiguous().numpy(),
                                      np.float32(reach2), prio.contiguous().numpy(), int(max_points))
             return torch.from_numpy(q), torch.from_numpy(qn), torch.from_numpy(use)
-        near = _sq_dist(c[:, None], sp[None]) < reach2  # (H, S)
+        d = c[:, None] - sp[None]
+        near = dot3(d, d) < reach2  # (H, S), term by term as the compiled pass
         counts = near.sum(1)
         S = min(int(counts.max()) if len(counts) else 0, max_points)
         H = len(Rs)
@@ -556,12 +557,6 @@ class PPFVoting(PoseEstimator):
         use = torch.gather(near, 1, idx)
         q, qn = sp[idx], sn[idx]
         return torch.where(use[..., None], q, 0.0), torch.where(use[..., None], qn, 0.0), use
-
-
-def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Squared distances of broadcast (..., 3) points, term by term (as the compiled passes)."""
-    d = a - b
-    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
 
 def _pad_cat(parts):

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 
 __all__ = ["PairFeatures", "PairGeometry", "pair_geometry", "dense_pair_geometry", "pair_features",
-           "dense_pair_features", "feature_key", "planar", "alpha_bin"]
+           "dense_pair_features", "feature_key", "planar", "alpha_bin", "dot3", "sqrt_rounded"]
 
 
 @dataclass
@@ -65,9 +65,16 @@ def _angle(cos: torch.Tensor) -> torch.Tensor:
     return torch.atan2(torch.sqrt(sin2.double()), cos.double()).to(cos.dtype)
 
 
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    # Term by term (no fused or reordered sum): the compiled CPU pass (``_numba.scene_pairs``) rounds alike.
+def dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a . b of broadcast (..., 3) tensors, term by term (no fused or reordered sum): the compiled CPU
+    passes of ``_numba`` add in the same order, so they round alike."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def sqrt_rounded(x: torch.Tensor) -> torch.Tensor:
+    """The correctly rounded square root in ``x``'s dtype (torch's own float32 one may be off by an ulp on the
+    CPU; the compiled passes round a float64 root)."""
+    return torch.sqrt(x.double()).to(x.dtype)
 
 
 def pair_geometry(ref_p, ref_n, ref_R, P, N) -> PairGeometry:
@@ -79,10 +86,10 @@ def pair_geometry(ref_p, ref_n, ref_R, P, N) -> PairGeometry:
         P, N: (K, 3) partner points and unit normals.
     """
     d = P - ref_p
-    dist = torch.sqrt(_dot(d, d).double()).to(d.dtype)  # correctly rounded, as the compiled pass
+    dist = sqrt_rounded(dot3(d, d))
     inv = 1.0 / dist.clamp_min(1e-9)
-    return PairGeometry(dist, _dot(ref_n, d) * inv, _dot(N, d) * inv, _dot(ref_n, N),
-                        _dot(ref_R[:, 1, :], d), _dot(ref_R[:, 2, :], d))
+    return PairGeometry(dist, dot3(ref_n, d) * inv, dot3(N, d) * inv, dot3(ref_n, N),
+                        dot3(ref_R[:, 1, :], d), dot3(ref_R[:, 2, :], d))
 
 
 def dense_pair_geometry(ref_p, ref_n, ref_R, P, N) -> PairGeometry:

@@ -18,7 +18,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-__all__ = ["available", "cluster_assign_cpu", "consistency_cpu", "icp_cpu", "use_kernels", "voxel_pick_cpu",
+__all__ = ["available", "consistency_cpu", "icp_cpu", "use_kernels", "voxel_pick_cpu",
            "vote_peaks_cpu", "warm_kernels"]
 
 
@@ -65,25 +65,10 @@ def vote_peaks_cpu(r_local: torch.Tensor, a_s: torch.Tensor, lo: torch.Tensor, c
     return r, m, a, v.to(torch.float32)
 
 
-def cluster_assign_cpu(q_var: torch.Tensor, t_var: torch.Tensor, cos_half: float, dist_thresh: float,
-                       max_clusters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`~.clustering.cluster_poses`'s greedy assignment in one compiled pass (see ``_numba.cluster_assign``).
-
-    Returns (P,) int64 cluster index (-1: in none), (P,) int64 best symmetric variant, (P,) quaternion sign.
-    """
-    from ._numba import cluster_assign
-
-    ids, best, sign = cluster_assign(q_var.detach().contiguous().numpy(), t_var.detach().contiguous().numpy(),
-                                     float(cos_half), float(dist_thresh), int(max_clusters))
-    return torch.from_numpy(ids), torch.from_numpy(best), torch.from_numpy(sign)
-
-
 def voxel_pick_cpu(points: torch.Tensor, normals: torch.Tensor, step: float) -> torch.Tensor:
     """:func:`.model.voxel_downsample_index` of CPU float32 points in one compiled pass (``_numba.voxel_pick``)."""
     from ._numba import voxel_pick
 
-    if len(points) == 0:
-        return torch.zeros(0, dtype=torch.int64)
     return torch.from_numpy(voxel_pick(points.detach().to(torch.float32).contiguous().numpy(),
                                        normals.detach().to(torch.float32).contiguous().numpy(),
                                        np.float32(step)))
@@ -119,17 +104,16 @@ def warm_kernels() -> None:
             torch.zeros(1, dtype=torch.int64), torch.ones(1), torch.ones(1, dtype=torch.float64), 0.5, 1, 1e-4)
     one = torch.zeros(1, dtype=torch.int64)
     vote_peaks_cpu(one, one, one, one + 1, torch.zeros(8, dtype=torch.int32), 1, 2, 4, 1)
-    for dtype in (torch.float32, torch.float64):  # masked searches cluster float32 poses, others float64
-        cluster_assign_cpu(torch.ones(1, 1, 4, dtype=dtype), torch.zeros(1, 1, 3, dtype=dtype), 0.9, 1.0, 1)
     from . import _numba as nb
 
     f32 = np.float32
     pts = np.array([[0.0, 0.0, 500.0], [3.0, 0.0, 500.0], [0.0, 3.0, 501.0]], np.float32)
     nrm = np.array([[0.0, 0.0, -1.0], [0.0, 0.6, -0.8], [0.6, 0.0, -0.8]], np.float32)
     nb.voxel_pick(pts, nrm, f32(1.0))
-    r, pos, geo, total = nb.scene_pairs(pts, nrm, np.zeros(1, np.int64), np.eye(3, dtype=np.float32)[None], f32(100.0),
-                                        f32(0.2), f32(0.98), True)
-    nb.pair_keys(np.ascontiguousarray(r), np.ascontiguousarray(geo), f32(1.0), f32(0.2), 16, 4, 8 * 16**3, np.zeros(8 * 16**3 + 1, np.int64), 0, True)
+    r, _, geo, _ = nb.scene_pairs(pts, nrm, np.zeros(1, np.int64), np.eye(3, dtype=np.float32)[None], f32(100.0),
+                                  f32(0.2), f32(0.98), True)
+    nb.pair_keys(np.ascontiguousarray(r), np.ascontiguousarray(geo), f32(1.0), f32(0.2), 16, 4, 8 * 16**3,
+                 np.zeros(8 * 16**3 + 1, np.int64), 0, True)
     nb.organised(np.full((8, 8), 500.0, np.float32), 0, 0, f32(500.0), f32(500.0), f32(4.0), f32(4.0), 2, 2, f32(0.03))
     nb.cluster_full(np.eye(3)[None], np.zeros((1, 3)), np.ones(1), np.eye(4)[None], 0.9, 1.0, 1)
     nb.near_any(pts, pts[:1], f32(10.0))

@@ -24,7 +24,7 @@ import torch
 from posekit.fileio import atomic_write, cache_root
 from posekit.types import Mesh, ObjectModel
 
-from .features import alpha_bin, dense_pair_geometry, feature_key, planar
+from .features import alpha_bin, dense_pair_geometry, dot3, feature_key, planar
 from .geometry import align_to_x
 from .kernels import use_kernels, voxel_pick_cpu
 from .neighbours import ClosestPointGrid
@@ -130,7 +130,7 @@ def voxel_downsample_index(points: torch.Tensor, normals: torch.Tensor, step: fl
     d = points - mean[group]
     # Squared distance, term by term: the same float32 roundings as the compiled pass (a 2-point side's two
     # points are equally far from its mean, so rounding alone picks one).
-    dist = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    dist = dot3(d, d)
     best = torch.full((n_group,), float("inf"), dtype=points.dtype, device=dev).scatter_reduce_(
         0, group, dist, reduce="amin")
     is_best = torch.nonzero(dist <= best[group]).squeeze(1)

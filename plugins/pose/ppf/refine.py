@@ -7,7 +7,6 @@ import numpy as np
 import torch
 
 from posekit._open3d import open3d
-from posekit.threads import budget
 from posekit.types import CameraIntrinsics
 
 from .kernels import available, consistency_cpu, icp_cpu, use_kernels
@@ -346,7 +345,6 @@ def render_scores(
 def _mask_scores_compiled(raycaster, key, poses, windows, steps, depth, mask, camera, tolerance) -> np.ndarray:
     from ._numba import mask_scores, window_rays
 
-    o3d = open3d()
     R = np.stack([np.asarray(p.R, np.float64) for p in poses])
     t = np.stack([np.asarray(p.t, np.float64) for p in poses])
     origins = -np.einsum("pji,pj->pi", R, t)  # R^T (0 - t)
@@ -355,8 +353,7 @@ def _mask_scores_compiled(raycaster, key, poses, windows, steps, depth, mask, ca
     st = np.asarray(steps, np.int64)
     rays = window_rays(win, st, R.astype(np.float32), origins.astype(np.float32), f32(camera.fx), f32(camera.fy),
                        f32(camera.cx), f32(camera.cy))
-    t_hit = raycaster.scene(key).cast_rays(o3d.core.Tensor(rays), nthreads=budget())["t_hit"].numpy()
-    raycaster.renders += len(poses)
+    t_hit = raycaster.cast(key, rays, len(poses))
     return mask_scores(t_hit, win, st, np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(mask, np.bool_),
                        f32(tolerance))
 

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from posekit.types import CameraIntrinsics
 
+from .features import dot3, sqrt_rounded
 from .kernels import use_kernels
 
 __all__ = ["SceneCloud", "organised_cloud", "dominant_plane"]
@@ -54,15 +55,6 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
                         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
 
 
-def _sqrt(x: torch.Tensor) -> torch.Tensor:
-    """The correctly rounded float32 square root (torch's own float32 one may be off by an ulp on the CPU)."""
-    return torch.sqrt(x.double()).to(x.dtype)
-
-
-def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
 def organised_cloud(
     depth: torch.Tensor,
     camera: CameraIntrinsics,
@@ -104,7 +96,7 @@ def organised_cloud(
         mean = s[0] / n
         var = (s[2] / n - mean * mean).clamp_min(0)
         # Smooth only where the window is one surface (std small relative to depth).
-        flat = _sqrt(var) < max_jump * z * 0.5
+        flat = sqrt_rounded(var) < max_jump * z * 0.5
         z = torch.where(valid & flat, mean, z)
     h, w = z.shape
     v, u = torch.meshgrid(torch.arange(y0, y1, device=z.device, dtype=z.dtype),
@@ -120,9 +112,9 @@ def organised_cloud(
         du = pts[r:-r, 2 * r:] - pts[r:-r, : -2 * r]
         dv = pts[2 * r:, r:-r] - pts[: -2 * r, r:-r]
         nrm = _cross(dv, du)
-        length = _sqrt(_dot3(nrm, nrm))
+        length = sqrt_rounded(dot3(nrm, nrm))
         nrm = nrm / length.clamp_min(1e-12)[..., None]
-        nrm = torch.where((_dot3(nrm, c) > 0)[..., None], -nrm, nrm)  # face the camera
+        nrm = torch.where((dot3(nrm, c) > 0)[..., None], -nrm, nrm)  # face the camera
         zc = z[r:-r, r:-r]
         neigh = torch.stack([z[r:-r, 2 * r:], z[r:-r, : -2 * r], z[2 * r:, r:-r], z[: -2 * r, r:-r]])
         good = valid[r:-r, r:-r] & (neigh > 0).all(0) & ((neigh - zc).abs() < max_jump * zc).all(0)

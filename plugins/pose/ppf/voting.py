@@ -15,7 +15,7 @@ from collections.abc import MutableMapping
 import numpy as np
 import torch
 
-from .features import alpha_bin, feature_key, pair_geometry, planar
+from .features import alpha_bin, dot3, feature_key, pair_geometry, planar
 from .geometry import align_to_x, rot_x
 from .kernels import use_kernels, vote_peaks_cpu
 from .model import PPFModel
@@ -177,8 +177,13 @@ def radius_pairs(points: torch.Tensor, refs: torch.Tensor, radius: float, grid: 
     if grid is not None:
         return grid.pairs(points[refs], radius)
     d = points[None] - points[refs][:, None]
-    d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]  # as pair_geometry's |d|^2
-    return torch.nonzero(d2 < radius * radius, as_tuple=True)
+    return torch.nonzero(dot3(d, d) < radius * radius, as_tuple=True)  # as pair_geometry's |d|^2
+
+
+def _partner_share(r_ok: torch.Tensor, n_refs: int, max_partners: int) -> torch.Tensor:
+    """(n_refs,) the share of each reference's informative pairs (references ``r_ok``) its partner sample keeps."""
+    n_ok = torch.bincount(r_ok, minlength=n_refs).clamp_min(1)
+    return (max_partners / n_ok.float()).clamp(max=1.0)
 
 
 def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen):
@@ -197,9 +202,8 @@ def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, ma
         return None
     r_local, geo = torch.from_numpy(r_np), torch.from_numpy(geo_np)
     if max_partners > 0:
-        n_ok = torch.bincount(r_local, minlength=len(refs)).clamp_min(1)
-        keep_p = (max_partners / n_ok.float()).clamp(max=1.0)[r_local]
-        sel = torch.rand(int(total), generator=gen)[torch.from_numpy(pos_np)] < keep_p
+        sel = torch.rand(int(total), generator=gen)[torch.from_numpy(pos_np)] < _partner_share(
+            r_local, len(refs), max_partners)[r_local]
         idx = torch.nonzero(sel).squeeze(1)
         if len(idx) == 0:
             return None
@@ -234,8 +238,7 @@ def _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket,
     ok = (g.dist > 0) & ~planar(g, model.params.skip_planar_deg)  # before any angle is computed
     if max_partners > 0:
         # A random sample of about max_partners informative partners per reference point.
-        n_ok = torch.bincount(r_local[ok], minlength=len(refs)).clamp_min(1)
-        keep_p = (max_partners / n_ok.float()).clamp(max=1.0)[r_local]
+        keep_p = _partner_share(r_local[ok], len(refs), max_partners)[r_local]
         ok &= torch.rand(len(r_local), generator=gen).to(dev) < keep_p
     idx = torch.nonzero(ok).squeeze(1)
     if len(idx) == 0:
