@@ -263,6 +263,33 @@ def test_limit_below_one_is_a_usage_error(tiny_lmo, tmp_path, capsys, no_setup, 
     assert code == 2 and "Invalid value for '--limit'" in line and f"see 'posekit {command} --help'" in line
 
 
+def _required_options():
+    import click
+
+    ctx = click.Context(cli)
+    for name in cli.list_commands(ctx):
+        for param in cli.get_command(ctx, name).params:
+            if isinstance(param, click.Option) and param.required:
+                yield name, param
+
+
+@pytest.mark.parametrize("command,option", [(c, p.opts[0]) for c, p in _required_options()])
+def test_every_required_option_is_required(tiny_lmo, tmp_path, capsys, no_setup, command, option):
+    """Left out, a required option is a usage error naming it, never a None passed on (click 8.3+ took
+    an explicit ``default=None`` as a value: ``posekit detect`` without --out raised a TypeError)."""
+    results = tmp_path / "r.csv"
+    results.write_text("scene_id,im_id,obj_id,score,R,t,time\n")
+    detector = "maskrcnn" if command == "train-detector" else "oracle"
+    given = {"--dataset": ["--dataset", tiny_lmo], "--detector": ["--detector", detector],
+             "--out": ["--out", tmp_path / "x.json"], "--out-dir": ["--out-dir", tmp_path / "x"],
+             "--results": ["--results", results]}
+    params = [p for c, p in _required_options() if c == command]
+    assert option in given, f"give a value for {command}'s required {option} here"
+    argv = [a for p in params if p.opts[0] != option for a in given[p.opts[0]]]
+    code, _, err = cli_run([command, *argv], capsys)
+    assert code == 2 and f"Missing option '{option}'" in one_error_line(err)
+
+
 def test_run_split_refuses_a_limit_below_one(tiny_lmo, tmp_path):
     from posekit.errors import PosekitError
     from posekit.registry import Combination

@@ -140,6 +140,9 @@ def posekit_command(name: str, *, examples: Sequence[str], env: Sequence[str] = 
 
 
 def _option(*decls: str, **attrs: Any) -> Callable:
+    if attrs.get("required") and "default" in attrs and attrs["default"] is None:
+        # click 8.3+ takes an explicit default=None as a value: the option would no longer be required
+        del attrs["default"]
     return click.option(*decls, **attrs)
 
 
