@@ -133,6 +133,19 @@ class EvidenceScorer:
         """(N,) bool: keypoints at ``pts`` (N, 2) of ``sizes`` (N,) px whose descriptor support is on the object."""
         return crop.lookup(inside, pts) >= np.maximum(max(self.border_px, 1), self.support * sizes)
 
+    def cast_area(self, crop: Crop) -> np.ndarray | None:
+        """(h, w) bool: the crop pixels whose render :meth:`score` reads; None: all of them.
+
+        The detection region, grown by the render blur's reach and one pixel for
+        rounding: a render is read only where it covers the region (keypoints, their
+        model points, the silhouette), and blurred from its neighbours there.
+        """
+        if crop.region is None:
+            return None
+        reach = int(np.ceil(3.0 * self.render_blur)) + 1
+        kernel = np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)
+        return cv2.dilate(crop.region.astype(np.uint8), kernel) > 0
+
     def scene_features(self, crop: Crop) -> Features:
         return detect_features(self.detector, crop.gray, crop.region)
 

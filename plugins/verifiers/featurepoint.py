@@ -407,10 +407,12 @@ class FeaturePointVerifier(Verifier):
         """Render ``cands.transforms[render_ids]`` in one batch; render k scores the symmetries ``scored[k]``."""
         cam, crop = ctx.frame.camera, ctx.crop
         t0 = CLOCK()
+        scorer = self._scorer_here()
         renders = ctx.raycaster.render(cam.fx, cam.fy, cam.cx, cam.cy, crop.u, crop.v,
-                                       ctx.hyp.pose.matrix[None] @ cands.transforms[render_ids])
+                                       ctx.hyp.pose.matrix[None] @ cands.transforms[render_ids],
+                                       where=scorer.cast_area(crop))
         t1 = CLOCK()
-        ok = self._scorer_here().score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
+        ok = scorer.score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
                                 cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft, describe_all)
         self._time("render", t1 - t0)
         self._time("evidence", CLOCK() - t1)

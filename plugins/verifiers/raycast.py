@@ -71,7 +71,7 @@ class TexturedRaycaster:
         self.ambient = float(ambient)
 
     def render(self, fx: float, fy: float, cx: float, cy: float, u: np.ndarray, v: np.ndarray,
-               poses: np.ndarray, max_rays: int = 2_000_000) -> BatchRender:
+               poses: np.ndarray, max_rays: int = 2_000_000, where: np.ndarray | None = None) -> BatchRender:
         """Render the model at K poses on the pixel grid (u, v).
 
         Args:
@@ -79,18 +79,27 @@ class TexturedRaycaster:
             u, v: (h, w) full-image pixel coordinates of the grid (see :func:`pixel_grid`).
             poses: (K, 4, 4) object-to-camera transforms (mm).
             max_rays: rays per ``cast_rays`` call (memory bound); the poses go in chunks.
+            where: optional (h, w) bool: cast only these pixels; the others are left empty (no hit),
+                for a caller that reads the renders nowhere else.
         """
         poses = np.asarray(poses, np.float64)
         h, w = u.shape
         dirs = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1).reshape(-1, 3)  # (P, 3)
-        k_all = len(poses)
+        sel = None
+        if where is not None:
+            sel = np.flatnonzero(np.asarray(where, bool).reshape(-1))
+            dirs = dirs[sel]
+        k_all, n = len(poses), len(dirs)
         rgb = np.zeros((k_all, h * w, 3), np.uint8)
         depth = np.zeros((k_all, h * w), np.float32)
         points = np.zeros((k_all, h * w, 3), np.float32)
-        chunk = max(1, max_rays // max(1, h * w))
-        for start in range(0, k_all, chunk):
+        chunk = max(1, max_rays // max(1, n))
+        for start in range(0, k_all if n else 0, chunk):
             sl = slice(start, min(k_all, start + chunk))
-            rgb[sl], depth[sl], points[sl] = self._cast(dirs, poses[sl])
+            if sel is None:
+                rgb[sl], depth[sl], points[sl] = self._cast(dirs, poses[sl])
+            else:
+                rgb[sl, sel], depth[sl, sel], points[sl, sel] = self._cast(dirs, poses[sl])
         return BatchRender(rgb.reshape(k_all, h, w, 3), depth.reshape(k_all, h, w), points.reshape(k_all, h, w, 3))
 
     def _cast(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

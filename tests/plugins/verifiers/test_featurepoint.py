@@ -216,3 +216,43 @@ def test_threads_resolve_like_one_thread():
     for a, b in zip(one, two):
         np.testing.assert_allclose(a.pose.matrix, b.pose.matrix, atol=1e-9)
     assert sum(two_verifier.stats.values()) == 2
+
+
+def test_renders_cast_in_the_region_only_score_as_the_whole_crop(monkeypatch):
+    """The evidence reads a render only in (and within the blur of) the detection region: casting only there
+    (``EvidenceScorer.cast_area``) changes no score, whether the database or the renders decide."""
+    from posekit.plugins.verifiers import evidence
+
+    model = can_model()
+    wrong = base_pose(Z_MM)
+    truth = Pose.from_matrix(wrong.matrix @ about_z(97.0))
+    frame, mask = render_scene(model, truth)
+    cols = np.flatnonzero(mask.any(axis=0))
+    mask[:, : cols[len(cols) // 4]] = False  # the left quarter hidden, as by an occluder
+    hyp = hypothesis(model, wrong, mask)
+    calls = []
+    real_score = evidence.EvidenceScorer.score
+
+    def recording(self, crop, scene, renders, pose, transforms, render_ids, scored, K, tol, mk, hard, soft, *a):
+        ok = real_score(self, crop, scene, renders, pose, transforms, render_ids, scored, K, tol, mk, hard, soft, *a)
+        calls.append((ok, renders.hit.sum(), hard.copy(), soft.copy()))
+        return ok
+
+    monkeypatch.setattr(evidence.EvidenceScorer, "score", recording)
+    runs = {}
+    for name in ("region", "everything"):
+        if name == "everything":
+            monkeypatch.setattr(evidence.EvidenceScorer, "cast_area", lambda self, crop: None)
+        for views in (48, 0):
+            calls.clear()
+            verifier = get_plugin("verifier", "featurepoint", views=views)
+            (out,) = verifier.verify(frame, [hyp], {model.obj_id: model})
+            runs[name, views] = (out.pose.matrix, list(calls))
+    for views in (48, 0):
+        (pose_a, calls_a), (pose_b, calls_b) = runs["region", views], runs["everything", views]
+        np.testing.assert_array_equal(pose_a, pose_b)
+        assert len(calls_a) == len(calls_b) > 0
+        for (ok_a, hits_a, hard_a, soft_a), (ok_b, hits_b, hard_b, soft_b) in zip(calls_a, calls_b):
+            assert ok_a == ok_b and hits_a < hits_b  # fewer pixels cast, the same evidence
+            np.testing.assert_array_equal(hard_a, hard_b)
+            np.testing.assert_array_equal(soft_a, soft_b)

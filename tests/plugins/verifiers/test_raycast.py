@@ -40,3 +40,22 @@ def test_window_resampled_grid():
     assert u.shape == (25, 50)
     # crop pixel (0, 0) covers image pixels 10..11: its centre is 10.5
     assert u[0, 0] == 10.5 and v[0, 0] == 20.5 and u[0, -1] == 108.5
+
+
+def test_where_casts_only_those_pixels_and_leaves_the_rest_empty():
+    mesh = cylinder(texture=label_texture())
+    poses = np.stack([(base_pose(500.0).matrix @ about_z(a)) for a in (0.0, 70.0)])
+    cam = CAMERA
+    u, v = pixel_grid(200, 150, 440, 330, 0.75)
+    caster = TexturedRaycaster(mesh)
+    full = caster.render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses)
+    where = np.zeros(u.shape, bool)
+    where[20:110, 30:150] = True
+    where[5, 5] = True  # outside the silhouette: cast, no hit
+    part = caster.render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=where)
+    assert full.hit[:, where].any() and full.hit[:, ~where].any()  # the area cuts through the silhouettes
+    for a, b in ((part.rgb, full.rgb), (part.depth, full.depth), (part.points, full.points)):
+        np.testing.assert_array_equal(a[:, where], b[:, where])
+        assert not a[:, ~where].any()
+    none = caster.render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=np.zeros(u.shape, bool))
+    assert none.depth.shape == full.depth.shape and not none.hit.any()
