@@ -46,12 +46,13 @@ def test_where_casts_only_those_pixels_and_leaves_the_rest_empty():
     mesh = cylinder(texture=label_texture())
     poses = np.stack([(base_pose(500.0).matrix @ about_z(a)) for a in (0.0, 70.0)])
     cam = CAMERA
-    u, v = pixel_grid(200, 150, 440, 330, 0.75)
+    u, v = pixel_grid(0, 0, CAMERA.width, CAMERA.height, 0.5)
     caster = TexturedRaycaster(mesh)
     full = caster.render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses)
+    rows, cols = np.nonzero(full.hit.any(axis=0))
     where = np.zeros(u.shape, bool)
-    where[20:110, 30:150] = True
-    where[5, 5] = True  # outside the silhouette: cast, no hit
+    where[rows.min(): (rows.min() + rows.max()) // 2, cols.min() - 3: (cols.min() + cols.max()) // 2] = True
+    where[0, 0] = True  # outside the silhouette: cast, no hit
     part = caster.render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=where)
     assert full.hit[:, where].any() and full.hit[:, ~where].any()  # the area cuts through the silhouettes
     for a, b in ((part.rgb, full.rgb), (part.depth, full.depth), (part.points, full.points)):
