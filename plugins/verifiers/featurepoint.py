@@ -413,7 +413,7 @@ class FeaturePointVerifier(Verifier):
                                        where=scorer.cast_area(crop))
         t1 = CLOCK()
         ok = scorer.score(crop, ctx.scene, renders, ctx.hyp.pose.matrix, cands.transforms, render_ids, scored,
-                                cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft, describe_all)
+                          cam.K, ctx.tol, int(self.params["min_matches"]), hard, soft, describe_all)
         self._time("render", t1 - t0)
         self._time("evidence", CLOCK() - t1)
         return ok

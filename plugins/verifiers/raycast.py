@@ -85,10 +85,8 @@ class TexturedRaycaster:
         poses = np.asarray(poses, np.float64)
         h, w = u.shape
         dirs = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1).reshape(-1, 3)  # (P, 3)
-        sel = None
-        if where is not None:
-            sel = np.flatnonzero(np.asarray(where, bool).reshape(-1))
-            dirs = dirs[sel]
+        sel = slice(None) if where is None else np.flatnonzero(np.asarray(where, bool).reshape(-1))
+        dirs = dirs[sel]
         k_all, n = len(poses), len(dirs)
         rgb = np.zeros((k_all, h * w, 3), np.uint8)
         depth = np.zeros((k_all, h * w), np.float32)
@@ -96,10 +94,7 @@ class TexturedRaycaster:
         chunk = max(1, max_rays // max(1, n))
         for start in range(0, k_all if n else 0, chunk):
             sl = slice(start, min(k_all, start + chunk))
-            if sel is None:
-                rgb[sl], depth[sl], points[sl] = self._cast(dirs, poses[sl])
-            else:
-                rgb[sl, sel], depth[sl, sel], points[sl, sel] = self._cast(dirs, poses[sl])
+            rgb[sl, sel], depth[sl, sel], points[sl, sel] = self._cast(dirs, poses[sl])
         return BatchRender(rgb.reshape(k_all, h, w, 3), depth.reshape(k_all, h, w), points.reshape(k_all, h, w, 3))
 
     def _cast(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
