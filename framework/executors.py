@@ -453,6 +453,7 @@ class ProcessExecutor(Executor):
     def map(self, fn, tasks, *, init=None, init_args=(), preload=()):
         import pickle
         from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
 
         check_not_bootstrapping()
         tasks = list(tasks)
@@ -470,12 +471,18 @@ class ProcessExecutor(Executor):
             self.startup_seconds = time.perf_counter() - t0
             running: dict[Any, int] = {}  # future -> task index; at most one per worker
             while queue or running:
+                broken = [False]
                 while queue and len(running) < n:  # only what the workers run: a broken pool loses no more
                     index = queue.popleft()
-                    running[pool.submit(_process_call, fn, tasks[index])] = index
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                broken = [False]
-                yield from self._collect(done, running, tasks, attempts, queue, broken)
+                    try:
+                        running[pool.submit(_process_call, fn, tasks[index])] = index
+                    except BrokenProcessPool:  # a worker died since the last wait: this task never started
+                        queue.appendleft(index)
+                        broken[0] = True
+                        break
+                if not broken[0]:
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    yield from self._collect(done, running, tasks, attempts, queue, broken)
                 if broken[0]:
                     # the pool is gone: its other tasks end now too (a result, or broken: they go again)
                     done, _ = wait(running)

@@ -88,6 +88,45 @@ def test_map_gives_up_a_task_that_always_kills_its_worker(tmp_path):
         by[0].result()
 
 
+def _double(state, task):
+    return task * 2
+
+
+class _PoolThatBreaksOnSubmit:
+    """A stand-in pool that runs tasks at once; ``break_at``: the submit that finds it broken (a worker died
+    between the driver's wait and that submit, which CI once hit)."""
+
+    def __init__(self, break_at: int | None) -> None:
+        self.break_at, self.submits, self.shut = break_at, 0, False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+        from concurrent.futures.process import BrokenProcessPool
+
+        self.submits += 1
+        if self.submits == self.break_at:
+            raise BrokenProcessPool("A child process terminated abruptly")
+        fut = Future()
+        fut.set_result(fn(*args))
+        return fut
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        self.shut = True
+
+
+def test_a_pool_found_broken_at_submit_is_replaced_and_no_task_is_lost():
+    pools: list[_PoolThatBreaksOnSubmit] = []
+
+    class Flaky(ProcessExecutor):
+        def _pool(self, n, initargs):
+            pools.append(_PoolThatBreaksOnSubmit(break_at=2 if not pools else None))
+            return pools[-1]
+
+    outcomes = list(Flaky(workers=1).map(_double, [1, 2, 3]))
+    assert sorted((o.index, o.result(), o.attempts) for o in outcomes) == [(0, 2, 1), (1, 4, 1), (2, 6, 1)]
+    assert len(pools) == 2 and pools[0].shut and pools[0].submits == 2 and pools[1].submits == 2
+
+
 def test_map_runs_here_with_the_local_executor(tmp_path):
     tasks = [t for t in _tasks(tmp_path) if t[0] != "die"] + [("add", 5, "")]
     outcomes = list(LocalExecutor().map(tasks_mod.add, tasks, init=tasks_mod.start, init_args=(100,)))
