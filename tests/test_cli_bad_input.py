@@ -422,13 +422,19 @@ def test_eval_uses_models_eval_models_info(lmo_copy, tmp_path, capsys):
     before = json.loads(json_out.read_text())["ar_mssd"]
     info_path = lmo_copy / "models_eval" / "models_info.json"
     info = json.loads(info_path.read_text())
+    first = int(next(iter(info)))
+    given = info[str(first)]["diameter"]
     for entry in info.values():
-        entry["diameter"] = 1e6  # 30 mm is then far below every MSSD threshold
+        entry["diameter"] *= 1.45  # every MSSD threshold 45 % larger (within the mesh check's 1.5x)
     info_path.write_text(json.dumps(info))
-    assert BopDataset(lmo_copy).models_eval()[int(next(iter(info)))].diameter == 1e6
-    assert BopDataset(lmo_copy).models()[int(next(iter(info)))].diameter != 1e6
+    assert BopDataset(lmo_copy).models_eval()[first].diameter == pytest.approx(1.45 * given)
+    assert BopDataset(lmo_copy).models()[first].diameter == pytest.approx(info_path_diameter(lmo_copy, first))
     assert _eval(lmo_copy, csv, capsys, "--json", json_out)[0] == 0
-    assert before < 1.0 and json.loads(json_out.read_text())["ar_mssd"] == 1.0
+    assert 0 < before < json.loads(json_out.read_text())["ar_mssd"]
+
+
+def info_path_diameter(root, obj_id):
+    return json.loads((root / "models" / "models_info.json").read_text())[str(obj_id)]["diameter"]
 
 
 # -- 8. exit codes ----------------------------------------------------------------------------------

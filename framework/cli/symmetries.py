@@ -71,6 +71,7 @@ def command(dataset: Path | None, models_dir: Path | None, tolerance: float, sam
     (or models_info.json) when the folder has one.
     """
     from ..fileio import load_json
+    from ..datasets.bop import check_diameter
     from ..datasets.ply import read_mesh
     from ..errors import PosekitError
     from ..fileio import atomic_write
@@ -91,7 +92,12 @@ def command(dataset: Path | None, models_dir: Path | None, tolerance: float, sam
     rows = []
     for obj_id, path in progress(files.items(), quiet=quiet, desc="symmetries", unit="obj"):
         mesh = read_mesh(path)
-        diameter = float(info.get(obj_id, {}).get("diameter") or mesh_diameter(mesh.vertices))
+        given_diameter = info.get(obj_id, {}).get("diameter")
+        if given_diameter:
+            diameter = float(given_diameter)
+            check_diameter(folder / "models_info.json", obj_id, path, mesh.vertices, diameter)
+        else:
+            diameter = mesh_diameter(mesh.vertices)
         result = find_symmetries(mesh.vertices, mesh.faces, diameter=diameter, tolerance=tolerance,
                                  n_samples=samples)
         found[obj_id] = result.spec()

@@ -351,7 +351,7 @@ def _models_root(path: Path) -> tuple[Path, Path]:
 
 
 def _load_models(models_dir: Path) -> dict[int, tuple[Mesh, float]]:
-    from ..datasets.bop import load_json
+    from ..datasets.bop import check_diameter, load_json
     from ..datasets.ply import read_mesh
     from ..errors import DatasetError
 
@@ -362,7 +362,10 @@ def _load_models(models_dir: Path) -> dict[int, tuple[Mesh, float]]:
             obj_id, diameter = int(key), float(entry["diameter"])
         except (KeyError, TypeError, ValueError):
             raise DatasetError(f"{models_dir / 'models_info.json'}: object {key!r} needs an integer id and a diameter")
-        out[obj_id] = (read_mesh(models_dir / f"obj_{obj_id:06d}.ply"), diameter)
+        mesh_path = models_dir / f"obj_{obj_id:06d}.ply"
+        mesh = read_mesh(mesh_path)
+        check_diameter(models_dir / "models_info.json", obj_id, mesh_path, mesh.vertices, diameter)
+        out[obj_id] = (mesh, diameter)
     if not out:
         raise DatasetError(f"{models_dir / 'models_info.json'}: no objects")
     return dict(sorted(out.items()))

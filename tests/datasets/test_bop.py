@@ -207,3 +207,38 @@ def test_target_with_no_instances_is_an_error_naming_the_file(tmp_path, count):
         [{"im_id": 7, "inst_count": count, "obj_id": 1, "scene_id": 2}]))
     with pytest.raises(DatasetError, match=r"test_targets_bop19.json: target scene 2 image 7 object 1 has inst_count"):
         BopDataset(root).split("test").targets()
+
+
+def _rescale_mesh(root, factor):
+    path = root / "models" / "obj_000001.ply"
+    mesh = read_mesh(path)
+    from dataclasses import replace
+
+    write_ply(path, replace(mesh, vertices=np.asarray(mesh.vertices) * factor))
+
+
+@pytest.mark.parametrize("factor, message", [
+    (1e-3, r"measures 0\.1414\d* across.*in metres \(1000x too small\).*scale its vertices by 1000"),
+    (0.1, r"in centimetres \(10x too small\).*by 10\b"),
+    (3.0, r"diameter 141\.42 mm, but its mesh .*obj_000001\.ply measures 424\.26.*correct object 1's diameter"),
+])
+def test_a_mesh_that_disagrees_with_its_diameter_is_an_error(tmp_path, capsys, factor, message):
+    """A mesh in metres gave no poses at all, silently: every threshold is a fraction of models_info's diameter."""
+    from posekit.cli import main
+    from posekit.synth.generator import _load_models
+
+    root = handmade(tmp_path / "x")
+    _rescale_mesh(root, factor)
+    with pytest.raises(DatasetError, match=message):
+        BopDataset(root).models()
+    with pytest.raises(DatasetError, match=message):
+        _load_models(root / "models")  # posekit synth --models
+    with pytest.raises(SystemExit) as exit_:  # it found symmetries about any axis
+        main(["symmetries", "--dataset", str(root), "--quiet"])
+    assert exit_.value.code == 2 and "obj_000001.ply measures" in capsys.readouterr().err
+
+
+def test_a_diameter_within_the_tolerance_of_the_mesh_is_kept(tmp_path):
+    root = handmade(tmp_path / "x")
+    _rescale_mesh(root, 1.4)  # 141.42 given, 198 measured: within 1.5x, the given one is used
+    assert BopDataset(root).models()[1].diameter == pytest.approx(141.42)
