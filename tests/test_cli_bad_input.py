@@ -389,6 +389,34 @@ def test_eval_refuses_empty_results_and_unknown_objects_or_scenes(tiny_lmo, tmp_
     assert code == 2 and "rows name scenes the split does not have: scene_id 42" in one_error_line(err)
 
 
+@pytest.mark.parametrize("scale, message", [
+    (1e-3, r"median distance from the camera is 0\.\d+ mm, the ground truth's \d+ mm.*in metres.*multiply it by 1000"),
+    (0.1, r"in centimetres.*multiply it by 10$"),
+    (1e4, r"t is not in millimetres, or the results are of other images"),
+])
+def test_eval_refuses_translations_in_another_unit(tiny_lmo, tmp_path, capsys, scale, message):
+    """The exact GT poses with t in metres scored AR 0 and no word of why."""
+    import re
+    from dataclasses import replace
+
+    split = BopDataset(tiny_lmo).split("test")
+    csv = tmp_path / "mine_lmo-like-test.csv"
+    write_results(csv, [replace(r, t=r.t * scale) for r in _rows(split, split.target_keys())])
+    code, _, err = _eval(tiny_lmo, csv, capsys)
+    assert code == 2 and re.search(message, one_error_line(err))
+
+
+def test_eval_keeps_poor_estimates_that_are_not_a_unit(tiny_lmo, tmp_path, capsys):
+    from dataclasses import replace
+
+    split = BopDataset(tiny_lmo).split("test")
+    csv = tmp_path / "mine_lmo-like-test.csv"
+    write_results(csv, [replace(r, t=r.t * 1.6) for r in _rows(split, split.target_keys())])
+    code, stdout, _ = _eval(tiny_lmo, csv, capsys)
+    ar = {line.split()[0]: line.split()[1] for line in stdout.splitlines() if line.startswith("AR")}
+    assert code == 0 and ar["AR_MSSD"] == "0.0000" and float(ar["AR_MSPD"]) > 0.3  # same projections, 1.6x too far
+
+
 def test_eval_warns_about_partial_coverage_and_limit_restricts_the_time(tiny_lmo, tmp_path, capsys):
     split = BopDataset(tiny_lmo).split("test")
     keys = split.target_keys()

@@ -109,12 +109,18 @@ class ResultsCheck:
     rows_not_targets: int
     images_with_results: int
     images: int
+    est_distance: float = math.nan
+    gt_distance: float = math.nan
 
     def errors(self) -> list[str]:
-        """Problems that make the scores meaningless: no rows, another dataset's objects or scenes."""
+        """Problems that make the scores meaningless: no rows, another dataset's objects or scenes,
+        translations in another unit than the ground truth's millimetres."""
         out = []
         if self.n_rows == 0:
             out.append("no result rows: nothing to evaluate (an empty file would score AR 0)")
+        unit = self.translation_unit()
+        if unit is not None:
+            out.append(unit)
         if self.unknown_objects:
             out.append(f"rows name objects the dataset does not have: obj_id {_ids(self.unknown_objects)}; "
                        "results of another dataset?")
@@ -122,6 +128,24 @@ class ResultsCheck:
             out.append(f"rows name scenes the split does not have: scene_id {_ids(self.unknown_scenes)}; "
                        "results of another dataset or split?")
         return out
+
+    def translation_unit(self) -> str | None:
+        """What is wrong when the estimates' median distance from the camera is far from the ground truth's
+        (the same images): t in metres scores AR 0 with no other sign."""
+        if not (self.est_distance > 0 and self.gt_distance > 0):
+            return None
+        ratio = self.est_distance / self.gt_distance
+        if 1 / 2 <= ratio <= 2:
+            return None
+        said = (f"the estimates' median distance from the camera is {self.est_distance:.4g} mm, the ground truth's "
+                f"{self.gt_distance:.4g} mm in the same images")
+        for factor, unit in _UNITS:
+            if 0.8 < ratio * factor < 1.25:
+                return (f"{said}: t looks like it is in {unit}; BOP's t (cam_t_m2c) is in millimetres, "
+                        f"multiply it by {factor:g}")
+        if 1 / 50 <= ratio <= 50:
+            return None  # far off, but not a unit: poor estimates are the evaluation's to score
+        return f"{said}: t is not in millimetres, or the results are of other images"
 
     def warnings(self) -> list[str]:
         """What the scores depend on that the user may not expect."""
@@ -147,6 +171,7 @@ def check_results(split: BopSplit, rows: Sequence[ResultRow], object_ids: Collec
     unknown_scenes: dict[int, int] = {}
     not_targets = 0
     covered = set()
+    est_distances = []
     for row in rows:
         if row.obj_id not in objects:
             unknown_objects[row.obj_id] = unknown_objects.get(row.obj_id, 0) + 1
@@ -156,7 +181,15 @@ def check_results(split: BopSplit, rows: Sequence[ResultRow], object_ids: Collec
             not_targets += 1
         elif row.key in evaluated:
             covered.add(row.key)
-    return ResultsCheck(len(rows), unknown_objects, unknown_scenes, not_targets, len(covered), len(evaluated))
+            est_distances.append(float(np.linalg.norm(row.t)))
+    gt_distances = [float(np.linalg.norm(g.pose.t)) for key in sorted(covered) for g in split.gt(*key)]
+    median = lambda v: float(np.median(v)) if v else math.nan
+    return ResultsCheck(len(rows), unknown_objects, unknown_scenes, not_targets, len(covered), len(evaluated),
+                        median(est_distances), median(gt_distances))
+
+
+#: Factors from a unit to millimetres, for the unit hints of :meth:`ResultsCheck.translation_unit`.
+_UNITS = ((1000.0, "metres"), (100.0, "decimetres"), (25.4, "inches"), (10.0, "centimetres"))
 
 
 def _visible(inst: GtInstance) -> bool:
