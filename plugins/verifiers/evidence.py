@@ -89,9 +89,12 @@ class Crop:
 
 def _median_to_others(desc: np.ndarray, binary: bool) -> np.ndarray:
     """(N,) each descriptor's median distance to the other N - 1 (its typical distance to unrelated ones)."""
+    n = len(desc)
+    if n < 2:
+        return np.full(n, np.inf)
     d = distances(desc, desc, binary)
-    np.fill_diagonal(d, np.nan)
-    return np.nanmedian(d, axis=1) if len(desc) > 1 else np.full(len(desc), np.inf)
+    # np.median of each row without its diagonal: what np.nanmedian gave with NaN there, a row at a time
+    return np.median(d[~np.eye(n, dtype=bool)].reshape(n, n - 1), axis=1)
 
 
 @dataclass

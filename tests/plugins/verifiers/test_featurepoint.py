@@ -256,3 +256,24 @@ def test_renders_cast_in_the_region_only_score_as_the_whole_crop(monkeypatch):
             assert ok_a == ok_b and hits_a < hits_b  # fewer pixels cast, the same evidence
             np.testing.assert_array_equal(hard_a, hard_b)
             np.testing.assert_array_equal(soft_a, soft_b)
+
+
+@pytest.mark.parametrize("n, binary", [(1, False), (2, False), (7, False), (8, False), (9, True)])
+def test_median_to_others_is_each_descriptors_median_distance_to_the_rest(n, binary):
+    from posekit.plugins.verifiers.evidence import _median_to_others
+
+    rng = np.random.default_rng(n)
+    desc = rng.integers(0, 256, (n, 32 if binary else 128)).astype(np.uint8 if binary else np.float32)
+    got = _median_to_others(desc, binary)
+    if n == 1:
+        assert got.tolist() == [np.inf]
+        return
+    for i in range(n):  # by hand: the distances to the n - 1 others, sorted, the middle one (or two)
+        others = [j for j in range(n) if j != i]
+        if binary:
+            d = sorted(int(np.unpackbits(desc[i] ^ desc[j]).sum()) for j in others)
+        else:
+            d = sorted(float(np.linalg.norm(desc[i].astype(np.float64) - desc[j])) for j in others)
+        m = len(d) // 2
+        want = d[m] if len(d) % 2 else (d[m - 1] + d[m]) / 2
+        assert got[i] == pytest.approx(want, rel=1e-5)
