@@ -155,6 +155,12 @@ def _limit_threads(threads: int) -> None:
     """One worker's CPU threads (set before torch or numpy start their pools)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
+    # The variables reach only libraries loaded from now on. A spawned worker has imported numpy already (the
+    # main module's imports), and numpy's OpenBLAS then kept one thread per core: two one-thread workers ran four
+    # busy threads in every matrix product (the featurepoint verifier's descriptor distances).
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(threads)
     if "torch" in sys.modules or importlib.util.find_spec("torch") is not None:
         import torch
 

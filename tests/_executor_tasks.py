@@ -24,13 +24,17 @@ def add(state, task):
 
 
 def threads(state, task):
-    """The CPU threads this worker's libraries may use: torch's, OpenCV's and posekit's budget."""
+    """The CPU threads this worker's libraries may use: torch's, OpenCV's, posekit's budget, and the most of any
+    BLAS or OpenMP pool loaded (numpy's OpenBLAS among them)."""
     import cv2
+    import numpy  # noqa: F401 - its OpenBLAS is loaded
+    import threadpoolctl
     import torch
 
     from posekit.threads import budget
 
-    return torch.get_num_threads(), cv2.getNumThreads(), budget()
+    pools = max(p["num_threads"] for p in threadpoolctl.threadpool_info())
+    return torch.get_num_threads(), cv2.getNumThreads(), budget(), pools
 
 
 def start_big(blob):

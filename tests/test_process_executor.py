@@ -136,14 +136,14 @@ def test_map_runs_here_with_the_local_executor(tmp_path):
 
 
 def test_a_one_thread_worker_keeps_every_library_to_one_thread():
-    """torch, OpenCV and what ONNX Runtime and open3d are given (posekit.threads.budget) agree: two
-    one-thread workers on two cores do not start a pool per core each."""
+    """torch, OpenCV, what ONNX Runtime and open3d are given (posekit.threads.budget) and every BLAS / OpenMP
+    pool agree: two one-thread workers on two cores do not start a pool per core each (numpy's OpenBLAS kept 2)."""
     outcomes = list(ProcessExecutor(workers=1, threads=1).map(tasks_mod.threads, [0], init=tasks_mod.start,
                                                                init_args=(0,)))
-    assert outcomes[0].result() == (1, 1, 1)
+    assert outcomes[0].result() == (1, 1, 1, 1)
     outcomes = list(ProcessExecutor(workers=1, threads=2).map(tasks_mod.threads, [0], init=tasks_mod.start,
                                                                init_args=(0,)))
-    assert outcomes[0].result() == (2, 2, 2)
+    assert outcomes[0].result() == (2, 2, 2, 2)
 
 
 def test_large_worker_state_goes_through_a_file_that_is_removed(tmp_path, monkeypatch):
