@@ -531,6 +531,7 @@ class _RayWorker:
             if path not in sys.path:
                 sys.path.insert(0, path)
         os.environ.update(env)
+        _limit_threads(1)  # one actor, one CPU: OpenCV and numpy's OpenBLAS otherwise take a thread per core
         _preload(preload)
         self.state: Any = None
 

@@ -217,3 +217,11 @@ def test_map_runs_any_task_function_with_per_worker_state(ray_cluster, tmp_path)
     assert [by[i].result()[0] for i in (0, 2, 3)] == [101, 103, 104]
     assert isinstance(by[1].error, ValueError) and "bad task 2" in str(by[1].error)
     assert by[2].attempts == 2 and executor.retried >= 1 and os.getpid() not in {by[0].value[1], by[3].value[1]}
+
+
+def test_a_ray_worker_keeps_every_library_to_one_thread(ray_cluster):
+    """A 1-CPU actor: torch, OpenCV, posekit's budget and every BLAS / OpenMP pool at one thread each."""
+    from tests import _executor_tasks as tasks_mod
+
+    (outcome,) = RayExecutor(workers=1).map(tasks_mod.threads, [0], init=tasks_mod.start, init_args=(0,))
+    assert outcome.result() == (1, 1, 1, 1)
