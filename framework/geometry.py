@@ -3,7 +3,19 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["mesh_diameter"]
+__all__ = ["likely_unit", "mesh_diameter"]
+
+#: Millimetres per unit, for :func:`likely_unit`.
+_MM_PER_UNIT = ((1000.0, "metres"), (100.0, "decimetres"), (25.4, "inches"), (10.0, "centimetres"))
+
+
+def likely_unit(too_small: float) -> tuple[float, str] | None:
+    """(millimetres per unit, unit name) when lengths ``too_small`` times smaller than millimetres look like
+    that unit (within 25 %), else None: 1000 -> (1000.0, "metres")."""
+    for factor, unit in _MM_PER_UNIT:
+        if 0.8 < too_small / factor < 1.25:
+            return factor, unit
+    return None
 
 
 def mesh_diameter(vertices: np.ndarray, chunk: int = 2048) -> float:

@@ -500,30 +500,29 @@ class BopDataset:
 
 #: How far (as a ratio, either way) models_info.json's diameter may be from the mesh's own before it is an error.
 DIAMETER_TOLERANCE = 1.5
-_UNITS = ((1000.0, "metres"), (100.0, "decimetres"), (25.4, "inches"), (10.0, "centimetres"))
 
 
-def check_diameter(info_path: Path, obj_id: int, mesh_path: Path, vertices: np.ndarray, diameter: float) -> float:
-    """The mesh's own diameter (largest distance between two vertices); a :class:`DatasetError` when
-    models_info.json's ``diameter`` is more than :data:`DIAMETER_TOLERANCE` times off from it.
+def check_diameter(info_path: Path, obj_id: int, mesh_path: Path, vertices: np.ndarray, diameter: float) -> None:
+    """A :class:`DatasetError` when models_info.json's ``diameter`` is more than :data:`DIAMETER_TOLERANCE`
+    times off from the mesh's own (the largest distance between two vertices).
 
     Every threshold of the pose search and of the BOP metrics is a fraction of the diameter, and the meshes
     must be in millimetres: a mesh in metres (or a stale diameter) gives no poses or wrong scores, silently.
     """
-    from ..geometry import mesh_diameter
+    from ..geometry import likely_unit, mesh_diameter
 
     actual = mesh_diameter(vertices)
     if actual <= 0:
         raise DatasetError(f"{mesh_path}: object {obj_id}'s mesh has all its vertices at one point")
     ratio = float(diameter) / actual
     if 1 / DIAMETER_TOLERANCE <= ratio <= DIAMETER_TOLERANCE:
-        return actual
-    hint = (f"correct object {obj_id}'s diameter in {info_path.name} (BOP's is the mesh's own, {actual:.6g}) "
-            "or give the mesh that belongs to it")
-    for factor, unit in _UNITS:
-        if 0.8 < ratio / factor < 1.25:
-            hint = (f"the mesh looks like it is in {unit} ({ratio:.4g}x too small): BOP meshes are in millimetres, "
-                    f"so scale its vertices by {factor:g}")
-            break
+        return
+    unit = likely_unit(ratio)
+    if unit is not None:
+        hint = (f"the mesh looks like it is in {unit[1]} ({ratio:.4g}x too small): BOP meshes are in millimetres, "
+                f"so scale its vertices by {unit[0]:g}")
+    else:
+        hint = (f"correct object {obj_id}'s diameter in {info_path.name} (BOP's is the mesh's own, {actual:.6g}) "
+                "or give the mesh that belongs to it")
     raise DatasetError(f"{info_path}: object {obj_id} has diameter {float(diameter):.6g} mm, but its mesh "
                        f"{mesh_path} measures {actual:.6g} across (largest distance between two vertices); {hint}")

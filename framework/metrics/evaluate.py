@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..datasets import BopDataset, BopSplit, GtInstance
+from ..geometry import likely_unit
 from ..errors import DatasetError
 from ..results import ResultRow
 from ..types import ObjectModel, Pose
@@ -139,10 +140,10 @@ class ResultsCheck:
             return None
         said = (f"the estimates' median distance from the camera is {self.est_distance:.4g} mm, the ground truth's "
                 f"{self.gt_distance:.4g} mm in the same images")
-        for factor, unit in _UNITS:
-            if 0.8 < ratio * factor < 1.25:
-                return (f"{said}: t looks like it is in {unit}; BOP's t (cam_t_m2c) is in millimetres, "
-                        f"multiply it by {factor:g}")
+        unit = likely_unit(1 / ratio)
+        if unit is not None:
+            return (f"{said}: t looks like it is in {unit[1]}; BOP's t (cam_t_m2c) is in millimetres, "
+                    f"multiply it by {unit[0]:g}")
         if 1 / 50 <= ratio <= 50:
             return None  # far off, but not a unit: poor estimates are the evaluation's to score
         return f"{said}: t is not in millimetres, or the results are of other images"
@@ -186,10 +187,6 @@ def check_results(split: BopSplit, rows: Sequence[ResultRow], object_ids: Collec
     median = lambda v: float(np.median(v)) if v else math.nan
     return ResultsCheck(len(rows), unknown_objects, unknown_scenes, not_targets, len(covered), len(evaluated),
                         median(est_distances), median(gt_distances))
-
-
-#: Factors from a unit to millimetres, for the unit hints of :meth:`ResultsCheck.translation_unit`.
-_UNITS = ((1000.0, "metres"), (100.0, "decimetres"), (25.4, "inches"), (10.0, "centimetres"))
 
 
 def _visible(inst: GtInstance) -> bool:
