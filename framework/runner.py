@@ -181,7 +181,8 @@ def run_split(
 
     Raises:
         RunInterrupted: on Ctrl-C, after journalling what was finished.
-        PosekitError: a bad limit, an unreadable split, a refused resume.
+        PosekitError: a bad limit, an unreadable split, depth in another unit than the ground truth
+            (:meth:`BopSplit.check_depth_scale`), a refused resume.
     """
     from tqdm import tqdm
 
@@ -197,6 +198,7 @@ def run_split(
     todo = list(keys) if keys is not None else list(targets)
     if limit is not None:
         todo = todo[:limit]
+    split.check_depth_scale(todo)  # depth in another unit than the ground truth's: refused before any work
     out.parent.mkdir(parents=True, exist_ok=True)
     journal = ResultsJournal(out)
     header = provenance(dataset, split_name, pipeline)

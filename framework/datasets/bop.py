@@ -307,11 +307,7 @@ class BopSplit:
         elif img.shape[2] == 4:
             img = img[:, :, :3]
         rgb = np.ascontiguousarray(img[:, :, ::-1])
-        depth_path = scene.image_path("depth", im_id)
-        raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
-        if raw.ndim != 2:
-            raise DatasetError(f"{depth_path}: depth must be a single-channel image, got shape {raw.shape}")
-        depth = raw.astype(np.float32) * depth_scale
+        depth = self._depth_mm(scene_id, im_id, depth_scale)
         for what, arr in (("rgb", rgb), ("depth", depth)):
             if arr.shape[:2] != (cam.height, cam.width):
                 raise DatasetError(
@@ -319,6 +315,92 @@ class BopSplit:
                     f"camera says {cam.width}x{cam.height}"
                 )
         return Frame(scene_id, im_id, cam, rgb, depth, self.instance_counts(scene_id, im_id))
+
+    def _depth_mm(self, scene_id: int, im_id: int, depth_scale: float) -> np.ndarray:
+        """(H, W) float32 depth of one image in mm (0: no depth)."""
+        import cv2
+
+        depth_path = self._scene(scene_id).image_path("depth", im_id)
+        raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
+        if raw.ndim != 2:
+            raise DatasetError(f"{depth_path}: depth must be a single-channel image, got shape {raw.shape}")
+        return raw.astype(np.float32) * depth_scale
+
+    def check_depth_scale(self, keys: Sequence[tuple[int, int]] | None = None, images: int = 3) -> None:
+        """A :class:`DatasetError` when the depth images disagree with the ground truth by a unit factor.
+
+        The pose search reads depth in millimetres (the depth image times scene_camera.json's
+        ``depth_scale``); a missing or wrong ``depth_scale`` (T-LESS and YCB-V need 0.1) or a
+        scene_gt.json in metres gives no poses or AR 0, silently. This projects each ground-truth
+        object's mesh vertices with its pose and compares the depth image at those pixels with the
+        vertices' distance from the camera (their median ratio is about 1, or a little below where
+        objects are occluded). A ratio beyond :data:`DEPTH_TOLERANCE` either way is refused, as is
+        ground truth that projects almost entirely outside the images (a wrong ``cam_K``).
+
+        Checks the first ``images`` images of ``keys`` (default: the split's targets) that have
+        ground truth and readable depth, once per split object; a split without ground truth is not
+        checked. Images that fail to read are passed over (a run reports them itself).
+        """
+        if getattr(self, "_depth_checked", False):
+            return
+        keys = list(keys) if keys is not None else self.target_keys()
+        ratios, inside, total, used = [], 0, 0, []
+        vertices: dict[int, np.ndarray] = {}
+        for sid, im in keys[: 10 * images]:
+            if len(used) == images:
+                break
+            try:
+                gts = self.gt(sid, im)
+                if not gts:
+                    continue
+                cam, depth_scale = self.camera(sid, im)
+                depth = self._depth_mm(sid, im, depth_scale)
+                for g in gts:
+                    if g.obj_id not in vertices:
+                        vertices[g.obj_id] = self.dataset.model_vertices(g.obj_id)
+            except DatasetError:
+                continue
+            if depth.shape != (cam.height, cam.width):
+                continue  # frame() says so when the image is run
+            used.append((sid, im, depth_scale))
+            for g in gts:
+                v = vertices[g.obj_id]
+                p = v @ g.pose.R.T + g.pose.t
+                p = p[p[:, 2] > 0]
+                u = np.round(cam.fx * p[:, 0] / p[:, 2] + cam.cx).astype(np.int64)
+                w = np.round(cam.fy * p[:, 1] / p[:, 2] + cam.cy).astype(np.int64)
+                ok = (u >= 0) & (u < cam.width) & (w >= 0) & (w < cam.height)
+                total += len(v)
+                inside += int(ok.sum())
+                d = depth[w[ok], u[ok]]
+                ratios.append(d[d > 0] / p[ok][d > 0, 2])
+        self._depth_checked = True
+        if not used or total == 0:
+            return
+        sid, im, depth_scale = used[0]
+        where = self._scene(sid).path / "scene_camera.json"
+        images_used = ", ".join(f"{s}/{i}" for s, i, _ in used)
+        if inside < 0.05 * total:
+            raise DatasetError(
+                f"{where}: only {100 * inside / total:.1f} % of the ground-truth objects' points project into "
+                f"images {images_used} (scene/image) with their cam_K: check cam_K (fx, fy, cx, cy in pixels, for this image size) and the "
+                f"poses in scene_gt.json")
+        r = np.concatenate(ratios) if ratios else np.empty(0)
+        if len(r) < 50:
+            return  # too little depth on the objects to tell
+        ratio = float(np.median(r))
+        if 1 / DEPTH_TOLERANCE <= ratio <= DEPTH_TOLERANCE:
+            return
+        suggest = depth_scale / ratio
+        nice = 10.0 ** np.round(np.log10(suggest))
+        hint = (f"if the depth is right, scene_gt.json's cam_t_m2c is in another unit than millimetres; "
+                f"if not, depth_scale (millimetres per depth unit) should be about {suggest:.3g}")
+        if 0.8 < suggest / nice < 1.25:
+            hint += f" (set \"depth_scale\": {nice:g} for every image in scene_camera.json)"
+        raise DatasetError(
+            f"{where}: with depth_scale {depth_scale:g} the depth at the ground-truth objects is {ratio:.3g}x "
+            f"their distance from the camera (median of {len(r)} mesh points in images {images_used}, scene/image); "
+            f"{hint}")
 
     def frames(self, keys: Sequence[tuple[int, int]] | None = None) -> Iterator[Frame]:
         """Frames one at a time (never all in memory), in file order by default."""
@@ -458,6 +540,16 @@ class BopDataset:
             check_diameter(info_path, obj_id, path, mesh.vertices, models[obj_id].diameter)
         return models
 
+    def model_vertices(self, obj_id: int, count: int = 400) -> np.ndarray:
+        """About ``count`` float64 vertices (every k-th) of object ``obj_id``'s mesh in models/, without
+        loading the other objects; DatasetError when the object or its mesh is missing."""
+        from .ply import read_vertices
+
+        if int(obj_id) not in self.models_info:
+            raise DatasetError(f"{self.root / 'models' / 'models_info.json'}: no object {obj_id}")
+        v = read_vertices(self.root / "models" / f"obj_{int(obj_id):06d}.ply")
+        return v[:: max(1, len(v) // count)].astype(np.float64)
+
     @functools.cache
     def models(self) -> dict[int, ObjectModel]:
         """All object models (meshes from models/), loaded once."""
@@ -500,6 +592,9 @@ class BopDataset:
 
 #: How far (as a ratio, either way) models_info.json's diameter may be from the mesh's own before it is an error.
 DIAMETER_TOLERANCE = 1.5
+
+#: :meth:`BopSplit.check_depth_scale` refuses depth at more than this factor from the ground truth's distance.
+DEPTH_TOLERANCE = 2.0
 
 
 def check_diameter(info_path: Path, obj_id: int, mesh_path: Path, vertices: np.ndarray, diameter: float) -> None:

@@ -8,7 +8,7 @@ import numpy as np
 from ..errors import DatasetError
 from ..types import Mesh
 
-__all__ = ["read_mesh", "write_ply"]
+__all__ = ["read_mesh", "read_vertices", "write_ply"]
 
 
 def write_ply(path: str | Path, mesh: Mesh, texture_name: str | None = None) -> None:
@@ -92,3 +92,48 @@ def read_mesh(path: str | Path) -> Mesh:
     elif getattr(visual, "kind", None) == "vertex":
         colors = np.asarray(visual.vertex_colors, dtype=np.uint8)[:, :3]
     return Mesh(vertices, np.asarray(tm.faces, dtype=np.int32), normals, colors, uv, texture)
+
+
+_PLY_SCALARS = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+                "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+                "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_vertices(path: str | Path) -> np.ndarray:
+    """(N, 3) float32 vertex positions of a mesh file, in the file's order.
+
+    A binary PLY whose first element is its vertices (BOP's layout) is read
+    directly, without trimesh (whose import takes about a second); any other
+    file goes through :func:`read_mesh`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: model file not found")
+    if path.suffix.lower() == ".ply":
+        with open(path, "rb") as fh:
+            head = fh.read(65536)
+        end = head.find(b"end_header")
+        lines = head[:end].decode("ascii", "replace").splitlines() if end > 0 else []
+        order = {"format binary_little_endian 1.0": "<", "format binary_big_endian 1.0": ">"}
+        fmt = next((order[ln.strip()] for ln in lines if ln.strip() in order), None)
+        elements = [ln.split() for ln in lines if ln.startswith(("element ", "property "))]
+        fields, count = [], None
+        if fmt and elements and elements[0][:2] == ["element", "vertex"]:
+            count = int(elements[0][2])
+            for words in elements[1:]:
+                if words[0] == "element":
+                    break
+                if len(words) != 3 or words[1] not in _PLY_SCALARS:
+                    count = None  # a list property in the vertex element: leave it to trimesh
+                    break
+                fields.append((words[2], fmt + _PLY_SCALARS[words[1]]))
+        names = [f[0] for f in fields]
+        if count is not None and {"x", "y", "z"} <= set(names):
+            start = end + len(b"end_header")
+            start += 2 if head[start:start + 2] == b"\r\n" else 1
+            dtype = np.dtype(fields)
+            data = np.fromfile(path, dtype=dtype, count=count, offset=start)
+            if len(data) != count:
+                raise DatasetError(f"{path}: file ends after {len(data)} of its {count} vertices")
+            return np.stack([data["x"], data["y"], data["z"]], axis=1).astype(np.float32)
+    return read_mesh(path).vertices

@@ -165,6 +165,9 @@ def select(
             sel.pinned = True
             echo(f"{dataset.name}: registry entry is pinned: left unchanged")
             continue
+        scored_on = val_split(dataset)
+        if scored_on is not None:  # depth in the wrong unit fails the scoring: say so before minutes of training
+            dataset.split(scored_on).check_depth_scale()
         cands = detector_candidates(dataset, str(root), detectors, trainsets, echo)
         names = list(dict.fromkeys(c.detector for c in cands))
         det_params = _typed("detector", route_params("detector", given["detector"], names))

@@ -123,6 +123,7 @@ def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, verifiers:
     pipeline.setup(split)
     targets = image_targets(split)
     keys = list(targets)[: job.limit] if job.limit else list(targets)
+    split.check_depth_scale(keys)
     rows: dict[str, list] = {v: [] for v in verifiers}
     times: dict[str, list[dict[str, float]]] = {v: [] for v in verifiers}
     skipped = dict.fromkeys(verifiers, 0)

@@ -1,0 +1,141 @@
+"""Depth in another unit than the ground truth's is refused before a run (BopSplit.check_depth_scale).
+
+A scene_camera.json without depth_scale (read as 1) on depth stored in 0.1 mm gave "0 rows" from
+`posekit run`, and AR 0 from eval, with no word of why.
+"""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from posekit.cli import main
+from posekit.datasets import BopDataset
+from posekit.datasets.ply import read_mesh, read_vertices, write_ply
+from posekit.errors import DatasetError
+from posekit.testing import box_model
+
+
+def _copy(tiny_lmo, tmp_path):
+    root = tmp_path / "lmo-like"
+    shutil.copytree(tiny_lmo, root, ignore=shutil.ignore_patterns("train_pbr", "val"))
+    return root
+
+
+def _edit(root, name, edit):
+    for path in sorted((root / "test").glob(f"*/{name}")):
+        data = json.loads(path.read_text())
+        for entry in data.values():
+            edit(entry)
+        path.write_text(json.dumps(data))
+
+
+def _scale_depth(root, depth_scale):
+    def edit(entry):
+        entry["depth_scale"] = depth_scale
+    _edit(root, "scene_camera.json", edit)
+
+
+def test_the_generators_depth_agrees_with_its_ground_truth(tiny_lmo):
+    """The depth at every GT object's visible pixels is its rendered distance, by an independent route: the
+    GT mask's pixels against the pose's depth (the mesh's closest and farthest points bound it)."""
+    split = BopDataset(tiny_lmo).split("test")
+    split.check_depth_scale()
+    models = split.models
+    for sid, im in split.target_keys():
+        frame = split.frame(sid, im)
+        for g in split.gt(sid, im):
+            z = (models[g.obj_id].mesh.vertices @ g.pose.R.T + g.pose.t)[:, 2]
+            d = frame.depth[split.mask(sid, im, g.gt_index) & (frame.depth > 0)]
+            if len(d) > 20:
+                assert z.min() - 5 <= np.median(d) <= z.max() + 5
+
+
+@pytest.mark.parametrize("depth_scale, factor", [(1.0, 10), (0.01, 0.1)])
+def test_a_wrong_depth_scale_is_an_error_naming_the_file_and_the_value(tiny_lmo, tmp_path, depth_scale, factor):
+    root = _copy(tiny_lmo, tmp_path)
+    _scale_depth(root, depth_scale)  # the generator wrote 0.1 mm per unit
+    with pytest.raises(DatasetError) as err:
+        BopDataset(root).split("test").check_depth_scale()
+    message = str(err.value)
+    assert "test/000001/scene_camera.json" in message
+    assert f"with depth_scale {depth_scale:g} the depth" in message
+    ratio = float(message.split("objects is ")[1].split("x ")[0])
+    assert 0.8 * factor < ratio < 1.05 * factor  # a little below: occluded and back-facing points
+    assert '"depth_scale": 0.1 for every image' in message
+
+
+def test_depth_half_a_unit_off_is_not_refused(tiny_lmo, tmp_path):
+    root = _copy(tiny_lmo, tmp_path)
+    _scale_depth(root, 0.15)  # 1.5x: not a unit, and within the tolerance
+    BopDataset(root).split("test").check_depth_scale()
+
+
+def test_ground_truth_in_metres_is_refused(tiny_lmo, tmp_path):
+    root = _copy(tiny_lmo, tmp_path)
+
+    def to_metres(entries):
+        for inst in entries:
+            inst["cam_t_m2c"] = [v / 1000 for v in inst["cam_t_m2c"]]
+    _edit(root, "scene_gt.json", to_metres)
+    with pytest.raises(DatasetError, match=r"scene_camera.json: .*(cam_t_m2c|project into the image)"):
+        BopDataset(root).split("test").check_depth_scale()
+
+
+def test_a_wrong_cam_K_is_refused(tiny_lmo, tmp_path):
+    root = _copy(tiny_lmo, tmp_path)
+
+    def shift(entry):
+        entry["cam_K"][2] += 5000  # cx far outside the image
+    _edit(root, "scene_camera.json", shift)
+    with pytest.raises(DatasetError, match=r"only 0.0 % of the ground-truth objects' points project into images 1/0, .*check cam_K"):
+        BopDataset(root).split("test").check_depth_scale()
+
+
+def test_unreadable_images_and_splits_without_ground_truth_are_passed_over(tiny_lmo, tmp_path):
+    root = _copy(tiny_lmo, tmp_path)
+    split = BopDataset(root).split("test")
+    first = split.target_keys()[0]
+    split.image_file(*first).unlink()  # a run reports this image as skipped itself
+    _scale_depth(root, 1.0)
+    with pytest.raises(DatasetError, match=r"in images 1/[1-9]"):
+        BopDataset(root).split("test").check_depth_scale()
+    for path in (root / "test").glob("*/scene_gt.json"):
+        path.write_text("{}")
+    BopDataset(root).split("test").check_depth_scale()  # nothing to compare with: not checked
+
+
+def test_posekit_run_refuses_before_any_image(tiny_lmo, tmp_path, capsys):
+    root = _copy(tiny_lmo, tmp_path)
+    _scale_depth(root, 1.0)
+    out = tmp_path / "res.csv"
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
+              "--quiet"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "depth_scale 1 the depth at the ground-truth objects is" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("textured", [False, True])
+def test_read_vertices_reads_the_files_vertices_without_trimesh(tmp_path, textured):
+    mesh = box_model(1, (40.0, 30.0, 20.0)).mesh
+    if textured:
+        from dataclasses import replace
+
+        n = len(mesh.vertices)
+        mesh = replace(mesh, uv=np.linspace(0, 1, 2 * n, dtype=np.float32).reshape(n, 2),
+                       texture=np.zeros((4, 4, 3), np.uint8))
+    path = tmp_path / "obj_000001.ply"
+    write_ply(path, mesh)
+    v = read_vertices(path)
+    assert v.dtype == np.float32 and np.array_equal(v, mesh.vertices.astype(np.float32))
+    ascii_ply = tmp_path / "ascii.ply"
+    ascii_ply.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                         "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                         "0 0 0\n1 0 0\n0 2 0\n3 0 1 2\n")
+    assert np.array_equal(read_vertices(ascii_ply), read_mesh(ascii_ply).vertices)
+    truncated = tmp_path / "cut.ply"
+    truncated.write_bytes(path.read_bytes()[:-len(mesh.faces) * 13 - 20])
+    with pytest.raises(DatasetError, match=r"cut.ply: file ends after \d+ of its \d+ vertices"):
+        read_vertices(truncated)
