@@ -264,6 +264,9 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
         "trainset": config.trainset,
         "setting": config.setting,
         "obj_ids": list(data.obj_ids),
+        # the objects' identity: a model run on another dataset with the same ids is refused (learned.py)
+        "diameters": {str(o): float(dataset.models_info[o]["diameter"]) for o in data.obj_ids
+                      if "diameter" in dataset.models_info.get(o, {})},
         "input_size": list(spec.input_size),
         "in_channels": spec.in_channels,
         "backbone": spec.backbone,

@@ -13,6 +13,7 @@ the architecture a model folder must hold) whose record carries
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from posekit.errors import PluginError
@@ -110,10 +111,7 @@ class LearnedDetector(Detector):
                                                                   self.params["trainset"] or None)
             folder = entry.path
         self._load(folder)
-        unknown = sorted(set(self._runtime.meta["obj_ids"]) - set(split.dataset.obj_ids))
-        if unknown:
-            raise PluginError(f"{folder}: trained on objects {unknown} that dataset {split.dataset.name!r} "
-                              f"({split.dataset.root}) does not have; train a detector for this dataset")
+        check_objects(folder, self._runtime.meta, split.dataset)
 
     def detect(self, frame: Frame) -> list[Detection]:
         """Instances in ``frame``: masks of its size, scores in [0, 1], the dataset's obj_ids."""
@@ -123,3 +121,46 @@ class LearnedDetector(Detector):
             mask_threshold=float(self.params["mask_threshold"]),
             max_detections=int(self.params["max_detections"]),
         )
+
+
+#: Relative difference of an object's diameter (meta.json against models_info.json) that makes it another object.
+DIAMETER_MATCH = 1e-3
+
+
+def check_objects(folder, meta: Mapping[str, Any], dataset) -> None:
+    """A :class:`PluginError` when the model in ``folder`` was trained on objects ``dataset`` does not have.
+
+    An id the dataset lacks is one; so is an object of the same id with another diameter
+    (meta.json records the training dataset's): a registry entry copied from another dataset, or
+    ``detector.model`` naming another dataset's folder, ran that dataset's detector here, silently.
+    A meta.json that predates the diameters is checked against its training dataset's
+    models_info.json (``dataset_root``) where that folder still exists, else by the ids only.
+    """
+    name = f"{dataset.name!r} ({dataset.root})"
+    unknown = sorted(set(int(o) for o in meta["obj_ids"]) - set(dataset.obj_ids))
+    if unknown:
+        raise PluginError(f"{folder}: trained on objects {unknown} that dataset {name} does not have; "
+                          "train a detector for this dataset")
+    for obj, trained in sorted(_trained_diameters(meta).items()):
+        here = dataset.models_info.get(obj, {}).get("diameter")
+        if here is None or abs(float(here) - trained) <= DIAMETER_MATCH * max(trained, float(here)):
+            continue
+        raise PluginError(
+            f"{folder}: trained on dataset {meta.get('dataset')!r}, whose object {obj} has diameter {trained:g} mm; "
+            f"object {obj} of dataset {name} has {float(here):g} mm: this detector was trained on other objects. "
+            f"Point the registry entry (or detector.model) at a model of this dataset, or train one: "
+            f"posekit train-detector --dataset {dataset.root}")
+
+
+def _trained_diameters(meta: Mapping[str, Any]) -> dict[int, float]:
+    """obj_id -> diameter (mm) of the objects the model was trained on, as far as meta.json tells."""
+    if meta.get("diameters"):
+        return {int(o): float(d) for o, d in meta["diameters"].items()}
+    import json
+    from pathlib import Path
+
+    try:
+        info = json.loads((Path(meta.get("dataset_root", "")) / "models" / "models_info.json").read_text())
+        return {int(o): float(info[str(o)]["diameter"]) for o in meta["obj_ids"] if str(o) in info}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
