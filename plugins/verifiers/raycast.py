@@ -8,6 +8,7 @@ uvs) or the vertex colours, shaded by a light at the camera plus ambient.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,19 @@ from posekit.threads import budget
 from posekit.types import Mesh
 
 __all__ = ["TexturedRaycaster", "BatchRender", "pixel_grid"]
+
+_EMPTY2 = np.zeros((1, 2), np.float32)
+_EMPTY3 = np.zeros((1, 1, 3), np.float32)
+
+
+@functools.lru_cache(maxsize=1)
+def _shade_kernel():
+    """The compiled shading pass (:mod:`._shade`), or None where numba does not import (numpy shades)."""
+    try:
+        from ._shade import shade
+    except Exception:  # noqa: BLE001 - no numba, or no cache folder: the numpy path gives the same renders
+        return None
+    return shade
 
 
 @dataclass(frozen=True)
@@ -61,7 +75,11 @@ class TexturedRaycaster:
         ambient: light that reaches every surface; the rest comes from the camera's direction.
     """
 
-    def __init__(self, mesh: Mesh, ambient: float = 0.45) -> None:
+    def __init__(self, mesh: Mesh, ambient: float = 0.45, kernels: str = "auto") -> None:
+        if kernels not in ("auto", "numpy"):
+            raise ValueError(f"kernels must be 'auto' or 'numpy', got {kernels!r}")
+        #: "auto": the shading pass is compiled (numba) when it imports; "numpy": numpy only. Same renders.
+        self.kernels = kernels
         self._o3d = open3d()
         self._scene = ModelRaycaster({0: mesh}).scene(0)
         self._faces = np.asarray(mesh.faces, np.int64)
@@ -92,17 +110,19 @@ class TexturedRaycaster:
         depth = np.zeros((k_all, h * w), np.float32)
         points = np.zeros((k_all, h * w, 3), np.float32)
         chunk = max(1, max_rays // max(1, n))
+        shade = _shade_kernel() if self.kernels == "auto" else None
+        if shade is not None and where is None:
+            sel = np.arange(h * w)
         for start in range(0, k_all if n else 0, chunk):
             sl = slice(start, min(k_all, start + chunk))
-            rgb[sl, sel], depth[sl, sel], points[sl, sel] = self._cast(dirs, poses[sl])
+            if shade is not None:
+                self._cast_compiled(shade, dirs, poses[sl], sel, rgb[sl], depth[sl], points[sl])
+            else:
+                rgb[sl, sel], depth[sl, sel], points[sl, sel] = self._cast(dirs, poses[sl])
         return BatchRender(rgb.reshape(k_all, h, w, 3), depth.reshape(k_all, h, w), points.reshape(k_all, h, w, 3))
 
     def _cast(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        R, t = poses[:, :3, :3], poses[:, :3, 3]
-        origins = -np.einsum("kji,kj->ki", R, t)  # R^T (0 - t)
-        local = np.matmul(dirs[None], R)  # rows R^T d: z = 1 in the camera, so t_hit = depth (BLAS, not einsum)
-        rays = np.concatenate([np.broadcast_to(origins[:, None], local.shape), local], axis=-1)
-        hit = self._scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)), nthreads=budget())
+        origins, local, hit = self._rays(dirs, poses)
         t_hit = hit["t_hit"].numpy()
         ok = np.isfinite(t_hit)
         depth = np.where(ok, t_hit, 0.0).astype(np.float32)
@@ -116,6 +136,29 @@ class TexturedRaycaster:
             light = self.ambient + (1.0 - self.ambient) * facing
             rgb[ok] = np.clip(albedo * light[:, None], 0, 255).astype(np.uint8)
         return rgb, depth, pts
+
+    def _rays(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Model-frame ray origins (K, 3) and directions (K, P, 3), float64, and the cast's results."""
+        R, t = poses[:, :3, :3], poses[:, :3, 3]
+        origins = -np.einsum("kji,kj->ki", R, t)  # R^T (0 - t)
+        local = np.matmul(dirs[None], R)  # rows R^T d: z = 1 in the camera, so t_hit = depth (BLAS, not einsum)
+        rays = np.concatenate([np.broadcast_to(origins[:, None], local.shape), local], axis=-1)
+        hit = self._scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)), nthreads=budget())
+        return origins, local, hit
+
+    def _cast_compiled(self, shade, dirs, poses, sel, rgb, depth, points) -> None:
+        """:meth:`_cast`'s renders written into ``rgb``/``depth``/``points`` at pixels ``sel``, shaded in one
+        compiled pass (the numpy path's values, bit for bit)."""
+        origins, local, hit = self._rays(dirs, poses)
+        if self._texture is not None:
+            mode, texture, uv, colors = 0, self._texture, self._uv, _EMPTY2
+        elif self._colors is not None:
+            mode, texture, uv, colors = 1, _EMPTY3, _EMPTY2, self._colors
+        else:
+            mode, texture, uv, colors = 2, _EMPTY3, _EMPTY2, _EMPTY2
+        shade(hit["t_hit"].numpy(), hit["primitive_normals"].numpy(), hit["primitive_ids"].numpy(),
+              hit["primitive_uvs"].numpy(), local, origins, np.asarray(sel, np.int64), self._faces, uv, texture,
+              colors, mode, self.ambient, rgb, depth, points)
 
     def _albedo(self, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """(n, 3) float32 colours 0..255 at hits on triangles ``prim`` with barycentric (b1, b2)."""

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from posekit.plugins.verifiers.raycast import TexturedRaycaster, pixel_grid
 from posekit.render import Renderer
@@ -60,3 +61,38 @@ def test_where_casts_only_those_pixels_and_leaves_the_rest_empty():
         assert not a[:, ~where].any()
     none = caster.render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=np.zeros(u.shape, bool))
     assert none.depth.shape == full.depth.shape and not none.hit.any()
+
+
+@pytest.mark.parametrize("kind", ["texture", "colours", "gray"])
+def test_the_compiled_shading_gives_the_numpy_renders_bit_for_bit(kind):
+    """The compiled pass (plugins/verifiers/_shade.py) repeats numpy's types and summation order."""
+    from posekit.plugins.verifiers.raycast import _shade_kernel
+
+    if _shade_kernel() is None:
+        pytest.skip("numba does not import here")
+    rng = np.random.default_rng(1)
+    mesh = cylinder(texture=label_texture()) if kind == "texture" else cylinder()
+    if kind == "colours":
+        from dataclasses import replace
+
+        mesh = replace(mesh, vertex_colors=rng.integers(0, 256, (len(mesh.vertices), 3)).astype(np.uint8))
+    poses = np.stack([base_pose(float(z)).matrix @ about_z(float(a)) @ _tilt(float(b))
+                      for z, a, b in zip(rng.uniform(300, 700, 8), rng.uniform(0, 360, 8), rng.uniform(-60, 60, 8))])
+    cam = CAMERA
+    u, v = pixel_grid(0, 0, CAMERA.width, CAMERA.height, 0.75)
+    where = rng.random(u.shape) < 0.6
+    for wh in (None, where):
+        ref = TexturedRaycaster(mesh, kernels="numpy").render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=wh)
+        got = TexturedRaycaster(mesh).render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=wh, max_rays=20000)
+        assert ref.hit.sum() > 2000  # enough of the model in view to tell
+        for a, b in ((got.rgb, ref.rgb), (got.depth, ref.depth), (got.points, ref.points)):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="kernels must be"):
+        TexturedRaycaster(mesh, kernels="cuda")
+
+
+def _tilt(deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    out = np.eye(4)
+    out[1:3, 1:3] = [[c, -s], [s, c]]
+    return out
