@@ -68,8 +68,27 @@ class PrecomputedDetector(Detector):
         return path
 
     def setup(self, split: BopSplit) -> None:
-        """Read the file for ``split`` (masks stay run-length encoded until asked for)."""
-        self._load(self.resolve_path(split))
+        """Read the file for ``split`` (masks stay run-length encoded until asked for).
+
+        A file with detections of none of the split's target images (another dataset's or split's,
+        or an empty list) is a DatasetError: every image would get no detection and no pose, silently.
+        A file covering some of them is kept (the others get none).
+        """
+        path = self.resolve_path(split)
+        self._load(path)
+        targets = set(split.target_keys())
+        assert self._records is not None
+        if not targets or targets & set(self._records):
+            return
+        first = ", ".join(f"{s}/{i}" for s, i in sorted(targets)[:3])
+        if not self._records:
+            raise DatasetError(f"{path}: the file has no detections; the target images of "
+                               f"{split.dataset.name}/{split.name} ({first}, ...) would get no pose")
+        theirs = ", ".join(f"{s}/{i}" for s, i in sorted(self._records)[:3])
+        raise DatasetError(
+            f"{path}: none of its detections is of a target image of {split.dataset.name}/{split.name}: it has "
+            f"images {theirs}, ... (scene/image), the split {first}, ...: detections of another dataset or split? "
+            f"(in the path, {{dataset}} and {{split}} stand for the split's names)")
 
     def _load(self, path: Path) -> None:
         self._records, self.times = read_detection_records(path, float(self.params["score_tolerance"]))

@@ -110,3 +110,31 @@ def test_a_detection_of_the_wrong_size_is_dropped_and_named(tmp_path, scene):
     reason, message = det.dropped[0]
     assert reason == "mask of wrong size"
     assert "small.json: entry 0" in message and "mask is 5x4" in message and "320x240" in message
+
+
+def test_a_file_of_other_images_is_refused_at_setup(tmp_path, scene):
+    """Detections of another dataset (or split) gave every image no detection and no pose, silently."""
+    frame, mask = scene
+    root = tmp_path / "mini"
+    writer = BopWriter(root)
+    writer.write_models({1: box_model(1).mesh})
+    with writer.scene("test", 0) as sw:
+        for im in (0, 1):
+            sw.add_image(im, frame.rgb, frame.depth, frame.camera, 1.0,
+                         [GtWrite(1, Pose(np.eye(3), np.array([0, 0, 500.0])), mask, mask)])
+    split = BopDataset(root).split("test")
+    other = tmp_path / "lmo_dets.json"
+    write_detections(other, {(2, 0): [Detection.from_mask(1, 0.6, mask)], (2, 3): [Detection.from_mask(1, 0.5, mask)]})
+    with pytest.raises(DatasetError, match=r"lmo_dets.json: none of its detections is of a target image of "
+                                           r"mini/test: it has images 2/0, 2/3, \.\.\. \(scene/image\), the split 0/0, "
+                                           r"0/1, \.\.\.: detections of another dataset or split\?"):
+        PrecomputedDetector(path=str(other)).setup(split)
+    empty = tmp_path / "empty.json"
+    empty.write_text("[]")
+    with pytest.raises(DatasetError, match=r"empty.json: the file has no detections"):
+        PrecomputedDetector(path=str(empty)).setup(split)
+    some = tmp_path / "some.json"  # covering one of the two images: kept, the other gets none
+    write_detections(some, {(0, 1): [Detection.from_mask(1, 0.6, mask)]})
+    det = PrecomputedDetector(path=str(some))
+    det.setup(split)
+    assert det.detect(frame) == []  # frame is image 0/0
