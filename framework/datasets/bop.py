@@ -174,6 +174,7 @@ class BopSplit:
         self._scenes = scenes
         self._size_cache: dict[int, tuple[int, int]] = {}
         self._target_counts: dict[tuple[int, int], dict[int, int]] | None = None
+        self._depth_checked = False  # check_depth_scale ran
 
     def __repr__(self) -> str:
         return f"BopSplit({self.dataset.name!r}, {self.name!r}, {len(self._scenes)} scenes)"
@@ -341,7 +342,7 @@ class BopSplit:
         ground truth and readable depth, once per split object; a split without ground truth is not
         checked. Images that fail to read are passed over (a run reports them itself).
         """
-        if getattr(self, "_depth_checked", False):
+        if self._depth_checked:
             return
         keys = list(keys) if keys is not None else self.target_keys()
         ratios, inside, total, used = [], 0, 0, []
@@ -383,8 +384,8 @@ class BopSplit:
         if inside < 0.05 * total:
             raise DatasetError(
                 f"{where}: only {100 * inside / total:.1f} % of the ground-truth objects' points project into "
-                f"images {images_used} (scene/image) with their cam_K: check cam_K (fx, fy, cx, cy in pixels, for this image size) and the "
-                f"poses in scene_gt.json")
+                f"images {images_used} (scene/image) with their cam_K: check cam_K (fx, fy, cx, cy in pixels, "
+                f"for this image size) and the poses in scene_gt.json")
         r = np.concatenate(ratios) if ratios else np.empty(0)
         if len(r) < 50:
             return  # too little depth on the objects to tell

@@ -3,8 +3,9 @@
 One pass per ray hit instead of a dozen (K, P, 3) numpy temporaries and fancy-index writes: depth,
 the hit's model point, and its colour (texture, vertex colours or gray, times the camera-light
 shading). Every value is computed with numpy's own types and operation order (float32 texture
-coordinates and albedo, float64 shading, numpy's rounding, and the order in which numpy's reductions and einsum add three terms),
-so the renders are the numpy path's bit for bit; tests/plugins/verifiers check that.
+coordinates and albedo, float64 shading, numpy's rounding, and the order in which numpy's
+reductions and einsum add three terms), so the renders are the numpy path's bit for bit;
+tests/plugins/verifiers/test_raycast.py checks that.
 """
 from __future__ import annotations
 

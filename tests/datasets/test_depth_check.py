@@ -88,7 +88,8 @@ def test_a_wrong_cam_K_is_refused(tiny_lmo, tmp_path):
     def shift(entry):
         entry["cam_K"][2] += 5000  # cx far outside the image
     _edit(root, "scene_camera.json", shift)
-    with pytest.raises(DatasetError, match=r"only 0.0 % of the ground-truth objects' points project into images 1/0, .*check cam_K"):
+    with pytest.raises(DatasetError,
+                       match=r"only 0.0 % of the ground-truth objects' points project into images 1/0, .*check cam_K"):
         BopDataset(root).split("test").check_depth_scale()
 
 
