@@ -366,10 +366,9 @@ class BopSplit:
             used.append((sid, im, depth_scale))
             for g in gts:
                 v = vertices[g.obj_id]
-                p = v @ g.pose.R.T + g.pose.t
+                p = g.pose.apply(v)
                 p = p[p[:, 2] > 0]
-                u = np.round(cam.fx * p[:, 0] / p[:, 2] + cam.cx).astype(np.int64)
-                w = np.round(cam.fy * p[:, 1] / p[:, 2] + cam.cy).astype(np.int64)
+                u, w = np.round(cam.project(p)).astype(np.int64).T
                 ok = (u >= 0) & (u < cam.width) & (w >= 0) & (w < cam.height)
                 total += len(v)
                 inside += int(ok.sum())

@@ -68,15 +68,21 @@ def test_bop_style_file_with_both_rle_forms_and_clipped_scores(tmp_path, scene):
     assert len(PrecomputedDetector(path=str(path), min_score=0.5).detect(frame)) == 1
 
 
-def test_setup_resolves_placeholders_and_dataset_relative_path(tmp_path, scene):
-    frame, mask = scene
-    root = tmp_path / "mini"
+def _mini_split(root, frame, mask, images=(0,)):
+    """A one-scene BOP dataset at ``root`` whose test images ``images`` are ``frame`` with one box."""
     writer = BopWriter(root)
     writer.write_models({1: box_model(1).mesh})
     with writer.scene("test", 0) as sw:
-        sw.add_image(0, frame.rgb, frame.depth, frame.camera, 1.0,
-                     [GtWrite(1, Pose(np.eye(3), np.array([0, 0, 500.0])), mask, mask)])
-    split = BopDataset(root).split("test")
+        for im in images:
+            sw.add_image(im, frame.rgb, frame.depth, frame.camera, 1.0,
+                         [GtWrite(1, Pose(np.eye(3), np.array([0, 0, 500.0])), mask, mask)])
+    return BopDataset(root).split("test")
+
+
+def test_setup_resolves_placeholders_and_dataset_relative_path(tmp_path, scene):
+    frame, mask = scene
+    root = tmp_path / "mini"
+    split = _mini_split(root, frame, mask)
     write_detections(root / "detections" / "cnos_mini-test.json", {(0, 0): [Detection.from_mask(1, 0.6, mask)]})
     det = PrecomputedDetector(path="detections/cnos_{dataset}-{split}.json")
     det.setup(split)
@@ -94,7 +100,6 @@ def test_errors_name_file_and_entry(tmp_path, scene):
     bad.write_text(json.dumps([{"scene_id": 0, "image_id": 0, "category_id": 1, "score": 0.5}]))
     with pytest.raises(DatasetError, match=r"bad.json: entry 0: missing key 'segmentation'"):
         PrecomputedDetector(path=str(bad)).detect(frame)
-
 
 
 def test_a_detection_of_the_wrong_size_is_dropped_and_named(tmp_path, scene):
@@ -115,14 +120,7 @@ def test_a_detection_of_the_wrong_size_is_dropped_and_named(tmp_path, scene):
 def test_a_file_of_other_images_is_refused_at_setup(tmp_path, scene):
     """Detections of another dataset (or split) gave every image no detection and no pose, silently."""
     frame, mask = scene
-    root = tmp_path / "mini"
-    writer = BopWriter(root)
-    writer.write_models({1: box_model(1).mesh})
-    with writer.scene("test", 0) as sw:
-        for im in (0, 1):
-            sw.add_image(im, frame.rgb, frame.depth, frame.camera, 1.0,
-                         [GtWrite(1, Pose(np.eye(3), np.array([0, 0, 500.0])), mask, mask)])
-    split = BopDataset(root).split("test")
+    split = _mini_split(tmp_path / "mini", frame, mask, images=(0, 1))
     other = tmp_path / "lmo_dets.json"
     write_detections(other, {(2, 0): [Detection.from_mask(1, 0.6, mask)], (2, 3): [Detection.from_mask(1, 0.5, mask)]})
     with pytest.raises(DatasetError, match=r"lmo_dets.json: none of its detections is of a target image of "
