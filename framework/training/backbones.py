@@ -40,7 +40,7 @@ if TYPE_CHECKING:
 __all__ = ["Backbone", "BACKBONES", "get_backbone", "build_backbone", "build_body", "transform_args",
            "norm_layer", "group_norm", "uses_pretrained", "freeze_stages",
            "EfficientNetLite", "load_efficientnet_lite", "TinyResNet", "ExtraLevels", "load_pretrained",
-           "checkpoint_norm",
+           "checkpoint_norm", "checkpoint_spec",
            "IMAGE_MEAN", "IMAGE_STD"]
 
 #: torchvision's ImageNet statistics (RGB, on images in [0, 1]).
@@ -490,13 +490,19 @@ def transform_args(spec: ModelSpec) -> dict[str, Any]:
     return {"min_size": min(w, h), "max_size": max(w, h), "image_mean": list(mean), "image_std": list(std)}
 
 
-def checkpoint_norm(path: str | Path) -> str | None:
-    """The normalisation a posekit weights.pt was trained with; None for other (or unreadable) files."""
+def checkpoint_spec(path: str | Path) -> dict | None:
+    """The architecture (ModelSpec dict) a posekit weights.pt stores; None for other (or unreadable) files."""
     try:
         raw = torch.load(Path(path), map_location="cpu", weights_only=True)
-        return str(raw["spec"]["norm"])
+        return dict(raw["spec"])
     except Exception:  # noqa: BLE001 - not a posekit file: the caller decides
         return None
+
+
+def checkpoint_norm(path: str | Path) -> str | None:
+    """The normalisation a posekit weights.pt was trained with; None for other (or unreadable) files."""
+    spec = checkpoint_spec(path)
+    return None if spec is None or "norm" not in spec else str(spec["norm"])
 
 
 _BODY_KEYS = ("conv1.", "bn1.", "layer1.", "layer2.", "layer3.", "layer4.")

@@ -54,6 +54,9 @@ class ModelSpec:
         trainable_stages: of the body's stem and 4 stages, how many (from the top) are trained; 5: all.
         fpn_channels: FPN width (256 for ResNets; 64 for tiny).
         light_heads: smaller heads (2 convs instead of 4, a narrower box MLP) for CPU.
+        box_head_norm: ``"none"`` (torchvision's box MLP) or ``"layer"`` (LayerNorm before each of
+            its two ReLUs, which keeps its units alive under AdamW; see ``TrainConfig.box_head_norm``).
+            A two-stage detector's setting; one-stage ones ignore it.
         max_detections: detections kept per image after NMS.
         score_floor: detections below this score are dropped inside the network.
         box_batch: RoIs sampled per image to train a two-stage box head (a quarter positive,
@@ -73,6 +76,7 @@ class ModelSpec:
     trainable_stages: int = 5
     fpn_channels: int = 256
     light_heads: bool = False
+    box_head_norm: str = "none"
     max_detections: int = 100
     score_floor: float = 0.05
     box_batch: int = 512
@@ -91,6 +95,8 @@ class ModelSpec:
             raise PluginError(f"in_channels must be 1 or 3, got {self.in_channels}")
         if self.norm not in ("gn", "bn", "frozen_bn"):
             raise PluginError(f"norm must be gn, bn or frozen_bn, got {self.norm!r}")
+        if self.box_head_norm not in ("none", "layer"):
+            raise PluginError(f"box_head_norm must be none or layer, got {self.box_head_norm!r}")
         if not 0 <= self.trainable_stages <= 5:
             raise PluginError(f"trainable_stages must be 0 to 5 (stem + 4 stages), got {self.trainable_stages}")
         levels = tuple(int(v) for v in self.levels)

@@ -64,7 +64,8 @@ def prepare(dataset, config: TrainConfig) -> tuple[TrainingData, ModelSpec, dict
         config.detector, len(obj_ids), backbone=config.backbone, in_channels=1 if is_gray_dataset(dataset) else 3,
         input_size=config.input_size, levels=plan.levels, anchor_sizes=plan.sizes, norm=config.resolved_norm,
         trainable_stages=config.trainable_stages,
-        fpn_channels=config.fpn_channels, light_heads=config.light_heads, box_batch=config.box_batch,
+        fpn_channels=config.fpn_channels, light_heads=config.light_heads,
+        box_head_norm=config.resolved_box_head_norm, box_batch=config.box_batch,
         mask_batch=config.mask_batch, score_floor=config.score_floor, max_detections=config.max_detections,
         rpn_post_nms_train=config.rpn_post_nms_train, rpn_post_nms_test=config.rpn_post_nms_test,
     )

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -40,7 +41,7 @@ def test_overrides_make_a_custom_setting():
 @pytest.mark.parametrize("field,value,match", [
     ("detector", "yolo", "maskrcnn, retinamask"), ("trainset", "pbr", "cutpaste"), ("images", 3, "at least 10"),
     ("max_objects", 0, "1 to 100"), ("lr", 0.0, "positive"), ("input_size", (16, 16), ">= 32"),
-    ("backbone", "vgg", "resnet50"), ("crops", "web", "render"),
+    ("backbone", "vgg", "resnet50"), ("crops", "web", "render"), ("box_head_norm", "batch", "auto, layer or none"),
 ])
 def test_invalid_settings_name_the_setting(field, value, match):
     args = {"detector": "maskrcnn", field: value}
@@ -60,6 +61,18 @@ def test_digest_and_round_trip():
     assert a.resolved_norm == "frozen_bn" and TrainConfig.preset("full", "maskrcnn").resolved_norm == "frozen_bn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
 
 
+def test_settings_stored_before_a_field_existed_read_back_at_its_old_value():
+    quick = TrainConfig.preset("quick", "maskrcnn")
+    assert (quick.box_head_norm, quick.resolved_box_head_norm, quick.max_detections) == ("auto", "layer", 30)
+    old = {k: v for k, v in quick.to_dict().items() if k not in ("box_head_norm", "max_detections")}
+    back = TrainConfig.from_dict(old)
+    assert (back.box_head_norm, back.resolved_box_head_norm, back.max_detections) == ("none", "none", 100)
+    # So an older model (plain box MLP, 100 detections) is not taken for one of today's quick setting.
+    assert back.digest() != quick.digest()
+    assert back.digest() == replace(quick, box_head_norm="none", max_detections=100).digest()
+    assert back.digest() == _digest_without(back, "box_head_norm", "max_detections", "backbone_lr")
+
+
 def test_learning_rate_schedule():
     cfg = TrainConfig("maskrcnn", lr=0.1, warmup_iters=10)
     assert lr_at(0, 100, cfg) == pytest.approx(0.001)
@@ -71,8 +84,8 @@ def test_learning_rate_schedule():
     assert lr_at(25, 100, TrainConfig("maskrcnn", lr=0.1, warmup_iters=1000)) == pytest.approx(0.1)
 
 
-def _digest_without(config, key):
+def _digest_without(config, *keys):
     import hashlib
 
-    data = {k: v for k, v in config.to_dict().items() if k not in ("device", "threads", key)}
+    data = {k: v for k, v in config.to_dict().items() if k not in ("device", "threads", *keys)}
     return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]

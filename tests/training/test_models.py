@@ -24,6 +24,11 @@ def test_spec_validation_and_round_trip():
         ModelSpec("maskrcnn", 3, levels=(2, 4))
     with pytest.raises(PluginError, match="backbone"):
         ModelSpec("maskrcnn", 3, backbone="vgg16")
+    with pytest.raises(PluginError, match="box_head_norm"):
+        ModelSpec("maskrcnn", 3, box_head_norm="batch")
+    # A spec stored before box_head_norm existed is the plain box MLP it was trained with.
+    old = {k: v for k, v in ModelSpec("maskrcnn", 3, box_head_norm="layer").to_dict().items() if k != "box_head_norm"}
+    assert ModelSpec.from_dict(old).box_head_norm == "none"
 
 
 def test_paste_masks_matches_torchvision():
@@ -55,16 +60,17 @@ def _with_confident_random_head(model, detector):
             pred.weight.copy_(torch.randn(pred.weight.shape, generator=gen) * 0.5)
 
 
-@pytest.mark.parametrize("detector,backbone", [("maskrcnn", "tiny"), ("retinamask", "tiny"),
-                                              ("maskrcnn", "efficientnet-lite0"), ("retinamask", "efficientnet-lite2")])
-def test_onnx_and_torch_graphs_agree(detector, backbone, tmp_path):
+@pytest.mark.parametrize("detector,backbone,box_head_norm", [
+    ("maskrcnn", "tiny", "none"), ("retinamask", "tiny", "none"), ("maskrcnn", "efficientnet-lite0", "layer"),
+    ("retinamask", "efficientnet-lite2", "none")])
+def test_onnx_and_torch_graphs_agree(detector, backbone, box_head_norm, tmp_path):
     import onnxruntime as ort
 
     torch.manual_seed(0)
     # ImageNet backbones: their pretrained weights, frozen BatchNorm and own input scaling.
     norm = "frozen_bn" if backbone != "tiny" else "gn"
     spec = ModelSpec(detector, 3, levels=(3, 4, 5), score_floor=0.0, max_detections=30,
-                     **{**SMALL, "backbone": backbone, "norm": norm})
+                     **{**SMALL, "backbone": backbone, "norm": norm, "box_head_norm": box_head_norm})
     model = build_model(spec).eval()
     _with_confident_random_head(model, detector)
     path = export_onnx(model, spec, tmp_path / "m.onnx")
@@ -91,12 +97,40 @@ def test_auto_norm_follows_the_checkpoint(tmp_path):
     from posekit.training.config import TrainConfig
     from posekit.training.train import save_weights
 
-    spec = ModelSpec("maskrcnn", 2, levels=(3, 4), norm="bn", **SMALL)
+    spec = ModelSpec("maskrcnn", 2, levels=(3, 4), norm="bn", box_head_norm="layer", **SMALL)
     save_weights(tmp_path / "weights.pt", build_model(spec), spec)
     torch.save({"conv1.weight": torch.zeros(64, 3, 7, 7)}, tmp_path / "resnet.pth")
     assert TrainConfig("maskrcnn", weights=str(tmp_path / "weights.pt")).resolved_norm == "bn"
     assert TrainConfig("maskrcnn", weights=str(tmp_path / "resnet.pth")).resolved_norm == "frozen_bn"
     assert TrainConfig("maskrcnn").resolved_norm == "gn"
+    # The box MLP: normalised from scratch, the checkpoint's own from a posekit one, plain from another.
+    assert TrainConfig("maskrcnn", weights=str(tmp_path / "weights.pt")).resolved_box_head_norm == "layer"
+    assert TrainConfig("maskrcnn", weights=str(tmp_path / "resnet.pth")).resolved_box_head_norm == "none"
+    assert TrainConfig("maskrcnn").resolved_box_head_norm == "layer"
+
+
+def test_normalised_box_head_keeps_torchvisions_names_and_live_units(tmp_path):
+    from posekit.training.backbones import load_pretrained
+
+    a = build_model(ModelSpec("maskrcnn", 2, levels=(3, 4), **SMALL))
+    b = build_model(ModelSpec("maskrcnn", 2, levels=(3, 4), box_head_norm="layer", **SMALL))
+    # A torchvision (e.g. COCO) box MLP loads into the normalised one by name.
+    torch.save(a.state_dict(), tmp_path / "plain.pt")
+    load_pretrained(b, tmp_path / "plain.pt")
+    plain, normed = a.roi_heads.box_head.state_dict(), b.roi_heads.box_head.state_dict()
+    assert set(normed) - set(plain) == {"norm6.weight", "norm6.bias", "norm7.weight", "norm7.bias"}
+    assert all(torch.equal(plain[k], normed[k]) for k in plain)
+    # A first layer whose biases all went negative (what AdamW does to the plain MLP) leaves
+    # no plain unit firing, and every RoI the same features; after LayerNorm each RoI still
+    # has about half its units on.
+    x = torch.rand(40, SMALL["fpn_channels"], 7, 7)
+    with torch.no_grad():
+        for model in (a, b):
+            model.roi_heads.box_head.fc6.bias.fill_(-1e3)
+        out = a.roi_heads.box_head(x)
+        assert torch.equal(out, out[:1].expand_as(out))
+        on = (b.roi_heads.box_head.norm6(b.roi_heads.box_head.fc6(x.flatten(1))) > 0).float().mean(1)
+    assert ((on > 0.2) & (on < 0.8)).all()
 
 
 @pytest.mark.parametrize("detector", ["maskrcnn", "retinamask"])

@@ -3,10 +3,12 @@
 The backbone body and its FPN come from :func:`posekit.training.backbones.build_backbone`
 with exactly the levels of the spec (P6 by max-pooling); the RPN's anchors and the mask
 branch from :mod:`posekit.training.models`. Light heads (for CPU) use a 128-wide box
-MLP instead of 1024 and two mask convolutions instead of four.
+MLP instead of 1024 and two mask convolutions instead of four. With ``box_head_norm="layer"``
+the box MLP normalises each layer (LayerNorm) before its ReLU.
 """
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 from torchvision.models.detection import MaskRCNN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
@@ -16,7 +18,30 @@ from posekit.training.backbones import build_backbone, transform_args
 from posekit.training.models import Architecture, ModelSpec, anchor_generator, mask_branch
 from posekit.training.roi_pool import BagRoIAlign
 
-__all__ = ["MaskRCNNArchitecture", "ARCHITECTURE", "build_maskrcnn"]
+__all__ = ["MaskRCNNArchitecture", "ARCHITECTURE", "build_maskrcnn", "LayerNormMLPHead"]
+
+
+class LayerNormMLPHead(nn.Module):
+    """torchvision's two-layer box MLP (``fc6``, ``fc7``: its parameter names) with LayerNorm before each ReLU.
+
+    Trained from scratch with AdamW, the plain MLP's first layer (fan-in 64 x 7 x 7) loses
+    most of its units for good: each step moves every weight by about the learning rate, so
+    a unit's pre-activation can turn negative for every RoI, and then gets no gradient. In
+    the 12 quick Mask R-CNNs of three demo runs, 2 to 112 (median 51) of fc6's 128 units fired
+    on 3 test images; on seed 0's ycbv-like only 2, so that its classifier scored every object about 1/7 and its
+    val mask mAP@0.5 stayed at 0.17. Normalised, every RoI has units on both sides of zero.
+    """
+
+    def __init__(self, in_channels: int, representation_size: int) -> None:
+        super().__init__()
+        self.fc6 = nn.Linear(in_channels, representation_size)
+        self.norm6 = nn.LayerNorm(representation_size)
+        self.fc7 = nn.Linear(representation_size, representation_size)
+        self.norm7 = nn.LayerNorm(representation_size)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = torch.relu(self.norm6(self.fc6(x.flatten(start_dim=1))))
+        return torch.relu(self.norm7(self.fc7(x)))
 
 
 def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
@@ -25,7 +50,8 @@ def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
     names = [str(lv) for lv in spec.backbone_levels]
     rep = 128 if spec.light_heads else 1024
     box_pool = BagRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
-    box_head = TwoMLPHead(spec.fpn_channels * 49, rep)
+    head_class = LayerNormMLPHead if spec.box_head_norm == "layer" else TwoMLPHead
+    box_head = head_class(spec.fpn_channels * 49, rep)
     mask_pool, mask_head, mask_predictor = mask_branch(spec)
     pre_train = max(spec.rpn_post_nms_train, 600)
     return MaskRCNN(
