@@ -42,7 +42,9 @@ def _csv(value: str | None) -> list[str] | None:
               help="Score the combinations on the first N validation images.")
 @click.option("--race", "race", type=click.IntRange(min=1), default=None, metavar="EPOCHS",
               help="Race the trainable candidates: all train EPOCHS epochs and are scored on validation, only the "
-                   "--keep best train on to the end (saves most of the others' training time).")
+                   "--keep best train on to the end (saves most of the others' training time). A cut too close to "
+                   "call (a candidate below it within 75% of the last survivor's mAP) gets one more epoch for "
+                   "those candidates first.")
 @click.option("--images", type=click.IntRange(min=10), default=None, metavar="N", show_default="the setting's",
               help="Cut-and-paste training images per candidate.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, metavar="N", show_default="the setting's",

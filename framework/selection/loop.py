@@ -9,8 +9,10 @@ share the whole work):
 2. One task per candidate (:func:`~posekit.selection.training.detector_task`):
    train it or find it in the model store, score its mask mAP@0.5 on validation.
    In a race the task trains only the first ``race_epochs`` epochs.
-3. Per dataset, prune to the ``keep`` best by mAP (:func:`~posekit.selection.race.prune`);
-   in a race the survivors then train on to the end (the same task, no epoch limit).
+3. Per dataset, prune to the ``keep`` best by mAP (:func:`~posekit.selection.race.prune`).
+   Where a race's cut is too close to call (:func:`~posekit.selection.race.unsettled`),
+   the candidates near it race one more epoch (up to ``settle_legs`` times) and are
+   pruned again; then the survivors train on to the end (the same task, no epoch limit).
 4. One task per survivor (:func:`~posekit.selection.scoring.score_combinations`):
    AR and time per image of each pose plugin x verifier with it, on validation.
 5. Per dataset, :func:`~posekit.selection.records.choose` the winner (best AR,
@@ -32,7 +34,7 @@ from ..errors import PluginError, PosekitError
 from ..executors import WorkerLost
 from ..registry import Registry
 from .candidates import TRAINSETS, ComboScore, DetectorCandidate, detector_candidates, route_params
-from .race import prune
+from .race import prune, unsettled
 from .records import Selection, choose, write_selection
 from .scoring import ComboJob, score_combinations, val_split
 from .training import DetectorJob, clear_training, detector_task, job_cost, train_config
@@ -98,6 +100,7 @@ def select(
     keep: int = 2,
     max_time: float | None = None,
     race_epochs: int | None = None,
+    settle_legs: int = 1,
     val_images: int | None = None,
     retrain: bool = False,
     store: str | Path | None = None,
@@ -122,6 +125,8 @@ def select(
         max_time: choose the best AR among the combinations under this many seconds per image.
         race_epochs: race: every trainable candidate trains this many epochs first, only the
             ``keep`` best train on to the end.
+        settle_legs: at most this many more race legs, one epoch longer each, for the candidates
+            of a dataset whose last leg was unsettled (:func:`~posekit.selection.race.unsettled`).
         val_images: score combinations on the first N validation images (None: all).
         retrain: train every candidate again, ignoring the model store and checkpoints.
         store: the model store folder (None: $POSEKIT_STORE or ~/.cache/posekit/models).
@@ -191,6 +196,7 @@ def select(
             reasons = "; ".join(f"{c.label}: {c.skipped}" for c in sel.detectors) or "none"
             raise SelectionError(f"{sel.dataset}: no detector candidate could be scored ({reasons})")
     if race_epochs is not None:
+        _settle(loop, active, survivors, keep, race_epochs, settle_legs, echo)
         loop.finish([c for s in active for c in survivors[s.dataset] if c.race_epochs is not None])
     # 4. the survivors' combinations, scored on validation
     with_val = [s for s in active if val_split(BopDataset(s.root)) is not None]
@@ -211,6 +217,26 @@ def select(
             raise SelectionError(f"{sel.dataset}: {sel.reason}")
         write_selection(registry, sel, settings)
     return selections
+
+
+def _settle(loop: _Loop, active: Sequence[Selection], survivors: dict[str, list[DetectorCandidate]], keep: int,
+            race_epochs: int, legs: int, echo: Callable[[str], None]) -> None:
+    """More race legs where one cannot separate the candidates at the cut; updates ``survivors``."""
+    epochs = race_epochs
+    for _ in range(max(legs, 0)):
+        close = {s.dataset: unsettled(s.detectors, survivors[s.dataset]) for s in active}
+        close = {name: group for name, group in close.items() if group}
+        if not close:
+            return
+        epochs += 1
+        for name, group in close.items():
+            scores = ", ".join(f"{c.label} {c.map50:.3f}" for c in group)
+            echo(f"{name}: the race is too close to call (mask mAP@0.5 {scores}): {epochs} epochs for these")
+        loop.detectors([c for group in close.values() for c in group if c.race_epochs is not None], epochs)
+        for name, group in close.items():
+            for c in group:
+                c.pruned = ""
+            survivors[name] = prune(group, keep)
 
 
 def _timed_on(executor) -> str:

@@ -34,7 +34,7 @@ def fakes(monkeypatch, tmp_path):
     import posekit.selection.training as jobs
     import posekit.training as training
 
-    calls = {"train": [], "combos": []}
+    calls = {"train": [], "combos": [], "race_map": {}}
 
     def train(dataset, config, out=None, store=None, save_to_store=True, progress=True, echo=print, stop_after=None,
               resume=True):
@@ -44,7 +44,8 @@ def fakes(monkeypatch, tmp_path):
             (folder / name).write_bytes(b"x")
         write_meta(folder, {"dataset": dataset.name, "detector": config.detector, "trainset": config.trainset,
                             "obj_ids": dataset.obj_ids, "input_size": [320, 240], "spec": {}, "setting": config.setting,
-                            "val_map50": 0.5, "complete": stop_after is None, "config": config.to_dict()})
+                            "val_map50": 0.5, "complete": stop_after is None, "config": config.to_dict(),
+                            "epochs_run": stop_after or config.epochs})
         calls["train"].append((config.detector, config.trainset, stop_after))
 
     real_score = jobs.score_detector
@@ -54,6 +55,7 @@ def fakes(monkeypatch, tmp_path):
             return real_score(dataset, split, detector, params, limit)
         meta = json.loads((Path(params["model"]) / "meta.json").read_text())
         value = MAP[(detector, meta["trainset"])] - (0.0 if meta["complete"] else 0.2)
+        value = calls["race_map"].get((detector, meta["trainset"], meta["epochs_run"]), value)
         return value, value - 0.01
 
     def combos(state, job):
@@ -129,6 +131,10 @@ def test_a_second_selection_reuses_the_store(tiny_lmo, fakes):
 
 def test_a_race_trains_everyone_briefly_and_only_the_survivors_to_the_end(tiny_lmo, fakes):
     calls, reg, store = fakes
+    # Apart enough to call after one epoch (no second leg): 0.52 against 0.35 at most.
+    calls["race_map"].update({("retinamask", "cutpaste+pbr", 1): 0.35, ("maskrcnn", "cutpaste", 1): 0.30,
+                              ("retinamask", "cutpaste", 1): 0.25})
+    race = {**{k: v - 0.2 for k, v in MAP.items()}, **{k[:2]: v for k, v in calls["race_map"].items()}}
     sel = run(tiny_lmo, reg, store, race_epochs=1, keep=1, train_overrides={"epochs": 3})
     assert sorted(calls["train"][:4]) == sorted((d, t, 1) for d, t in MAP)
     assert calls["train"][4:] == [("maskrcnn", "cutpaste+pbr", None)]
@@ -136,7 +142,7 @@ def test_a_race_trains_everyone_briefly_and_only_the_survivors_to_the_end(tiny_l
     assert best.race_epochs == 1 and best.map50 == pytest.approx(0.52) and best.final_map50 == pytest.approx(0.72)
     entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
     recs = {(c["detector"], c["trainset"]): c for c in entry.candidates}
-    assert {k: v["map50"] for k, v in recs.items()} == pytest.approx({k: v - 0.2 for k, v in MAP.items()})
+    assert {k: v["map50"] for k, v in recs.items()} == pytest.approx(race)
     assert recs["maskrcnn", "cutpaste+pbr"]["final_map50"] == pytest.approx(0.72)
     assert entry.provenance["race_epochs"] == 1
     for d, t in MAP:
@@ -145,6 +151,34 @@ def test_a_race_trains_everyone_briefly_and_only_the_survivors_to_the_end(tiny_l
     # Again: the race is on record and the survivor finished, so nothing trains.
     run(tiny_lmo, reg, store, race_epochs=1, keep=1, train_overrides={"epochs": 3})
     assert len(calls["train"]) == 5
+
+
+def test_a_race_too_close_to_call_races_the_close_candidates_one_more_epoch(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    # One epoch: RetinaMask narrowly ahead (seed 0's tless-like in the demo); two: Mask R-CNN well ahead.
+    calls["race_map"].update({("maskrcnn", "cutpaste+pbr", 1): 0.036, ("retinamask", "cutpaste+pbr", 1): 0.047,
+                              ("maskrcnn", "cutpaste+pbr", 2): 0.30, ("retinamask", "cutpaste+pbr", 2): 0.08})
+    messages = []
+    sel = run(tiny_lmo, reg, store, trainsets=["cutpaste+pbr"], race_epochs=1, keep=1, train_overrides={"epochs": 4},
+              echo=messages.append)
+    legs = [sorted(calls["train"][:2]), sorted(calls["train"][2:4]), calls["train"][4:]]
+    assert legs == [[("maskrcnn", "cutpaste+pbr", 1), ("retinamask", "cutpaste+pbr", 1)],
+                    [("maskrcnn", "cutpaste+pbr", 2), ("retinamask", "cutpaste+pbr", 2)],
+                    [("maskrcnn", "cutpaste+pbr", None)]]
+    assert any("too close to call" in m and "retinamask/cutpaste+pbr 0.047" in m for m in messages)
+    cand = {c.detector: c for c in sel.detectors}
+    assert sel.winner.candidate is cand["maskrcnn"] and not cand["maskrcnn"].pruned
+    assert (cand["maskrcnn"].race_epochs, cand["maskrcnn"].map50, cand["maskrcnn"].final_map50) == (
+        2, pytest.approx(0.30), pytest.approx(0.72))
+    assert cand["retinamask"].race_epochs == 2 and "0.080 below" in cand["retinamask"].pruned
+    race = json.loads((store / "lmo-like" / "retinamask" / "cutpaste+pbr" / "race.json").read_text())
+    assert race["epochs"] == 2 and {k: v["map50"] for k, v in race["legs"].items()} == {"1": 0.047, "2": 0.08}
+    # Again: both legs are on record, so nothing trains; without the second leg RetinaMask wins.
+    run(tiny_lmo, reg, store, trainsets=["cutpaste+pbr"], race_epochs=1, keep=1, train_overrides={"epochs": 4})
+    assert len(calls["train"]) == 5
+    sel = run(tiny_lmo, reg, store, trainsets=["cutpaste+pbr"], race_epochs=1, keep=1, train_overrides={"epochs": 4},
+              settle_legs=0)
+    assert sel.winner.candidate.detector == "retinamask"
 
 
 def test_pinned_entry_is_left_alone(tiny_lmo, fakes):

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from posekit.selection.candidates import DetectorCandidate
-from posekit.selection.race import TIE_MARGIN, prune, race_record, write_race_record
+from posekit.selection.race import SETTLE_RATIO, TIE_MARGIN, prune, race_record, unsettled, write_race_record
 
 from ._helpers import TINY
 
@@ -45,11 +45,42 @@ def test_prune_counts_near_equal_mask_map_as_a_tie_for_the_earlier_candidate():
     assert [c.detector for c in prune(chain, 3)] == ["b", "c", "a"]
 
 
+def test_a_leg_is_unsettled_when_a_raced_candidate_was_cut_within_reach():
+    assert SETTLE_RATIO == 0.75
+    def raced(det, m):
+        c = _cand(det, "x", m, m)
+        c.race_epochs = 1
+        return c
+
+    # 0.036 is 77 % of 0.047: the next leg decides between them.
+    cands = [raced("maskrcnn", 0.036), raced("retinamask", 0.047)]
+    assert unsettled(cands, prune(cands, 1)) == cands
+    # 0.012 against 0.047, 0.30 against 0.41: called.
+    for low, high in ((0.012, 0.047), (0.30, 0.41)):
+        cands = [raced("maskrcnn", low), raced("retinamask", high)]
+        assert unsettled(cands, prune(cands, 1)) == []
+    # Of three, the one far below stays out; a fully trained candidate cut close is not raced again.
+    cands = [raced("a", 0.40), raced("b", 0.35), raced("c", 0.10)]
+    assert unsettled(cands, prune(cands, 1)) == cands[:2]
+    done = _cand("d", "x", 0.38, 0.38)
+    assert unsettled([cands[0], done], prune([cands[0], done], 1)) == []
+    assert unsettled([], []) == []
+
+
 def test_race_records_match_digest_and_epochs(tmp_path):
     write_race_record(tmp_path, "abc", 1, 0.4123456789, 0.3, "val split")
     rec = race_record(tmp_path, "abc", 1)
     assert rec["map50"] == 0.412346 and rec["scored_on"] == "val split"
     assert race_record(tmp_path, "abc", 2) is None and race_record(tmp_path, "other", 1) is None
+    # Every leg of the same settings is kept; other settings start the record again.
+    write_race_record(tmp_path, "abc", 2, 0.5, 0.45, "val split")
+    assert race_record(tmp_path, "abc", 1)["map50"] == 0.412346 and race_record(tmp_path, "abc", 2)["map50"] == 0.5
+    write_race_record(tmp_path, "new", 1, 0.2, 0.2, "val split")
+    assert race_record(tmp_path, "abc", 1) is None and race_record(tmp_path, "new", 1)["map50"] == 0.2
+    # A record written before legs were kept (one leg, no "legs") still reads.
+    (tmp_path / "race.json").write_text(json.dumps({"digest": "abc", "epochs": 1, "map50": 0.3, "box_map50": 0.2,
+                                                    "scored_on": "val split"}))
+    assert race_record(tmp_path, "abc", 1)["map50"] == 0.3 and race_record(tmp_path, "abc", 2) is None
     (tmp_path / "race.json").write_text("{not json")
     assert race_record(tmp_path, "abc", 1) is None
 
