@@ -3,7 +3,8 @@
 1. ``posekit synth --quick`` for each profile (LM-O-, T-LESS-, IC-BIN-, YCB-V-like);
 2. ``posekit select --quick --race 1 --keep 1``: every installed trainable detector (Mask
    R-CNN, RetinaMask, a third party's) trains 1 epoch per dataset and is scored on
-   validation; each dataset's leader trains on to 6 epochs, and its combinations with
+   validation (a race too close to call: 2 epochs for the close ones); each dataset's
+   leader trains on to 6 epochs, and its combinations with
    ppf-masked x {none, featurepoint} are scored by AR and time per image on the first
    validation images;
 3. ``posekit compare``: the selected hybrid against full-scene PPF voting on the same test images,
@@ -94,8 +95,8 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
     dets = _csv(detectors) or [r.name for r in list_trainable()]
     tsets = _csv(trainsets)
     race_epochs = race if race and race < train_epochs else None
-    how = (f"race: all train {race_epochs} epoch{'s' if race_epochs != 1 else ''}, each dataset's leader on to "
-           f"{train_epochs}" if race_epochs else f"{train_epochs} epochs each")
+    how = (f"race: all train {race_epochs} epoch{'s' if race_epochs != 1 else ''} (one more where too close to "
+           f"call), each dataset's leader on to {train_epochs}" if race_epochs else f"{train_epochs} epochs each")
     _step(f"2/3 selection: {', '.join(dets)} x {', '.join(tsets)} on {len(roots)} datasets, 2 at a time, quick "
           f"setting ({how}); the leader's ppf-masked x none/featurepoint scored on {val_images} val images")
     selections = select(roots, registry_file, detectors=dets, trainsets=tsets, poses=["ppf-masked"],

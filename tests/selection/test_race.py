@@ -92,10 +92,12 @@ def test_a_real_race_in_two_processes_finishes_only_the_leader(tiny_root, tmp_pa
 
     store, reg = tmp_path / "store", tmp_path / "registry.toml"
     messages = []
+    # One leg only (a second one, for a race too close to call, is test_loop's): on TINY's
+    # two epochs a second leg would train both to the end.
     (sel,) = select([tiny_root], reg, detectors=["maskrcnn", "retinamask"], trainsets=["cutpaste"],
                     verifiers=["none"], setting="quick", train_overrides=TINY, keep=1, race_epochs=1, val_images=1,
-                    store=store, executor=ProcessExecutor(workers=2), work_dir=tmp_path / "sel", quiet=True,
-                    echo=messages.append)
+                    settle_legs=0, store=store, executor=ProcessExecutor(workers=2), work_dir=tmp_path / "sel",
+                    quiet=True, echo=messages.append)
     folders = {d: store / "tiny" / d / "cutpaste" for d in ("maskrcnn", "retinamask")}
     races = {d: json.loads((f / "race.json").read_text()) for d, f in folders.items()}
     metas = {d: json.loads((f / "meta.json").read_text()) for d, f in folders.items()}
