@@ -223,7 +223,7 @@ def _settle(loop: _Loop, active: Sequence[Selection], survivors: dict[str, list[
             race_epochs: int, legs: int, echo: Callable[[str], None]) -> None:
     """More race legs where one cannot separate the candidates at the cut; updates ``survivors``."""
     epochs = race_epochs
-    for _ in range(max(legs, 0)):
+    for _ in range(legs):
         close = {s.dataset: unsettled(s.detectors, survivors[s.dataset]) for s in active}
         close = {name: group for name, group in close.items() if group}
         if not close:

@@ -40,7 +40,7 @@ if TYPE_CHECKING:
 __all__ = ["Backbone", "BACKBONES", "get_backbone", "build_backbone", "build_body", "transform_args",
            "norm_layer", "group_norm", "uses_pretrained", "freeze_stages",
            "EfficientNetLite", "load_efficientnet_lite", "TinyResNet", "ExtraLevels", "load_pretrained",
-           "checkpoint_norm", "checkpoint_spec",
+           "checkpoint_spec",
            "IMAGE_MEAN", "IMAGE_STD"]
 
 #: torchvision's ImageNet statistics (RGB, on images in [0, 1]).
@@ -497,12 +497,6 @@ def checkpoint_spec(path: str | Path) -> dict | None:
         return dict(raw["spec"])
     except Exception:  # noqa: BLE001 - not a posekit file: the caller decides
         return None
-
-
-def checkpoint_norm(path: str | Path) -> str | None:
-    """The normalisation a posekit weights.pt was trained with; None for other (or unreadable) files."""
-    spec = checkpoint_spec(path)
-    return None if spec is None or "norm" not in spec else str(spec["norm"])
 
 
 _BODY_KEYS = ("conv1.", "bn1.", "layer1.", "layer2.", "layer3.", "layer4.")

@@ -6,6 +6,7 @@ import json
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
+from functools import cached_property
 from typing import Any
 
 from ..errors import TrainingError
@@ -245,13 +246,13 @@ class TrainConfig:
         """
         if self.norm != "auto":
             return self.norm
-        from .backbones import BACKBONES, checkpoint_norm
+        from .backbones import BACKBONES
 
         if not self.weights:
             own = BACKBONES.get(self.backbone)  # None: a backbone the architecture builds itself
             return "frozen_bn" if own is not None and own.pretrained else "gn"
-
-        return checkpoint_norm(self.weights) or "frozen_bn"
+        spec = self._weights_spec
+        return str(spec["norm"]) if spec is not None and "norm" in spec else "frozen_bn"
 
     @property
     def resolved_box_head_norm(self) -> str:
@@ -260,10 +261,15 @@ class TrainConfig:
             return self.box_head_norm
         if not self.weights:
             return "layer"
+        spec = self._weights_spec
+        return "none" if spec is None else str(spec.get("box_head_norm", "none"))
+
+    @cached_property
+    def _weights_spec(self) -> dict[str, Any] | None:
+        """The ModelSpec dict of ``weights`` when it is a posekit weights.pt (read once: checkpoints are large)."""
         from .backbones import checkpoint_spec
 
-        spec = checkpoint_spec(self.weights)
-        return "none" if spec is None else str(spec.get("box_head_norm", "none"))
+        return checkpoint_spec(self.weights) if self.weights else None
 
 
 #: Fields added after models were stored, at the value that trains as before: left out of the
