@@ -136,15 +136,19 @@ def pair_distances(a: np.ndarray, b: np.ndarray, binary: bool) -> np.ndarray:
     return np.linalg.norm(a.astype(np.float64) - b.astype(np.float64), axis=1)
 
 
-def distances(query: np.ndarray, train: np.ndarray, binary: bool) -> np.ndarray:
-    """(Nq, Nt) descriptor distances: L2, or Hamming for binary (uint8-packed) descriptors."""
+def distances(query: np.ndarray, train: np.ndarray, binary: bool, squared: bool = False) -> np.ndarray:
+    """(Nq, Nt) descriptor distances: L2, or Hamming for binary (uint8-packed) descriptors.
+
+    ``squared``: L2 distances squared (the same order, without the square roots); Hamming stays as it is.
+    """
     if binary:
         a = np.unpackbits(query, axis=1).astype(np.float32)
         b = np.unpackbits(train, axis=1).astype(np.float32)
         return a.sum(1)[:, None] + b.sum(1)[None] - 2.0 * (a @ b.T)
-    a, b = query.astype(np.float32), train.astype(np.float32)
+    a, b = np.asarray(query, np.float32), np.asarray(train, np.float32)  # no copies of float32 descriptors
     sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * (a @ b.T)
-    return np.sqrt(np.maximum(sq, 0.0))
+    np.maximum(sq, 0.0, out=sq)
+    return sq if squared else np.sqrt(sq, out=sq)
 
 
 def ratio_matches(d: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:

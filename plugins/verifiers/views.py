@@ -43,6 +43,16 @@ __all__ = ["ViewDatabase", "sphere_directions", "look_at", "cache_file"]
 #: Bump when the database's contents change for the same inputs.
 _VERSION = 1
 
+#: Database keypoints a scene keypoint's typical (median) descriptor distance is taken over.
+REFERENCE_COLUMNS = 511
+
+
+def _spread(n: int, k: int) -> np.ndarray:
+    """Up to ``k`` indices of ``range(n)``, evenly spread (all of them when n <= k)."""
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
+
 
 def cache_file(mesh: Mesh, diameter: float, settings: dict[str, Any]) -> Path:
     """Where the database of ``mesh`` built with ``settings`` (JSON-able) is cached."""
@@ -166,7 +176,7 @@ class ViewDatabase:
             K: (3, 3) camera intrinsics; tol: reprojection tolerance, image pixels.
             ratio: a database keypoint agrees with a scene keypoint when their descriptor
                 distance is under ``ratio`` times the scene keypoint's median distance to
-                the database (weight ``1 - d / (ratio * median)``).
+                the database (over :data:`REFERENCE_COLUMNS` of its keypoints; weight ``1 - d / (ratio * median)``).
             binary: Hamming descriptors.
             nearest: per scene keypoint, its ``nearest`` closest database descriptors are candidates.
             max_angle_deg: a database keypoint counts only under poses that view it within this
@@ -180,12 +190,19 @@ class ViewDatabase:
         hard, soft = np.zeros(J, np.int64), np.zeros(J)
         if len(self) == 0 or len(scene) == 0 or J == 0:
             return hard, soft
-        d = distances(scene.desc, self.desc, binary)  # (Ns, M)
-        ref = np.median(d, axis=1)
-        k = min(int(nearest), d.shape[1])
-        nn = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.tile(np.arange(d.shape[1]),
-                                                                                       (len(d), 1))
-        agree = np.clip(1.0 - np.take_along_axis(d, nn, axis=1) / np.maximum(ratio * ref[:, None], 1e-9), 0.0, 1.0)
+        # Squared L2 keeps the order, so the nearest are found without a square root of every distance.
+        d = distances(scene.desc, self.desc, binary, squared=True)  # (Ns, M)
+        m = d.shape[1]
+        k = min(int(nearest), m)
+        nn = np.argpartition(d, k - 1, axis=1)[:, :k] if k < m else np.tile(np.arange(m), (len(d), 1))
+        near = np.take_along_axis(d, nn, axis=1)
+        # The typical distance: a median over REFERENCE_COLUMNS database keypoints spread over every
+        # view, not all of them (a full row's median was a quarter of a hypothesis' database time).
+        ref = d[:, _spread(m, REFERENCE_COLUMNS)]
+        if not binary:
+            near, ref = np.sqrt(near), np.sqrt(ref)
+        ref = np.median(ref, axis=1)
+        agree = np.clip(1.0 - near / np.maximum(ratio * ref[:, None], 1e-9), 0.0, 1.0)
         si, ki = np.nonzero(agree > 0)
         if len(si) == 0:
             return hard, soft

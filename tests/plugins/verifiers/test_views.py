@@ -228,3 +228,69 @@ def test_an_unwritable_cache_warns_and_the_database_still_works(tmp_path, monkey
                                  detector_key="sift", views=8, size=120)
     assert len(db) > 0
     assert not list(tmp_path.rglob("*.npz"))
+
+
+def test_spread_takes_evenly_spaced_indices_or_all():
+    from posekit.plugins.verifiers.views import _spread
+
+    assert _spread(5, 511).tolist() == [0, 1, 2, 3, 4]
+    assert _spread(11, 3).tolist() == [0, 5, 10]
+    got = _spread(4648, 511)
+    assert len(got) == 511 and got[0] == 0 and got[-1] == 4647 and (np.diff(got) > 0).all()
+
+
+def test_squared_distances_are_the_distances_squared():
+    from posekit.plugins.verifiers.features import distances
+
+    rng = np.random.default_rng(3)
+    a, b = rng.random((5, 128), np.float32) * 100, rng.random((7, 128), np.float32) * 100
+    want = np.linalg.norm(a[:, None].astype(np.float64) - b[None], axis=-1)
+    np.testing.assert_allclose(distances(a, b, False), want, rtol=1e-4)
+    np.testing.assert_allclose(distances(a, b, False, squared=True), want ** 2, rtol=1e-4)
+    bits_a, bits_b = rng.integers(0, 256, (5, 32)).astype(np.uint8), rng.integers(0, 256, (7, 32)).astype(np.uint8)
+    ham = np.array([[np.unpackbits(x ^ y).sum() for y in bits_b] for x in bits_a])
+    np.testing.assert_array_equal(distances(bits_a, bits_b, True, squared=True), ham)  # Hamming stays Hamming
+
+
+@pytest.mark.parametrize("m", [40, 1500])  # all database keypoints as the reference, or an even spread of 511
+def test_database_score_is_the_brute_force_evidence(m):
+    from posekit.plugins.verifiers.features import Features
+    from posekit.plugins.verifiers.views import REFERENCE_COLUMNS, _spread
+
+    rng = np.random.default_rng(m)
+    K = np.array([[500.0, 0, 80], [0, 500.0, 60], [0, 0, 1]])
+    points = rng.normal(0, 30, (m, 3))
+    pose = np.eye(4)
+    pose[2, 3] = 400.0
+    transforms = np.stack([np.eye(4), about_z(90.0), about_z(180.0)])
+    true = pose @ transforms[1]
+    seen = (-true[:3, :3].T @ true[:3, 3])[None] - points  # each seen from the true pose's camera
+    seen /= np.linalg.norm(seen, axis=1, keepdims=True)
+    desc = rng.random((m, 16), np.float32) * 50
+    db = ViewDatabase(points, desc, seen, 8)
+    # scene keypoints: 12 database keypoints seen at pose @ transforms[1], descriptors slightly off
+    pick = rng.choice(m, 12, replace=False)
+    cam = (pose @ transforms[1] @ np.column_stack([points[pick], np.ones(12)]).T).T[:, :3]
+    img = (cam @ K.T)[:, :2] / cam[:, 2:3] + rng.normal(0, 0.5, (12, 2))
+    scene = Features(img, desc[pick] + rng.normal(0, 1, (12, 16)).astype(np.float32), np.zeros((12, 3)))
+    tol, ratio = 5.0, 0.7
+    hard, soft = db.score(scene, img, pose, transforms, K, tol, ratio=ratio, binary=False)
+    cols = _spread(m, REFERENCE_COLUMNS) if m > REFERENCE_COLUMNS else np.arange(m)
+    want = np.zeros((3, 12))
+    for i in range(12):  # by hand, one scene keypoint and one candidate at a time
+        d = np.linalg.norm(desc.astype(np.float64) - scene.desc[i], axis=1)
+        ref = np.median(d[cols])
+        for j in range(8):
+            n = int(np.argsort(d)[j])
+            agree = max(0.0, 1.0 - d[n] / (ratio * ref))
+            for c, T in enumerate(transforms):
+                p = pose @ T @ np.append(points[n], 1.0)
+                err = np.linalg.norm(K[:2, :2] @ (p[:2] / p[2]) + K[:2, 2] - img[i])
+                eye = -(pose @ T)[:3, :3].T @ (pose @ T)[:3, 3]
+                to_eye = eye - points[n]
+                facing = to_eye @ seen[n] / np.linalg.norm(to_eye) >= np.cos(np.radians(50.0))
+                if agree > 0 and err < tol and p[2] > 0 and facing:
+                    want[c, i] = max(want[c, i], agree * (1.0 - (err / tol) ** 2))
+    np.testing.assert_allclose(soft, want.sum(axis=1), rtol=1e-4)
+    assert hard.tolist() == (want > 0).sum(axis=1).tolist()
+    assert int(np.argmax(soft)) == 1 and hard[1] >= 10
