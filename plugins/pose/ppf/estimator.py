@@ -40,7 +40,7 @@ from .refine import consistency_scores, icp_batch, render_scores
 from .scene import SceneCloud, dominant_plane, organised_cloud
 from .voting import vote
 
-__all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED", "search_caps",
+__all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED", "search_caps", "penalise_rivals",
            "select_detections"]
 
 #: The clock of the stage timings (:attr:`PPFVoting.timings`); a profiler may set ``time.process_time``
@@ -133,6 +133,55 @@ def search_caps(frame: Frame, per_instance: int) -> dict[int, int]:
     """Pose searches allowed per object: ``per_instance`` x the frame's instance count (BOP 19 counts only the
     best ``inst_count`` estimates per object); none when ``per_instance`` is 0 or the counts are unknown."""
     return frame.instances.caps(per_instance)
+
+
+def penalise_rivals(hypotheses: Sequence[PoseHypothesis], iou: float, penalty: float) -> list[PoseHypothesis]:
+    """Lower the score of a hypothesis that another object's hypothesis explains better, in the same region.
+
+    One surface is one object. When the detector gives a region two labels (look-alike
+    parts), both are searched; the pose stage then knows which model fits the depth
+    better. A hypothesis whose detection mask overlaps another object's hypothesis's
+    mask by more than ``iou`` (mask IoU), and whose fit (its score over its detection's
+    score: the render score) is lower, gets its score times ``penalty``; it stays, for
+    an object that has no other estimate. BOP 19 evaluates the best ``inst_count``
+    estimates per object, so the better-fitting estimates of that object come first.
+    Order and poses are kept; ``penalty`` 1 changes nothing.
+    """
+    hyps = list(hypotheses)
+    if penalty >= 1.0 or len(hyps) < 2:
+        return hyps
+    fit, bounds, masks, areas = [], [], [], []
+    for h in hyps:
+        det = h.detection
+        fit.append(h.score / det.score if det is not None and det.score > 0 else h.score)
+        mask = None if det is None else np.asarray(det.mask, bool)
+        rows = np.flatnonzero(mask.any(axis=1)) if mask is not None else np.zeros(0, np.int64)
+        if len(rows) == 0:
+            masks.append(None)
+            bounds.append(None)
+            areas.append(0)
+            continue
+        cols = np.flatnonzero(mask.any(axis=0))
+        masks.append(mask)
+        bounds.append((rows[0], rows[-1] + 1, cols[0], cols[-1] + 1))
+        areas.append(int(mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].sum()))
+    out = []
+    for i, h in enumerate(hyps):
+        beaten = False
+        for j in range(len(hyps)):
+            if j == i or hyps[j].obj_id == h.obj_id or fit[j] <= fit[i] or masks[i] is None or masks[j] is None:
+                continue
+            (a0, a1, b0, b1), (c0, c1, d0, d1) = bounds[i], bounds[j]
+            y0, y1, x0, x1 = max(a0, c0), min(a1, c1), max(b0, d0), min(b1, d1)
+            if y0 >= y1 or x0 >= x1:
+                continue
+            inter = int(np.logical_and(masks[i][y0:y1, x0:x1], masks[j][y0:y1, x0:x1]).sum())
+            union = areas[i] + areas[j] - inter
+            if union > 0 and inter / union > iou:
+                beaten = True
+                break
+        out.append(PoseHypothesis(h.obj_id, h.pose, h.score * penalty, h.detection) if beaten else h)
+    return out
 
 
 def _boxes_overlap(a, b) -> bool:
@@ -243,6 +292,10 @@ class PPFVoting(PoseEstimator):
                 hyps += self._searches(search, tasks, now, clock)
         else:
             hyps = self._searches(search, tasks, everything, clock)
+        if detections is not None:
+            clock.t = CLOCK()  # the searches timed themselves
+            hyps = penalise_rivals(hyps, float(p["rival_iou"]), float(p["rival_penalty"]))
+            clock("score")
         self.timings.update(timings)
         return hyps
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from posekit.plugins.pose.ppf.clustering import _ALL_PAIRS, cluster_poses
-from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked, search_caps, select_detections
+from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked, penalise_rivals, search_caps, select_detections
 from posekit.plugins.pose.ppf.features import alpha_bin, dense_pair_features, feature_key, pair_features, planar
 from posekit.plugins.pose.ppf.geometry import align_to_x
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample_index
@@ -418,6 +418,54 @@ def test_search_caps_are_n_times_the_frames_instance_counts():
     assert search_caps(frame, 2) == {1: 2, 5: 6}
     assert search_caps(frame, 0) == {}  # 0: no cap
     assert search_caps(Frame(1, 2, CAM, rgb, depth), 2) == {}  # counts unknown: no cap
+
+
+def _hyp(obj_id, fit, det):
+    from posekit.types import PoseHypothesis
+
+    return PoseHypothesis(obj_id, Pose(np.eye(3), np.array([0.0, 0.0, 500.0])), fit * det.score, det)
+
+
+def test_penalise_rivals_lowers_the_worse_fit_of_two_objects_on_one_region():
+    a = _det(1, 0.5, (100, 100, 50, 50))
+    b = _det(2, 0.9, (100, 100, 50, 50))  # the same pixels, another label, a better detection score
+    c = _det(3, 0.9, (100, 130, 50, 50))  # IoU 20/80 = 0.25 with a and b: another region
+    d = _det(1, 0.7, (300, 100, 40, 40))  # elsewhere
+    hyps = [_hyp(1, 0.8, a), _hyp(2, 0.4, b), _hyp(3, 0.9, c), _hyp(1, 0.3, d)]
+    got = penalise_rivals(hyps, 0.5, 0.2)
+    # by hand: b's fit 0.4 < a's 0.8 on IoU 1 -> 0.4 * 0.9 * 0.2; a is the better fit; c, d overlap no rival enough
+    assert [h.score for h in got] == pytest.approx([0.4, 0.072, 0.81, 0.21])
+    assert [h.obj_id for h in got] == [1, 2, 3, 1] and got[1].pose is hyps[1].pose and got[1].detection is b
+    assert penalise_rivals(hyps, 0.2, 0.2)[1].score == pytest.approx(0.072)
+    assert penalise_rivals(hyps, 0.2, 0.2)[0].score == pytest.approx(0.4 * 0.2)  # c (fit 0.9) now beats a, IoU 0.25
+    assert [h.score for h in penalise_rivals(hyps, 0.5, 1.0)] == [h.score for h in hyps]  # 1: off
+
+
+def test_penalise_rivals_leaves_one_object_and_full_scene_hypotheses_alone():
+    from posekit.types import PoseHypothesis
+
+    a, b = _det(1, 0.9, (100, 100, 50, 50)), _det(1, 0.5, (102, 100, 50, 50))  # one object twice: not rivals
+    full = PoseHypothesis(2, Pose(np.eye(3), np.array([0.0, 0.0, 500.0])), 0.95, None)  # no detection
+    hyps = [_hyp(1, 0.3, a), _hyp(1, 0.9, b), full]
+    assert [h.score for h in penalise_rivals(hyps, 0.5, 0.2)] == [h.score for h in hyps]
+
+
+def test_ppf_masked_penalises_the_label_that_fits_the_depth_worse():
+    from posekit.testing import box_model
+
+    drill = object_model(1, ycb_mesh())
+    brick = object_model(2, box_model(2, (60.0, 150.0, 110.0)).mesh)  # about the drill's size, another shape
+    frame, inst = table_scene(drill.mesh, DRILL_POSES[0], drill.diameter)
+    mask = inst == 0
+    dets = [Detection.from_mask(1, 0.5, mask), Detection.from_mask(2, 0.9, mask)]  # the brick scored higher
+    models = {1: drill, 2: brick}
+    plain = {h.obj_id: h for h in PPFMasked(rival_penalty=1.0).estimate(frame, dets, models)}
+    got = {h.obj_id: h for h in PPFMasked().estimate(frame, dets, models)}
+    fit = {o: h.score / h.detection.score for o, h in plain.items()}
+    assert fit[1] > fit[2]  # the drill explains the depth better
+    assert got[1].score == pytest.approx(plain[1].score)
+    assert got[2].score == pytest.approx(plain[2].score * 0.2)
+    assert got[1].score > got[2].score > 0  # kept, behind the drill
 
 
 def test_ppf_masked_searches_only_n_per_instance(monkeypatch):
