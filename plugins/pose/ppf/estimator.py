@@ -89,6 +89,30 @@ class _Candidates:
     key: int = 0  # the search's number in its image: seeds its ICP samples, whatever else shares the batch
 
 
+class _Region:
+    """A detection mask with its tight pixel bounds and area: exact mask IoUs, read inside the bounds' overlap."""
+
+    def __init__(self, mask: np.ndarray) -> None:
+        self.mask = np.asarray(mask, bool)
+        rows = np.flatnonzero(self.mask.any(axis=1))
+        if len(rows) == 0:
+            self.bounds, self.area = None, 0
+            return
+        cols = np.flatnonzero(self.mask.any(axis=0))
+        self.bounds = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
+        self.area = int(self.mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].sum())
+
+    def iou(self, other: _Region) -> float:
+        if self.bounds is None or other.bounds is None:
+            return 0.0
+        (a0, a1, b0, b1), (c0, c1, d0, d1) = self.bounds, other.bounds
+        y0, y1, x0, x1 = max(a0, c0), min(a1, c1), max(b0, d0), min(b1, d1)
+        if y0 >= y1 or x0 >= x1:
+            return 0.0
+        inter = int(np.logical_and(self.mask[y0:y1, x0:x1], other.mask[y0:y1, x0:x1]).sum())
+        return inter / (self.area + other.area - inter)
+
+
 def select_detections(detections: Sequence[Detection], min_score: float, nms_iou: float,
                       max_count: int = 0, per_object: Mapping[int, int] | None = None) -> list[Detection]:
     """The detections worth a pose search: above ``min_score``, one per overlapping group of one object.
@@ -101,6 +125,7 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
     """
     kept: list[Detection] = []
     taken: Counter = Counter()
+    regions: dict[int, _Region] = {}
     per_object = per_object or {}
     for det in sorted(detections, key=lambda d: -d.score):
         if det.score < min_score:
@@ -108,19 +133,9 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
         if det.obj_id in per_object and taken[det.obj_id] >= per_object[det.obj_id]:
             continue
         if nms_iou < 1.0:
-            mask = np.asarray(det.mask)
-            area = int(mask.sum())
-            dup = False
-            for k in kept:
-                if k.obj_id != det.obj_id or not _boxes_overlap(k.bbox_xywh, det.bbox_xywh):
-                    continue
-                km = np.asarray(k.mask)
-                inter = int(np.logical_and(km, mask).sum())
-                union = area + int(km.sum()) - inter
-                if union > 0 and inter / union > nms_iou:
-                    dup = True
-                    break
-            if dup:
+            region = regions[id(det)] = _Region(det.mask)
+            if any(k.obj_id == det.obj_id and _boxes_overlap(k.bbox_xywh, det.bbox_xywh)
+                   and regions[id(k)].iou(region) > nms_iou for k in kept):
                 continue
         kept.append(det)
         taken[det.obj_id] += 1
@@ -145,41 +160,24 @@ def penalise_rivals(hypotheses: Sequence[PoseHypothesis], iou: float, penalty: f
     score: the render score) is lower, gets its score times ``penalty``; it stays, for
     an object that has no other estimate. BOP 19 evaluates the best ``inst_count``
     estimates per object, so the better-fitting estimates of that object come first.
-    Order and poses are kept; ``penalty`` 1 changes nothing.
+    Hypotheses without a detection are left alone. Order and poses are kept;
+    ``penalty`` 1 changes nothing.
     """
     hyps = list(hypotheses)
     if penalty >= 1.0 or len(hyps) < 2:
         return hyps
-    fit, bounds, masks, areas = [], [], [], []
+    regions: dict[int, _Region] = {}  # per detection: several hypotheses may share one
     for h in hyps:
-        det = h.detection
-        fit.append(h.score / det.score if det is not None and det.score > 0 else h.score)
-        mask = None if det is None else np.asarray(det.mask, bool)
-        rows = np.flatnonzero(mask.any(axis=1)) if mask is not None else np.zeros(0, np.int64)
-        if len(rows) == 0:
-            masks.append(None)
-            bounds.append(None)
-            areas.append(0)
-            continue
-        cols = np.flatnonzero(mask.any(axis=0))
-        masks.append(mask)
-        bounds.append((rows[0], rows[-1] + 1, cols[0], cols[-1] + 1))
-        areas.append(int(mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].sum()))
+        if h.detection is not None and id(h.detection) not in regions:
+            regions[id(h.detection)] = _Region(h.detection.mask)
+    fit = [h.score / h.detection.score if h.detection is not None and h.detection.score > 0 else h.score
+           for h in hyps]
     out = []
     for i, h in enumerate(hyps):
-        beaten = False
-        for j in range(len(hyps)):
-            if j == i or hyps[j].obj_id == h.obj_id or fit[j] <= fit[i] or masks[i] is None or masks[j] is None:
-                continue
-            (a0, a1, b0, b1), (c0, c1, d0, d1) = bounds[i], bounds[j]
-            y0, y1, x0, x1 = max(a0, c0), min(a1, c1), max(b0, d0), min(b1, d1)
-            if y0 >= y1 or x0 >= x1:
-                continue
-            inter = int(np.logical_and(masks[i][y0:y1, x0:x1], masks[j][y0:y1, x0:x1]).sum())
-            union = areas[i] + areas[j] - inter
-            if union > 0 and inter / union > iou:
-                beaten = True
-                break
+        beaten = h.detection is not None and any(
+            o.detection is not None and o.obj_id != h.obj_id and fit[j] > fit[i]
+            and regions[id(h.detection)].iou(regions[id(o.detection)]) > iou
+            for j, o in enumerate(hyps))
         out.append(PoseHypothesis(h.obj_id, h.pose, h.score * penalty, h.detection) if beaten else h)
     return out
 
