@@ -41,7 +41,7 @@ from .scene import SceneCloud, dominant_plane, organised_cloud
 from .voting import vote
 
 __all__ = ["PPFVoting", "PPFFull", "PPFMasked", "DEFAULTS_FULL", "DEFAULTS_MASKED", "search_caps", "penalise_rivals",
-           "select_detections"]
+           "select_detections", "label_alternatives"]
 
 #: The clock of the stage timings (:attr:`PPFVoting.timings`); a profiler may set ``time.process_time``
 #: to count CPU seconds, which other processes on a busy machine do not inflate.
@@ -142,6 +142,27 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
         if 0 < max_count <= len(kept):
             break
     return kept
+
+
+def label_alternatives(detections: Sequence[Detection], obj_ids: Sequence[int], iou: float,
+                       factor: float) -> list[Detection]:
+    """Copies of each detection for the objects that no detection of its region names.
+
+    A detector that confuses look-alike parts often never gives a region its right
+    label. Each detection's mask, box and ``factor`` times its score, once for every
+    object of ``obj_ids`` that no detection overlapping it by more than ``iou`` (mask
+    IoU; itself included) is labelled with. Searched like the detector's own, the
+    copies let the depth decide, and :func:`penalise_rivals` ranks a region's labels
+    by fit. Order: the detections' order, then ``obj_ids``'.
+    """
+    regions = [_Region(d.mask) for d in detections]
+    out = []
+    for i, det in enumerate(detections):
+        named = {o.obj_id for j, o in enumerate(detections)
+                 if j == i or (_boxes_overlap(o.bbox_xywh, det.bbox_xywh) and regions[i].iou(regions[j]) > iou)}
+        out += [Detection(int(obj), det.score * factor, det.mask, det.bbox_xywh) for obj in obj_ids
+                if obj not in named]
+    return out
 
 
 def search_caps(frame: Frame, per_instance: int) -> dict[int, int]:
@@ -276,9 +297,13 @@ class PPFVoting(PoseEstimator):
             tasks = [(scene, m) for m in targets]
             search = self._search_full
         else:
-            chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()],
-                                       float(p["min_det_score"]), float(p["det_nms_iou"]), int(p["max_detections"]),
-                                       search_caps(frame, int(p["searches_per_instance"])))
+            pick = dict(min_score=float(p["min_det_score"]), nms_iou=float(p["det_nms_iou"]),
+                        max_count=int(p["max_detections"]),
+                        per_object=search_caps(frame, int(p["searches_per_instance"])))
+            chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()], **pick)
+            if p["expand_labels"]:  # the region's other objects, through the same selection (below the originals)
+                extra = label_alternatives(chosen, sorted(models), float(p["rival_iou"]), float(p["expand_score"]))
+                chosen = select_detections(chosen + extra, **pick)
             tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
             search = self._search_detection
         everything = list(range(len(tasks)))

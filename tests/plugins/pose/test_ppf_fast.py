@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from posekit.plugins.pose.ppf.clustering import _ALL_PAIRS, cluster_poses
-from posekit.plugins.pose.ppf.estimator import PPFFull, PPFMasked, penalise_rivals, search_caps, select_detections
+from posekit.plugins.pose.ppf.estimator import (PPFFull, PPFMasked, label_alternatives, penalise_rivals, search_caps,
+                                                select_detections)
 from posekit.plugins.pose.ppf.features import alpha_bin, dense_pair_features, feature_key, pair_features, planar
 from posekit.plugins.pose.ppf.geometry import align_to_x
 from posekit.plugins.pose.ppf.model import PPFModel, PPFParams, voxel_downsample_index
@@ -466,6 +467,43 @@ def test_ppf_masked_penalises_the_label_that_fits_the_depth_worse():
     assert got[1].score == pytest.approx(plain[1].score)
     assert got[2].score == pytest.approx(plain[2].score * 0.2)
     assert got[1].score > got[2].score > 0  # kept, behind the drill
+
+
+def test_label_alternatives_names_each_region_with_the_objects_it_lacks():
+    a = _det(1, 0.8, (100, 100, 50, 50))
+    b = _det(2, 0.6, (100, 100, 50, 50))  # a's region, labelled 2
+    c = _det(1, 0.4, (100, 130, 50, 50))  # IoU 0.25 with a and b: a region of its own
+    got = label_alternatives([a, b, c], [1, 2, 3], 0.8, 0.5)
+    # a and b name 1 and 2 on their region: each gets a copy as 3; c names only 1: copies as 2 and 3
+    assert [(d.obj_id, d.score) for d in got] == [(3, 0.4), (3, 0.3), (2, 0.2), (3, 0.2)]
+    assert np.array_equal(got[0].mask, a.mask) and got[0].bbox_xywh == a.bbox_xywh
+    assert np.array_equal(got[2].mask, c.mask)
+    # at IoU 0.2 c shares a's region: it names 1 and 2 there, and the copies as 2 are not needed
+    assert [(d.obj_id, d.score) for d in label_alternatives([a, b, c], [1, 2, 3], 0.2, 0.5)] == [
+        (3, 0.4), (3, 0.3), (3, 0.2)]
+    assert label_alternatives([a], [1], 0.8, 0.5) == []
+
+
+def test_ppf_masked_expand_labels_finds_the_object_no_detection_names():
+    from posekit.testing import box_model
+
+    drill = object_model(1, ycb_mesh())
+    brick = object_model(2, box_model(2, (60.0, 150.0, 110.0)).mesh)
+    frame, inst = table_scene(drill.mesh, DRILL_POSES[0], drill.diameter)
+    dets = [Detection.from_mask(2, 0.9, inst == 0)]  # the drill's pixels, labelled brick only
+    models = {1: drill, 2: brick}
+    plain = PPFMasked().estimate(frame, dets, models)
+    assert [h.obj_id for h in plain] == [2]
+    got = {h.obj_id: h for h in PPFMasked(expand_labels=True).estimate(frame, dets, models)}
+    assert set(got) == {1, 2}
+    assert got[1].detection.score == pytest.approx(0.45)  # the copy: 0.5 x the detection's score
+    assert np.array_equal(got[1].detection.mask, dets[0].mask)
+    err = np.linalg.norm(got[1].pose.t - DRILL_POSES[0].t)
+    assert err < 0.1 * drill.diameter  # the drill is found in its pixels
+    assert got[1].score / 0.45 > plain[0].score / 0.9  # the drill fits the depth better than the brick ...
+    assert got[2].score == pytest.approx(plain[0].score * 0.2)  # ... which the rival penalty lowers
+    # the copies go through the same selection: a floor above their scores drops them
+    assert [h.obj_id for h in PPFMasked(expand_labels=True, min_det_score=0.5).estimate(frame, dets, models)] == [2]
 
 
 def test_ppf_masked_searches_only_n_per_instance(monkeypatch):
