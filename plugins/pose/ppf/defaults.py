@@ -72,9 +72,13 @@ PARAMS = ParamSpec(
           "object by more than this mask IoU is penalised (ppf-masked: one surface is one object)", min=0, max=1),
     Param("rival_penalty", 0.2, "... its score is multiplied by this (the render fit decides between look-alike "
           "labels of one region); 1 = off", min=0, max=1),
+    # off by measurement (demo seeds 0/1/2, trained detectors, first 20 test images): tless-like AR 0.465/0.478/0.710
+    # -> 0.541/0.523/0.725, the other profiles the same to 0.001, at 9-20 % more time per image on average (lmo-like
+    # 0.18-0.20 -> 0.25-0.27 s for nothing). Without the instance counts' limit lmo-like and ycbv-like lost up to 0.09.
     Param("expand_labels", False, "also search each detection's region as every other object of the image that no "
-          "detection overlapping it by more than rival_iou names (ppf-masked: look-alike objects a detector "
-          "mislabels; the rival penalty then ranks the labels by fit). More AR on look-alike parts, more searches"),
+          "detection overlapping it by more than rival_iou names, if fewer detections name that object than the "
+          "image holds (ppf-masked: look-alike objects a detector mislabels; the rival penalty then ranks the labels "
+          "by fit). More AR on look-alike parts, more searches"),
     Param("expand_score", 0.5, "... such a search's detection score, times the detection's it copies", above=0, max=1),
     Param("remove_plane", False, "drop the scene's dominant plane (a supporting table) before voting (ppf-full)"),
     Param("plane_tol", 0.5, "distance to the dominant plane that counts as on it, times the finest sampling step",

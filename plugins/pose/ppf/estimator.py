@@ -144,8 +144,8 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
     return kept
 
 
-def label_alternatives(detections: Sequence[Detection], obj_ids: Sequence[int], iou: float,
-                       factor: float) -> list[Detection]:
+def label_alternatives(detections: Sequence[Detection], obj_ids: Sequence[int], iou: float, factor: float,
+                       counts: Mapping[int, int] | None = None) -> list[Detection]:
     """Copies of each detection for the objects that no detection of its region names.
 
     A detector that confuses look-alike parts often never gives a region its right
@@ -153,8 +153,15 @@ def label_alternatives(detections: Sequence[Detection], obj_ids: Sequence[int], 
     object of ``obj_ids`` that no detection overlapping it by more than ``iou`` (mask
     IoU; itself included) is labelled with. Searched like the detector's own, the
     copies let the depth decide, and :func:`penalise_rivals` ranks a region's labels
-    by fit. Order: the detections' order, then ``obj_ids``'.
+    by fit. ``counts`` (obj_id -> the image's instances, when known) limits the copies
+    to the objects that fewer detections name than the image holds (an object
+    detected as often as it is present needs no other region; one it does not list
+    is not there). Order: the
+    detections' order, then ``obj_ids``'.
     """
+    if counts:
+        named = Counter(d.obj_id for d in detections)
+        obj_ids = [o for o in obj_ids if named[o] < counts.get(o, 0)]
     regions = [_Region(d.mask) for d in detections]
     out = []
     for i, det in enumerate(detections):
@@ -302,7 +309,8 @@ class PPFVoting(PoseEstimator):
                         per_object=search_caps(frame, int(p["searches_per_instance"])))
             chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()], **pick)
             if p["expand_labels"]:  # the region's other objects, through the same selection (below the originals)
-                extra = label_alternatives(chosen, sorted(models), float(p["rival_iou"]), float(p["expand_score"]))
+                extra = label_alternatives(chosen, sorted(models), float(p["rival_iou"]), float(p["expand_score"]),
+                                           search_caps(frame, 1))
                 chosen = select_detections(chosen + extra, **pick)
             tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
             search = self._search_detection

@@ -482,6 +482,12 @@ def test_label_alternatives_names_each_region_with_the_objects_it_lacks():
     assert [(d.obj_id, d.score) for d in label_alternatives([a, b, c], [1, 2, 3], 0.2, 0.5)] == [
         (3, 0.4), (3, 0.3), (3, 0.2)]
     assert label_alternatives([a], [1], 0.8, 0.5) == []
+    # with the image's instance counts: only objects named less often than they are present get copies
+    counted = label_alternatives([a, b, c], [1, 2, 3], 0.8, 0.5, {1: 2, 2: 1, 3: 1})
+    assert [(d.obj_id, d.score) for d in counted] == [(3, 0.4), (3, 0.3), (3, 0.2)]  # 1 twice, 2 once: enough
+    counted = label_alternatives([a, b, c], [1, 2, 3], 0.8, 0.5, {1: 2, 2: 2})
+    assert [(d.obj_id, d.score) for d in counted] == [(2, 0.2)]  # 2 is named once of two; 3 is not there
+    assert len(label_alternatives([a, b, c], [1, 2, 3], 0.8, 0.5, {})) == 4  # counts unknown: every object
 
 
 def test_ppf_masked_expand_labels_finds_the_object_no_detection_names():
@@ -504,6 +510,11 @@ def test_ppf_masked_expand_labels_finds_the_object_no_detection_names():
     assert got[2].score == pytest.approx(plain[0].score * 0.2)  # ... which the rival penalty lowers
     # the copies go through the same selection: a floor above their scores drops them
     assert [h.obj_id for h in PPFMasked(expand_labels=True, min_det_score=0.5).estimate(frame, dets, models)] == [2]
+    # the image holds a drill (and a brick, named once): the copy is made; a brick only: none is
+    counted = Frame(frame.scene_id, frame.im_id, frame.camera, frame.rgb, frame.depth, {1: 1, 2: 1})
+    assert {h.obj_id for h in PPFMasked(expand_labels=True).estimate(counted, dets, models)} == {1, 2}
+    counted = Frame(frame.scene_id, frame.im_id, frame.camera, frame.rgb, frame.depth, {2: 1})
+    assert [h.obj_id for h in PPFMasked(expand_labels=True).estimate(counted, dets, models)] == [2]
 
 
 def test_ppf_masked_searches_only_n_per_instance(monkeypatch):
