@@ -156,8 +156,7 @@ def label_alternatives(detections: Sequence[Detection], obj_ids: Sequence[int], 
     by fit. ``counts`` (obj_id -> the image's instances, when known) limits the copies
     to the objects that fewer detections name than the image holds (an object
     detected as often as it is present needs no other region; one it does not list
-    is not there). Order: the
-    detections' order, then ``obj_ids``'.
+    is not there). Order: the detections' order, then ``obj_ids``'.
     """
     if counts:
         named = Counter(d.obj_id for d in detections)
@@ -308,7 +307,7 @@ class PPFVoting(PoseEstimator):
                         max_count=int(p["max_detections"]),
                         per_object=search_caps(frame, int(p["searches_per_instance"])))
             chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()], **pick)
-            if p["expand_labels"]:  # the region's other objects, through the same selection (below the originals)
+            if p["expand_labels"]:  # the regions' other objects, through the same selection and rounds
                 extra = label_alternatives(chosen, sorted(models), float(p["rival_iou"]), float(p["expand_score"]),
                                            search_caps(frame, 1))
                 chosen = select_detections(chosen + extra, **pick)
