@@ -113,8 +113,20 @@ class _Region:
         return inter / (self.area + other.area - inter)
 
 
+def _region(det: Detection, regions: dict[int, _Region]) -> _Region:
+    """``det``'s region, from ``regions`` (keyed by detection id, filled here): each mask is scanned once.
+
+    A cache lives for one image, while the detections it names are alive.
+    """
+    region = regions.get(id(det))
+    if region is None:
+        region = regions[id(det)] = _Region(det.mask)
+    return region
+
+
 def select_detections(detections: Sequence[Detection], min_score: float, nms_iou: float,
-                      max_count: int = 0, per_object: Mapping[int, int] | None = None) -> list[Detection]:
+                      max_count: int = 0, per_object: Mapping[int, int] | None = None,
+                      regions: dict[int, _Region] | None = None) -> list[Detection]:
     """The detections worth a pose search: above ``min_score``, one per overlapping group of one object.
 
     Greedy non-maximum suppression by mask IoU among detections of the same
@@ -122,10 +134,11 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
     more than ``nms_iou`` would only repeat that search. ``per_object`` (obj_id ->
     N) keeps the best N survivors of each object it names (others: no cap);
     ``max_count`` > 0 then keeps the best that many in all. Order: by score, best first.
+    ``regions``: a cache of the detections' mask regions (see :func:`_region`).
     """
     kept: list[Detection] = []
     taken: Counter = Counter()
-    regions: dict[int, _Region] = {}
+    regions = {} if regions is None else regions
     per_object = per_object or {}
     for det in sorted(detections, key=lambda d: -d.score):
         if det.score < min_score:
@@ -133,9 +146,9 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
         if det.obj_id in per_object and taken[det.obj_id] >= per_object[det.obj_id]:
             continue
         if nms_iou < 1.0:
-            region = regions[id(det)] = _Region(det.mask)
+            region = _region(det, regions)
             if any(k.obj_id == det.obj_id and _boxes_overlap(k.bbox_xywh, det.bbox_xywh)
-                   and regions[id(k)].iou(region) > nms_iou for k in kept):
+                   and _region(k, regions).iou(region) > nms_iou for k in kept):
                 continue
         kept.append(det)
         taken[det.obj_id] += 1
@@ -145,7 +158,8 @@ def select_detections(detections: Sequence[Detection], min_score: float, nms_iou
 
 
 def label_alternatives(detections: Sequence[Detection], obj_ids: Sequence[int], iou: float, factor: float,
-                       counts: Mapping[int, int] | None = None) -> list[Detection]:
+                       counts: Mapping[int, int] | None = None,
+                       regions: dict[int, _Region] | None = None) -> list[Detection]:
     """Copies of each detection for the objects that no detection of its region names.
 
     A detector that confuses look-alike parts often never gives a region its right
@@ -156,18 +170,23 @@ def label_alternatives(detections: Sequence[Detection], obj_ids: Sequence[int], 
     by fit. ``counts`` (obj_id -> the image's instances, when known) limits the copies
     to the objects that fewer detections name than the image holds (an object
     detected as often as it is present needs no other region; one it does not list
-    is not there). Order: the detections' order, then ``obj_ids``'.
+    is not there). Order: the detections' order, then ``obj_ids``'. ``regions``: a
+    cache of mask regions (see :func:`_region`); a copy shares its detection's.
     """
+    regions = {} if regions is None else regions
     if counts:
-        named = Counter(d.obj_id for d in detections)
-        obj_ids = [o for o in obj_ids if named[o] < counts.get(o, 0)]
-    regions = [_Region(d.mask) for d in detections]
+        times = Counter(d.obj_id for d in detections)
+        obj_ids = [o for o in obj_ids if times[o] < counts.get(o, 0)]
     out = []
-    for i, det in enumerate(detections):
-        named = {o.obj_id for j, o in enumerate(detections)
-                 if j == i or (_boxes_overlap(o.bbox_xywh, det.bbox_xywh) and regions[i].iou(regions[j]) > iou)}
-        out += [Detection(int(obj), det.score * factor, det.mask, det.bbox_xywh) for obj in obj_ids
-                if obj not in named]
+    for det in detections:
+        region = _region(det, regions)
+        named = {o.obj_id for o in detections
+                 if o is det or (_boxes_overlap(o.bbox_xywh, det.bbox_xywh) and region.iou(_region(o, regions)) > iou)}
+        for obj in obj_ids:
+            if obj not in named:
+                copy = Detection(int(obj), det.score * factor, det.mask, det.bbox_xywh)
+                regions[id(copy)] = region
+                out.append(copy)
     return out
 
 
@@ -177,7 +196,8 @@ def search_caps(frame: Frame, per_instance: int) -> dict[int, int]:
     return frame.instances.caps(per_instance)
 
 
-def penalise_rivals(hypotheses: Sequence[PoseHypothesis], iou: float, penalty: float) -> list[PoseHypothesis]:
+def penalise_rivals(hypotheses: Sequence[PoseHypothesis], iou: float, penalty: float,
+                    regions: dict[int, _Region] | None = None) -> list[PoseHypothesis]:
     """Lower the score of a hypothesis that another object's hypothesis explains better, in the same region.
 
     One surface is one object. When the detector gives a region two labels (look-alike
@@ -188,22 +208,20 @@ def penalise_rivals(hypotheses: Sequence[PoseHypothesis], iou: float, penalty: f
     an object that has no other estimate. BOP 19 evaluates the best ``inst_count``
     estimates per object, so the better-fitting estimates of that object come first.
     Hypotheses without a detection are left alone. Order and poses are kept;
-    ``penalty`` 1 changes nothing.
+    ``penalty`` 1 changes nothing. ``regions``: a cache of the detections' mask regions
+    (see :func:`_region`; several hypotheses may share a detection).
     """
     hyps = list(hypotheses)
     if penalty >= 1.0 or len(hyps) < 2:
         return hyps
-    regions: dict[int, _Region] = {}  # per detection: several hypotheses may share one
-    for h in hyps:
-        if h.detection is not None and id(h.detection) not in regions:
-            regions[id(h.detection)] = _Region(h.detection.mask)
+    regions = {} if regions is None else regions
     fit = [h.score / h.detection.score if h.detection is not None and h.detection.score > 0 else h.score
            for h in hyps]
     out = []
     for i, h in enumerate(hyps):
         beaten = h.detection is not None and any(
             o.detection is not None and o.obj_id != h.obj_id and fit[j] > fit[i]
-            and regions[id(h.detection)].iou(regions[id(o.detection)]) > iou
+            and _region(h.detection, regions).iou(_region(o.detection, regions)) > iou
             for j, o in enumerate(hyps))
         out.append(PoseHypothesis(h.obj_id, h.pose, h.score * penalty, h.detection) if beaten else h)
     return out
@@ -292,6 +310,7 @@ class PPFVoting(PoseEstimator):
         p = self.params
         timings: Counter = Counter()
         clock = _Clock(timings, self.device)
+        regions: dict[int, _Region] = {}  # this image's detection masks (and copies), each scanned once
         depth = torch.from_numpy(np.array(frame.depth)).to(self.device)
         if detections is None:
             cloud = organised_cloud(depth, frame.camera, clock=clock, kernels=str(p["kernels"]))
@@ -306,11 +325,12 @@ class PPFVoting(PoseEstimator):
             pick = dict(min_score=float(p["min_det_score"]), nms_iou=float(p["det_nms_iou"]),
                         max_count=int(p["max_detections"]),
                         per_object=search_caps(frame, int(p["searches_per_instance"])))
-            chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()], **pick)
+            chosen = select_detections([d for d in detections if d.obj_id in models and d.mask.any()], **pick,
+                                       regions=regions)
             if p["expand_labels"]:  # the regions' other objects, through the same selection and rounds
                 extra = label_alternatives(chosen, sorted(models), float(p["rival_iou"]), float(p["expand_score"]),
-                                           search_caps(frame, 1))
-                chosen = select_detections(chosen + extra, **pick)
+                                           search_caps(frame, 1), regions)
+                chosen = select_detections(chosen + extra, **pick, regions=regions)
             tasks = [(frame, depth, det, self.model_for(models[det.obj_id])) for det in chosen]
             search = self._search_detection
         everything = list(range(len(tasks)))
@@ -324,7 +344,7 @@ class PPFVoting(PoseEstimator):
             hyps = self._searches(search, tasks, everything, clock)
         if detections is not None:
             clock.t = CLOCK()  # the searches timed themselves
-            hyps = penalise_rivals(hyps, float(p["rival_iou"]), float(p["rival_penalty"]))
+            hyps = penalise_rivals(hyps, float(p["rival_iou"]), float(p["rival_penalty"]), regions)
             clock("score")
         self.timings.update(timings)
         return hyps
