@@ -250,6 +250,27 @@ def test_bad_param_in_compare_stops_before_any_work(tiny_lmo, tmp_path, capsys, 
     assert not (tmp_path / "c").exists()
 
 
+@pytest.mark.parametrize("variant, message", [
+    ("expand_labels", "--pose-variant 'expand_labels': expected KEY=VALUE[,KEY=VALUE...]"),
+    (",", "--pose-variant ',': expected KEY=VALUE"),
+    ("no_such=1", "--pose-variant no_such=1: none of the pose candidates (ppf-masked) has all of no_such"),
+    ("expand_labels=maybe", "parameter expand_labels='maybe' is not allowed: expected true or false"),
+])
+def test_a_bad_pose_variant_in_select_stops_before_any_training(tiny_lmo, tmp_path, capsys, monkeypatch, variant,
+                                                                message):
+    import posekit.selection.loop as loop
+
+    def boom(*args, **kwargs):
+        raise AssertionError("training was reached: the error must come before any work")
+
+    monkeypatch.setattr(loop._Loop, "detectors", boom)
+    reg = tmp_path / "registry.toml"
+    code, _, err = cli_run(["select", "--dataset", tiny_lmo, "--registry", reg, "--quick", "--detectors", "maskrcnn",
+                            "--pose-variant", variant, "--work-dir", tmp_path / "w", "--quiet"], capsys)
+    assert code == 2 and message in one_error_line(err)
+    assert not reg.exists()
+
+
 # -- 4. --limit ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("command", ["run", "eval", "compare"])
 @pytest.mark.parametrize("limit", ["-1", "0", "x"])

@@ -5,8 +5,8 @@
    R-CNN, RetinaMask, a third party's) trains 1 epoch per dataset and is scored on
    validation (a race too close to call: 2 epochs for the close ones); each dataset's
    leader trains on to 6 epochs, and its combinations with
-   ppf-masked x {none, featurepoint} are scored by AR and time per image on the first
-   validation images;
+   {ppf-masked, ppf-masked[expand_labels=true]} x {none, featurepoint} are scored by AR
+   and time per image on the first validation images;
 3. ``posekit compare``: the selected hybrid against full-scene PPF voting on the same test images,
    and the table and the pictures' paths.
 
@@ -56,13 +56,16 @@ def _csv(value: str) -> list[str]:
               help="Epochs every candidate trains before the choice (0: train every candidate to the end).")
 @click.option("--val-images", type=click.IntRange(min=1), default=3,
               help="Validation images on which each dataset's combinations are scored by AR and time.")
+@click.option("--pose-variant", "pose_variant", multiple=True, default=("expand_labels=true",), show_default=True,
+              metavar="KEY=VALUE[,...]|none",
+              help="ppf-masked variants the selection also scores (repeatable; none: the plain plugin only).")
 @click.option("--baseline-stride", type=click.IntRange(min=1), default=None, show_default="ppf-full's own",
               help="ppf-full's reference-point stride in the demo (the speed ratio is measured against ppf-full's "
                    "own default).")
 @seed_option()
 @quiet_option()
 def command(out_dir, profiles, images, detectors, trainsets, train_images, train_epochs, race, val_images,
-            baseline_stride, seed, quiet) -> None:
+            pose_variant, baseline_stride, seed, quiet) -> None:
     """Synthetic data -> selection -> hybrid vs full-scene baseline, in about 15 minutes on 2 cores."""
     from ..compare import compare, plot_ar_vs_time, pose_overlays, write_json
     from ..executors import ProcessExecutor
@@ -70,6 +73,9 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
     from ..registry import Registry
     from ..selection import select
     from ..synth import generate
+    from .select import parse_variants
+
+    variants = parse_variants([v for v in pose_variant if v.strip().lower() != "none"])
 
     global _START
     start = _START = time.perf_counter()
@@ -97,10 +103,12 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
     race_epochs = race if race and race < train_epochs else None
     how = (f"race: all train {race_epochs} epoch{'s' if race_epochs != 1 else ''} (one more where too close to "
            f"call), each dataset's leader on to {train_epochs}" if race_epochs else f"{train_epochs} epochs each")
+    poses = ", ".join(["ppf-masked"] + [f"ppf-masked[{','.join(f'{k}={v}' for k, v in d.items())}]"
+                                        for d in variants])
     _step(f"2/3 selection: {', '.join(dets)} x {', '.join(tsets)} on {len(roots)} datasets, 2 at a time, quick "
-          f"setting ({how}); the leader's ppf-masked x none/featurepoint scored on {val_images} val images")
+          f"setting ({how}); the leader's {poses} x none/featurepoint scored on {val_images} val images")
     selections = select(roots, registry_file, detectors=dets, trainsets=tsets, poses=["ppf-masked"],
-                        verifiers=["none", "featurepoint"], setting="quick",
+                        verifiers=["none", "featurepoint"], variants=variants, setting="quick",
                         train_overrides={"images": train_images, "epochs": train_epochs}, keep=1,
                         race_epochs=race_epochs, val_images=val_images, executor=ProcessExecutor(workers=2),
                         work_dir=out / "results" / "select", quiet=quiet, echo=lambda m: click.echo(m, err=True))

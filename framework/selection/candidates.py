@@ -17,7 +17,8 @@ from typing import Any
 from ..datasets import BopDataset
 from ..errors import PluginError
 
-__all__ = ["DetectorCandidate", "ComboScore", "detector_candidates", "route_params", "TRAINSETS"]
+__all__ = ["DetectorCandidate", "ComboScore", "detector_candidates", "route_params", "pose_variants", "variant_label",
+           "TRAINSETS"]
 
 #: Training sets of a trainable detector: the paper's cut-and-paste images, optionally with train_pbr.
 TRAINSETS = ("cutpaste", "cutpaste+pbr")
@@ -95,6 +96,8 @@ class ComboScore:
         stage_seconds: mean seconds per image of each of the three stages.
         images: validation images scored; skipped: images that failed (not in the scores).
         results: the results CSV of the combination on those images.
+        pose_params: a pose variant's parameters (``--pose-variant``) on top of the pose
+            plugin's own; {} for the plugin as given.
     """
 
     candidate: DetectorCandidate
@@ -109,11 +112,51 @@ class ComboScore:
     images: int = 0
     skipped: int = 0
     results: str = ""
+    pose_params: dict[str, Any] = field(default_factory=dict)
 
     @property
     def label(self) -> str:
-        """``maskrcnn/cutpaste+pbr + ppf-masked + none``."""
-        return f"{self.candidate.label} + {self.pose} + {self.verifier}"
+        """``maskrcnn/cutpaste+pbr + ppf-masked + none`` (a variant: ``ppf-masked[expand_labels=true]``)."""
+        return f"{self.candidate.label} + {variant_label(self.pose, self.pose_params)} + {self.verifier}"
+
+
+def variant_label(plugin: str, params: Mapping[str, Any]) -> str:
+    """``ppf-masked`` or, with a variant's parameters, ``ppf-masked[expand_labels=true,expand_score=0.7]``."""
+    if not params:
+        return plugin
+    def text(v: Any) -> str:
+        return str(v).lower() if isinstance(v, bool) else str(v)
+    return f"{plugin}[{','.join(f'{k}={text(v)}' for k, v in params.items())}]"
+
+
+def pose_variants(variants: Sequence[Mapping[str, Any]], poses: Sequence[str]
+                  ) -> list[tuple[str, dict[str, Any]]]:
+    """(pose plugin, typed parameters) for each ``--pose-variant`` and every candidate pose that declares its keys.
+
+    Args:
+        variants: each a dict KEY -> VALUE (strings from the command line, or typed values).
+        poses: the candidate pose plugins.
+
+    Raises:
+        PluginError: an empty variant, one whose keys no candidate declares all of, or a bad value.
+    """
+    from ..manager import get_record
+
+    out: list[tuple[str, dict[str, Any]]] = []
+    for variant in variants:
+        shown = ",".join(f"{k}={v}" for k, v in variant.items())
+        if not variant:
+            raise PluginError("--pose-variant: empty; give KEY=VALUE[,KEY=VALUE...], e.g. expand_labels=true")
+        takers = [p for p in poses if set(variant) <= set(get_record("pose", p).defaults)]
+        if not takers:
+            raise PluginError(f"--pose-variant {shown}: none of the pose candidates ({', '.join(poses)}) has all of "
+                              f"{', '.join(variant)}; `posekit plugins --params` lists their parameters")
+        for pose in takers:
+            resolved = get_record("pose", pose).params.resolve(dict(variant), owner=f"--pose-variant {shown}")
+            typed = {k: resolved[k] for k in variant}
+            if (pose, typed) not in out:
+                out.append((pose, typed))
+    return out
 
 
 def route_params(kind: str, given: Mapping[str, Any], names: Sequence[str]) -> dict[str, dict[str, Any]]:

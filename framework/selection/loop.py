@@ -14,7 +14,8 @@ share the whole work):
    the candidates near it race one more epoch (up to ``settle_legs`` times) and are
    pruned again; then the survivors train on to the end (the same task, no epoch limit).
 4. One task per survivor (:func:`~posekit.selection.scoring.score_combinations`):
-   AR and time per image of each pose plugin x verifier with it, on validation.
+   AR and time per image of each pose plugin (and pose variant) x verifier with it,
+   on validation.
 5. Per dataset, :func:`~posekit.selection.records.choose` the winner (best AR,
    under ``max_time`` s per image when given) and write registry.toml.
 
@@ -33,13 +34,20 @@ from ..datasets import BopDataset
 from ..errors import PluginError, PosekitError
 from ..executors import WorkerLost
 from ..registry import Registry
-from .candidates import TRAINSETS, ComboScore, DetectorCandidate, detector_candidates, route_params
+from .candidates import (TRAINSETS, ComboScore, DetectorCandidate, detector_candidates, pose_variants, route_params,
+                         variant_label)
 from .race import prune, unsettled
 from .records import Selection, choose, write_selection
 from .scoring import ComboJob, score_combinations, val_split
 from .training import DetectorJob, clear_training, detector_task, job_cost, train_config
 
 __all__ = ["select", "SelectionError", "choose_verifier"]
+
+
+#: A slower combination must beat a faster one's validation AR by more than this. On the demo's 3
+#: validation images, ppf-masked[expand_labels=true] scored icbin-like 0.682 against 0.681, for
+#: 0.24 s more per image (demo seed 0); on 20 test images it was 0.701 both ways.
+MIN_GAIN = 0.005
 
 
 class SelectionError(PosekitError):
@@ -73,12 +81,13 @@ def _typed(kind: str, routed: Mapping[str, Mapping[str, Any]]) -> dict[str, dict
     return out
 
 
-def _check_plugins(poses: Sequence[str], verifiers: Sequence[str], params: Mapping[str, Mapping[str, Any]]) -> None:
-    """Build every pose and verifier once with its parameters: unknown names and bad values fail here."""
+def _check_plugins(poses: Sequence[str], verifiers: Sequence[str], params: Mapping[str, Mapping[str, Any]],
+                   variants: Sequence[tuple[str, Mapping[str, Any]]] = ()) -> None:
+    """Build every pose (and pose variant) and verifier once with its parameters: bad names and values fail here."""
     from ..manager import get_plugin
 
-    for pose in poses:
-        plugin = get_plugin("pose", pose, **params["pose"].get(pose, {}))
+    for pose, variant in [(p, {}) for p in poses] + list(variants):
+        plugin = get_plugin("pose", pose, **{**params["pose"].get(pose, {}), **variant})
         if not getattr(plugin, "wants_detections", True):
             raise SelectionError(f"pose plugin {pose!r} uses no detector; select scores detector x pose x verifier: "
                                  "give --poses that take detections (e.g. ppf-masked)")
@@ -95,10 +104,12 @@ def select(
     poses: Sequence[str] = ("ppf-masked",),
     verifiers: Sequence[str] = ("none", "featurepoint"),
     params: Mapping[str, Mapping[str, Any]] | None = None,
+    variants: Sequence[Mapping[str, Any]] = (),
     setting: str = "full",
     train_overrides: Mapping[str, Any] | None = None,
     keep: int = 2,
     max_time: float | None = None,
+    min_gain: float = MIN_GAIN,
     race_epochs: int | None = None,
     settle_legs: int = 1,
     val_images: int | None = None,
@@ -120,9 +131,14 @@ def select(
         poses, verifiers: plugin names; every combination with each surviving detector is scored.
         params: kind ("detector", "pose", "verifier") -> key -> value: given to every candidate
             plugin of that kind that declares the key.
+        variants: pose variants, each key -> value: every candidate pose plugin that declares
+            all its keys is also scored with them set (on top of ``params``), as a combination of
+            its own; e.g. ``[{"expand_labels": True}]`` lets the validation AR decide whether
+            ``ppf-masked`` searches regions as the objects their labels miss.
         setting: "quick" or "full" training; train_overrides: TrainConfig fields changed from it.
         keep: detectors (by validation mAP@0.5) whose combinations are scored.
         max_time: choose the best AR among the combinations under this many seconds per image.
+        min_gain: a slower combination must beat a faster one's validation AR by more than this.
         race_epochs: race: every trainable candidate trains this many epochs first, only the
             ``keep`` best train on to the end.
         settle_legs: at most this many more race legs, one epoch longer each, for the candidates
@@ -148,6 +164,8 @@ def select(
         raise SelectionError(f"--keep must be at least 1, got {keep}")
     if race_epochs is not None and race_epochs < 1:
         raise SelectionError(f"--race must be at least 1 epoch, got {race_epochs}")
+    if not 0 <= min_gain < 1:
+        raise SelectionError(f"--min-gain must be an AR difference in [0, 1), got {min_gain}")
     if max_time is not None and not max_time > 0:
         raise SelectionError(f"--max-time must be a positive number of seconds, got {max_time}")
     if not poses or not verifiers:
@@ -156,7 +174,11 @@ def select(
     given = {kind: dict((params or {}).get(kind, {})) for kind in ("detector", "pose", "verifier")}
     plugin_params = {"pose": _typed("pose", route_params("pose", given["pose"], poses)),
                      "verifier": _typed("verifier", route_params("verifier", given["verifier"], verifiers))}
-    _check_plugins(poses, verifiers, plugin_params)
+    try:
+        pose_specs = pose_variants(variants, poses)
+    except PosekitError as exc:
+        raise SelectionError(str(exc)) from None
+    _check_plugins(poses, verifiers, plugin_params, pose_specs)
     registry = Registry.load(registry_path)
     overrides = {k: v for k, v in (train_overrides or {}).items() if v is not None}
     loop = _Loop(setting, overrides, device, str(store) if store else "", quiet, executor, echo)
@@ -201,16 +223,19 @@ def select(
     # 4. the survivors' combinations, scored on validation
     with_val = [s for s in active if val_split(BopDataset(s.root)) is not None]
     jobs = [(sel, c) for sel in with_val for c in survivors[sel.dataset]]
-    scored = loop.combinations([c for _, c in jobs], poses, verifiers, plugin_params, val_images, Path(work_dir))
+    scored = loop.combinations([c for _, c in jobs], poses, verifiers, plugin_params, val_images, Path(work_dir),
+                               pose_specs)
     for (sel, _), scores in zip(jobs, scored, strict=True):
         sel.combos += scores
     # 5. choose and write
-    settings = {"setting": setting, "keep": keep, "max_time": max_time, "race_epochs": race_epochs,
+    settings = {"setting": setting, "keep": keep, "max_time": max_time, "min_gain": min_gain,
+                "race_epochs": race_epochs,
                 "val_images": val_images, "poses": ",".join(poses), "verifiers": ",".join(verifiers),
+                "pose_variants": [variant_label(p, v) for p, v in pose_specs] or None,
                 "timed_on": _timed_on(executor)}
     for sel in active:
         if sel in with_val:
-            sel.winner, sel.reason = choose(sel.combos, max_time)
+            sel.winner, sel.reason = choose(sel.combos, max_time, min_gain)
         else:
             sel.winner, sel.reason = _without_val(sel, survivors[sel.dataset][0], poses, verifiers)
         if sel.winner is None:
@@ -324,12 +349,12 @@ class _Loop:
                       f"{c.scored_on}{retried}")
 
     def combinations(self, cands: Sequence[DetectorCandidate], poses: Sequence[str], verifiers: Sequence[str],
-                     params: Mapping[str, Mapping[str, Any]], limit: int | None, work_dir: Path
-                     ) -> list[list[ComboScore]]:
-        """Score every pose x verifier with each candidate; the scores per candidate, in order."""
+                     params: Mapping[str, Mapping[str, Any]], limit: int | None, work_dir: Path,
+                     variants: Sequence[tuple[str, Mapping[str, Any]]] = ()) -> list[list[ComboScore]]:
+        """Score every pose (and pose variant) x verifier with each candidate; the scores per candidate, in order."""
         jobs = [ComboJob(c.root, val_split(BopDataset(c.root)) or "val", c.detector, c.run_params(), c.label,
-                         tuple(poses), tuple(verifiers), dict(params["pose"]), dict(params["verifier"]), limit,
-                         str(work_dir), self.quiet) for c in cands]
+                         tuple(poses), tuple(verifiers), dict(params["pose"]), dict(params["verifier"]),
+                         tuple((p, dict(v)) for p, v in variants), limit, str(work_dir), self.quiet) for c in cands]
         out: list[list[ComboScore]] = [[] for _ in cands]
         for res in self.executor.map(score_combinations, jobs):
             c = cands[res.index]
@@ -339,7 +364,7 @@ class _Loop:
                 raise PluginError(f"{c.dataset}: scoring the combinations of {c.label} failed: {exc}") from exc
             out[res.index] = [ComboScore(c, r["pose"], r["verifier"], r["ar"], r["ar_vsd"], r["ar_mssd"], r["ar_mspd"],
                                          r["time_per_image"], dict(r["stage_seconds"]), r["images"], r["skipped"],
-                                         r["results"]) for r in rows]
+                                         r["results"], dict(r.get("pose_params", {}))) for r in rows]
             for s in out[res.index]:
                 self.echo(f"{c.dataset}: {s.label}: AR {s.ar:.3f}, {s.time_per_image:.2f} s per image "
                           f"({s.images} val images)")

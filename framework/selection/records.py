@@ -1,11 +1,13 @@
 """The choice among scored combinations, and what the selector writes to registry.toml.
 
 :func:`choose` picks the combination of best validation AR (``max_time``: among
-those whose time per image is under it, the paper's "under 1 s" track) and says
-why; :func:`write_selection` writes the winner to the dataset's registry entry
-with every candidate's scores (each combination's AR and time per image, each
-pruned or skipped detector's reason) and the provenance. A pinned entry is left
-as the user wrote it.
+those whose time per image is under it, the paper's "under 1 s" track;
+``min_gain``: the fastest within that much of the best) and says why;
+:func:`write_selection` writes the winner to the dataset's registry entry with
+every candidate's scores (each combination's AR and time per image, a pose
+variant's parameters, each pruned or skipped detector's reason) and the
+provenance; a winning pose variant's parameters become the entry's
+``params.pose``. A pinned entry is left as the user wrote it.
 """
 from __future__ import annotations
 
@@ -70,25 +72,35 @@ class Selection:
         return out
 
 
-def choose(combos: Sequence[ComboScore], max_time: float | None = None) -> tuple[ComboScore | None, str]:
+def choose(combos: Sequence[ComboScore], max_time: float | None = None, min_gain: float = 0.0
+           ) -> tuple[ComboScore | None, str]:
     """The combination of best AR (ties: the faster), under ``max_time`` s per image when given; and why.
 
+    ``min_gain``: a slower combination must beat a faster one's AR by more than this; so the
+    fastest within ``min_gain`` of the best AR is chosen (on a few validation images, a pose
+    variant 0.001 better for a third more time per image is noise, not a gain).
     When no combination is under ``max_time``, the fastest is chosen, and the reason says so.
     """
     scored = [c for c in combos if c.images > 0]
     if not scored:
         return None, "no combination could be scored on validation"
     n = scored[0].images
+
     def best(cands):
-        return max(cands, key=lambda c: (c.ar, -c.time_per_image))
+        top = max(cands, key=lambda c: (c.ar, -c.time_per_image))
+        win = min((c for c in cands if c.ar >= top.ar - min_gain), key=lambda c: (c.time_per_image, -c.ar))
+        near = "" if win is top else (f"; the fastest within {min_gain:g} of the best, {top.label} "
+                                      f"(AR {top.ar:.3f} at {top.time_per_image:.2f} s)")
+        return win, near
     if max_time is None:
-        win = best(scored)
-        return win, f"best AR on {n} validation images (AR {win.ar:.3f} at {win.time_per_image:.2f} s per image)"
+        win, near = best(scored)
+        return win, (f"best AR on {n} validation images (AR {win.ar:.3f} at {win.time_per_image:.2f} s per image"
+                     f"{near})")
     under = [c for c in scored if c.time_per_image <= max_time]
     if under:
-        win = best(under)
+        win, near = best(under)
         return win, (f"best AR on {n} validation images among the {len(under)} of {len(scored)} combinations under "
-                     f"{max_time:g} s per image (AR {win.ar:.3f} at {win.time_per_image:.2f} s)")
+                     f"{max_time:g} s per image (AR {win.ar:.3f} at {win.time_per_image:.2f} s{near})")
     win = min(scored, key=lambda c: c.time_per_image)
     return win, (f"no combination under {max_time:g} s per image on {n} validation images: the fastest "
                  f"(AR {win.ar:.3f} at {win.time_per_image:.2f} s)")
@@ -121,6 +133,8 @@ def candidate_records(sel: Selection) -> list[dict[str, Any]]:
     for s in sel.combos:
         rec = _detector_fields(s.candidate)
         rec.update(pose=s.pose, verifier=s.verifier)
+        if s.pose_params:
+            rec["pose_params"] = dict(s.pose_params)
         if s.images:
             rec.update(ar=_rounded(s.ar), ar_vsd=_rounded(s.ar_vsd), ar_mssd=_rounded(s.ar_mssd),
                        ar_mspd=_rounded(s.ar_mspd), time_per_image=_rounded(s.time_per_image), val_images=s.images)
@@ -168,6 +182,7 @@ def write_selection(registry: Registry, sel: Selection, settings: Mapping[str, A
     assert win is not None
     chosen = {"detector": win.candidate.detector, "pose": win.pose, "verifier": win.verifier}
     params = {kind: dict(sel.params.get(kind, {}).get(name, {})) for kind, name in chosen.items()}
+    params["pose"].update(win.pose_params)  # a pose variant's parameters, on top of --param's
     combo = Combination(chosen["detector"], chosen["pose"], chosen["verifier"],
                         params={k: v for k, v in params.items() if v}, trainset=win.candidate.trainset)
     entry = DatasetEntry(combo, False, tuple(candidate_records(sel)), _provenance(sel, settings))

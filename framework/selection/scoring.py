@@ -1,7 +1,8 @@
 """Scoring on the validation split: a detector's mask mAP@0.5, and its combinations' AR and time per image.
 
 :func:`score_combinations` is one selection task: for one detector candidate it
-runs the detector and each pose plugin once per validation image (through the
+runs the detector and each pose plugin (and each pose variant: the plugin with
+some parameters changed, ``--pose-variant``) once per validation image (through the
 worker side of a run, :func:`posekit.pipeline.process_image`, so bad images and
 invalid detections are handled as in ``posekit run``), then every verifier on the
 same hypotheses. A combination's time per image is the sum of its three stages
@@ -67,6 +68,8 @@ class ComboJob:
         label: the candidate's label (maskrcnn/cutpaste+pbr), for file names and messages.
         poses, verifiers: plugin names.
         pose_params, verifier_params: plugin name -> its parameters.
+        pose_variants: (pose plugin, parameters) scored after the plain ``poses``: the plugin with
+            ``pose_params`` overlaid by those parameters.
         limit: score the first N target images only (None: all).
         work_dir: where each combination's results CSV is written.
         quiet: no progress lines.
@@ -81,16 +84,18 @@ class ComboJob:
     verifiers: tuple[str, ...]
     pose_params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     verifier_params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    pose_variants: tuple[tuple[str, Mapping[str, Any]], ...] = ()
     limit: int | None = None
     work_dir: str = "results/select"
     quiet: bool = False
 
 
 def score_combinations(state: Any, job: ComboJob) -> list[dict[str, Any]]:
-    """Score every pose x verifier with ``job``'s detector; one dict per combination.
+    """Score every pose (and pose variant) x verifier with ``job``'s detector; one dict per combination.
 
-    Each dict: pose, verifier, ar, ar_vsd, ar_mssd, ar_mspd, time_per_image,
-    stage_seconds {detector, pose, verifier} (means per image), images, skipped, results.
+    Each dict: pose, pose_params (a variant's parameters, {} for the plain plugin), verifier, ar,
+    ar_vsd, ar_mssd, ar_mspd, time_per_image, stage_seconds {detector, pose, verifier} (means per
+    image), images, skipped, results.
     ``state`` is unused (an executor task's per-worker state).
     """
     from ..manager import get_plugin
@@ -101,24 +106,27 @@ def score_combinations(state: Any, job: ComboJob) -> list[dict[str, Any]]:
     verifiers = {v: get_plugin("verifier", v, **dict(job.verifier_params.get(v, {}))) for v in job.verifiers}
     for plugin in verifiers.values():
         plugin.setup(split)
+    from .candidates import variant_label
+
     out = []
-    for pose in job.poses:
-        scored = _score_pose(dataset, split, job, pose, verifiers)
+    for pose, variant in [(p, {}) for p in job.poses] + [(p, dict(v)) for p, v in job.pose_variants]:
+        scored = _score_pose(dataset, split, job, pose, variant, verifiers)
         for verifier, result in scored.items():
-            echo(f"{pose} + {verifier}: AR {result['ar']:.3f} at {result['time_per_image']:.2f} s per image "
-                 f"on {result['images']} {job.split} images")
-            out.append({"pose": pose, "verifier": verifier, **result})
+            echo(f"{variant_label(pose, variant)} + {verifier}: AR {result['ar']:.3f} at "
+                 f"{result['time_per_image']:.2f} s per image on {result['images']} {job.split} images")
+            out.append({"pose": pose, "pose_params": variant, "verifier": verifier, **result})
     return out
 
 
-def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, verifiers: Mapping[str, Any]
-                ) -> dict[str, dict[str, Any]]:
-    """The detector and ``pose`` once per image, then each verifier on the same hypotheses."""
+def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, variant: Mapping[str, Any],
+                verifiers: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """The detector and ``pose`` (its parameters overlaid by ``variant``) once per image, then each verifier."""
     from ..pipeline import Pipeline, image_targets, process_image
     from ..registry import Combination
 
     combo = Combination(job.detector, pose, "none",
-                        params={"detector": dict(job.detector_params), "pose": dict(job.pose_params.get(pose, {}))})
+                        params={"detector": dict(job.detector_params),
+                                "pose": {**job.pose_params.get(pose, {}), **variant}})
     pipeline = Pipeline(combo)
     pipeline.setup(split)
     targets = image_targets(split)
@@ -128,6 +136,8 @@ def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, verifiers:
     times: dict[str, list[dict[str, float]]] = {v: [] for v in verifiers}
     skipped = dict.fromkeys(verifiers, 0)
     done: dict[str, list[tuple[int, int]]] = {v: [] for v in verifiers}
+    if keys:  # the first image once untimed: one-off loads (compiled kernels, the network's session, a
+        _warm_up(split, pipeline, keys[0], targets[keys[0]], verifiers)  # verifier's database) are no one's time
     for key in keys:
         result = process_image(split, pipeline, key, targets[key], keep_hyps=True)
         if result.skipped is not None:
@@ -147,7 +157,24 @@ def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, verifiers:
             rows[name] += _rows(key, verified, total)
             times[name].append(stage)
             done[name].append(key)
-    return {v: _summary(dataset, job, pose, v, rows[v], times[v], done[v], skipped[v]) for v in verifiers}
+    return {v: _summary(dataset, job, pose, variant, v, rows[v], times[v], done[v], skipped[v]) for v in verifiers}
+
+
+def _warm_up(split, pipeline, key: tuple[int, int], targets, verifiers: Mapping[str, Any]) -> None:
+    """Run ``key`` through the pipeline and each verifier, results dropped.
+
+    Without it the first combination scored took the process's one-off work in its first
+    image: on the demo's 3 validation images, 0.76 s per image for ppf-masked where
+    the same detector with the same pose plugin took about 0.3 s when scored after it.
+    """
+    from ..pipeline import process_image
+
+    result = process_image(split, pipeline, key, targets, keep_hyps=True)
+    if result.skipped is None:
+        frame = split.frame(*key)
+        models = {o: split.models[o] for o in targets if o in split.models}
+        for verifier in verifiers.values():
+            _verify(verifier, frame, result.hyps or [], models)
 
 
 def _verify(verifier, frame, hyps, models) -> tuple[list | None, float]:
@@ -173,12 +200,17 @@ def _rows(key: tuple[int, int], hyps: Sequence, seconds: float) -> list:
     return [ResultRow(key[0], key[1], h.obj_id, h.score, h.pose.R, h.pose.t, seconds) for h in hyps]
 
 
-def _summary(dataset: BopDataset, job: ComboJob, pose: str, verifier: str, rows: list, times: list[dict[str, float]],
-             keys: list[tuple[int, int]], skipped: int) -> dict[str, Any]:
+def _summary(dataset: BopDataset, job: ComboJob, pose: str, variant: Mapping[str, Any], verifier: str, rows: list,
+             times: list[dict[str, float]], keys: list[tuple[int, int]], skipped: int) -> dict[str, Any]:
+    import re
+
     from ..metrics import evaluate
     from ..results import results_filename, write_results
+    from .candidates import variant_label
 
-    method = f"select-{job.label}-{pose}-{verifier}".replace("/", "-").replace("+", "p").replace("_", "-")
+    # BOP's file names allow letters, digits and "-" in the method: a variant's "[k=v,...]" becomes "-k-v-..."
+    method = re.sub(r"[^A-Za-z0-9]+", "-", f"select-{job.label}-{variant_label(pose, variant)}-{verifier}".replace(
+        "+", "p")).strip("-")
     csv = Path(job.work_dir) / results_filename(method, dataset.name, job.split)
     csv.parent.mkdir(parents=True, exist_ok=True)
     write_results(csv, rows)

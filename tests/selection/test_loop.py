@@ -26,6 +26,9 @@ AR = {("maskrcnn/cutpaste+pbr", "none"): (0.60, 0.8), ("maskrcnn/cutpaste+pbr", 
       ("retinamask/cutpaste", "none"): (0.45, 0.9), ("retinamask/cutpaste", "featurepoint"): (0.45, 1.0),
       ("precomputed", "none"): (0.9, 0.3), ("precomputed", "featurepoint"): (0.9, 0.4)}
 
+#: A pose variant's (AR, seconds) change to the plain pose plugin's, by its sorted parameters.
+VARIANT_AR = {(("expand_labels", True),): (0.05, 0.2), (("expand_labels", True), ("expand_score", 0.7)): (-0.1, 0.2)}
+
 
 @pytest.fixture
 def fakes(monkeypatch, tmp_path):
@@ -60,11 +63,19 @@ def fakes(monkeypatch, tmp_path):
 
     def combos(state, job):
         calls["combos"].append(job.label)
-        return [{"pose": p, "verifier": v, "ar": AR[(job.label, v)][0], "ar_vsd": 0.0, "ar_mssd": 0.0, "ar_mspd": 0.0,
-                 "time_per_image": AR[(job.label, v)][1], "stage_seconds": {"detector": 0.1, "pose": 0.5,
-                                                                             "verifier": AR[(job.label, v)][1] - 0.6},
+        calls.setdefault("variants", []).append(job.pose_variants)
+        specs = [(p, {}) for p in job.poses] + [(p, dict(v)) for p, v in job.pose_variants]
+
+        def scores(variant, v):  # a variant: VARIANT_AR's change to the plain AR and time
+            ar, seconds = AR[(job.label, v)]
+            dar, dt = VARIANT_AR.get(tuple(sorted(variant.items())), (0.0, 0.0)) if variant else (0.0, 0.0)
+            return ar + dar, seconds + dt
+
+        return [{"pose": p, "pose_params": variant, "verifier": v, "ar": scores(variant, v)[0], "ar_vsd": 0.0,
+                 "ar_mssd": 0.0, "ar_mspd": 0.0, "time_per_image": scores(variant, v)[1],
+                 "stage_seconds": {"detector": 0.1, "pose": 0.5, "verifier": AR[(job.label, v)][1] - 0.6},
                  "images": 4, "skipped": 0, "results": f"{job.label}-{v}.csv"}
-                for p in job.poses for v in job.verifiers]
+                for p, variant in specs for v in job.verifiers]
 
     monkeypatch.setattr(training, "train_detector", train)
     monkeypatch.setattr(jobs, "score_detector", score)
@@ -179,6 +190,45 @@ def test_a_race_too_close_to_call_races_the_close_candidates_one_more_epoch(tiny
     sel = run(tiny_lmo, reg, store, trainsets=["cutpaste+pbr"], race_epochs=1, keep=1, train_overrides={"epochs": 4},
               settle_legs=0)
     assert sel.winner.candidate.detector == "retinamask"
+
+
+def test_a_pose_variant_is_a_combination_of_its_own_and_a_winning_one_writes_its_parameters(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    variants = [{"expand_labels": "true"}, {"expand_labels": "yes", "expand_score": "0.7"}]
+    sel = run(tiny_lmo, reg, store, variants=variants, keep=1)
+    # Typed by ppf-masked's declaration, scored after the plain plugin.
+    assert calls["variants"] == [(("ppf-masked", {"expand_labels": True}),
+                                  ("ppf-masked", {"expand_labels": True, "expand_score": 0.7}))]
+    assert len(sel.combos) == 6  # (plain, 2 variants) x (none, featurepoint)
+    # expand_labels alone adds 0.05: it wins with featurepoint (0.64 + 0.05); the other variant loses 0.1.
+    assert sel.winner.label == "maskrcnn/cutpaste+pbr + ppf-masked[expand_labels=true] + featurepoint"
+    entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
+    assert entry.combination.pose == "ppf-masked"
+    assert entry.combination.params == {"pose": {"expand_labels": True}}
+    chosen = [c for c in entry.candidates if c.get("chosen")]
+    assert len(chosen) == 1 and chosen[0]["pose_params"] == {"expand_labels": True}
+    assert sum("pose_params" in c for c in entry.candidates) == 4  # the plain ones carry none
+    assert entry.provenance["pose_variants"] == ["ppf-masked[expand_labels=true]",
+                                                 "ppf-masked[expand_labels=true,expand_score=0.7]"]
+    # --param values stay under a variant's: both go to the registry.
+    run(tiny_lmo, reg, store, variants=variants[:1], keep=1, params={"pose": {"rival_iou": "0.6"}})
+    entry = Registry.load(reg, check_plugins=False).entry("lmo-like")
+    assert entry.combination.params == {"pose": {"rival_iou": 0.6, "expand_labels": True}}
+    # Under a budget the slower variant (0.2 s more) loses to the plain plugin.
+    sel = run(tiny_lmo, reg, store, variants=variants[:1], keep=1, max_time=0.9)
+    assert sel.winner.label == "maskrcnn/cutpaste+pbr + ppf-masked + none" and not sel.winner.pose_params
+    assert not Registry.load(reg, check_plugins=False).entry("lmo-like").combination.params
+
+
+def test_a_bad_pose_variant_fails_before_any_work(tiny_lmo, fakes):
+    calls, reg, store = fakes
+    with pytest.raises(PosekitError, match="--pose-variant nope=1: none of the pose candidates .ppf-masked. has"):
+        run(tiny_lmo, reg, store, variants=[{"nope": "1"}])
+    with pytest.raises(PosekitError, match="expand_labels='maybe' is not allowed"):
+        run(tiny_lmo, reg, store, variants=[{"expand_labels": "maybe"}])
+    with pytest.raises(PosekitError, match="empty"):
+        run(tiny_lmo, reg, store, variants=[{}])
+    assert not calls["train"]
 
 
 def test_pinned_entry_is_left_alone(tiny_lmo, fakes):

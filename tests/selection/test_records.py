@@ -25,6 +25,17 @@ def test_choose_best_ar_faster_on_ties_and_under_a_budget():
     assert choose([_combo("x", "none", 0.9, 0.1, images=0)]) == (None, "no combination could be scored on validation")
 
 
+def test_min_gain_takes_the_fastest_within_it_of_the_best_ar():
+    a, b, c = _combo("x", "none", 0.681, 0.64), _combo("x", "featurepoint", 0.682, 0.88), _combo("y", "none", 0.5, 0.3)
+    assert choose([a, b, c])[0] is b  # without a margin the 0.001 better wins
+    win, why = choose([a, b, c], min_gain=0.005)
+    assert win is a and "the fastest within 0.005 of the best" in why and "AR 0.682 at 0.88 s" in why
+    assert choose([a, b, c], min_gain=0.0009)[0] is b  # 0.001 is more than the margin
+    assert choose([a, b, c], min_gain=0.2)[0] is c  # 0.5 is within 0.2 of 0.682
+    win, why = choose([a, b, c], max_time=0.7, min_gain=0.005)
+    assert win is a and "2 of 3 combinations under 0.7 s" in why
+
+
 def test_registry_entry_has_every_combination_and_the_pruned(tmp_path):
     reg_path = tmp_path / "registry.toml"
     reg_path.write_text("# kept\n")

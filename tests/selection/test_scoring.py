@@ -53,3 +53,29 @@ def test_limit_scores_the_first_images_only(root, tmp_path):
                    work_dir=str(tmp_path), quiet=True)
     (got,) = score_combinations(None, job)
     assert got["images"] == 1
+
+
+def test_a_pose_variant_scores_as_a_run_with_its_parameters_does(root, tmp_path):
+    from posekit.pipeline import Pipeline
+    from posekit.registry import Combination
+    from posekit.results import read_results
+    from posekit.runner import run_split
+
+    job = ComboJob(str(root), "val", "oracle", {}, "oracle", ("ppf-masked",), ("none",),
+                   pose_params={"ppf-masked": {"mask_dilation": 2}},
+                   pose_variants=(("ppf-masked", {"icp": False}),), work_dir=str(tmp_path / "sel"), quiet=True)
+    plain, variant = score_combinations(None, job)
+    assert (plain["pose_params"], variant["pose_params"]) == ({}, {"icp": False})
+    assert plain["results"] != variant["results"]  # each combination its own CSV
+    assert "icp-false" in variant["results"]
+
+    def rows(path):
+        return sorted((r.scene_id, r.im_id, r.obj_id, round(r.score, 6), tuple(r.t.round(6))) for r in read_results(path))
+
+    # The independent route: posekit run with the variant's parameters on top of the job's own.
+    csv = tmp_path / "oracle-noicp_tiny-val.csv"
+    run_split(BopDataset(root), "val", Pipeline(Combination("oracle", "ppf-masked", "none",
+                                                            params={"pose": {"mask_dilation": 2, "icp": False}})),
+              csv, progress=False)
+    assert rows(variant["results"]) == rows(csv)
+    assert rows(variant["results"]) != rows(plain["results"])  # without ICP the poses are others
