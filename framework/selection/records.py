@@ -78,7 +78,9 @@ def choose(combos: Sequence[ComboScore], max_time: float | None = None, min_gain
 
     ``min_gain``: a slower combination must beat a faster one's AR by more than this; so the
     fastest within ``min_gain`` of the best AR is chosen (on a few validation images, a pose
-    variant 0.001 better for a third more time per image is noise, not a gain).
+    variant 0.001 better for a third more time per image is noise, not a gain). A pose variant
+    (``pose_params``) must beat every plain combination by more than ``min_gain``: where it
+    changes nothing, the same AR and a time within the noise must not put it in the registry.
     When no combination is under ``max_time``, the fastest is chosen, and the reason says so.
     """
     scored = [c for c in combos if c.images > 0]
@@ -88,7 +90,9 @@ def choose(combos: Sequence[ComboScore], max_time: float | None = None, min_gain
 
     def best(cands):
         top = max(cands, key=lambda c: (c.ar, -c.time_per_image))
-        win = min((c for c in cands if c.ar >= top.ar - min_gain), key=lambda c: (c.time_per_image, -c.ar))
+        near = [c for c in cands if c.ar >= top.ar - min_gain]
+        plain = [c for c in near if not c.pose_params]  # a pose variant must beat the plain plugin outright
+        win = min(plain or near, key=lambda c: (c.time_per_image, -c.ar))
         near = "" if win is top else (f"; the fastest within {min_gain:g} of the best, {top.label} "
                                       f"(AR {top.ar:.3f} at {top.time_per_image:.2f} s)")
         return win, near

@@ -1,6 +1,8 @@
 """The choice among scored combinations and the registry entry written."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from posekit.registry import Registry
@@ -34,6 +36,16 @@ def test_min_gain_takes_the_fastest_within_it_of_the_best_ar():
     assert choose([a, b, c], min_gain=0.2)[0] is c  # 0.5 is within 0.2 of 0.682
     win, why = choose([a, b, c], max_time=0.7, min_gain=0.005)
     assert win is a and "2 of 3 combinations under 0.7 s" in why
+
+
+def test_a_pose_variant_must_beat_the_plain_combinations_by_more_than_min_gain():
+    plain = _combo("x", "featurepoint", 0.675, 0.32)
+    same = replace(_combo("x", "featurepoint", 0.675, 0.31), pose_params={"expand_labels": True})
+    assert choose([plain, same], min_gain=0.005)[0] is plain  # the same AR, 0.01 s "faster": noise
+    assert choose([plain, same])[0] is plain  # without a margin too: equal is not better
+    better = replace(_combo("x", "none", 0.70, 0.45), pose_params={"expand_labels": True})
+    win, why = choose([plain, better], min_gain=0.005)
+    assert win is better and why.startswith("best AR")
 
 
 def test_registry_entry_has_every_combination_and_the_pruned(tmp_path):
