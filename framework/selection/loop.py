@@ -46,7 +46,7 @@ __all__ = ["select", "SelectionError", "choose_verifier"]
 
 #: A slower combination must beat a faster one's validation AR by more than this. On the demo's 3
 #: validation images, ppf-masked[expand_labels=true] scored icbin-like 0.682 against 0.681, for
-#: 0.24 s more per image (demo seed 0); on 20 test images it was 0.701 both ways.
+#: 0.07 s more per image (demo seed 0); on 20 test images it was 0.701 both ways.
 MIN_GAIN = 0.005
 
 

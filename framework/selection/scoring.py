@@ -164,8 +164,8 @@ def _warm_up(split, pipeline, key: tuple[int, int], targets, verifiers: Mapping[
     """Run ``key`` through the pipeline and each verifier, results dropped.
 
     Without it the first combination scored took the process's one-off work in its first
-    image: on the demo's 3 validation images, 0.76 s per image for ppf-masked where
-    the same detector with the same pose plugin took about 0.3 s when scored after it.
+    image: demo seed 0's lmo-like scored ppf-masked at 0.76 s per image on 3 validation
+    images, 0.24 s with it, what its test images take.
     """
     from ..pipeline import process_image
 
