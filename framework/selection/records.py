@@ -93,8 +93,14 @@ def choose(combos: Sequence[ComboScore], max_time: float | None = None, min_gain
         near = [c for c in cands if c.ar >= top.ar - min_gain]
         plain = [c for c in near if not c.pose_params]  # a pose variant must beat the plain plugin outright
         win = min(plain or near, key=lambda c: (c.time_per_image, -c.ar))
-        near = "" if win is top else (f"; the fastest within {min_gain:g} of the best, {top.label} "
-                                      f"(AR {top.ar:.3f} at {top.time_per_image:.2f} s)")
+        if win is top:
+            near = ""
+        elif top.pose_params and not win.pose_params:
+            near = (f"; the pose variant {top.label} (AR {top.ar:.3f} at {top.time_per_image:.2f} s) is not "
+                    f"more than {min_gain:g} better")
+        else:
+            near = (f"; the fastest within {min_gain:g} of the best, {top.label} (AR {top.ar:.3f} at "
+                    f"{top.time_per_image:.2f} s)")
         return win, near
     if max_time is None:
         win, near = best(scored)

@@ -41,7 +41,9 @@ def test_min_gain_takes_the_fastest_within_it_of_the_best_ar():
 def test_a_pose_variant_must_beat_the_plain_combinations_by_more_than_min_gain():
     plain = _combo("x", "featurepoint", 0.675, 0.32)
     same = replace(_combo("x", "featurepoint", 0.675, 0.31), pose_params={"expand_labels": True})
-    assert choose([plain, same], min_gain=0.005)[0] is plain  # the same AR, 0.01 s "faster": noise
+    win, why = choose([plain, same], min_gain=0.005)
+    assert win is plain and "the pose variant x/cutpaste + ppf-masked[expand_labels=true] + featurepoint " \
+        "(AR 0.675 at 0.31 s) is not more than 0.005 better" in why  # the same AR, 0.01 s "faster": noise
     assert choose([plain, same])[0] is plain  # without a margin too: equal is not better
     better = replace(_combo("x", "none", 0.70, 0.45), pose_params={"expand_labels": True})
     win, why = choose([plain, better], min_gain=0.005)
