@@ -74,6 +74,7 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
     from ..manager import list_trainable
     from ..registry import Registry
     from ..selection import select
+    from ..selection.candidates import variant_label
     from ..synth import generate
     from .select import parse_variants
 
@@ -105,8 +106,7 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
     race_epochs = race if race and race < train_epochs else None
     how = (f"race: all train {race_epochs} epoch{'s' if race_epochs != 1 else ''} (one more where too close to "
            f"call), each dataset's leader on to {train_epochs}" if race_epochs else f"{train_epochs} epochs each")
-    poses = ", ".join(["ppf-masked"] + [f"ppf-masked[{','.join(f'{k}={v}' for k, v in d.items())}]"
-                                        for d in variants])
+    poses = ", ".join(variant_label("ppf-masked", d) for d in [{}, *variants])
     _step(f"2/3 selection: {', '.join(dets)} x {', '.join(tsets)} on {len(roots)} datasets, 2 at a time, quick "
           f"setting ({how}); the leader's {poses} x none/featurepoint scored on {val_images} val images")
     selections = select(roots, registry_file, detectors=dets, trainsets=tsets, poses=["ppf-masked"],

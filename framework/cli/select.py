@@ -27,16 +27,10 @@ def parse_variants(values: tuple[str, ...] | list[str]) -> list[dict[str, str]]:
 
     out = []
     for item in values:
-        variant: dict[str, str] = {}
-        for part in (p for p in item.split(",") if p.strip()):
-            key, sep, value = part.partition("=")
-            if not sep or not key.strip():
-                raise PosekitError(f"--pose-variant {item!r}: expected KEY=VALUE[,KEY=VALUE...], "
-                                   "e.g. expand_labels=true")
-            variant[key.strip()] = value.strip()
-        if not variant:
+        pairs = [part.partition("=") for part in item.split(",") if part.strip()]
+        if not pairs or any(not sep or not key.strip() for key, sep, _ in pairs):
             raise PosekitError(f"--pose-variant {item!r}: expected KEY=VALUE[,KEY=VALUE...], e.g. expand_labels=true")
-        out.append(variant)
+        out.append({key.strip(): value.strip() for key, _, value in pairs})
     return out
 
 
@@ -93,8 +87,9 @@ def command(dataset, detectors, trainsets, poses, verifiers, pose_variant, param
     all are scored by mask mAP@0.5 on the validation split and pruned to the
     --keep best; each survivor's combinations with --poses (and each
     --pose-variant of them) x --verifiers are scored by AR and time per image
-    on validation, and the best (under --max-time) goes to registry.toml with every combination's scores. One task
-    per candidate runs on --executor (processes: one CPU thread each).
+    on validation, and the best (under --max-time) goes to registry.toml with
+    every combination's scores. One task per candidate runs on --executor
+    (processes: one CPU thread each).
     """
     from ..executors import make_executor
     from ..selection import select
@@ -113,8 +108,8 @@ def command(dataset, detectors, trainsets, poses, verifiers, pose_variant, param
     results = select(dataset, reg, detectors=_csv(detectors), trainsets=_csv(trainsets), poses=_csv(poses),
                      verifiers=_csv(verifiers), params=given, variants=variants, setting="quick" if quick else "full",
                      train_overrides=overrides, keep=keep, max_time=max_time, min_gain=min_gain, race_epochs=race,
-                     val_images=val_images, retrain=retrain, store=store, device=device, executor=executor, work_dir=work_dir, quiet=quiet,
-                     echo=lambda m: click.echo(m, err=True))
+                     val_images=val_images, retrain=retrain, store=store, device=device, executor=executor,
+                     work_dir=work_dir, quiet=quiet, echo=lambda m: click.echo(m, err=True))
     for result in results:
         for line in result.lines():
             click.echo(line)

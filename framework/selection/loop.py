@@ -81,12 +81,12 @@ def _typed(kind: str, routed: Mapping[str, Mapping[str, Any]]) -> dict[str, dict
     return out
 
 
-def _check_plugins(poses: Sequence[str], verifiers: Sequence[str], params: Mapping[str, Mapping[str, Any]],
-                   variants: Sequence[tuple[str, Mapping[str, Any]]] = ()) -> None:
-    """Build every pose (and pose variant) and verifier once with its parameters: bad names and values fail here."""
+def _check_plugins(specs: Sequence[tuple[str, Mapping[str, Any]]], verifiers: Sequence[str],
+                   params: Mapping[str, Mapping[str, Any]]) -> None:
+    """Build every (pose, variant) and verifier once with its parameters: bad names and values fail here."""
     from ..manager import get_plugin
 
-    for pose, variant in [(p, {}) for p in poses] + list(variants):
+    for pose, variant in specs:
         plugin = get_plugin("pose", pose, **{**params["pose"].get(pose, {}), **variant})
         if not getattr(plugin, "wants_detections", True):
             raise SelectionError(f"pose plugin {pose!r} uses no detector; select scores detector x pose x verifier: "
@@ -178,7 +178,7 @@ def select(
         pose_specs = pose_variants(variants, poses)
     except PosekitError as exc:
         raise SelectionError(str(exc)) from None
-    _check_plugins(poses, verifiers, plugin_params, pose_specs)
+    _check_plugins([(p, {}) for p in poses] + pose_specs, verifiers, plugin_params)
     registry = Registry.load(registry_path)
     overrides = {k: v for k, v in (train_overrides or {}).items() if v is not None}
     loop = _Loop(setting, overrides, device, str(store) if store else "", quiet, executor, echo)
@@ -229,8 +229,8 @@ def select(
         sel.combos += scores
     # 5. choose and write
     settings = {"setting": setting, "keep": keep, "max_time": max_time, "min_gain": min_gain,
-                "race_epochs": race_epochs,
-                "val_images": val_images, "poses": ",".join(poses), "verifiers": ",".join(verifiers),
+                "race_epochs": race_epochs, "val_images": val_images, "poses": ",".join(poses),
+                "verifiers": ",".join(verifiers),
                 "pose_variants": [variant_label(p, v) for p, v in pose_specs] or None,
                 "timed_on": _timed_on(executor)}
     for sel in active:

@@ -90,18 +90,15 @@ def choose(combos: Sequence[ComboScore], max_time: float | None = None, min_gain
 
     def best(cands):
         top = max(cands, key=lambda c: (c.ar, -c.time_per_image))
-        near = [c for c in cands if c.ar >= top.ar - min_gain]
-        plain = [c for c in near if not c.pose_params]  # a pose variant must beat the plain plugin outright
-        win = min(plain or near, key=lambda c: (c.time_per_image, -c.ar))
+        close = [c for c in cands if c.ar >= top.ar - min_gain]
+        plain = [c for c in close if not c.pose_params]  # a pose variant must beat the plain plugin outright
+        win = min(plain or close, key=lambda c: (c.time_per_image, -c.ar))
         if win is top:
-            near = ""
-        elif top.pose_params and not win.pose_params:
-            near = (f"; the pose variant {top.label} (AR {top.ar:.3f} at {top.time_per_image:.2f} s) is not "
-                    f"more than {min_gain:g} better")
-        else:
-            near = (f"; the fastest within {min_gain:g} of the best, {top.label} (AR {top.ar:.3f} at "
-                    f"{top.time_per_image:.2f} s)")
-        return win, near
+            return win, ""
+        scores = f"{top.label} (AR {top.ar:.3f} at {top.time_per_image:.2f} s)"
+        if top.pose_params and not win.pose_params:
+            return win, f"; the pose variant {scores} is not more than {min_gain:g} better"
+        return win, f"; the fastest within {min_gain:g} of the best, {scores}"
     if max_time is None:
         win, near = best(scored)
         return win, (f"best AR on {n} validation images (AR {win.ar:.3f} at {win.time_per_image:.2f} s per image"

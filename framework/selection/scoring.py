@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ..datasets import BopDataset
+from .candidates import variant_label
 
 __all__ = ["val_split", "score_detector", "ComboJob", "score_combinations", "log_to_stderr"]
 
@@ -89,6 +90,11 @@ class ComboJob:
     work_dir: str = "results/select"
     quiet: bool = False
 
+    @property
+    def specs(self) -> list[tuple[str, dict[str, Any]]]:
+        """(pose plugin, variant parameters) to score, in order: each plain plugin ({}), then the variants."""
+        return [(p, {}) for p in self.poses] + [(p, dict(v)) for p, v in self.pose_variants]
+
 
 def score_combinations(state: Any, job: ComboJob) -> list[dict[str, Any]]:
     """Score every pose (and pose variant) x verifier with ``job``'s detector; one dict per combination.
@@ -106,10 +112,8 @@ def score_combinations(state: Any, job: ComboJob) -> list[dict[str, Any]]:
     verifiers = {v: get_plugin("verifier", v, **dict(job.verifier_params.get(v, {}))) for v in job.verifiers}
     for plugin in verifiers.values():
         plugin.setup(split)
-    from .candidates import variant_label
-
     out = []
-    for pose, variant in [(p, {}) for p in job.poses] + [(p, dict(v)) for p, v in job.pose_variants]:
+    for pose, variant in job.specs:
         scored = _score_pose(dataset, split, job, pose, variant, verifiers)
         for verifier, result in scored.items():
             echo(f"{variant_label(pose, variant)} + {verifier}: AR {result['ar']:.3f} at "
@@ -121,7 +125,7 @@ def score_combinations(state: Any, job: ComboJob) -> list[dict[str, Any]]:
 def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, variant: Mapping[str, Any],
                 verifiers: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     """The detector and ``pose`` (its parameters overlaid by ``variant``) once per image, then each verifier."""
-    from ..pipeline import Pipeline, image_targets, process_image
+    from ..pipeline import Pipeline, image_targets
     from ..registry import Combination
 
     combo = Combination(job.detector, pose, "none",
@@ -137,44 +141,43 @@ def _score_pose(dataset: BopDataset, split, job: ComboJob, pose: str, variant: M
     skipped = dict.fromkeys(verifiers, 0)
     done: dict[str, list[tuple[int, int]]] = {v: [] for v in verifiers}
     if keys:  # the first image once untimed: one-off loads (compiled kernels, the network's session, a
-        _warm_up(split, pipeline, keys[0], targets[keys[0]], verifiers)  # verifier's database) are no one's time
+        _image(split, pipeline, keys[0], targets[keys[0]], verifiers)  # verifier's database) are no one's time
     for key in keys:
-        result = process_image(split, pipeline, key, targets[key], keep_hyps=True)
+        result, verified = _image(split, pipeline, key, targets[key], verifiers)
         if result.skipped is not None:
             for v in verifiers:
                 skipped[v] += 1
             continue
         base = {s: result.stage_seconds.get(s, 0.0) for s in ("detector", "pose")}
-        frame = split.frame(*key)
-        models = {o: split.models[o] for o in targets[key] if o in split.models}
-        for name, verifier in verifiers.items():
-            verified, seconds = _verify(verifier, frame, result.hyps or [], models)
-            if verified is None:
+        for name, (hyps, seconds) in verified.items():
+            if hyps is None:
                 skipped[name] += 1
                 continue
             stage = {**base, "verifier": seconds}
             total = sum(stage.values())
-            rows[name] += _rows(key, verified, total)
+            rows[name] += _rows(key, hyps, total)
             times[name].append(stage)
             done[name].append(key)
     return {v: _summary(dataset, job, pose, variant, v, rows[v], times[v], done[v], skipped[v]) for v in verifiers}
 
 
-def _warm_up(split, pipeline, key: tuple[int, int], targets, verifiers: Mapping[str, Any]) -> None:
-    """Run ``key`` through the pipeline and each verifier, results dropped.
+def _image(split, pipeline, key: tuple[int, int], targets, verifiers: Mapping[str, Any]
+           ) -> tuple[Any, dict[str, tuple[list | None, float]]]:
+    """One image through the pipeline, then each verifier on its hypotheses: (result, name -> (hyps, seconds)).
 
-    Without it the first combination scored took the process's one-off work in its first
-    image: demo seed 0's lmo-like scored ppf-masked at 0.76 s per image on 3 validation
-    images, 0.24 s with it, what its test images take.
+    The verifiers do not run on a skipped image. Scoring runs the first image once more
+    before the timed ones: without it the first combination scored took the process's
+    one-off work in its first image (demo seed 0's lmo-like scored ppf-masked at 0.76 s
+    per image on 3 validation images, 0.24 s with it, what its test images take).
     """
     from ..pipeline import process_image
 
     result = process_image(split, pipeline, key, targets, keep_hyps=True)
-    if result.skipped is None:
-        frame = split.frame(*key)
-        models = {o: split.models[o] for o in targets if o in split.models}
-        for verifier in verifiers.values():
-            _verify(verifier, frame, result.hyps or [], models)
+    if result.skipped is not None:
+        return result, {}
+    frame = split.frame(*key)
+    models = {o: split.models[o] for o in targets if o in split.models}
+    return result, {name: _verify(verifier, frame, result.hyps or [], models) for name, verifier in verifiers.items()}
 
 
 def _verify(verifier, frame, hyps, models) -> tuple[list | None, float]:
@@ -206,7 +209,6 @@ def _summary(dataset: BopDataset, job: ComboJob, pose: str, variant: Mapping[str
 
     from ..metrics import evaluate
     from ..results import results_filename, write_results
-    from .candidates import variant_label
 
     # BOP's file names allow letters, digits and "-" in the method: a variant's "[k=v,...]" becomes "-k-v-..."
     method = re.sub(r"[^A-Za-z0-9]+", "-", f"select-{job.label}-{variant_label(pose, variant)}-{verifier}".replace(
