@@ -4,10 +4,16 @@ As in the paper, the smallest and largest pyramid levels follow the sizes of the
 training instances: level ``l`` (stride ``2**l`` pixels) carries anchors of
 ``ANCHOR_PER_STRIDE * 2**l * s`` pixels for the three scales ``s`` in
 :data:`SCALES` and the three aspect ratios in :data:`ASPECT_RATIOS`. The lowest
-level is the one whose anchors best match the 2nd percentile of the instance
-sizes, the highest the one that covers the 98th percentile, both within the
-range of levels the architecture can build (its record's
-:attr:`~posekit.hookspecs.Trainable.levels`).
+level is the highest one whose smallest anchor is no larger than the 2nd
+percentile of the instance sizes, the highest the one that covers the 98th
+percentile, both within the range of levels the architecture can build (its
+record's :attr:`~posekit.hookspecs.Trainable.levels`).
+
+The lowest level is rounded down, not to the nearest: an object of 22.6 px
+has an IoU of (22.6 / 32)^2 = 0.5 with P3's smallest (32 px) anchor, under
+the RPN's positive threshold of 0.7, and rounding to the nearest level
+(log2(22.6 / 4) = 2.50) dropped P2 for lmo-like at 400 x 300: val / test
+mask mAP@0.5 0.34 / 0.19 against 0.59 / 0.38 with P2 (README, Detectors).
 """
 from __future__ import annotations
 
@@ -62,16 +68,17 @@ def plan_anchors(sizes: np.ndarray, level_range: tuple[int, int]) -> AnchorPlan:
             (2, 6): P2-P5 from the backbone and P6 by max-pooling; the lowest is at most 5.
 
     Returns:
-        The plan: lowest level nearest to log2(p2 / 4), highest level whose
-        largest anchor reaches the 98th percentile, both within ``level_range``
-        (the lowest also at most P5, so RoI pooling has a backbone map).
+        The plan: lowest level floor(log2(p2 / 4)) (its smallest anchor at most
+        the 2nd percentile), highest level whose largest anchor reaches the 98th
+        percentile, both within ``level_range`` (the lowest also at most P5, so
+        RoI pooling has a backbone map).
     """
     lo_bound, hi_bound = (int(v) for v in level_range)
     s = np.asarray(sizes, dtype=np.float64)
     s = s[np.isfinite(s) & (s > 0)]
     s_lo, s_hi = (float(np.percentile(s, 2)), float(np.percentile(s, 98))) if len(s) else _DEFAULT_SIZES
     # The lowest level must be one the backbone produces, so RoI pooling has a map.
-    lowest = int(np.clip(round(math.log2(s_lo / ANCHOR_PER_STRIDE)), lo_bound, min(5, hi_bound)))
+    lowest = int(np.clip(math.floor(math.log2(s_lo / ANCHOR_PER_STRIDE) + 1e-9), lo_bound, min(5, hi_bound)))
     highest = int(np.clip(math.ceil(math.log2(s_hi / ANCHOR_PER_STRIDE) - 2.0 / 3.0 - 1e-9), lowest, hi_bound))
     levels = tuple(range(lowest, highest + 1))
     sizes_out = tuple(tuple(round(ANCHOR_PER_STRIDE * 2.0**lv * sc, 3) for sc in SCALES) for lv in levels)
