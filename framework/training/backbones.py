@@ -456,7 +456,7 @@ class ExtraLevels(ExtraFPNBlock):
 
 
 def build_backbone(spec: ModelSpec, extra: str = "pool") -> BackboneWithFPN:
-    """Body plus an FPN with exactly the levels of ``spec``.
+    """Body plus an FPN with exactly the levels of ``spec`` (its anchor levels and ``spec.pool_levels``).
 
     Stages above the highest needed one are not run (IntermediateLayerGetter stops there).
 
@@ -468,9 +468,9 @@ def build_backbone(spec: ModelSpec, extra: str = "pool") -> BackboneWithFPN:
     record = get_backbone(spec.backbone)
     body = build_body(spec)
     freeze_stages(body, spec.trainable_stages)
-    stages = spec.backbone_levels
+    stages = spec.pool_levels  # the anchor levels from the body, and any below them for RoIAlign only
     return_layers = {f"layer{lv - 1}": str(lv) for lv in stages}
-    extra_block = ExtraLevels(len(spec.levels) - len(stages), spec.fpn_channels, extra)
+    extra_block = ExtraLevels(len(spec.levels) - len(spec.backbone_levels), spec.fpn_channels, extra)
     fpn_norm = group_norm if spec.norm == "gn" else None
     return BackboneWithFPN(body, return_layers, [record.channels[lv - 2] for lv in stages], spec.fpn_channels,
                            extra_blocks=extra_block, norm_layer=fpn_norm)

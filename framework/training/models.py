@@ -15,6 +15,8 @@ architectures share (the anchor generator, a Mask R-CNN mask branch).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -63,6 +65,9 @@ class ModelSpec:
             which also train its mask head).
         mask_batch: boxes per image that train a one-stage detector's mask head.
         rpn_post_nms_train, rpn_post_nms_test: proposals kept by a region proposal network.
+        pool_from: the lowest body level RoIAlign pools from, below the lowest anchor level
+            (the FPN then also builds P_pool_from up to it, for the RoI heads only; the anchors
+            stay on ``levels``); 0: the lowest anchor level (models trained before 2026-12-23).
     """
 
     detector: str
@@ -84,6 +89,7 @@ class ModelSpec:
     rpn_post_nms_train: int = 2000
     rpn_post_nms_test: int = 1000
     aspect_ratios: tuple[float, ...] = field(default=ASPECT_RATIOS)
+    pool_from: int = 0
 
     def __post_init__(self) -> None:
         trainable = _trainable(self.detector)  # PluginError naming the trainable detectors
@@ -105,6 +111,9 @@ class ModelSpec:
         lo, hi = trainable.levels
         if levels[0] < lo or levels[-1] > hi:
             raise PluginError(f"{self.detector} builds FPN levels P{lo} up to P{hi}, got {self.levels}")
+        if self.pool_from and not lo <= int(self.pool_from) <= levels[0]:
+            raise PluginError(f"pool_from must be 0 or a level from P{lo} up to the lowest anchor level "
+                              f"P{levels[0]}, got {self.pool_from}")
         sizes = self.anchor_sizes or tuple(tuple(4.0 * 2.0**lv * 2.0 ** (k / 3) for k in range(3)) for lv in levels)
         if len(sizes) != len(levels):
             raise PluginError(f"need one anchor size tuple per level: {len(levels)} levels, {len(sizes)} tuples")
@@ -133,8 +142,26 @@ class ModelSpec:
 
     @property
     def backbone_levels(self) -> tuple[int, ...]:
-        """Levels that come from residual stages (P2-P5), the ones RoIAlign pools from."""
+        """Anchor levels that come from the body's stages (P2-P5)."""
         return tuple(lv for lv in self.levels if lv <= 5)
+
+    @property
+    def pool_levels(self) -> tuple[int, ...]:
+        """The body levels the FPN builds and RoIAlign pools from: from ``pool_from`` (or the lowest
+        anchor level) up to the highest body anchor level."""
+        body = self.backbone_levels
+        return tuple(range(int(self.pool_from) or body[0], body[-1] + 1))
+
+    @property
+    def anchor_features(self) -> tuple[str, ...]:
+        """Names of the FPN outputs that carry anchors, in order (body levels "2".."5", then "p6", ...)."""
+        return tuple(str(lv) if lv <= 5 else f"p{lv}" for lv in self.levels)
+
+    def anchor_maps(self, features: Mapping[str, Tensor]) -> OrderedDict[str, Tensor]:
+        """The FPN outputs with anchors: all of them, unless the FPN has levels for RoIAlign only."""
+        if self.pool_levels == self.backbone_levels:
+            return OrderedDict(features)
+        return OrderedDict((name, features[name]) for name in self.anchor_features)
 
 
 class Architecture(ABC):
@@ -148,7 +175,15 @@ class Architecture(ABC):
     mode (``model(images)``: per image ``boxes``, ``labels``, ``scores`` and ``masks``
     (N, 1, H, W) probabilities at the image's size). Export and inference run
     :meth:`detect`, the head of the inference graph both runtimes execute.
+
+    An architecture that builds its FPN with :func:`~posekit.training.backbones.build_backbone`,
+    pools RoIs with :func:`mask_branch` or ``spec.pool_levels`` and gives its anchor heads only
+    ``spec.anchor_maps(features)`` sets :attr:`pools_below_anchors`: training then lets its
+    RoI heads pool from a finer level than its lowest anchor level (``ModelSpec.pool_from``).
     """
+
+    #: Whether the network honours ``ModelSpec.pool_from`` (see above).
+    pools_below_anchors: bool = False
 
     @abstractmethod
     def build(self, spec: ModelSpec) -> nn.Module:
@@ -203,7 +238,7 @@ def mask_branch(spec: ModelSpec) -> tuple[BagRoIAlign, nn.Module, nn.Module]:
     Returns:
         (roi pool, head, predictor); the predictor has ``spec.num_classes + 1`` outputs.
     """
-    names = [str(lv) for lv in spec.backbone_levels]
+    names = [str(lv) for lv in spec.pool_levels]
     pool = BagRoIAlign(featmap_names=names, output_size=14, sampling_ratio=2)
     width = spec.fpn_channels
     layers = (width, width) if spec.light_heads else (width,) * 4

@@ -32,7 +32,7 @@ from .config import TrainConfig, lr_at
 from .cutpaste import Sample
 from .data import TrainingData, is_gray_dataset
 from .backbones import load_pretrained
-from .models import ModelSpec, build_model
+from .models import ModelSpec, architecture, build_model
 from .store import ONNX_FILE, WEIGHTS_FILE, ModelStore, write_meta
 
 __all__ = ["train_detector", "TrainResult", "prepare", "to_tensors", "evaluate_samples", "save_weights",
@@ -68,6 +68,7 @@ def prepare(dataset, config: TrainConfig) -> tuple[TrainingData, ModelSpec, dict
         box_head_norm=config.resolved_box_head_norm, box_batch=config.box_batch,
         mask_batch=config.mask_batch, score_floor=config.score_floor, max_detections=config.max_detections,
         rpn_post_nms_train=config.rpn_post_nms_train, rpn_post_nms_test=config.rpn_post_nms_test,
+        pool_from=plan.pool_from if architecture(config.detector).pools_below_anchors else 0,
     )
     return data, spec, plan.as_dict()
 
@@ -200,7 +201,11 @@ def _resume(out: Path, config: TrainConfig, model, optimizer, run: _Run, echo: C
     if stop_after is not None and ckpt["run"]["epoch"] > stop_after:
         echo(f"{path}: {ckpt['run']['epoch']} epochs done, more than the {stop_after} asked for; starting afresh")
         return
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError:  # same settings, another network (e.g. levels chosen by an older posekit)
+        echo(f"{path}: made for another network; starting afresh")
+        return
     optimizer.load_state_dict(ckpt["optimizer"])
     run.load(ckpt["run"])
     echo(f"resuming from {path} after epoch {run.epoch}")
@@ -324,9 +329,10 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
     _setup_torch(config)
     torch.manual_seed(config.seed)
     data, spec, anchors = prepare(dataset, config)
+    pooled = f" (RoIs pooled from P{spec.pool_levels[0]})" if spec.pool_levels != spec.backbone_levels else ""
     echo(f"{config.detector} on {dataset.name} ({config.trainset}, {config.setting}): {len(data.train_items)} "
          f"training / {len(data.val_items)} validation images, {data.n_crops} crops, levels P{spec.levels[0]}-"
-         f"P{spec.levels[-1]}, {spec.backbone} at {spec.input_size[0]}x{spec.input_size[1]}")
+         f"P{spec.levels[-1]}{pooled}, {spec.backbone} at {spec.input_size[0]}x{spec.input_size[1]}")
     model = build_model(spec)
     if config.weights:
         loaded, total = load_pretrained(model, config.weights)

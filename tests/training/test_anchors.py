@@ -16,7 +16,7 @@ def test_box_sizes():
 def test_levels_cover_the_size_range():
     sizes = np.linspace(30, 150, 1001)
     plan = plan_anchors(sizes, MASKRCNN)
-    # p2 = 32.4 px: log2(32.4 / 4) = 3.02, rounded down -> P3 (smallest anchor 32 px <= 32.4); p98 = 147.6 px needs a largest anchor >= 147.6:
+    # p2 = 32.4 px: P3, whose smallest anchor is 32 px; p98 = 147.6 px needs a largest anchor >= 147.6:
     # P4's is 4 * 16 * 2^(2/3) = 101.6, P5's 203.2 -> P5.
     assert plan.levels == (3, 4, 5)
     np.testing.assert_allclose(plan.sizes[0], [32.0, 32 * 2 ** (1 / 3), 32 * 2 ** (2 / 3)], rtol=1e-4)
@@ -24,17 +24,18 @@ def test_levels_cover_the_size_range():
     assert plan.size_range == pytest.approx((32.4, 147.6), abs=0.01)
 
 
-def test_lowest_level_rounds_down():
-    # p2 = 22.63 px (lmo-like's crops at 400 x 300): log2(22.63 / 4) = 2.50. P3's smallest anchor (32 px)
-    # overlaps such an object by IoU (22.63 / 32)^2 = 0.50, under the RPN's 0.7; P2's (16, 20.2, 25.4 px) cover it.
+def test_lowest_level_holds_the_nearest_anchor():
+    # p2 = 22.63 px (lmo-like's crops at 400 x 300): P2's largest anchor, 4 * 4 * 2^(2/3) = 25.4 px, overlaps
+    # it by IoU (22.63 / 25.4)^2 = 0.79; P3's smallest, 32 px, by (22.63 / 32)^2 = 0.50, under the RPN's 0.7.
     sizes = np.concatenate([np.full(3, 22.63), np.linspace(22.63, 98.4, 97)])
     plan = plan_anchors(sizes, MASKRCNN)
     assert plan.levels == (2, 3, 4)
-    assert min(plan.sizes[0]) <= 22.63 < min(plan.sizes[1])
-    # Just above a level's smallest anchor stays on that level; just below drops one.
-    assert plan_anchors(np.full(100, 32.5), MASKRCNN).levels[0] == 3
-    assert plan_anchors(np.full(100, 31.5), MASKRCNN).levels[0] == 2
-    assert plan_anchors(np.full(100, 32.0), MASKRCNN).levels[0] == 3  # exactly P3's smallest anchor
+    # The boundary between P2 and P3 is 16 * 2^(5/6) = 28.51 px, between 25.4 and 32 in scale.
+    boundary = 16 * 2 ** (5 / 6)
+    assert boundary == pytest.approx(np.sqrt(16 * 2 ** (2 / 3) * 32))
+    assert plan_anchors(np.full(100, boundary * 0.99), MASKRCNN).levels[0] == 2
+    assert plan_anchors(np.full(100, boundary * 1.01), MASKRCNN).levels[0] == 3
+    assert plan_anchors(np.full(100, 30.3), MASKRCNN).levels[0] == 3  # lmo-like at 512 x 384: 32 px, IoU 0.90
 
 
 def test_levels_clamped_to_the_architecture_range():

@@ -31,6 +31,49 @@ def test_spec_validation_and_round_trip():
     assert ModelSpec.from_dict(old).box_head_norm == "none"
 
 
+def test_pool_levels_below_the_anchors():
+    spec = ModelSpec("maskrcnn", 3, levels=(3, 4, 5, 6), pool_from=2, **SMALL)
+    assert spec.pool_levels == (2, 3, 4, 5) and spec.backbone_levels == (3, 4, 5)
+    assert spec.anchor_features == ("3", "4", "5", "p6")
+    assert ModelSpec.from_dict(spec.to_dict()) == spec
+    # A spec stored before pool_from existed pools from its lowest anchor level, as it was trained.
+    old = {k: v for k, v in spec.to_dict().items() if k != "pool_from"}
+    assert ModelSpec.from_dict(old).pool_levels == (3, 4, 5)
+    with pytest.raises(PluginError, match="pool_from"):
+        ModelSpec("maskrcnn", 3, levels=(3, 4), pool_from=4)
+    with pytest.raises(PluginError, match="pool_from"):
+        ModelSpec("retinamask", 3, levels=(3, 4), pool_from=1)
+    for detector in ("maskrcnn", "retinamask"):
+        model = build_model(ModelSpec(detector, 3, levels=(3, 4, 5, 6), pool_from=2, **SMALL))
+        features = model.backbone(torch.zeros(1, 3, 64, 96))
+        assert list(features) == ["2", "3", "4", "5", "p6"]  # P2 for RoIAlign only
+        assert features["2"].shape[-2:] == (16, 24)
+        pools = [model.roi_heads.box_roi_pool, model.roi_heads.mask_roi_pool] if detector == "maskrcnn" \
+            else [model.mask_roi_pool]
+        assert all(pool.featmap_names == ["2", "3", "4", "5"] for pool in pools)
+        # Training runs: the anchor heads see 4 maps (one anchor set each), the RoI heads 4 body levels.
+        model.train()
+        target = {"boxes": torch.tensor([[10.0, 10.0, 30.0, 28.0]]), "labels": torch.tensor([1]),
+                  "masks": torch.zeros(1, 64, 96, dtype=torch.uint8)}
+        target["masks"][0, 10:28, 10:30] = 1
+        losses = model([torch.rand(3, 64, 96)], [target])
+        assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_plan_pool_from_follows_torchvisions_level_rule():
+    from posekit.training.anchors import plan_anchors
+
+    # Objects of 38-160 px: anchors from P3 (log2(38 / 4) = 3.2); torchvision would pool a 38 px RoI from
+    # floor(4 + log2(38 / 224)) = 1 -> P2, the finest level the network has.
+    plan = plan_anchors(np.linspace(38, 160, 500), (2, 6))
+    assert plan.levels[0] == 3 and plan.pool_from == 2 and plan.as_dict()["pool_from"] == 2
+    # Objects of 16 px and up already have P2 anchors; objects of 120 px and up are pooled from P3 at least.
+    assert plan_anchors(np.linspace(16, 80, 500), (2, 6)).pool_from == 0
+    assert plan_anchors(np.linspace(130, 400, 500), (2, 6)).levels[0] == 5
+    assert plan_anchors(np.linspace(130, 400, 500), (2, 6)).pool_from == 3
+    assert plan_anchors(np.linspace(38, 160, 500), (3, 6)).pool_from == 0  # no P2 in the network
+
+
 def test_paste_masks_matches_torchvision():
     from torchvision.models.detection.roi_heads import paste_masks_in_image
 
@@ -60,16 +103,16 @@ def _with_confident_random_head(model, detector):
             pred.weight.copy_(torch.randn(pred.weight.shape, generator=gen) * 0.5)
 
 
-@pytest.mark.parametrize("detector,backbone,box_head_norm", [
-    ("maskrcnn", "tiny", "none"), ("retinamask", "tiny", "none"), ("maskrcnn", "efficientnet-lite0", "layer"),
-    ("retinamask", "efficientnet-lite2", "none")])
-def test_onnx_and_torch_graphs_agree(detector, backbone, box_head_norm, tmp_path):
+@pytest.mark.parametrize("detector,backbone,box_head_norm,pool_from", [
+    ("maskrcnn", "tiny", "none", 0), ("retinamask", "tiny", "none", 0), ("maskrcnn", "efficientnet-lite0", "layer", 0),
+    ("retinamask", "efficientnet-lite2", "none", 0), ("maskrcnn", "tiny", "layer", 2), ("retinamask", "tiny", "none", 2)])
+def test_onnx_and_torch_graphs_agree(detector, backbone, box_head_norm, pool_from, tmp_path):
     import onnxruntime as ort
 
     torch.manual_seed(0)
     # ImageNet backbones: their pretrained weights, frozen BatchNorm and own input scaling.
     norm = "frozen_bn" if backbone != "tiny" else "gn"
-    spec = ModelSpec(detector, 3, levels=(3, 4, 5), score_floor=0.0, max_detections=30,
+    spec = ModelSpec(detector, 3, levels=(3, 4, 5), score_floor=0.0, max_detections=30, pool_from=pool_from,
                      **{**SMALL, "backbone": backbone, "norm": norm, "box_head_norm": box_head_norm})
     model = build_model(spec).eval()
     _with_confident_random_head(model, detector)

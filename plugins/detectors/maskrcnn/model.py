@@ -13,6 +13,7 @@ from torch import Tensor, nn
 from torchvision.models.detection import MaskRCNN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.image_list import ImageList
+from torchvision.models.detection.rpn import RegionProposalNetwork
 
 from posekit.training.backbones import build_backbone, transform_args
 from posekit.training.models import Architecture, ModelSpec, anchor_generator, mask_branch
@@ -47,14 +48,14 @@ class LayerNormMLPHead(nn.Module):
 def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
     """torchvision's :class:`~torchvision.models.detection.MaskRCNN` for ``spec``, randomly initialised."""
     backbone = build_backbone(spec, extra="pool")
-    names = [str(lv) for lv in spec.backbone_levels]
+    names = [str(lv) for lv in spec.pool_levels]
     rep = 128 if spec.light_heads else 1024
     box_pool = BagRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
     head_class = LayerNormMLPHead if spec.box_head_norm == "layer" else TwoMLPHead
     box_head = head_class(spec.fpn_channels * 49, rep)
     mask_pool, mask_head, mask_predictor = mask_branch(spec)
     pre_train = max(spec.rpn_post_nms_train, 600)
-    return MaskRCNN(
+    model = MaskRCNN(
         backbone,
         num_classes=None,
         rpn_anchor_generator=anchor_generator(spec),
@@ -73,6 +74,22 @@ def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
         mask_predictor=mask_predictor,
         **transform_args(spec),
     )
+    if spec.pool_levels != spec.backbone_levels:  # the FPN has levels for RoIAlign only: not for the RPN
+        model.rpn.__class__ = AnchorLevelsRPN
+        model.rpn.spec = spec
+    return model
+
+
+class AnchorLevelsRPN(RegionProposalNetwork):
+    """torchvision's RPN on the FPN levels that carry anchors (``spec.anchor_maps``), same parameters.
+
+    Set as the class of a built model's ``rpn`` (with ``spec``), so its parameter names stay torchvision's.
+    """
+
+    spec: ModelSpec
+
+    def forward(self, images: ImageList, features: dict[str, Tensor], targets=None):
+        return super().forward(images, self.spec.anchor_maps(features), targets)
 
 
 def two_stage_detect(model: nn.Module, images: ImageList) -> list[dict[str, Tensor]]:
@@ -85,6 +102,8 @@ def two_stage_detect(model: nn.Module, images: ImageList) -> list[dict[str, Tens
 
 class MaskRCNNArchitecture(Architecture):
     """Mask R-CNN: :func:`build_maskrcnn`; the export head runs backbone, RPN and RoI heads."""
+
+    pools_below_anchors = True
 
     def build(self, spec: ModelSpec) -> nn.Module:
         return build_maskrcnn(spec)

@@ -39,6 +39,7 @@ def build_retinamask(spec: ModelSpec) -> RetinaMask:
         mask_head=mask_head,
         mask_predictor=mask_predictor,
         mask_per_image=spec.mask_batch,
+        anchor_maps=spec.anchor_maps,
         score_thresh=spec.score_floor,
         detections_per_img=spec.max_detections,
         **transform_args(spec),
@@ -47,6 +48,8 @@ def build_retinamask(spec: ModelSpec) -> RetinaMask:
 
 class RetinaMaskArchitecture(Architecture):
     """RetinaMask: :func:`build_retinamask`; the export head is :meth:`RetinaMask.infer`."""
+
+    pools_below_anchors = True
 
     def build(self, spec: ModelSpec) -> nn.Module:
         return build_retinamask(spec)

@@ -62,12 +62,15 @@ class RetinaMask(RetinaNet):
         mask_copies: training boxes per GT instance (1 exact + jittered copies).
         mask_jitter: jitter amplitude (fraction of the box size).
         mask_per_image: most training boxes per image (a random subset beyond).
+        anchor_maps: the FPN outputs (a dict) -> those the box head and anchors run on (default: all).
     """
 
     def __init__(self, backbone: nn.Module, num_classes: int, *, mask_roi_pool: nn.Module,
                  mask_head: nn.Module, mask_predictor: nn.Module, mask_copies: int = 3,
-                 mask_jitter: float = 0.1, mask_per_image: int = 64, **kwargs) -> None:
+                 mask_jitter: float = 0.1, mask_per_image: int = 64, anchor_maps=None, **kwargs) -> None:
         super().__init__(backbone, num_classes, **kwargs)
+        # FPN outputs -> the ones with anchors (default: all; the FPN may hold levels for the mask RoIAlign only)
+        self.anchor_maps = anchor_maps or (lambda features: features)
         self.mask_roi_pool = mask_roi_pool
         self.mask_head = mask_head
         self.mask_predictor = mask_predictor
@@ -75,7 +78,7 @@ class RetinaMask(RetinaNet):
 
     def _features(self, images: ImageList):
         features = self.backbone(images.tensors)
-        feats = list(features.values())
+        feats = list(self.anchor_maps(features).values())
         return features, feats, self.head(feats), self.anchor_generator(images, feats)
 
     def _mask_logits(self, features, boxes: list[Tensor], image_sizes) -> Tensor:
