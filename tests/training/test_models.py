@@ -104,8 +104,9 @@ def _with_confident_random_head(model, detector):
 
 
 @pytest.mark.parametrize("detector,backbone,box_head_norm,pool_from", [
-    ("maskrcnn", "tiny", "none", 0), ("retinamask", "tiny", "none", 0), ("maskrcnn", "efficientnet-lite0", "layer", 0),
-    ("retinamask", "efficientnet-lite2", "none", 0), ("maskrcnn", "tiny", "layer", 2), ("retinamask", "tiny", "none", 2)])
+    ("maskrcnn", "tiny", "none", 0), ("retinamask", "tiny", "none", 0),
+    ("maskrcnn", "efficientnet-lite0", "layer", 0), ("retinamask", "efficientnet-lite2", "none", 0),
+    ("maskrcnn", "tiny", "layer", 2), ("retinamask", "tiny", "none", 2)])
 def test_onnx_and_torch_graphs_agree(detector, backbone, box_head_norm, pool_from, tmp_path):
     import onnxruntime as ort
 
