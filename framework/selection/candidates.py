@@ -17,8 +17,8 @@ from typing import Any
 from ..datasets import BopDataset
 from ..errors import PluginError
 
-__all__ = ["DetectorCandidate", "ComboScore", "detector_candidates", "route_params", "pose_variants", "variant_label",
-           "TRAINSETS"]
+__all__ = ["DetectorCandidate", "ComboScore", "detector_candidates", "route_params", "pose_variants", "scored_poses",
+           "variant_label", "TRAINSETS"]
 
 #: Training sets of a trainable detector: the paper's cut-and-paste images, optionally with train_pbr.
 TRAINSETS = ("cutpaste", "cutpaste+pbr")
@@ -157,6 +157,12 @@ def pose_variants(variants: Sequence[Mapping[str, Any]], poses: Sequence[str]
             if (pose, typed) not in out:
                 out.append((pose, typed))
     return out
+
+
+def scored_poses(poses: Sequence[str], variants: Sequence[tuple[str, Mapping[str, Any]]]
+                 ) -> list[tuple[str, dict[str, Any]]]:
+    """(pose plugin, variant parameters) in scoring order: each plain plugin ({}), then :func:`pose_variants`'."""
+    return [(p, {}) for p in poses] + [(p, dict(v)) for p, v in variants]
 
 
 def route_params(kind: str, given: Mapping[str, Any], names: Sequence[str]) -> dict[str, dict[str, Any]]:

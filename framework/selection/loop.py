@@ -35,7 +35,7 @@ from ..errors import PluginError, PosekitError
 from ..executors import WorkerLost
 from ..registry import Registry
 from .candidates import (TRAINSETS, ComboScore, DetectorCandidate, detector_candidates, pose_variants, route_params,
-                         variant_label)
+                         scored_poses, variant_label)
 from .race import prune, unsettled
 from .records import Selection, choose, write_selection
 from .scoring import ComboJob, score_combinations, val_split
@@ -178,7 +178,7 @@ def select(
         pose_specs = pose_variants(variants, poses)
     except PosekitError as exc:
         raise SelectionError(str(exc)) from None
-    _check_plugins([(p, {}) for p in poses] + pose_specs, verifiers, plugin_params)
+    _check_plugins(scored_poses(poses, pose_specs), verifiers, plugin_params)
     registry = Registry.load(registry_path)
     overrides = {k: v for k, v in (train_overrides or {}).items() if v is not None}
     loop = _Loop(setting, overrides, device, str(store) if store else "", quiet, executor, echo)

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ..datasets import BopDataset
-from .candidates import variant_label
+from .candidates import scored_poses, variant_label
 
 __all__ = ["val_split", "score_detector", "ComboJob", "score_combinations", "log_to_stderr"]
 
@@ -93,7 +93,7 @@ class ComboJob:
     @property
     def specs(self) -> list[tuple[str, dict[str, Any]]]:
         """(pose plugin, variant parameters) to score, in order: each plain plugin ({}), then the variants."""
-        return [(p, {}) for p in self.poses] + [(p, dict(v)) for p, v in self.pose_variants]
+        return scored_poses(self.poses, self.pose_variants)
 
 
 def score_combinations(state: Any, job: ComboJob) -> list[dict[str, Any]]:

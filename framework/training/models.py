@@ -118,6 +118,7 @@ class ModelSpec:
         if len(sizes) != len(levels):
             raise PluginError(f"need one anchor size tuple per level: {len(levels)} levels, {len(sizes)} tuples")
         object.__setattr__(self, "levels", levels)
+        object.__setattr__(self, "pool_from", int(self.pool_from))
         object.__setattr__(self, "anchor_sizes", tuple(tuple(float(s) for s in t) for t in sizes))
         object.__setattr__(self, "input_size", (int(self.input_size[0]), int(self.input_size[1])))
         object.__setattr__(self, "aspect_ratios", tuple(float(a) for a in self.aspect_ratios))
@@ -150,7 +151,12 @@ class ModelSpec:
         """The body levels the FPN builds and RoIAlign pools from: from ``pool_from`` (or the lowest
         anchor level) up to the highest body anchor level."""
         body = self.backbone_levels
-        return tuple(range(int(self.pool_from) or body[0], body[-1] + 1))
+        return tuple(range(self.pool_from or body[0], body[-1] + 1))
+
+    @property
+    def pool_only_levels(self) -> tuple[int, ...]:
+        """The levels the FPN builds for RoIAlign alone, below the anchors (empty: none)."""
+        return self.pool_levels[:len(self.pool_levels) - len(self.backbone_levels)]
 
     @property
     def anchor_features(self) -> tuple[str, ...]:
@@ -159,7 +165,7 @@ class ModelSpec:
 
     def anchor_maps(self, features: Mapping[str, Tensor]) -> OrderedDict[str, Tensor]:
         """The FPN outputs with anchors: all of them, unless the FPN has levels for RoIAlign only."""
-        if self.pool_levels == self.backbone_levels:
+        if not self.pool_only_levels:
             return OrderedDict(features)
         return OrderedDict((name, features[name]) for name in self.anchor_features)
 

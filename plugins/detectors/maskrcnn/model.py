@@ -74,7 +74,7 @@ def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
         mask_predictor=mask_predictor,
         **transform_args(spec),
     )
-    if spec.pool_levels != spec.backbone_levels:  # the FPN has levels for RoIAlign only: not for the RPN
+    if spec.pool_only_levels:  # the FPN has levels for RoIAlign only: not for the RPN
         model.rpn.__class__ = AnchorLevelsRPN
         model.rpn.spec = spec
     return model
