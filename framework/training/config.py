@@ -193,11 +193,15 @@ class TrainConfig:
             # pbr_share stays 0 (each train_pbr image once): 0.5 at the same samples per epoch raised
             # val mAP on seed 0's data (lmo-like 0.317 vs 0.284 at the demo's size) but not the demo's
             # AR (seed 0: 0.431 vs 0.461, seed 1: 0.497 vs 0.644; seed 1's ycbv-like val mAP 0.33 vs 0.76).
+            # 6 epochs, not 3: at 3 the val mAP was still rising steeply (lmo-like 0.24 / 0.49 / 0.59 on the
+            # held-out images); 6 took lmo-like val / test mask mAP@0.5 from 0.618 / 0.279 to 0.753 / 0.458
+            # (seed 0 data; the README's Table 1 has every profile and seed) in about twice the time. The
+            # same image passes spread over more images or fewer epochs did worse (900 x 1: 0.491).
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
                        input_size=(320, 240), images=300,
-                       epochs=3, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
+                       epochs=6, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
                        fpn_channels=64, light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300,
                        rpn_post_nms_test=300, crops_per_object=60, pbr_images=300, scene_backgrounds=60,
                        distractors=16, device=device)

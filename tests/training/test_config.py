@@ -15,6 +15,7 @@ def test_presets():
     quick = TrainConfig.preset("quick", "maskrcnn")
     assert (quick.setting, quick.backbone, quick.input_size, quick.images) == (
         "quick", "efficientnet-lite0", (320, 240), 300)
+    assert quick.epochs == 6  # at 3 the val mAP was still rising steeply (config.py)
     assert (quick.optimizer, quick.batch_size, quick.trainable_stages, quick.resolved_norm) == (
         "adamw", 2, 2, "frozen_bn")
     # Another backbone brings its own normalisation: tiny trains from scratch with BatchNorm.
