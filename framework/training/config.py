@@ -194,9 +194,10 @@ class TrainConfig:
             # val mAP on seed 0's data (lmo-like 0.317 vs 0.284 at the demo's size) but not the demo's
             # AR (seed 0: 0.431 vs 0.461, seed 1: 0.497 vs 0.644; seed 1's ycbv-like val mAP 0.33 vs 0.76).
             # 6 epochs, not 3: at 3 the val mAP was still rising steeply (lmo-like 0.24 / 0.49 / 0.59 on the
-            # held-out images); 6 took lmo-like val / test mask mAP@0.5 from 0.618 / 0.279 to 0.753 / 0.458
-            # (seed 0 data; the README's Table 1 has every profile and seed) in about twice the time. The
-            # same image passes spread over more images or fewer epochs did worse (900 x 1: 0.491).
+            # held-out images); 6 took lmo-like val / test mask mAP@0.5 from a median of 0.390 / 0.202 to
+            # 0.630 / 0.322 over five training seeds (README, the quick setting's epochs, with every profile)
+            # in about twice the time. The same image passes spread over more images or fewer epochs did
+            # worse (900 x 1: 0.491 against 0.618 at 300 x 3, seed 0).
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),

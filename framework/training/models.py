@@ -159,6 +159,11 @@ class ModelSpec:
         return self.pool_levels[:len(self.pool_levels) - len(self.backbone_levels)]
 
     @property
+    def pool_features(self) -> tuple[str, ...]:
+        """Names of the FPN outputs RoIAlign pools from (``pool_levels`` as "2".."5")."""
+        return tuple(str(lv) for lv in self.pool_levels)
+
+    @property
     def anchor_features(self) -> tuple[str, ...]:
         """Names of the FPN outputs that carry anchors, in order (body levels "2".."5", then "p6", ...)."""
         return tuple(str(lv) if lv <= 5 else f"p{lv}" for lv in self.levels)
@@ -183,7 +188,7 @@ class Architecture(ABC):
     :meth:`detect`, the head of the inference graph both runtimes execute.
 
     An architecture that builds its FPN with :func:`~posekit.training.backbones.build_backbone`,
-    pools RoIs with :func:`mask_branch` or ``spec.pool_levels`` and gives its anchor heads only
+    pools RoIs with :func:`mask_branch` or ``spec.pool_features`` and gives its anchor heads only
     ``spec.anchor_maps(features)`` sets :attr:`pools_below_anchors`: training then lets its
     RoI heads pool from a finer level than its lowest anchor level (``ModelSpec.pool_from``).
     """
@@ -244,8 +249,7 @@ def mask_branch(spec: ModelSpec) -> tuple[BagRoIAlign, nn.Module, nn.Module]:
     Returns:
         (roi pool, head, predictor); the predictor has ``spec.num_classes + 1`` outputs.
     """
-    names = [str(lv) for lv in spec.pool_levels]
-    pool = BagRoIAlign(featmap_names=names, output_size=14, sampling_ratio=2)
+    pool = BagRoIAlign(featmap_names=list(spec.pool_features), output_size=14, sampling_ratio=2)
     width = spec.fpn_channels
     layers = (width, width) if spec.light_heads else (width,) * 4
     # No normalisation on RoI batches: GroupNorm there exports to an ONNX Reshape that

@@ -329,7 +329,7 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
     _setup_torch(config)
     torch.manual_seed(config.seed)
     data, spec, anchors = prepare(dataset, config)
-    pooled = f" (RoIs pooled from P{spec.pool_levels[0]})" if spec.pool_only_levels else ""
+    pooled = f" (RoIs pooled from P{spec.pool_from})" if spec.pool_only_levels else ""
     echo(f"{config.detector} on {dataset.name} ({config.trainset}, {config.setting}): {len(data.train_items)} "
          f"training / {len(data.val_items)} validation images, {data.n_crops} crops, levels P{spec.levels[0]}-"
          f"P{spec.levels[-1]}{pooled}, {spec.backbone} at {spec.input_size[0]}x{spec.input_size[1]}")

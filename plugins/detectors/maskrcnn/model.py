@@ -48,9 +48,8 @@ class LayerNormMLPHead(nn.Module):
 def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
     """torchvision's :class:`~torchvision.models.detection.MaskRCNN` for ``spec``, randomly initialised."""
     backbone = build_backbone(spec, extra="pool")
-    names = [str(lv) for lv in spec.pool_levels]
     rep = 128 if spec.light_heads else 1024
-    box_pool = BagRoIAlign(featmap_names=names, output_size=7, sampling_ratio=2)
+    box_pool = BagRoIAlign(featmap_names=list(spec.pool_features), output_size=7, sampling_ratio=2)
     head_class = LayerNormMLPHead if spec.box_head_norm == "layer" else TwoMLPHead
     box_head = head_class(spec.fpn_channels * 49, rep)
     mask_pool, mask_head, mask_predictor = mask_branch(spec)
