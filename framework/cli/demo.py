@@ -25,6 +25,11 @@ import click
 from ._common import out_dir_option, posekit_command, quiet_option, seed_option, show_progress
 
 PROFILES = ("lmo-like", "tless-like", "icbin-like", "ycbv-like")
+#: The quick setting as the demo trims it to fit its 15 minutes, besides the images and epochs
+#: (options): Mask R-CNN's box MLP at 128 units instead of the quick setting's 1024, which train
+#: about a quarter longer and add about 40 ms per image (300 proposals through a 3136 x 1024
+#: layer); the 4-convolution mask head stays (README, the quick setting's heads).
+DEMO_TRAINING = {"box_width": 128}
 _START = time.perf_counter()
 
 
@@ -111,7 +116,7 @@ def command(out_dir, profiles, images, detectors, trainsets, train_images, train
           f"setting ({how}); the leader's {poses} x none/featurepoint scored on {val_images} val images")
     selections = select(roots, registry_file, detectors=dets, trainsets=tsets, poses=["ppf-masked"],
                         verifiers=["none", "featurepoint"], variants=variants, setting="quick",
-                        train_overrides={"images": train_images, "epochs": train_epochs}, keep=1,
+                        train_overrides={**DEMO_TRAINING, "images": train_images, "epochs": train_epochs}, keep=1,
                         race_epochs=race_epochs, val_images=val_images, executor=ProcessExecutor(workers=2),
                         work_dir=out / "results" / "select", quiet=quiet, echo=lambda m: click.echo(m, err=True))
     for result in selections:

@@ -67,7 +67,8 @@ class TrainConfig:
         weights: a pretrained checkpoint to start from (torchvision or posekit state dict), or "".
         norm: ``auto`` (GroupNorm from scratch, frozen BatchNorm with ``weights`` or an ImageNet
             backbone), ``gn``, ``bn``, ``frozen_bn``.
-        fpn_channels, light_heads: network width (see :class:`~posekit.training.models.ModelSpec`).
+        fpn_channels, light_heads, mask_convs, box_width: network width and depth (see
+            :class:`~posekit.training.models.ModelSpec`).
         box_head_norm: a two-stage detector's box MLP: ``layer`` (LayerNorm before each ReLU),
             ``none`` (torchvision's), or ``auto``: ``layer`` when training from ImageNet or from
             scratch, a posekit weights.pt's own, ``none`` with another checkpoint (whose box
@@ -125,6 +126,8 @@ class TrainConfig:
     trainable_stages: int = 5
     fpn_channels: int = 256
     light_heads: bool = False
+    mask_convs: int = 0
+    box_width: int = 0
     box_head_norm: str = "auto"
     box_batch: int = 512
     mask_batch: int = 64
@@ -164,6 +167,8 @@ class TrainConfig:
         check("batch_size", self.batch_size >= 1, "at least 1")
         check("lr", self.lr > 0, "positive")
         check("backbone_lr", 0 < self.backbone_lr <= 10, "a factor in (0, 10]")
+        check("mask_convs", 0 <= self.mask_convs <= 8, "0 (from light_heads) to 8")
+        check("box_width", self.box_width >= 0, "0 (from light_heads) or a number of units")
         check("trainable_stages", 0 <= self.trainable_stages <= 5, "0 to 5 (stem + 4 stages; 5: all)")
         check("aug_prob", 0.0 <= self.aug_prob <= 1.0, "a probability")
         for name in ("light", "material", "edges", "occluders", "exposure", "hsv", "blur", "motion_blur", "noise",
@@ -177,12 +182,12 @@ class TrainConfig:
                **overrides: Any) -> TrainConfig:
         """The ``quick`` or ``full`` setting, with ``overrides`` applied (setting becomes ``custom``).
 
-        ``quick`` trains EfficientNet-Lite0 from ImageNet (stem and first two stages frozen)
-        at 320 x 240 on 300 images, 3 epochs, for CPU tests and the demo; ``full`` is the
-        paper's schedule: SGD, 10,000 images at 512 x 384, EfficientNet-Lite2 on a GPU,
-        Lite0 on a CPU, all but the stem trained. A ``backbone`` override brings its own
-        normalisation unless ``norm`` is given too (quick ``tiny``: BatchNorm from scratch,
-        as the quick setting trained before ImageNet backbones).
+        ``quick`` trains EfficientNet-Lite0 from ImageNet (the top two stages trained) with
+        light heads but a 4-convolution mask head at 320 x 240 on 300 images, 6 epochs, for
+        CPU tests and the demo; ``full`` is the paper's schedule: SGD, 10,000 images at
+        512 x 384, EfficientNet-Lite2 on a GPU, Lite0 on a CPU, all but the stem trained. A
+        ``backbone`` override brings its own normalisation unless ``norm`` is given too (quick
+        ``tiny``: BatchNorm from scratch, as the quick setting trained before ImageNet backbones).
         """
         if setting == "quick":
             # A few hundred steps: AdamW reaches about twice the mAP of SGD there (measured on
@@ -198,14 +203,18 @@ class TrainConfig:
             # 0.630 / 0.322 over five training seeds (README, the quick setting's epochs, with every profile)
             # in about twice the time. The same image passes spread over more images or fewer epochs did
             # worse (900 x 1: 0.491 against 0.618 at 300 x 3, seed 0).
+            # Light heads but for a 4-conv mask head and a 1024-unit box MLP: with 2 convs and 128 units the weak
+            # seeds' masks were the loss (seeds 2 and 4: a quarter of the found boxes had masks of IoU < 0.5); lmo-like
+            # val / test medians over five training seeds went 0.630 / 0.322 -> 0.651 / 0.359 with the 4 convs alone
+            # and further with the wider MLP (README, the quick setting's heads), for about 40 ms more per image.
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
                        input_size=(320, 240), images=300,
                        epochs=6, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
-                       fpn_channels=64, light_heads=True, box_batch=64, mask_batch=16, rpn_post_nms_train=300,
-                       rpn_post_nms_test=300, crops_per_object=60, pbr_images=300, scene_backgrounds=60,
-                       distractors=16, device=device)
+                       fpn_channels=64, light_heads=True, mask_convs=4, box_width=1024, box_batch=64,
+                       mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300, crops_per_object=60,
+                       pbr_images=300, scene_backgrounds=60, distractors=16, device=device)
         elif setting == "full":
             follow = dict(stages=4, scratch_norm="auto")
             backbone = "efficientnet-lite2" if device.startswith("cuda") else "efficientnet-lite0"
@@ -279,7 +288,8 @@ class TrainConfig:
 
 #: Fields added after models were stored, at the value that trains as before: left out of the
 #: digest there, so that those models and checkpoints still match their settings.
-_ADDED_LATER = {"backbone_lr": 1.0, "max_detections": 100, "box_head_norm": "none"}
+_ADDED_LATER = {"backbone_lr": 1.0, "max_detections": 100, "box_head_norm": "none", "mask_convs": 0,
+                "box_width": 0}
 
 #: Fields a ``--param train.KEY=VALUE`` cannot set (they have options and meanings of their own).
 _NOT_PARAMS = ("detector", "trainset", "setting")

@@ -56,6 +56,8 @@ class ModelSpec:
         trainable_stages: of the body's stem and 4 stages, how many (from the top) are trained; 5: all.
         fpn_channels: FPN width (256 for ResNets; 64 for tiny).
         light_heads: smaller heads (2 convs instead of 4, a narrower box MLP) for CPU.
+        mask_convs: convolutions of :func:`mask_branch`'s head (0: 2 with ``light_heads``, else 4).
+        box_width: units of a two-stage detector's box MLP (0: 128 with ``light_heads``, else 1024).
         box_head_norm: ``"none"`` (torchvision's box MLP) or ``"layer"`` (LayerNorm before each of
             its two ReLUs, which keeps its units alive under AdamW; see ``TrainConfig.box_head_norm``).
             A two-stage detector's setting; one-stage ones ignore it.
@@ -81,6 +83,8 @@ class ModelSpec:
     trainable_stages: int = 5
     fpn_channels: int = 256
     light_heads: bool = False
+    mask_convs: int = 0
+    box_width: int = 0
     box_head_norm: str = "none"
     max_detections: int = 100
     score_floor: float = 0.05
@@ -103,6 +107,8 @@ class ModelSpec:
             raise PluginError(f"norm must be gn, bn or frozen_bn, got {self.norm!r}")
         if self.box_head_norm not in ("none", "layer"):
             raise PluginError(f"box_head_norm must be none or layer, got {self.box_head_norm!r}")
+        if not 0 <= self.mask_convs <= 8 or self.box_width < 0:
+            raise PluginError(f"mask_convs must be 0 to 8 and box_width >= 0, got {self.mask_convs}, {self.box_width}")
         if not 0 <= self.trainable_stages <= 5:
             raise PluginError(f"trainable_stages must be 0 to 5 (stem + 4 stages), got {self.trainable_stages}")
         levels = tuple(int(v) for v in self.levels)
@@ -122,6 +128,16 @@ class ModelSpec:
         object.__setattr__(self, "anchor_sizes", tuple(tuple(float(s) for s in t) for t in sizes))
         object.__setattr__(self, "input_size", (int(self.input_size[0]), int(self.input_size[1])))
         object.__setattr__(self, "aspect_ratios", tuple(float(a) for a in self.aspect_ratios))
+
+    @property
+    def mask_depth(self) -> int:
+        """Convolutions of the mask head (``mask_convs``, or what ``light_heads`` implies)."""
+        return self.mask_convs or (2 if self.light_heads else 4)
+
+    @property
+    def box_units(self) -> int:
+        """Units of the box MLP (``box_width``, or what ``light_heads`` implies)."""
+        return self.box_width or (128 if self.light_heads else 1024)
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -251,7 +267,7 @@ def mask_branch(spec: ModelSpec) -> tuple[BagRoIAlign, nn.Module, nn.Module]:
     """
     pool = BagRoIAlign(featmap_names=list(spec.pool_features), output_size=14, sampling_ratio=2)
     width = spec.fpn_channels
-    layers = (width, width) if spec.light_heads else (width,) * 4
+    layers = (width,) * spec.mask_depth
     # No normalisation on RoI batches: GroupNorm there exports to an ONNX Reshape that
     # fails on zero detections, and Mask R-CNN's original mask head has none either.
     head = MaskRCNNHeads(width, layers, 1, norm_layer=None)

@@ -25,7 +25,7 @@ from posekit.training.store import write_meta  # noqa: E402
 THREADS = int(os.environ.get("POSEKIT_BENCH_THREADS", "1"))
 
 SETTINGS = {
-    "quick": dict(input_size=(320, 240), fpn_channels=64, light_heads=True, box_batch=64,
+    "quick": dict(input_size=(320, 240), fpn_channels=64, light_heads=True, mask_convs=4, box_width=1024, box_batch=64,
                   mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300, levels=(2, 3, 4)),
     "full": dict(input_size=(512, 384), levels=(2, 3, 4, 5, 6)),
 }

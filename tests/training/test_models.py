@@ -31,6 +31,24 @@ def test_spec_validation_and_round_trip():
     assert ModelSpec.from_dict(old).box_head_norm == "none"
 
 
+def test_head_sizes_follow_light_heads_unless_given():
+    def sizes(**kw):
+        model = build_model(ModelSpec("maskrcnn", 3, levels=(2, 3), **{**SMALL, **kw}))
+        heads = model.roi_heads
+        return len(heads.mask_head), heads.box_head.fc6.out_features, heads.box_predictor.cls_score.in_features
+
+    assert sizes() == (2, 128, 128)
+    assert sizes(light_heads=False) == (4, 1024, 1024)
+    assert sizes(mask_convs=4) == (4, 128, 128) and sizes(box_width=256) == (2, 256, 256)
+    assert sizes(light_heads=False, mask_convs=3, box_width=64) == (3, 64, 64)
+    with pytest.raises(PluginError, match="mask_convs"):
+        ModelSpec("maskrcnn", 3, mask_convs=9)
+    # A spec stored before the two existed builds the heads light_heads gave it.
+    old = {k: v for k, v in ModelSpec("maskrcnn", 3, mask_convs=4).to_dict().items() if k not in ("mask_convs",
+                                                                                                    "box_width")}
+    assert ModelSpec.from_dict(old).mask_depth == 4 and ModelSpec.from_dict(old).box_units == 1024
+
+
 def test_pool_levels_below_the_anchors():
     spec = ModelSpec("maskrcnn", 3, levels=(3, 4, 5, 6), pool_from=2, **SMALL)
     assert spec.pool_levels == (2, 3, 4, 5) and spec.backbone_levels == (3, 4, 5)

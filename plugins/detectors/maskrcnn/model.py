@@ -48,7 +48,7 @@ class LayerNormMLPHead(nn.Module):
 def build_maskrcnn(spec: ModelSpec) -> MaskRCNN:
     """torchvision's :class:`~torchvision.models.detection.MaskRCNN` for ``spec``, randomly initialised."""
     backbone = build_backbone(spec, extra="pool")
-    rep = 128 if spec.light_heads else 1024
+    rep = spec.box_units
     box_pool = BagRoIAlign(featmap_names=list(spec.pool_features), output_size=7, sampling_ratio=2)
     head_class = LayerNormMLPHead if spec.box_head_norm == "layer" else TwoMLPHead
     box_head = head_class(spec.fpn_channels * 49, rep)
