@@ -205,8 +205,9 @@ class TrainConfig:
             # worse (900 x 1: 0.491 against 0.618 at 300 x 3, seed 0).
             # Light heads but for a 4-conv mask head and a 1024-unit box MLP: with 2 convs and 128 units the weak
             # seeds' masks were the loss (seeds 2 and 4: a quarter of the found boxes had masks of IoU < 0.5); lmo-like
-            # val / test medians over five training seeds went 0.630 / 0.322 -> 0.651 / 0.359 with the 4 convs alone
-            # and further with the wider MLP (README, the quick setting's heads), for about 40 ms more per image.
+            # val / test medians over five training seeds went 0.638 / 0.296 -> 0.659 / 0.366 with the 4 convs alone
+            # and 0.713 / 0.427 with the wider MLP too (README, the quick setting's heads), for a third more training
+            # time and 40 ms more per 640x480 image (74 -> 113 ms in onnxruntime, 1 thread).
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
