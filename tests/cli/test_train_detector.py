@@ -23,7 +23,10 @@ def cli_model(tmp_path_factory):
     work = tmp_path_factory.mktemp("cli")
     res = run("train-detector", "--dataset", root, "--detector", "maskrcnn", "--quick", "--input-size", 128, 96,
               "--images", 12, "--epochs", 1, "--batch-size", 4, "--threads", 1, "--crops", "train_pbr",
-              "--out-dir", work / "model", "--store", work / "store", "--quiet")
+              "--param", "train.score_floor=0", "--out-dir", work / "model", "--store", work / "store", "--quiet")
+    # score_floor 0: after three steps the quick setting's 1024-unit box MLP calls every proposal background
+    # (foreground probabilities about 0.002), under the network's default floor of 0.05, and `detect
+    # --score-threshold 0` below is to write every detection the network gives.
     assert res.exit_code == 0, res.output
     return root, work, res.output
 
