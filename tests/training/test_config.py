@@ -60,7 +60,8 @@ def test_digest_and_round_trip():
     assert a.digest() == _digest_without(a, "backbone_lr")
     assert a.digest() != TrainConfig.preset("quick", "maskrcnn", backbone_lr=0.5).digest()
     assert TrainConfig.from_dict(a.to_dict()) == a
-    assert a.resolved_norm == "frozen_bn" and TrainConfig.preset("full", "maskrcnn").resolved_norm == "frozen_bn" and TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
+    assert a.resolved_norm == "frozen_bn" and TrainConfig.preset("full", "maskrcnn").resolved_norm == "frozen_bn"
+    assert TrainConfig("maskrcnn", norm="bn", weights="x.pth").resolved_norm == "bn"
 
 
 def test_settings_stored_before_a_field_existed_read_back_at_its_old_value():
