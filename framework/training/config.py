@@ -183,11 +183,12 @@ class TrainConfig:
         """The ``quick`` or ``full`` setting, with ``overrides`` applied (setting becomes ``custom``).
 
         ``quick`` trains EfficientNet-Lite0 from ImageNet (the top two stages trained) with
-        light heads but a 4-convolution mask head at 320 x 240 on 300 images, 6 epochs, for
-        CPU tests and the demo; ``full`` is the paper's schedule: SGD, 10,000 images at
-        512 x 384, EfficientNet-Lite2 on a GPU, Lite0 on a CPU, all but the stem trained. A
-        ``backbone`` override brings its own normalisation unless ``norm`` is given too (quick
-        ``tiny``: BatchNorm from scratch, as the quick setting trained before ImageNet backbones).
+        light heads but a 4-convolution mask head and a 1024-unit box MLP at 320 x 240 on 300
+        images, 6 epochs, for CPU tests and the demo; ``full`` is the paper's schedule: SGD,
+        10,000 images at 512 x 384, EfficientNet-Lite2 on a GPU, Lite0 on a CPU, all but the
+        stem trained. A ``backbone`` override brings its own normalisation unless ``norm`` is
+        given too (quick ``tiny``: BatchNorm from scratch, as the quick setting trained before
+        ImageNet backbones).
         """
         if setting == "quick":
             # A few hundred steps: AdamW reaches about twice the mAP of SGD there (measured on
