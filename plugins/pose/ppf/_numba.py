@@ -209,8 +209,15 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
         n_top = 0
         for m in range(n_model):
             row = m * n2
+            fold_max = 0
             for b in range(n_alpha):
-                fold[b + 1] = acc[row + b] + acc[row + b + n_alpha]
+                f = acc[row + b] + acc[row + b + n_alpha]
+                fold[b + 1] = f
+                fold_max = max(fold_max, f)
+            # A 3-bin sum is at most 3 x the row's largest bin: a row that cannot reach the best K is skipped
+            # before its sums (the same cells as scanning them all).
+            if fold_max <= 0 or (n_top == K and 3 * fold_max <= top_v[K - 1]):
+                continue
             fold[0] = fold[n_alpha]
             fold[n_alpha + 1] = fold[1]
             row_max = 0
