@@ -12,7 +12,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray,pathtrace]'
 	$(BIN)/python -c "import posekit._open3d as o; o.open3d()"
 	# The PPF kernels compile into numba's cache once here (about 30 s), not inside the first run's time.
 	$(BIN)/python -c "from posekit.plugins.pose.ppf.kernels import warm_kernels; warm_kernels()"

@@ -49,9 +49,15 @@ def _moved_out(ctx: click.Context, param: click.Parameter, value) -> None:
 @click.option("--workers", type=click.IntRange(min=0), default=0, metavar="N",
               help="Processes rendering scenes in parallel (0: by the amount of work and the CPU cores); "
                    "the files are the same either way.")
+@click.option("--renderer", type=click.Choice(["raycast", "pathtrace"]), default="raycast", show_default=True,
+              help="How the colour images are made: posekit's raycaster, or mitsuba 3's path tracer (soft shadows, "
+                   "bounced light, glossy coatings; needs `pip install 'posekit[pathtrace]'`). Depth, masks and poses "
+                   "are the raycaster's either way: the same seed gives the same scenes and ground truth.")
+@click.option("--spp", type=click.IntRange(min=1), default=32, show_default=True, metavar="N",
+              help="Samples per pixel of --renderer pathtrace (noise falls as 1/sqrt(N), time grows with N).")
 @quiet_option()
 def command(profile: str | None, models: Path | None, out_dir: Path, seed: int, quick: bool, sizes: str,
-            width: int, height: int, force: bool, workers: int, quiet: bool) -> None:
+            width: int, height: int, force: bool, workers: int, renderer: str, spp: int, quiet: bool) -> None:
     """Write a synthetic BOP dataset: models, train_pbr / val / test scenes with GT, test targets."""
     from ..errors import PosekitError
     from ..synth import (
@@ -61,6 +67,7 @@ def command(profile: str | None, models: Path | None, out_dir: Path, seed: int, 
         generate_from_models,
         parse_sizes,
     )
+    from ..synth.pathtrace import PathTraceSettings
 
     if (profile is None) == (models is None):
         raise PosekitError("give exactly one of --profile NAME or --models DIR")
@@ -70,13 +77,14 @@ def command(profile: str | None, models: Path | None, out_dir: Path, seed: int, 
     chosen = parse_sizes(sizes, base) if sizes else None
     check_out_dir(out_dir, "dataset folder")
     progress = show_progress(quiet)
+    pathtraced = PathTraceSettings(spp=spp) if renderer == "pathtrace" else None
     with removing_new_dirs(out_dir):
         if profile is not None:
             report = generate(profile, out_dir, seed, quick=quick, sizes=chosen, width=width, height=height,
-                              force=force, workers=workers, progress=progress)
+                              force=force, workers=workers, progress=progress, pathtraced=pathtraced)
         else:
             report = generate_from_models(models, out_dir, seed, quick=quick, sizes=chosen, force=force,
-                                          workers=workers, progress=progress)
+                                          workers=workers, progress=progress, pathtraced=pathtraced)
     parts = ", ".join(f"{k} {v}" for k, v in report.images.items())
     rate = report.total_images / report.seconds if report.seconds > 0 else 0.0
     click.echo(f"{report.root}: {parts} images in {report.seconds:.1f} s ({rate:.2f} images/s)")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ from ..datasets.bop import Target
 from ..datasets.writer import BopWriter, GtWrite, dump_json
 from ..errors import PosekitError
 from ..types import CameraIntrinsics, Mesh, Pose
+from .pathtrace import PathTraceSettings
 from .profiles import FULL_SIZES, QUICK_SIZES, Profile, SplitSize, get_profile
 from .sensor import DepthSensor, color_noise
 
@@ -105,11 +106,15 @@ def _relight(out, scene, poses: Sequence[Pose], renderer, camera: CameraIntrinsi
 
 
 def _render_image(renderer, silhouettes, scene, profile: Profile, camera: CameraIntrinsics, sensor: DepthSensor,
-                  rng: np.random.Generator, relight: bool = False) -> _Frame:
+                  rng: np.random.Generator, relight: bool = False, pathtraced: PathTraceSettings | None = None
+                  ) -> _Frame:
     """Render, add sensor noise, and cut the masks of one camera view of ``scene``.
 
     ``relight``: random coloured lights with highlights, shadows and ambient occlusion on
     the objects (:func:`~posekit.synth.lighting.shade`) instead of the scene's Lambertian lights.
+    ``pathtraced``: the colour image path-traced instead (:mod:`posekit.synth.pathtrace`), from the
+    same meshes, poses, table and lights; depth, masks and poses stay the raycast's, and so does
+    every draw of ``rng`` (the path tracer seeds from a child of it).
     """
     from .scene import camera_pose, composite_table, lights_in_camera
 
@@ -121,6 +126,16 @@ def _render_image(renderer, silhouettes, scene, profile: Profile, camera: Camera
     if relight:  # its own stream, so that the poses and the sensor noise stay those of the plain render
         out = _relight(out, scene, poses, renderer, camera, rng.spawn(1)[0])
     out = composite_table(out, scene.table, cam_from_world, camera, lights, scene.ambient, len(scene.objects))
+    if pathtraced is not None:
+        from ..render import RenderOutput
+        from .pathtrace import pathtrace
+        from .scene import table_mesh
+
+        seed = int(rng.spawn(1)[0].integers(0, 2**31 - 1))
+        rgb, _ = pathtrace([o.mesh for o in scene.objects] + [table_mesh(scene.table)], poses + [cam_from_world],
+                           camera, lights, scene.ambient, scene.background, settings=pathtraced, seed=seed,
+                           mean_brightness=float(out.rgb.mean()))  # exposed as bright as the raycast image
+        out = RenderOutput(out.depth, out.instance, out.normals, rgb)
     targets = scene.targets
     full = silhouettes([o.mesh for o in targets], poses[: len(targets)], camera)
     instances = []
@@ -145,6 +160,7 @@ class _Job:
     seed: int
     sizes: Mapping[str, SplitSize]
     relight: bool = False
+    pathtraced: PathTraceSettings | None = None
 
 
 def _write_scene(job: _Job, split: str, scene_id: int, tick) -> list[Target]:
@@ -162,7 +178,7 @@ def _write_scene(job: _Job, split: str, scene_id: int, tick) -> list[Target]:
     with BopWriter(job.root, ext).scene(split, scene_id) as sw:
         for im_id in range(job.sizes[split].images):
             frame = _render_image(renderer, silhouettes, scene, job.profile, camera, sensor,
-                                  _rng(job.seed, code, scene_id, im_id + 1), job.relight)
+                                  _rng(job.seed, code, scene_id, im_id + 1), job.relight, job.pathtraced)
             sw.add_image(im_id, frame.rgb, frame.depth, camera, DEPTH_SCALE, frame.instances)
             targets += _targets(scene_id, im_id, frame.instances)
             tick(1)
@@ -198,6 +214,8 @@ def _run_scenes(job: _Job, tasks: Sequence[tuple[str, int]], workers: int, bar) 
         workers = auto_workers(len(tasks))
     if workers <= 1 or len(tasks) <= 1:
         return {task: _write_scene(job, *task, bar.update) for task in tasks}
+    if job.pathtraced is not None and job.pathtraced.threads == 0:  # the workers share the cores
+        job = replace(job, pathtraced=replace(job.pathtraced, threads=1))
     import multiprocessing
     import queue as queue_mod
     from concurrent.futures import ProcessPoolExecutor, wait
@@ -287,6 +305,7 @@ def generate(
     force: bool = False,
     progress: bool = True,
     workers: int = 1,
+    pathtraced: PathTraceSettings | None = None,
 ) -> SynthReport:
     """Write a synthetic BOP dataset of ``profile`` under ``out``.
 
@@ -302,6 +321,8 @@ def generate(
         progress: show a progress bar.
         workers: processes rendering scenes in parallel, 0 to choose by the amount of work (the
             files do not depend on it).
+        pathtraced: path-trace the colour images with these settings (mitsuba 3); the depth, masks,
+            poses and test targets are those of the same seed without it.
     """
     from .objects import CATALOGUES, catalogue
 
@@ -320,23 +341,41 @@ def generate(
                         eval_meshes={k: _eval_mesh(m) for k, m in meshes.items()})
     camera = default_camera(width, height)
     writer.write_camera(camera, DEPTH_SCALE)
+    _check_pathtrace(pathtraced, camera)
     report = SynthReport(out)
-    _render_splits(_Job(out, profile, meshes, camera, seed, sizes), workers, progress, report)
-    _write_info(out, profile.name, seed, sizes, {s.obj_id: s.name for s in specs})
+    _render_splits(_Job(out, profile, meshes, camera, seed, sizes, pathtraced=pathtraced), workers, progress, report)
+    _write_info(out, profile.name, seed, sizes, {s.obj_id: s.name for s in specs}, pathtraced)
     report.seconds = time.perf_counter() - start
     return report
 
 
-def _write_info(out: Path, source: str, seed: int, sizes: Mapping[str, SplitSize], names: Mapping[int, str]) -> None:
+def _write_info(out: Path, source: str, seed: int, sizes: Mapping[str, SplitSize], names: Mapping[int, str],
+                pathtraced: PathTraceSettings | None = None) -> None:
     from .. import __version__
 
-    dump_json(out / "posekit_synth.json", {
+    info = {
         "generator": f"posekit {__version__}",
         "source": source,
         "seed": int(seed),
         "splits": {k: {"scenes": v.scenes, "images_per_scene": v.images} for k, v in sizes.items()},
         "objects": {str(k): v for k, v in sorted(names.items())},
-    })
+    }
+    if pathtraced is not None:
+        info["colour"] = {"renderer": "pathtrace (mitsuba 3, scalar_rgb)", "spp": pathtraced.spp,
+                          "max_depth": pathtraced.max_depth, "gloss": pathtraced.gloss}
+    dump_json(out / "posekit_synth.json", info)
+
+
+def _check_pathtrace(pathtraced: PathTraceSettings | None, camera: CameraIntrinsics) -> None:
+    """Fail before any scene is rendered when path tracing cannot run (mitsuba missing, non-square pixels)."""
+    if pathtraced is None:
+        return
+    from .pathtrace import available, check_camera
+
+    if not available():
+        raise PosekitError("--renderer pathtrace needs mitsuba 3: pip install 'posekit[pathtrace]' "
+                           "(or pip install mitsuba)")
+    check_camera(camera)
 
 
 # --------------------------------------------------------------------------- --models
@@ -389,12 +428,14 @@ def generate_from_models(
     progress: bool = True,
     workers: int = 1,
     relight: bool = True,
+    pathtraced: PathTraceSettings | None = None,
 ) -> SynthReport:
     """Render ``train_pbr`` and ``val`` scenes of the models of a BOP dataset into ``out``.
 
     ``relight`` (default) lights the objects with random coloured lights, highlights,
     shadows and ambient occlusion (:mod:`posekit.synth.lighting`); False shades them as
-    the profiles' scenes are (Lambertian).
+    the profiles' scenes are (Lambertian). ``pathtraced`` path-traces the colour images instead
+    (mitsuba 3; see :func:`generate`), the offline counterpart of BOP's BlenderProc train_pbr.
 
     ``models`` is a BOP models/ folder or a dataset root holding one. When
     ``out`` is another folder, models/ (and models_eval/, camera*.json) are
@@ -421,12 +462,13 @@ def generate_from_models(
         if not cams:
             BopWriter(out).write_camera(camera, DEPTH_SCALE)
     profile = models_profile(root.name, [d for _, d in loaded.values()])
+    _check_pathtrace(pathtraced, camera)
     report = SynthReport(out)
     # The offline counterpart of BOP's physically based train_pbr: several coloured lights,
     # highlights, shadows and ambient occlusion on the objects (synth.lighting).
-    _render_splits(_Job(out, profile, {k: m for k, (m, _) in loaded.items()}, camera, seed, sizes, relight=relight),
-                   workers, progress, report)
-    _write_info(out, f"models of {models_dir}", seed, sizes, {k: f"obj_{k:06d}" for k in loaded})
+    _render_splits(_Job(out, profile, {k: m for k, (m, _) in loaded.items()}, camera, seed, sizes, relight=relight,
+                        pathtraced=pathtraced), workers, progress, report)
+    _write_info(out, f"models of {models_dir}", seed, sizes, {k: f"obj_{k:06d}" for k in loaded}, pathtraced)
     report.seconds = time.perf_counter() - start
     return report
 

@@ -20,7 +20,7 @@ from .objects import DISTRACTOR_YCB
 from .physics import DropBody, StaticBox, drop_heights, hull_points, settle
 from .profiles import Profile
 
-__all__ = ["SceneObject", "Scene", "Table", "build_scene", "camera_pose", "look_at_pose", "lights_in_camera",
+__all__ = ["SceneObject", "Scene", "Table", "table_mesh", "build_scene", "camera_pose", "look_at_pose", "lights_in_camera",
            "silhouettes", "Silhouettes", "composite_table", "random_rotation", "make_distractor"]
 
 TABLE_HALF_MM = 1000.0
@@ -143,6 +143,14 @@ def _quad(corners: np.ndarray, texture: np.ndarray, uv_repeat: tuple[float, floa
     a = (r * n + c).ravel()
     faces = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
     return make_mesh(p.reshape(-1, 3), faces, uv=uv.astype(np.float32), texture=texture)
+
+
+def table_mesh(table: Table) -> Mesh:
+    """The table top as a textured mesh in the world frame (what :func:`composite_table` draws analytically):
+    u and v run with world x and y over [-half_mm, half_mm]."""
+    h = float(table.half_mm)
+    corners = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    return _quad(corners, table.texture)
 
 
 def _table(rng: np.random.Generator) -> Table:
