@@ -162,3 +162,23 @@ def test_synth_without_mitsuba_names_the_package(tmp_path, monkeypatch):
         generate("icbin-like", tmp_path / "pt", seed=2, sizes={"test": SplitSize(1, 1)}, width=160, height=120,
                  progress=False, pathtraced=PathTraceSettings(spp=2))
     assert not (tmp_path / "pt" / "test").exists()
+
+
+def test_models_mode_pathtraces_train_pbr_with_the_same_geometry(tiny_datasets, tmp_path):
+    from posekit.datasets import BopDataset
+    from posekit.synth import generate_from_models
+    from posekit.synth.profiles import SplitSize
+
+    src = tiny_datasets("icbin-like")
+    sizes = {"train_pbr": SplitSize(1, 1)}
+    lit = BopDataset(generate_from_models(src / "models", tmp_path / "lit", 3, sizes=sizes, progress=False).root)
+    pt = BopDataset(generate_from_models(src / "models", tmp_path / "pt", 3, sizes=sizes, progress=False,
+                                         pathtraced=PathTraceSettings(spp=2, threads=1)).root)
+    a, b = lit.split("train_pbr"), pt.split("train_pbr")
+    key = a.image_keys()[0]
+    fa, fb = a.frame(*key), b.frame(*key)
+    np.testing.assert_array_equal(fa.depth, fb.depth)
+    assert [g.obj_id for g in a.gt(*key)] == [g.obj_id for g in b.gt(*key)]
+    for g in a.gt(*key):
+        np.testing.assert_array_equal(a.mask(*key, g.gt_index), b.mask(*key, g.gt_index))
+    assert np.abs(fa.rgb.astype(int) - fb.rgb).mean() > 5
