@@ -19,6 +19,7 @@ mitsuba is an optional dependency (``pip install 'posekit[pathtrace]'``, BSD-3).
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -215,10 +216,11 @@ def pathtrace(
             # Without vertex normals a mesh is shaded flat, face by face (as posekit's raycaster does).
             scene[f"m{k}"] = {"type": "ply", "filename": str(path), "face_normals": n is None,
                               "bsdf": _material(mi, mesh, rng, settings.gloss)}
-        if settings.threads:
-            import drjit as dr
+        import drjit as dr
 
-            dr.set_thread_count(int(settings.threads))
+        threads = int(settings.threads) or (os.cpu_count() or 1)
+        if dr.thread_count() != threads:  # the count is the process's: set it back for "every core" too
+            dr.set_thread_count(threads)
         loaded = mi.load_dict(scene)
         img = np.array(mi.render(loaded), dtype=np.float32)  # (H, W, 4) linear RGB, alpha
     alpha = np.clip(img[..., 3], 0.0, 1.0)

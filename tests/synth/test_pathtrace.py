@@ -117,6 +117,11 @@ def test_the_same_seed_gives_the_same_image_and_the_exposure_meets_its_mean():
     b, _ = pathtrace([mesh], [FACING], CAM, light, 0.3, back, settings=PathTraceSettings(spp=4), seed=5)
     c, _ = pathtrace([mesh], [FACING], CAM, light, 0.3, back, settings=PathTraceSettings(spp=4), seed=6)
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+    # ... whatever the number of render threads (synth's worker processes render with one each).
+    for threads in (1, 2):
+        e, _ = pathtrace([mesh], [FACING], CAM, light, 0.3, back, settings=PathTraceSettings(spp=4, threads=threads),
+                         seed=5)
+        assert np.array_equal(a, e)
     # A quad filling a quarter of the image, so that a mean of 100 over a background of 90 is reachable.
     wide = Mesh(QUAD_V * 3, QUAD_F, uv=mesh.uv, texture=mesh.texture)
     d, alpha = pathtrace([wide], [FACING], CAM, light, 0.3, back, settings=PathTraceSettings(spp=4), seed=5,
