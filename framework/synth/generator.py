@@ -367,15 +367,11 @@ def _write_info(out: Path, source: str, seed: int, sizes: Mapping[str, SplitSize
 
 
 def _check_pathtrace(pathtraced: PathTraceSettings | None, camera: CameraIntrinsics) -> None:
-    """Fail before any scene is rendered when path tracing cannot run (mitsuba missing, non-square pixels)."""
-    if pathtraced is None:
-        return
-    from .pathtrace import available, check_camera
+    """Fail before any scene is rendered when path tracing is asked for and cannot run."""
+    if pathtraced is not None:
+        from .pathtrace import check_ready
 
-    if not available():
-        raise PosekitError("--renderer pathtrace needs mitsuba 3: pip install 'posekit[pathtrace]' "
-                           "(or pip install mitsuba)")
-    check_camera(camera)
+        check_ready(camera)
 
 
 # --------------------------------------------------------------------------- --models

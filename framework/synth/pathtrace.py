@@ -30,9 +30,10 @@ import numpy as np
 from ..errors import PosekitError
 from ..types import CameraIntrinsics, Mesh, Pose
 
-__all__ = ["PathTraceSettings", "available", "check_camera", "pathtrace"]
+__all__ = ["PathTraceSettings", "available", "check_camera", "check_ready", "pathtrace"]
 
 _GAMMA = 2.2  # posekit's colours are display values; the path tracer works in linear light
+_MISSING = "path tracing needs mitsuba 3: pip install 'posekit[pathtrace]' (or pip install mitsuba)"
 
 
 @dataclass(frozen=True)
@@ -86,12 +87,19 @@ def check_camera(camera: CameraIntrinsics) -> float:
     return f
 
 
+def check_ready(camera: CameraIntrinsics) -> None:
+    """Raise before any work when :func:`pathtrace` cannot render for ``camera`` (mitsuba missing,
+    pixels too far from square)."""
+    if not available():
+        raise PosekitError(_MISSING)
+    check_camera(camera)
+
+
 def _mitsuba():
     try:
         import mitsuba as mi
     except ImportError as exc:
-        raise PosekitError("path tracing needs mitsuba 3: pip install 'posekit[pathtrace]' (or pip install mitsuba)"
-                           ) from exc
+        raise PosekitError(_MISSING) from exc
     if mi.variant() is None:
         mi.set_variant("scalar_rgb")  # the CPU variant that needs no LLVM
         mi.set_log_level(mi.LogLevel.Error)
@@ -171,8 +179,9 @@ def pathtrace(
     coverage at edges. The image is developed as a camera's: linear light, then display
     gamma 1/2.2; ``mean_brightness`` (0-255) sets the exposure so that the image's mean
     value is that (a camera's auto exposure; None: exposure 1). ``seed`` seeds the sampler
-    and the materials: the same inputs give the same image. mitsuba's pinhole camera has square pixels: the mean of fx and fy serves
-    for both axes (:func:`check_camera` allows at most a pixel of difference at the image's edges).
+    and the materials: the same inputs give the same image. mitsuba's pinhole camera has
+    square pixels: the mean of fx and fy serves for both axes (:func:`check_camera` allows
+    at most a pixel of difference at the image's edges).
     """
     mi = _mitsuba()
     if len(meshes) != len(poses):

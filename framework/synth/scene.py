@@ -20,8 +20,8 @@ from .objects import DISTRACTOR_YCB
 from .physics import DropBody, StaticBox, drop_heights, hull_points, settle
 from .profiles import Profile
 
-__all__ = ["SceneObject", "Scene", "Table", "table_mesh", "build_scene", "camera_pose", "look_at_pose", "lights_in_camera",
-           "silhouettes", "Silhouettes", "composite_table", "random_rotation", "make_distractor"]
+__all__ = ["SceneObject", "Scene", "Table", "table_mesh", "build_scene", "camera_pose", "look_at_pose",
+           "lights_in_camera", "silhouettes", "Silhouettes", "composite_table", "random_rotation", "make_distractor"]
 
 TABLE_HALF_MM = 1000.0
 
