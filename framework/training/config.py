@@ -184,7 +184,8 @@ class TrainConfig:
 
         ``quick`` trains EfficientNet-Lite0 from ImageNet (the top two stages trained) with
         light heads but a 4-convolution mask head and a 1024-unit box MLP at 320 x 240 on 300
-        images, 6 epochs, for CPU tests and the demo; ``full`` is the paper's schedule: SGD,
+        images, 6 epochs, the camera effects on and the per-object randomisation off, for CPU
+        tests and the demo; ``full`` is the paper's schedule with every randomisation on: SGD,
         10,000 images at 512 x 384, EfficientNet-Lite2 on a GPU, Lite0 on a CPU, all but the
         stem trained. A ``backbone`` override brings its own normalisation unless ``norm`` is
         given too (quick ``tiny``: BatchNorm from scratch, as the quick setting trained before
@@ -209,6 +210,12 @@ class TrainConfig:
             # val / test medians over five training seeds went 0.638 / 0.296 -> 0.659 / 0.366 with the 4 convs alone
             # and 0.713 / 0.427 with the wider MLP too (README, the quick setting's heads), for a third more training
             # time and 40 ms more per 640x480 image (74 -> 113 ms in onnxruntime, 1 thread).
+            # The per-object randomisation (relighting, material, soft edges, occluders) is off: on lmo-like it cost
+            # val / test mask mAP@0.5 on three training seeds, on the raycast scenes and more on path-traced
+            # renders of the same scenes, a look no training image has (seed 0: 0.786 / 0.495 without it,
+            # 0.748 / 0.385 with it at 0.5 / 0.5 / 0.5 / 0.3, 0.743 / 0.431 at half those; path-traced 0.743 /
+            # 0.393, 0.661 / 0.294, 0.681 / 0.305); val rose on the other three profiles on both looks. The full
+            # setting, ten thousand images, keeps it (unmeasured at that length). README, a second look.
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
@@ -216,7 +223,8 @@ class TrainConfig:
                        epochs=6, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
                        fpn_channels=64, light_heads=True, mask_convs=4, box_width=1024, box_batch=64,
                        mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300, crops_per_object=60,
-                       pbr_images=300, scene_backgrounds=60, distractors=16, device=device)
+                       pbr_images=300, scene_backgrounds=60, distractors=16, aug_light=0.0, aug_material=0.0,
+                       aug_edges=0.0, aug_occluders=0.0, device=device)
         elif setting == "full":
             follow = dict(stages=4, scratch_norm="auto")
             backbone = "efficientnet-lite2" if device.startswith("cuda") else "efficientnet-lite0"

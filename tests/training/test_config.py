@@ -16,6 +16,9 @@ def test_presets():
     assert (quick.setting, quick.backbone, quick.input_size, quick.images) == (
         "quick", "efficientnet-lite0", (320, 240), 300)
     assert quick.epochs == 6  # at 3 the val mAP was still rising steeply (config.py)
+    # The per-object randomisation is off at the quick setting, the camera effects on; full keeps both.
+    assert (quick.aug_light, quick.aug_material, quick.aug_edges, quick.aug_occluders) == (0, 0, 0, 0)
+    assert (quick.aug_noise, quick.aug_exposure) == (0.5, 0.5)
     assert (quick.light_heads, quick.mask_convs, quick.box_width) == (True, 4, 1024)  # light but for these two
     assert (quick.optimizer, quick.batch_size, quick.trainable_stages, quick.resolved_norm) == (
         "adamw", 2, 2, "frozen_bn")
@@ -28,6 +31,7 @@ def test_presets():
         "efficientnet-lite0", (512, 384), 10000, 20)
     assert (full.optimizer, full.momentum, full.weight_decay, full.trainable_stages) == ("sgd", 0.9, 1e-5, 4)
     assert TrainConfig.preset("full", "maskrcnn", device="cuda").backbone == "efficientnet-lite2"
+    assert (full.aug_light, full.aug_material, full.aug_edges, full.aug_occluders) == (0.5, 0.5, 0.5, 0.3)
     assert TrainConfig.preset("full", "maskrcnn", backbone="resnet18").resolved_norm == "gn"
 
 
