@@ -112,7 +112,11 @@ def _linear(rgb_uint8: np.ndarray) -> np.ndarray:
 
 def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None, uv: np.ndarray | None,
                colours: np.ndarray | None) -> None:
-    """A binary little-endian PLY mitsuba reads (positions, optional normals, u/v and colours)."""
+    """A binary little-endian PLY mitsuba reads (positions, optional normals, u/v and colours).
+
+    Not :func:`posekit.datasets.ply.write_ply`: that writes BOP's uchar display colours and the
+    texture as a file beside it; mitsuba takes the colours as linear floats and the texture as a bitmap.
+    """
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if normals is not None:
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]

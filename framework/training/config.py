@@ -211,11 +211,11 @@ class TrainConfig:
             # and 0.713 / 0.427 with the wider MLP too (README, the quick setting's heads), for a third more training
             # time and 40 ms more per 640x480 image (74 -> 113 ms in onnxruntime, 1 thread).
             # The per-object randomisation (relighting, material, soft edges, occluders) is off: on lmo-like it cost
-            # val / test mask mAP@0.5 on three training seeds, on the raycast scenes and more on path-traced
-            # renders of the same scenes, a look no training image has (seed 0: 0.786 / 0.495 without it,
-            # 0.748 / 0.385 with it at 0.5 / 0.5 / 0.5 / 0.3, 0.743 / 0.431 at half those; path-traced 0.743 /
-            # 0.393, 0.661 / 0.294, 0.681 / 0.305); val rose on the other three profiles on both looks. The full
-            # setting, ten thousand images, keeps it (unmeasured at that length). README, a second look.
+            # val and test mask mAP@0.5 on all five training seeds, on the raycast scenes and more on path-traced
+            # renders of the same scenes, a look no training image has (medians 0.713 / 0.398 with it at
+            # 0.5 / 0.5 / 0.5 / 0.3 -> 0.763 / 0.484 without; path-traced 0.635 / 0.311 -> 0.694 / 0.393; half
+            # those probabilities gained nothing on val); val rose on the other three profiles on both looks. The
+            # full setting, ten thousand images, keeps it (unmeasured at that length). README, a second look.
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
