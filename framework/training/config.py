@@ -11,7 +11,7 @@ from typing import Any
 
 from ..errors import TrainingError
 
-__all__ = ["TrainConfig", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "lr_at", "parse_train_params"]
+__all__ = ["TrainConfig", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "PRECISIONS", "lr_at", "parse_train_params"]
 
 #: posekit's backbones (posekit.training.backbones); the trainable detectors are those whose plugin
 #: record carries a Trainable capability (posekit.manager.list_trainable), never a list here.
@@ -20,6 +20,7 @@ BACKBONES = ("tiny", "resnet18", "resnet34", "resnet50", "efficientnet-lite0", "
 TRAINSETS = ("cutpaste", "cutpaste+pbr")
 SETTINGS = ("quick", "full")
 CROP_SOURCES = ("auto", "train_pbr", "val", "render")
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,10 @@ class TrainConfig:
         seed: seeds the image generation, the split and the initialisation.
         device: ``"cpu"`` or ``"cuda"``.
         threads: torch CPU threads (0: torch's default).
+        precision: the training steps' arithmetic: ``fp32``; ``bf16`` (torch autocast: convolutions
+            and matrix products in bfloat16, the weights, the optimizer and the losses in float32);
+            ``auto``: bf16 on a CPU whose oneDNN runs bfloat16 natively (AVX512-BF16 or AMX), else
+            fp32 (see :attr:`resolved_precision`). The exported network runs in float32 either way.
     """
 
     detector: str
@@ -140,6 +145,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, allowed: str) -> None:
@@ -156,6 +162,7 @@ class TrainConfig:
         check("norm", self.norm in ("auto", "gn", "bn", "frozen_bn"), "use auto, gn, bn or frozen_bn")
         check("box_head_norm", self.box_head_norm in ("auto", "layer", "none"), "use auto, layer or none")
         check("device", self.device.split(":")[0] in ("cpu", "cuda"), "use cpu or cuda")
+        check("precision", self.precision in PRECISIONS, f"use one of {', '.join(PRECISIONS)}")
         size = tuple(int(v) for v in self.input_size)
         check("input_size", len(size) == 2 and min(size) >= 32, "two integers (width, height), each >= 32")
         object.__setattr__(self, "input_size", size)
@@ -216,6 +223,11 @@ class TrainConfig:
             # 0.5 / 0.5 / 0.5 / 0.3 -> 0.763 / 0.484 without; path-traced 0.635 / 0.311 -> 0.694 / 0.393; half
             # those probabilities gained nothing on val); val rose on the other three profiles on both looks. The
             # full setting, ten thousand images, keeps it (unmeasured at that length). README, a second look.
+            # precision auto: bfloat16 steps where the CPU runs them natively (AVX512-BF16 or AMX), float32 elsewhere.
+            # On this host's AVX512-BF16 a step took 184 -> 139 ms (1 thread) and lmo-like's training 179-186 ->
+            # 142-152 s (two side by side); five training seeds, val / test mask mAP@0.5 medians 0.763 / 0.484 ->
+            # 0.775 / 0.465, path-traced 0.694 / 0.393 -> 0.679 / 0.395: the seeds' spread, no consistent loss
+            # (README, bfloat16 training steps). The full setting stays float32 (unmeasured at its length).
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
@@ -224,7 +236,7 @@ class TrainConfig:
                        fpn_channels=64, light_heads=True, mask_convs=4, box_width=1024, box_batch=64,
                        mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300, crops_per_object=60,
                        pbr_images=300, scene_backgrounds=60, distractors=16, aug_light=0.0, aug_material=0.0,
-                       aug_edges=0.0, aug_occluders=0.0, device=device)
+                       aug_edges=0.0, aug_occluders=0.0, precision="auto", device=device)
         elif setting == "full":
             follow = dict(stages=4, scratch_norm="auto")
             backbone = "efficientnet-lite2" if device.startswith("cuda") else "efficientnet-lite0"
@@ -279,6 +291,25 @@ class TrainConfig:
         return str(spec["norm"]) if spec is not None and "norm" in spec else "frozen_bn"
 
     @property
+    def resolved_precision(self) -> str:
+        """``precision`` with ``auto`` resolved: ``bf16`` on a CPU with native bfloat16 in oneDNN, else ``fp32``.
+
+        Emulated bfloat16 is slower than float32, so a CPU without it trains in float32. On CUDA
+        ``auto`` is fp32 (unmeasured there); ``bf16`` asks for it.
+        """
+        if self.precision != "auto":
+            return self.precision
+        if self.device.startswith("cuda"):
+            return "fp32"
+        import torch
+
+        try:
+            native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            native = False
+        return "bf16" if native else "fp32"
+
+    @property
     def resolved_box_head_norm(self) -> str:
         """``box_head_norm`` with ``auto`` resolved (see the class's attributes)."""
         if self.box_head_norm != "auto":
@@ -299,7 +330,7 @@ class TrainConfig:
 #: Fields added after models were stored, at the value that trains as before: left out of the
 #: digest there, so that those models and checkpoints still match their settings.
 _ADDED_LATER = {"backbone_lr": 1.0, "max_detections": 100, "box_head_norm": "none", "mask_convs": 0,
-                "box_width": 0}
+                "box_width": 0, "precision": "fp32"}
 
 #: Fields a ``--param train.KEY=VALUE`` cannot set (they have options and meanings of their own).
 _NOT_PARAMS = ("detector", "trainset", "setting")

@@ -228,6 +228,8 @@ def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainC
     n_iter = math.ceil(len(order) / config.batch_size)
     params = [p for p in model.parameters() if p.requires_grad]
     model.train()
+    autocast = torch.autocast(config.device.split(":")[0], dtype=torch.bfloat16,
+                              enabled=config.resolved_precision == "bf16")
     losses, start = [], time.perf_counter()
     bar = tqdm(range(n_iter), desc=f"{config.detector} epoch {run.epoch + 1}/{config.epochs}", unit="it",
                disable=not progress, leave=False)
@@ -237,8 +239,9 @@ def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainC
                  for it in items]
         for group in optimizer.param_groups:
             group["lr"] = lr_at(run.iteration, total_iters, config) * group.get("lr_scale", 1.0)
-        loss_dict = model([b_[0] for b_ in batch], [b_[1] for b_ in batch])
-        loss = sum(loss_dict.values())
+        with autocast:
+            loss_dict = model([b_[0] for b_ in batch], [b_[1] for b_ in batch])
+        loss = sum(v.float() for v in loss_dict.values())
         if not torch.isfinite(loss):
             raise TrainingError(f"training diverged at epoch {run.epoch + 1}, step {b} (loss {loss.item()}); "
                                 f"lower the learning rate (--lr, now {config.lr})")
@@ -290,6 +293,7 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
         "crops": data.n_crops,
         "train_seconds": round(run.train_seconds, 2),
         "train_images_per_s": round(run.images_seen / max(run.train_seconds, 1e-9), 3),
+        "precision": config.resolved_precision,
         "pretrained": config.weights,
         "config": config.to_dict(),
         "posekit_version": __version__,
@@ -333,7 +337,8 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
     pooled = f" (RoIs pooled from P{spec.pool_from})" if spec.pool_only_levels else ""
     echo(f"{config.detector} on {dataset.name} ({config.trainset}, {config.setting}): {len(data.train_items)} "
          f"training / {len(data.val_items)} validation images, {data.n_crops} crops, levels P{spec.levels[0]}-"
-         f"P{spec.levels[-1]}{pooled}, {spec.backbone} at {spec.input_size[0]}x{spec.input_size[1]}")
+         f"P{spec.levels[-1]}{pooled}, {spec.backbone} at {spec.input_size[0]}x{spec.input_size[1]}"
+         f"{', bfloat16 steps' if config.resolved_precision == 'bf16' else ''}")
     model = build_model(spec)
     if config.weights:
         loaded, total = load_pretrained(model, config.weights)

@@ -19,6 +19,8 @@ def test_presets():
     # The per-object randomisation is off at the quick setting, the camera effects on; full keeps both.
     assert (quick.aug_light, quick.aug_material, quick.aug_edges, quick.aug_occluders) == (0, 0, 0, 0)
     assert (quick.aug_noise, quick.aug_exposure) == (0.5, 0.5)
+    # bfloat16 steps where the CPU runs them natively at the quick setting; the full one stays float32.
+    assert quick.precision == "auto" and TrainConfig.preset("full", "maskrcnn").precision == "fp32"
     assert (quick.light_heads, quick.mask_convs, quick.box_width) == (True, 4, 1024)  # light but for these two
     assert (quick.optimizer, quick.batch_size, quick.trainable_stages, quick.resolved_norm) == (
         "adamw", 2, 2, "frozen_bn")
@@ -33,6 +35,25 @@ def test_presets():
     assert TrainConfig.preset("full", "maskrcnn", device="cuda").backbone == "efficientnet-lite2"
     assert (full.aug_light, full.aug_material, full.aug_edges, full.aug_occluders) == (0.5, 0.5, 0.5, 0.3)
     assert TrainConfig.preset("full", "maskrcnn", backbone="resnet18").resolved_norm == "gn"
+
+
+def test_precision_auto_is_bf16_only_where_the_cpu_runs_it_natively(monkeypatch):
+    import torch
+
+    with pytest.raises(TrainingError, match=r"precision='fp16'.*auto, fp32, bf16"):
+        TrainConfig("maskrcnn", precision="fp16")
+    assert TrainConfig("maskrcnn").precision == "fp32"  # the dataclass default: what models stored before trained in
+    assert TrainConfig("maskrcnn", precision="bf16").resolved_precision == "bf16"
+    assert TrainConfig("maskrcnn", precision="fp32").resolved_precision == "fp32"
+    assert TrainConfig("maskrcnn", precision="auto", device="cuda").resolved_precision == "fp32"
+    for native, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda native=native: native)
+        assert TrainConfig("maskrcnn", precision="auto").resolved_precision == expected
+    # A model stored before the field existed trained in float32, and keeps its digest.
+    quick = TrainConfig.preset("quick", "maskrcnn")
+    old = {k: v for k, v in quick.to_dict().items() if k != "precision"}
+    assert TrainConfig.from_dict(old).precision == "fp32"
+    assert TrainConfig.from_dict(old).digest() == replace(quick, precision="fp32").digest()
 
 
 def test_overrides_make_a_custom_setting():

@@ -240,3 +240,40 @@ def test_crops_and_backgrounds_are_cached_per_dataset_and_settings(tiny_root, tm
         f.write_bytes(b"\x80")
     cached_inputs(BopDataset(root), config, [1, 2])
     assert built == [1, 1, 1, 1]
+
+
+@pytest.mark.parametrize("detector", ["maskrcnn", "retinamask"])
+def test_bf16_steps_train_in_bfloat16_and_export_a_float32_network(detector, tiny_root, tmp_path):
+    """precision bf16: the training steps' convolutions run in bfloat16 (autocast), the weights stay float32,
+    the losses are finite, and the exported network is float32 and runs in ONNX Runtime."""
+    import onnx
+    import torch
+
+    from posekit.training.runtime import DetectorRuntime
+    from posekit.training.train import train_detector
+
+    seen = []
+
+    def record(module, args, output):
+        if module.training:
+            seen.append(output.dtype)
+
+    hooks = torch.nn.modules.module.register_module_forward_hook(
+        lambda m, a, o: record(m, a, o) if isinstance(m, torch.nn.Conv2d) else None)
+    try:
+        result = train_detector(tiny_root, tiny_config(detector, precision="bf16"), tmp_path / "m",
+                                save_to_store=False, progress=False, echo=lambda *_: None)
+    finally:
+        hooks.remove()
+    assert seen and set(seen) == {torch.bfloat16}  # every training-mode convolution ran in bfloat16
+    meta = result.meta
+    assert meta["precision"] == "bf16" and meta["config"]["precision"] == "bf16"
+    assert math.isfinite(meta["history"][0]["loss"]) and meta["history"][0]["loss"] > 0
+    state = torch.load(tmp_path / "m" / "weights.pt", map_location="cpu", weights_only=True)["state_dict"]
+    assert {t.dtype for t in state.values() if torch.is_tensor(t) and t.is_floating_point()} == {torch.float32}
+    graph = onnx.load(str(tmp_path / "m" / "model.onnx"))
+    elem = {i.name: i.type.tensor_type.elem_type for i in graph.graph.input}
+    assert elem["image"] == onnx.TensorProto.FLOAT
+    rgb = BopDataset(tiny_root).split("test").frame(1, 0).rgb
+    dets = DetectorRuntime(tmp_path / "m", "onnx").detect(rgb, score_threshold=0.0)
+    assert all(d.mask.shape == rgb.shape[:2] for d in dets)
