@@ -11,7 +11,8 @@ from typing import Any
 
 from ..errors import TrainingError
 
-__all__ = ["TrainConfig", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "PRECISIONS", "lr_at", "parse_train_params"]
+__all__ = ["TrainConfig", "BACKBONES", "TRAINSETS", "SETTINGS", "CROP_SOURCES", "PRECISIONS", "lr_at",
+           "parse_train_params"]
 
 #: posekit's backbones (posekit.training.backbones); the trainable detectors are those whose plugin
 #: record carries a Trainable capability (posekit.manager.list_trainable), never a list here.
