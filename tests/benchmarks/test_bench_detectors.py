@@ -86,10 +86,15 @@ def test_inference_per_640x480_image(benchmark, bench_model, image, runtime):
     assert all(d.mask.shape == (480, 640) for d in dets)
 
 
-def test_training_step_images_per_second(benchmark, bench_model):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_training_step_images_per_second(benchmark, bench_model, precision):
+    """One SGD step of a batch of 4; ``bf16``: under torch's autocast, as ``train.precision`` bf16 trains."""
+    from posekit.training.config import TrainConfig
     from posekit.training.cutpaste import CutPasteGenerator, Crop
     from posekit.training.train import to_tensors
 
+    if precision == "bf16" and TrainConfig("maskrcnn", precision="auto").resolved_precision != "bf16":
+        pytest.skip("this CPU has no native bfloat16 (AVX512-BF16 or AMX): emulated, it would time slower than fp32")
     (detector, setting, backbone), (_, model, spec) = bench_model
     torch.set_num_threads(THREADS)
     w, h = spec.input_size
@@ -102,13 +107,16 @@ def test_training_step_images_per_second(benchmark, bench_model):
                           weight_decay=1e-5)
 
     def step():
-        loss = sum(model([b[0] for b in batch], [b[1] for b in batch]).values())
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            losses = model([b[0] for b in batch], [b[1] for b in batch])
+        loss = sum(v.float() for v in losses.values())
         opt.zero_grad()
         loss.backward()
         opt.step()
 
     step()  # warm up
-    benchmark.extra_info.update(detector=detector, setting=setting, backbone=backbone, batch=len(batch))
+    benchmark.extra_info.update(detector=detector, setting=setting, backbone=backbone, batch=len(batch),
+                                precision=precision)
     benchmark.pedantic(step, rounds=3, iterations=1)
     model.eval()
     if benchmark.stats is not None:  # None with --benchmark-disable
