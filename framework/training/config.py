@@ -192,7 +192,8 @@ class TrainConfig:
 
         ``quick`` trains EfficientNet-Lite0 from ImageNet (the top two stages trained) with
         light heads but a 4-convolution mask head and a 1024-unit box MLP at 320 x 240 on 300
-        images, 6 epochs, the camera effects on and the per-object randomisation off, for CPU
+        images, 7 epochs in bfloat16 steps where the CPU has them, the camera effects on and the
+        per-object randomisation off, for CPU
         tests and the demo; ``full`` is the paper's schedule with every randomisation on: SGD,
         10,000 images at 512 x 384, EfficientNet-Lite2 on a GPU, Lite0 on a CPU, all but the
         stem trained. A ``backbone`` override brings its own normalisation unless ``norm`` is
@@ -224,6 +225,9 @@ class TrainConfig:
             # 0.5 / 0.5 / 0.5 / 0.3 -> 0.763 / 0.484 without; path-traced 0.635 / 0.311 -> 0.694 / 0.393; half
             # those probabilities gained nothing on val); val rose on the other three profiles on both looks. The
             # full setting, ten thousand images, keeps it (unmeasured at that length). README, a second look.
+            # 7 epochs with bfloat16 steps, in the time that 6 took in float32: five lmo-like training seeds, val / test
+            # mask mAP@0.5 medians 0.763 / 0.484 (6, float32) -> 0.776 / 0.526, path-traced 0.694 / 0.393 -> 0.708 /
+            # 0.413; test higher on 4 of 5 seeds on both looks (README, bfloat16 training steps).
             # precision auto: bfloat16 steps where the CPU runs them natively (AVX512-BF16 or AMX), float32 elsewhere.
             # On this host's AVX512-BF16 a step took 184 -> 139 ms (1 thread) and lmo-like's training 179-186 ->
             # 142-152 s (two side by side); five training seeds, val / test mask mAP@0.5 medians 0.763 / 0.484 ->
@@ -233,7 +237,7 @@ class TrainConfig:
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),
                        input_size=(320, 240), images=300,
-                       epochs=6, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
+                       epochs=7, patience=2, batch_size=2, optimizer="adamw", lr=1e-3, warmup_iters=50,
                        fpn_channels=64, light_heads=True, mask_convs=4, box_width=1024, box_batch=64,
                        mask_batch=16, rpn_post_nms_train=300, rpn_post_nms_test=300, crops_per_object=60,
                        pbr_images=300, scene_backgrounds=60, distractors=16, aug_light=0.0, aug_material=0.0,

@@ -318,6 +318,10 @@ class FeaturePointVerifier(Verifier):
             hard[:], soft[:] = h, s
             return True
         picks = self._shortlist(cands, s, n)
+        if len(picks) == 0 and not self.params["fallback"]:
+            # Nothing to render but the input, which cannot beat itself: :meth:`_decide` keeps it either way.
+            self._count("database: no other pose")
+            return True
         ids = np.concatenate([[0], picks]).astype(np.int64)
         if not self._score(ctx, cands, ids, [np.array([j]) for j in ids], hard, soft):
             return False

@@ -15,7 +15,7 @@ def test_presets():
     quick = TrainConfig.preset("quick", "maskrcnn")
     assert (quick.setting, quick.backbone, quick.input_size, quick.images) == (
         "quick", "efficientnet-lite0", (320, 240), 300)
-    assert quick.epochs == 6  # at 3 the val mAP was still rising steeply (config.py)
+    assert quick.epochs == 7  # at 3 the val mAP was still rising steeply; 7 in bfloat16 steps take 6's time (config.py)
     # The per-object randomisation is off at the quick setting, the camera effects on; full keeps both.
     assert (quick.aug_light, quick.aug_material, quick.aug_edges, quick.aug_occluders) == (0, 0, 0, 0)
     assert (quick.aug_noise, quick.aug_exposure) == (0.5, 0.5)

@@ -211,6 +211,8 @@ def test_fallback_renders_the_representatives_when_the_database_keeps_the_input(
     else:
         assert verifier.stats["kept"] == 1
         np.testing.assert_allclose(out.pose.matrix, wrong.matrix, atol=1e-12)
+        # Only the input was left to render, and it cannot beat itself: nothing is rendered.
+        assert verifier.stats["database: no other pose"] == 1 and "render" not in verifier.timings
 
 
 def test_an_unwritable_cache_warns_and_the_database_still_works(tmp_path, monkeypatch):
