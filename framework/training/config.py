@@ -193,8 +193,8 @@ class TrainConfig:
         ``quick`` trains EfficientNet-Lite0 from ImageNet (the top two stages trained) with
         light heads but a 4-convolution mask head and a 1024-unit box MLP at 320 x 240 on 300
         images, 7 epochs in bfloat16 steps where the CPU has them, the camera effects on and the
-        per-object randomisation off, for CPU
-        tests and the demo; ``full`` is the paper's schedule with every randomisation on: SGD,
+        per-object randomisation off, for CPU tests and the demo; ``full`` is the paper's schedule
+        with every randomisation on: SGD,
         10,000 images at 512 x 384, EfficientNet-Lite2 on a GPU, Lite0 on a CPU, all but the
         stem trained. A ``backbone`` override brings its own normalisation unless ``norm`` is
         given too (quick ``tiny``: BatchNorm from scratch, as the quick setting trained before

@@ -218,6 +218,14 @@ def _save_checkpoint(out: Path, config: TrainConfig, model, optimizer, run: _Run
     atomic_write(out / CHECKPOINT_FILE, lambda fh: torch.save(state, fh), binary=True)
 
 
+def step_loss(model, images: list[torch.Tensor], targets: list[dict], bf16: bool) -> torch.Tensor:
+    """One batch's summed training loss, in float32; ``bf16``: the forward pass under torch's bfloat16 autocast
+    (``TrainConfig.precision``), the weights and the sum staying float32."""
+    with torch.autocast(images[0].device.type, dtype=torch.bfloat16, enabled=bf16):
+        losses = model(images, targets)
+    return sum(v.float() for v in losses.values())
+
+
 def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainConfig, run: _Run,
            total_iters: int, progress: bool) -> float:
     """One pass over the training items; returns the mean loss."""
@@ -228,8 +236,7 @@ def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainC
     n_iter = math.ceil(len(order) / config.batch_size)
     params = [p for p in model.parameters() if p.requires_grad]
     model.train()
-    autocast = torch.autocast(config.device.split(":")[0], dtype=torch.bfloat16,
-                              enabled=config.resolved_precision == "bf16")
+    bf16 = config.resolved_precision == "bf16"
     losses, start = [], time.perf_counter()
     bar = tqdm(range(n_iter), desc=f"{config.detector} epoch {run.epoch + 1}/{config.epochs}", unit="it",
                disable=not progress, leave=False)
@@ -239,9 +246,7 @@ def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainC
                  for it in items]
         for group in optimizer.param_groups:
             group["lr"] = lr_at(run.iteration, total_iters, config) * group.get("lr_scale", 1.0)
-        with autocast:
-            loss_dict = model([b_[0] for b_ in batch], [b_[1] for b_ in batch])
-        loss = sum(v.float() for v in loss_dict.values())
+        loss = step_loss(model, [b_[0] for b_ in batch], [b_[1] for b_ in batch], bf16)
         if not torch.isfinite(loss):
             raise TrainingError(f"training diverged at epoch {run.epoch + 1}, step {b} (loss {loss.item()}); "
                                 f"lower the learning rate (--lr, now {config.lr})")

@@ -91,7 +91,7 @@ def test_training_step_images_per_second(benchmark, bench_model, precision):
     """One SGD step of a batch of 4; ``bf16``: under torch's autocast, as ``train.precision`` bf16 trains."""
     from posekit.training.config import TrainConfig
     from posekit.training.cutpaste import CutPasteGenerator, Crop
-    from posekit.training.train import to_tensors
+    from posekit.training.train import step_loss, to_tensors
 
     if precision == "bf16" and TrainConfig("maskrcnn", precision="auto").resolved_precision != "bf16":
         pytest.skip("this CPU has no native bfloat16 (AVX512-BF16 or AMX): emulated, it would time slower than fp32")
@@ -107,9 +107,7 @@ def test_training_step_images_per_second(benchmark, bench_model, precision):
                           weight_decay=1e-5)
 
     def step():
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            losses = model([b[0] for b in batch], [b[1] for b in batch])
-        loss = sum(v.float() for v in losses.values())
+        loss = step_loss(model, [b[0] for b in batch], [b[1] for b in batch], precision == "bf16")
         opt.zero_grad()
         loss.backward()
         opt.step()

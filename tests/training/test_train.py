@@ -255,11 +255,10 @@ def test_bf16_steps_train_in_bfloat16_and_export_a_float32_network(detector, tin
     seen = []
 
     def record(module, args, output):
-        if module.training:
+        if isinstance(module, torch.nn.Conv2d) and module.training:
             seen.append(output.dtype)
 
-    hooks = torch.nn.modules.module.register_module_forward_hook(
-        lambda m, a, o: record(m, a, o) if isinstance(m, torch.nn.Conv2d) else None)
+    hooks = torch.nn.modules.module.register_module_forward_hook(record)
     try:
         result = train_detector(tiny_root, tiny_config(detector, precision="bf16"), tmp_path / "m",
                                 save_to_store=False, progress=False, echo=lambda *_: None)
