@@ -22,9 +22,11 @@ from ..threads import budget
 from ..types import Detection
 from .store import ONNX_FILE, WEIGHTS_FILE, load_meta
 
-__all__ = ["DetectorRuntime", "RUNTIMES", "preprocess", "paste_masks", "RawOutput"]
+__all__ = ["DetectorRuntime", "RUNTIMES", "PRECISIONS", "preprocess", "paste_masks", "RawOutput"]
 
 RUNTIMES = ("onnx", "torch")
+#: Values of ``precision``: auto = the int8 heads where they run (ONNX Runtime on the CPU, the folder has them).
+PRECISIONS = ("auto", "fp32", "int8")
 RawOutput = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
@@ -128,12 +130,17 @@ class DetectorRuntime:
         runtime: ``"onnx"`` (ONNX Runtime) or ``"torch"``.
         device: ``"cpu"`` or ``"cuda"``.
         threads: intra-op threads (0: the runtime's default).
+        precision: ``"fp32"``; ``"int8"``: the folder's int8-heads model (:mod:`.quantize`; ONNX
+            Runtime on the CPU only); ``"auto"``: int8 where it can run and the folder has it
+            (made from its model.onnx), else fp32. :attr:`precision` says which runs.
     """
 
     def __init__(self, model_dir: str | os.PathLike[str], runtime: str = "onnx", device: str = "cpu",
-                 threads: int = 0) -> None:
+                 threads: int = 0, precision: str = "auto") -> None:
         if runtime not in RUNTIMES:
             raise PluginError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+        if precision not in PRECISIONS:
+            raise PluginError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         self.path = Path(model_dir)
         self.meta: dict[str, Any] = load_meta(self.path)
         self.runtime = runtime
@@ -141,6 +148,12 @@ class DetectorRuntime:
         self.input_size = (int(self.meta["input_size"][0]), int(self.meta["input_size"][1]))
         self.in_channels = int(self.meta.get("in_channels", 3))
         file = self.path / (ONNX_FILE if runtime == "onnx" else WEIGHTS_FILE)
+        #: The precision that runs: "fp32" or "int8" (the heads; see :mod:`.quantize`).
+        self.precision = "fp32"
+        if precision != "fp32":
+            int8 = self._int8(runtime, device, precision == "int8")
+            if int8 is not None:
+                file, self.precision = int8, "int8"
         if not file.is_file():
             raise PluginError(f"{file}: missing from the trained detector folder; retrain or re-export it "
                               "with `posekit train-detector`")
@@ -149,6 +162,22 @@ class DetectorRuntime:
         #: Detections the network keeps per image (its spec's ``max_detections``, fixed at training).
         self.max_detections = int(self.meta.get("spec", {}).get("max_detections", 100))
         self._warned = False
+
+    def _int8(self, runtime: str, device: str, required: bool) -> Path | None:
+        """The int8-heads model to run, or None (fp32); ``required``: an error instead of None."""
+        from .quantize import int8_status
+
+        if runtime != "onnx" or not str(device).startswith("cpu"):
+            if required:
+                raise PluginError(f"precision int8 runs in ONNX Runtime on the CPU, not runtime {runtime!r} on "
+                                  f"device {device!r}; use precision fp32 (or auto) there")
+            return None
+        path, why = int8_status(self.path, self.meta, ONNX_FILE)
+        if path is None and required:
+            raise PluginError(f"{self.path}: no int8 heads to run ({why}); run `posekit train-detector` again "
+                              "with the same --out (it finds the training finished and writes them), or use "
+                              "precision fp32")
+        return path
 
     def raw(self, rgb: np.ndarray) -> RawOutput:
         """The graph's outputs for one (H, W, 3) uint8 frame, in input-size pixels."""

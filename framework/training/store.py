@@ -24,11 +24,13 @@ from typing import Any
 from ..errors import PluginError
 from ..fileio import atomic_write
 
-__all__ = ["STORE_ENV", "MODEL_FILES", "store_root", "ModelStore", "StoreEntry", "load_meta", "write_meta"]
+__all__ = ["STORE_ENV", "MODEL_FILES", "INT8_FILE", "store_root", "ModelStore", "StoreEntry", "load_meta", "write_meta"]
 
 STORE_ENV = "POSEKIT_STORE"
 META_FILE, WEIGHTS_FILE, ONNX_FILE = "meta.json", "weights.pt", "model.onnx"
 MODEL_FILES = (META_FILE, WEIGHTS_FILE, ONNX_FILE)
+#: The optional int8-heads model (:mod:`posekit.training.quantize`), beside the float32 one.
+INT8_FILE = "model.int8.onnx"
 _REQUIRED_META = ("dataset", "detector", "trainset", "obj_ids", "input_size", "spec")
 
 
@@ -156,7 +158,12 @@ class ModelStore:
         if dest.resolve() == src.resolve():
             return StoreEntry(dest, meta)
         dest.mkdir(parents=True, exist_ok=True)
-        for name in (WEIGHTS_FILE, ONNX_FILE, META_FILE):  # meta last: an entry is complete once it exists
+        names = [WEIGHTS_FILE, ONNX_FILE, META_FILE]  # meta last: an entry is complete once it exists
+        if (src / INT8_FILE).is_file():
+            names.insert(2, INT8_FILE)
+        else:  # an older entry's int8 heads are not this model's
+            (dest / INT8_FILE).unlink(missing_ok=True)
+        for name in names:
             with open(src / name, "rb") as fh:
                 atomic_write(dest / name, lambda out, fh=fh: shutil.copyfileobj(fh, out), binary=True)
         return StoreEntry(dest, load_meta(dest))

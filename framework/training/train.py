@@ -264,7 +264,7 @@ def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainC
 
 
 def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: dict, data: TrainingData,
-            run: _Run) -> dict[str, Any]:
+            run: _Run, echo: Callable[[str], None] = print) -> dict[str, Any]:
     from .. import __version__
     from .export import export_onnx
 
@@ -272,6 +272,7 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
     if not onnx.is_file() or onnx.stat().st_mtime < weights.stat().st_mtime:  # a resumed, finished run is exported
         model, _ = load_weights(weights)
         export_onnx(model, spec, onnx)
+    int8 = _int8_heads(out, onnx, data, spec, echo)
     meta = {
         "dataset": dataset.name,
         "dataset_root": str(Path(dataset.root).resolve()),
@@ -307,8 +308,45 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
         "weights": WEIGHTS_FILE,
         "onnx": ONNX_FILE,
     }
+    if int8:
+        meta["int8"] = int8
     write_meta(out, meta)
     return meta
+
+
+#: Training images whose outputs set the int8 heads' activation ranges.
+CALIBRATION_IMAGES = 16
+
+
+def _int8_heads(out: Path, onnx: Path, data: TrainingData, spec: ModelSpec,
+                echo: Callable[[str], None]) -> dict[str, Any] | None:
+    """The int8-heads model next to ``onnx`` (:mod:`.quantize`): kept when made from this ``onnx``, else written.
+
+    Calibrated on :data:`CALIBRATION_IMAGES` training images spread over the run's items (their
+    plain samples, without the epoch's randomisation). A failure leaves the float32 model alone.
+    """
+    from .quantize import int8_status, quantize_heads
+    from .runtime import preprocess
+    from .store import INT8_FILE, load_meta
+
+    try:
+        old = load_meta(out)
+    except Exception:  # noqa: BLE001 - a first export has no meta yet
+        old = {}
+    if int8_status(out, old, ONNX_FILE)[0] is not None:
+        return old["int8"]
+    items = data.train_items
+    picks = np.unique(np.linspace(0, len(items) - 1, min(CALIBRATION_IMAGES, len(items))).round().astype(int))
+    inputs = (preprocess(data.sample(items[i]).image, spec.input_size, spec.in_channels) for i in picks)
+    try:
+        info = quantize_heads(onnx, out / INT8_FILE, inputs)
+    except Exception as exc:  # noqa: BLE001 - an optional speed-up: the float32 model still runs
+        (out / INT8_FILE).unlink(missing_ok=True)
+        echo(f"int8 heads not written ({type(exc).__name__}: {exc}); the float32 model runs")
+        return None
+    echo(f"int8 heads: {info['quantized_nodes']} operators in 8 bits, calibrated on {info['calibration_images']} "
+         f"training images ({info['seconds']:.1f} s)")
+    return info
 
 
 def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, *, store: ModelStore | None = None,
@@ -372,7 +410,7 @@ def train_detector(dataset, config: TrainConfig, out: str | Path | None = None, 
     if run.epoch >= config.epochs:
         run.done = True
     _save_checkpoint(out, config, model, optimizer, run)
-    meta = _finish(out, dataset, config, spec, anchors, data, run)
+    meta = _finish(out, dataset, config, spec, anchors, data, run, echo)
     if save_to_store:
         store.save(out)
     return TrainResult(out, meta)

@@ -33,6 +33,11 @@ LEARNED_PARAMS = ParamSpec(
     Param("trainset", "", "with model \"\": the store entry's training set; \"\" = the best by validation mAP"),
     Param("store", "", "the model store folder; \"\" = $POSEKIT_STORE or ~/.cache/posekit/models"),
     Param("runtime", "onnx", "ONNX Runtime or torch", choices=("onnx", "torch")),
+    # auto by measurement (README, "Int8 heads"): the quick detectors' inference 35-42 % faster on the CPU,
+    # val and test mask mAP@0.5 within 0.01 of float32 on all four profiles.
+    Param("precision", "auto", "int8: the heads' convolutions and matrix products in 8-bit integers (ONNX Runtime "
+          "on the CPU, a model exported with them); auto = int8 where it runs and the model has it; fp32",
+          choices=("auto", "fp32", "int8")),
     Param("device", "cpu", "device of the network", type="device"),
     # Low: the pose stage re-scores every detection (its score times the fit of the
     # recovered pose), so a weak detection of the right object still wins over a
@@ -59,6 +64,7 @@ class LearnedDetector(Detector):
             "cutpaste+pbr"); "" takes the entry of best validation mAP.
         store: the model store folder ("" = $POSEKIT_STORE or ~/.cache/posekit/models).
         runtime: "onnx" (ONNX Runtime) or "torch".
+        precision: "auto", "fp32" or "int8" (the heads in 8-bit integers; ONNX Runtime on the CPU).
         device: "cpu" or "cuda".
         score_threshold: detections scoring lower are dropped.
         mask_threshold: mask probability threshold after pasting.
@@ -85,7 +91,8 @@ class LearnedDetector(Detector):
     def _load(self, folder) -> None:
         from posekit.training.runtime import DetectorRuntime
 
-        runtime = DetectorRuntime(folder, self.params["runtime"], self.params["device"], int(self.params["threads"]))
+        runtime = DetectorRuntime(folder, self.params["runtime"], self.params["device"], int(self.params["threads"]),
+                                  str(self.params["precision"]))
         found = runtime.meta.get("detector")
         if found != self.name:
             raise PluginError(f"{folder}: holds a {found} model, not {self.name}; "

@@ -57,8 +57,14 @@ def _model_dir(tmp_path_factory, detector: str, setting: str, backbone: str):
     folder = tmp_path_factory.mktemp(f"bench-{detector}-{setting}-{backbone}")
     save_weights(folder / "weights.pt", model, spec)
     export_onnx(model, spec, folder / "model.onnx")
+    from posekit.training.quantize import quantize_heads
+
+    w, h = spec.input_size
+    rng = np.random.default_rng(0)  # timing only: noise calibrates the ranges well enough
+    int8 = quantize_heads(folder / "model.onnx", folder / "model.int8.onnx",
+                          [rng.random((1, 3, h, w), dtype=np.float32) for _ in range(4)])
     write_meta(folder, {"dataset": "bench", "detector": detector, "trainset": "cutpaste", "obj_ids": list(range(1, 9)),
-                        "input_size": list(spec.input_size), "in_channels": 3, "spec": spec.to_dict()})
+                        "input_size": list(spec.input_size), "in_channels": 3, "spec": spec.to_dict(), "int8": int8})
     return folder, model, spec
 
 
@@ -74,12 +80,14 @@ def image():
     return rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
 
 
-@pytest.mark.parametrize("runtime", ["onnx", "torch"])
+@pytest.mark.parametrize("runtime", ["onnx", "onnx-int8", "torch"])
 def test_inference_per_640x480_image(benchmark, bench_model, image, runtime):
+    """``onnx-int8``: ONNX Runtime with the heads in 8-bit integers (``precision`` int8)."""
     from posekit.training.runtime import DetectorRuntime
 
     (detector, setting, backbone), (folder, _, _) = bench_model
-    rt = DetectorRuntime(folder, runtime, threads=THREADS)
+    precision = "int8" if runtime == "onnx-int8" else "fp32"
+    rt = DetectorRuntime(folder, runtime.split("-")[0], threads=THREADS, precision=precision)
     rt.detect(image, score_threshold=0.0)  # warm up
     benchmark.extra_info.update(detector=detector, setting=setting, backbone=backbone, runtime=runtime)
     dets = benchmark.pedantic(rt.detect, args=(image,), kwargs={"score_threshold": 0.0}, rounds=5, iterations=1)

@@ -14,6 +14,12 @@ from posekit.training.store import ModelStore, load_meta, write_meta
 from tests.training.fixtures import tiny_dataset, trained_model
 
 
+def _box_iou(a, b) -> float:
+    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
+    return ix * iy / (a[2] * a[3] + b[2] * b[3] - ix * iy)
+
+
 class LearnedDetectorTests(DetectorContract):
     """The contract on a tiny trained model, plus loading from the store and the two runtimes."""
 
@@ -92,7 +98,7 @@ class LearnedDetectorTests(DetectorContract):
             det.setup(BopDataset(root).split("test"))
 
     def test_torch_runtime_gives_the_same_detections(self, model_dir, frames):
-        onnx = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0)
+        onnx = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0, precision="fp32")
         torch_ = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0,
                             runtime="torch")
         for frame in frames:
@@ -107,9 +113,55 @@ class LearnedDetectorTests(DetectorContract):
                 iou = max((da.mask & db.mask).sum() / (da.mask | db.mask).sum() for db in same)
                 assert iou > 0.95
 
+    def test_int8_heads(self, model_dir, frames, tmp_path):
+        from posekit.training.quantize import BODY_PREFIX, file_digest
+        from posekit.training.runtime import DetectorRuntime
+
+        meta = load_meta(model_dir)
+        info = meta["int8"]
+        assert (model_dir / info["file"]).is_file() and info["source_sha256"] == file_digest(model_dir / "model.onnx")
+        assert info["quantized_nodes"] > 0 and info["calibration_images"] > 0
+        # The heads' weights are in 8 bits, the backbone body's are not.
+        import onnx
+
+        nodes = onnx.load(str(model_dir / info["file"])).graph.node
+        quantized = {n.output[0] for n in nodes if n.op_type == "DequantizeLinear"}
+        fed = [n for n in nodes if n.op_type in ("Conv", "Gemm") and n.input[1] in quantized]
+        assert len(fed) == info["quantized_nodes"] and not any(n.name.startswith(BODY_PREFIX) for n in fed)
+        assert DetectorRuntime(model_dir).precision == "int8"
+        assert DetectorRuntime(model_dir, precision="fp32").precision == "fp32"
+        assert DetectorRuntime(model_dir, "torch").precision == "fp32"
+        with pytest.raises(PluginError, match="ONNX Runtime on the CPU"):
+            DetectorRuntime(model_dir, "torch", precision="int8")
+        # The same detections as float32, to within the heads' rounding.
+        a8 = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0)
+        a32 = get_plugin("detector", self.detector_name, model=str(model_dir), score_threshold=0.0, precision="fp32")
+        matched = total = 0
+        for frame in frames:
+            d8, d32 = a8.detect(frame), a32.detect(frame)
+            assert len(d8) > 0
+            for da in d32[:5]:  # a one-epoch network: many near-equal scores, so look among the best 10
+                total += 1
+                matched += any(db.obj_id == da.obj_id and abs(db.score - da.score) < 0.1 * da.score + 0.002
+                               and _box_iou(db.bbox_xywh, da.bbox_xywh) > 0.7 for db in d8[:10])
+        assert matched >= 0.75 * total, (matched, total)
+        # A stale or missing int8 model: auto runs float32, int8 says why not.
+        other = tmp_path / "stale"
+        shutil.copytree(model_dir, other)
+        meta["int8"]["source_sha256"] = "0" * 64
+        write_meta(other, meta)
+        assert DetectorRuntime(other).precision == "fp32"
+        with pytest.raises(PluginError, match="another model.onnx"):
+            DetectorRuntime(other, precision="int8")
+        (other / info["file"]).unlink()
+        with pytest.raises(PluginError, match="missing.*train-detector"):
+            DetectorRuntime(other, precision="int8")
+
     def test_bad_parameters(self):
         with pytest.raises(PluginError, match="runtime"):
             get_plugin("detector", self.detector_name, runtime="tensorrt")
+        with pytest.raises(PluginError, match="precision"):
+            get_plugin("detector", self.detector_name, precision="int4")
         with pytest.raises(PluginError, match="score_threshold"):
             get_plugin("detector", self.detector_name, score_threshold=2.0)
 

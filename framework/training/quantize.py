@@ -1,0 +1,135 @@
+"""Int8 heads: the exported detector with its heads' convolutions and matrix products in 8-bit integers.
+
+On a CPU most of a quick detector's inference time is not its backbone but its
+heads: the FPN, the RPN (or RetinaNet's per-level heads), the box MLP and the
+4-convolution mask head. ONNX Runtime runs those in 8-bit integers (VNNI where
+the CPU has it) after static quantization: weights per output channel (int8),
+activations per tensor (uint8), their ranges from the network's own outputs on a
+few training images (min-max calibration). The backbone stays float32: its
+depthwise convolutions lose accuracy in 8 bits (measured on lmo-like: val mask
+mAP@0.5 0.790 -> 0.756 with it quantized too) and gain no time.
+
+Measured on this project's quick detectors (1 thread, 320 x 240), fp32 -> int8
+heads: Mask R-CNN 34-41 -> 23-27 ms, RetinaMask 32-33 -> 18-21 ms, tiny 41 ->
+25 ms, val and test mask mAP@0.5 within 0.01 of float32 on every profile
+(README, "Int8 heads"). The float32 model stays next to it: the torch runtime,
+CUDA and ``precision=fp32`` run that one.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import logging
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import PluginError
+
+__all__ = ["HEAD_OPS", "BODY_PREFIX", "quantize_heads", "file_digest", "int8_status"]
+
+#: Operators quantized (outside the backbone's body).
+HEAD_OPS = ("Conv", "Gemm")
+#: ONNX node names of the backbone's body (torchvision's ``BackboneWithFPN``), which stays float32.
+BODY_PREFIX = "/backbone/body/"
+
+
+def file_digest(path: str | os.PathLike[str]) -> str:
+    """The sha256 of a file (hex): which float32 model an int8 one was made from."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class _Images:
+    """ONNX Runtime's calibration reader over (1, C, h, w) float32 inputs."""
+
+    def __init__(self, inputs: Iterable[np.ndarray]) -> None:
+        self._it = iter(inputs)
+        self.count = 0
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        x = next(self._it, None)
+        if x is None:
+            return None
+        self.count += 1
+        return {"image": np.ascontiguousarray(x, np.float32)}
+
+    def rewind(self) -> None:  # ONNX Runtime's reader interface; one pass is all min-max needs
+        pass
+
+
+def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], inputs: Iterable[np.ndarray]) -> dict:
+    """Write ``dest``: ``src`` (an exported detector) with its heads' Conv and Gemm in int8.
+
+    Args:
+        src: the float32 ONNX model (:func:`posekit.training.export.export_onnx`).
+        dest: where the int8-heads model goes (written whole or not at all).
+        inputs: calibration inputs, each (1, C, h, w) float32 in [0, 1] at the network's input size
+            (:func:`posekit.training.runtime.preprocess` of training images).
+
+    Returns:
+        What meta.json records: the file's name, the float32 model's sha256, the quantized and
+        float32 node counts, the calibration images and the seconds taken.
+
+    Raises:
+        PluginError: the model has no head operator to quantize, or no calibration input was given.
+    """
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    t0 = time.perf_counter()
+    src, dest = Path(src), Path(dest)
+    inputs = iter(inputs)
+    first = next(inputs, None)
+    if first is None:
+        raise PluginError(f"{src}: no calibration images for the int8 heads")
+    quiet = logging.getLogger().level
+    with tempfile.TemporaryDirectory(prefix="posekit-int8-") as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        logging.getLogger().setLevel(logging.ERROR)  # the quantizer logs advice at WARNING on the root logger
+        try:
+            pre = Path(tmp) / "pre.onnx"
+            quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+            graph = onnx.load(str(pre), load_external_data=False).graph
+            ops = [n for n in graph.node if n.op_type in HEAD_OPS]
+            body = [n.name for n in ops if n.name.startswith(BODY_PREFIX)]
+            if len(ops) == len(body):
+                raise PluginError(f"{src}: no {' or '.join(HEAD_OPS)} outside the backbone to quantize")
+            reader = _Images(itertools.chain([first], inputs))
+            out = Path(tmp) / "int8.onnx"
+            quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
+                            op_types_to_quantize=list(HEAD_OPS), nodes_to_exclude=body,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            calibrate_method=CalibrationMethod.MinMax)
+            part = dest.with_name(dest.name + ".part")
+            shutil.copyfile(out, part)
+            os.replace(part, dest)
+        finally:
+            logging.getLogger().setLevel(quiet)
+    return {"file": dest.name, "source_sha256": file_digest(src), "ops": list(HEAD_OPS),
+            "quantized_nodes": len(ops) - len(body), "float_nodes": len(body), "calibration_images": reader.count,
+            "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def int8_status(folder: str | os.PathLike[str], meta: dict[str, Any], onnx_file: str) -> tuple[Path | None, str]:
+    """The folder's int8-heads model, if it is there and made from its float32 one; else None and why not."""
+    info = meta.get("int8")
+    if not isinstance(info, dict) or not info.get("file"):
+        return None, "the model was exported without int8 heads"
+    path = Path(folder) / str(info["file"])
+    if not path.is_file():
+        return None, f"{path} is missing"
+    if info.get("source_sha256") != file_digest(Path(folder) / onnx_file):
+        return None, f"{path} was made from another {onnx_file}"
+    return path, ""

@@ -1,0 +1,71 @@
+"""Int8 heads: written at export, kept or rewritten on a resume, carried by the store, refused when broken."""
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from posekit.errors import PluginError
+from posekit.training.quantize import file_digest, int8_status, quantize_heads
+from posekit.training.store import INT8_FILE, ModelStore, load_meta
+from tests.training.fixtures import tiny_config, tiny_dataset, trained_model
+from tests.training.test_store import fake_model
+
+
+def test_store_carries_the_int8_heads_and_drops_stale_ones(tmp_path):
+    store = ModelStore(tmp_path / "store")
+    src = fake_model(tmp_path / "a")
+    (src / INT8_FILE).write_bytes(b"int8")
+    entry = store.save(src)
+    assert (entry.path / INT8_FILE).read_bytes() == b"int8"
+    # A newer model of the same entry without int8 heads: the old ones are not its own.
+    (src / INT8_FILE).unlink()
+    entry = store.save(src)
+    assert not (entry.path / INT8_FILE).exists()
+
+
+def test_int8_status_names_what_is_wrong(tmp_path):
+    folder = fake_model(tmp_path / "a")
+    assert int8_status(folder, {}, "model.onnx") == (None, "the model was exported without int8 heads")
+    meta = {"int8": {"file": INT8_FILE, "source_sha256": file_digest(folder / "model.onnx")}}
+    path, why = int8_status(folder, meta, "model.onnx")
+    assert path is None and why.endswith("is missing")
+    (folder / INT8_FILE).write_bytes(b"q")
+    assert int8_status(folder, meta, "model.onnx") == (folder / INT8_FILE, "")
+    (folder / "model.onnx").write_bytes(b"another")
+    assert "another model.onnx" in int8_status(folder, meta, "model.onnx")[1]
+
+
+def test_resume_rewrites_missing_int8_heads_and_keeps_good_ones(tmp_path):
+    from posekit.training.train import train_detector
+
+    base = tmp_path.parent  # the session's trained fixture, copied: it stays as it is
+    out = tmp_path / "m"
+    shutil.copytree(trained_model(base, "maskrcnn"), out)
+    info = load_meta(out)["int8"]
+    stamp = (out / INT8_FILE).stat().st_mtime_ns
+    lines: list[str] = []
+    train_detector(tiny_dataset(base), tiny_config("maskrcnn"), out, save_to_store=False, progress=False,
+                   echo=lines.append)
+    assert load_meta(out)["int8"] == info and (out / INT8_FILE).stat().st_mtime_ns == stamp
+    assert not any(line.startswith("int8 heads:") for line in lines)
+    (out / INT8_FILE).unlink()
+    train_detector(tiny_dataset(base), tiny_config("maskrcnn"), out, save_to_store=False, progress=False,
+                   echo=lines.append)
+    again = load_meta(out)["int8"]
+    assert (out / INT8_FILE).is_file() and again["source_sha256"] == info["source_sha256"]
+    assert again["quantized_nodes"] == info["quantized_nodes"]
+    assert any(line.startswith("int8 heads:") for line in lines)
+
+
+def test_quantize_errors(tmp_path):
+    folder = trained_model(tmp_path.parent, "maskrcnn")
+    with pytest.raises(PluginError, match="no calibration images"):
+        quantize_heads(folder / "model.onnx", tmp_path / "q.onnx", [])
+    assert not (tmp_path / "q.onnx").exists()
+    meta = load_meta(folder)
+    w, h = meta["input_size"]
+    x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
+    info = quantize_heads(folder / "model.onnx", tmp_path / "q.onnx", [x, x])
+    assert info["calibration_images"] == 2 and (tmp_path / "q.onnx").is_file()
