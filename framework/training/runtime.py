@@ -159,6 +159,8 @@ class DetectorRuntime:
                               "with `posekit train-detector`")
         backend = _OnnxBackend if runtime == "onnx" else _TorchBackend
         self._run = backend(file, device, threads)
+        self._file, self._device, self._threads = file, device, threads
+        self._fp32: _OnnxBackend | None = None  # the float32 session, made if the int8 one fails on a frame
         #: Detections the network keeps per image (its spec's ``max_detections``, fixed at training).
         self.max_detections = int(self.meta.get("spec", {}).get("max_detections", 100))
         self._warned = False
@@ -181,7 +183,17 @@ class DetectorRuntime:
 
     def raw(self, rgb: np.ndarray) -> RawOutput:
         """The graph's outputs for one (H, W, 3) uint8 frame, in input-size pixels."""
-        return self._run(preprocess(rgb, self.input_size, self.in_channels))
+        x = preprocess(rgb, self.input_size, self.in_channels)
+        if self.precision != "int8":
+            return self._run(x)
+        try:
+            return self._run(x)
+        except Exception as exc:  # noqa: BLE001 - ONNX Runtime's own error types; float32 answers instead
+            if self._fp32 is None:
+                warnings.warn(f"{self._file}: ONNX Runtime failed on a frame with the int8 heads ({exc}); that "
+                              f"frame, and any other it fails on, runs the float32 {ONNX_FILE}", stacklevel=2)
+                self._fp32 = _OnnxBackend(self.path / ONNX_FILE, self._device, self._threads)
+            return self._fp32(x)
 
     def detect(self, rgb: np.ndarray, *, score_threshold: float = 0.3, mask_threshold: float = 0.5,
                max_detections: int | None = None) -> list[Detection]:

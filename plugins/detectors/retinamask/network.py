@@ -15,6 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 from torchvision.models.detection import RetinaNet
+from torchvision.models.detection import _utils as det_utils
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.roi_heads import maskrcnn_inference, maskrcnn_loss
 from torchvision.ops import boxes as box_ops
@@ -50,6 +51,12 @@ def jitter_boxes(boxes: Tensor, copies: int, jitter: float, image_size: tuple[in
     return torch.cat([boxes, jittered]), idx
 
 
+def _clip_columns(boxes: Tensor, width: int, height: int) -> Tensor:
+    """(N, 4) x0, y0, x1, y1 clamped to the image, without a reshape (N may be 0, also in ONNX)."""
+    return torch.stack([boxes[:, 0].clamp(0, width), boxes[:, 1].clamp(0, height),
+                        boxes[:, 2].clamp(0, width), boxes[:, 3].clamp(0, height)], dim=1)
+
+
 class RetinaMask(RetinaNet):
     """RetinaNet plus a mask branch on its detections.
 
@@ -75,6 +82,36 @@ class RetinaMask(RetinaNet):
         self.mask_head = mask_head
         self.mask_predictor = mask_predictor
         self.mask_copies, self.mask_jitter, self.mask_per_image = mask_copies, mask_jitter, mask_per_image
+
+    def postprocess_detections(self, head_outputs: dict[str, list[Tensor]], anchors: list[list[Tensor]],
+                               image_shapes: list[tuple[int, int]]) -> list[dict[str, Tensor]]:
+        """Per level the best ``topk_candidates`` (anchor, class) scores above ``score_thresh``, decoded and
+        clipped; then class-wise NMS and the best ``detections_per_img``.
+
+        torchvision's RetinaNet does the same, but clips each level's boxes through a reshape that its
+        ONNX export turns into ``Reshape(0, -1)``, which fails on a level with no score above the floor
+        (an empty (0, 2, 2) tensor): a weak detector, or one whose heads run in 8 bits, crashed on such
+        images. Here the columns are clamped and stacked, which any count, 0 included, survives.
+        """
+        out = []
+        for index, (height, width) in enumerate(image_shapes):
+            boxes, scores, labels = [], [], []
+            for regression, logits, level_anchors in zip(head_outputs["bbox_regression"],
+                                                         head_outputs["cls_logits"], anchors[index]):
+                n_classes = logits.shape[-1]
+                flat = torch.sigmoid(logits[index]).flatten()
+                candidates = torch.where(flat > self.score_thresh)[0]
+                top, order = flat[candidates].topk(det_utils._topk_min(candidates, self.topk_candidates, 0))
+                chosen = candidates[order]
+                anchor_idx = torch.div(chosen, n_classes, rounding_mode="floor")
+                decoded = self.box_coder.decode_single(regression[index][anchor_idx], level_anchors[anchor_idx])
+                boxes.append(_clip_columns(decoded, width, height))
+                scores.append(top)
+                labels.append(chosen % n_classes)
+            all_boxes, all_scores, all_labels = torch.cat(boxes), torch.cat(scores), torch.cat(labels)
+            keep = box_ops.batched_nms(all_boxes, all_scores, all_labels, self.nms_thresh)[: self.detections_per_img]
+            out.append({"boxes": all_boxes[keep], "scores": all_scores[keep], "labels": all_labels[keep]})
+        return out
 
     def _features(self, images: ImageList):
         features = self.backbone(images.tensors)

@@ -145,6 +145,19 @@ class LearnedDetectorTests(DetectorContract):
                 matched += any(db.obj_id == da.obj_id and abs(db.score - da.score) < 0.1 * da.score + 0.002
                                and _box_iou(db.bbox_xywh, da.bbox_xywh) > 0.7 for db in d8[:10])
         assert matched >= 0.75 * total, (matched, total)
+        # A frame the int8 session fails on is answered by the float32 one, with a warning (once).
+        rt = DetectorRuntime(model_dir)
+        good = rt.raw(frames[0].rgb)
+
+        def fail(x):
+            raise RuntimeError("Reshape failed")
+
+        rt._run = fail
+        with pytest.warns(UserWarning, match="int8 heads.*Reshape failed"):
+            got = rt.detect(frames[0].rgb, score_threshold=0.0)
+        want = a32.detect(frames[0])
+        assert len(got) == len(want) and all(abs(g.score - w.score) < 1e-6 for g, w in zip(got, want))
+        assert not np.array_equal(good[2], rt.raw(frames[0].rgb)[2])  # that was float32, not int8
         # A stale or missing int8 model: auto runs float32, int8 says why not.
         other = tmp_path / "stale"
         shutil.copytree(model_dir, other)
