@@ -85,7 +85,9 @@ def command(dataset: Path, split: str, detector: str, model_dir: Path | None, tr
     write_detections(out, dets, times)
     n = sum(len(v) for v in dets.values())
     mean_t = sum(times.values()) / max(len(times), 1)
-    click.echo(f"{plural(n, 'detection')} in {plural(len(keys), 'image')} ({mean_t:.3f} s per image) -> {out}")
+    precision = getattr(plugin, "precision", None)  # a learned detector's: "fp32" or "int8" (its heads)
+    how = f", {'int8 heads' if precision == 'int8' else 'float32'}" if precision else ""
+    click.echo(f"{plural(n, 'detection')} in {plural(len(keys), 'image')} ({mean_t:.3f} s per image{how}) -> {out}")
     if keys and _has_gt(bop_split, keys):
         from ..metrics.detection import split_detection_map
 

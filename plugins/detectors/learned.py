@@ -34,7 +34,7 @@ LEARNED_PARAMS = ParamSpec(
     Param("store", "", "the model store folder; \"\" = $POSEKIT_STORE or ~/.cache/posekit/models"),
     Param("runtime", "onnx", "ONNX Runtime or torch", choices=("onnx", "torch")),
     # auto by measurement (README, "Int8 heads"): the quick detectors' inference 35-42 % faster on the CPU,
-    # val and test mask mAP@0.5 within 0.01 of float32 on all four profiles.
+    # val and test mask mAP@0.5 within 0.012 of float32 on all four profiles.
     Param("precision", "auto", "int8: the heads' convolutions and matrix products in 8-bit integers (ONNX Runtime "
           "on the CPU, a model exported with them); auto = int8 where it runs and the model has it; fp32",
           choices=("auto", "fp32", "int8")),
@@ -82,6 +82,11 @@ class LearnedDetector(Detector):
     @property
     def model_dir(self):
         return None if self._runtime is None else self._runtime.path
+
+    @property
+    def precision(self) -> str | None:
+        """What the loaded model runs in: "fp32", or "int8" (its heads); None before a model is loaded."""
+        return None if self._runtime is None else self._runtime.precision
 
     @property
     def meta(self) -> dict[str, Any]:

@@ -37,6 +37,8 @@ def test_train_detector_writes_folder_and_store(cli_model):
     meta = json.loads((work / "model" / "meta.json").read_text())
     assert meta["setting"] == "custom" and meta["config"]["images"] == 12 and meta["backbone"] == "efficientnet-lite0"
     assert (work / "store" / "tiny" / "maskrcnn" / "cutpaste" / "model.onnx").is_file()
+    assert (work / "store" / "tiny" / "maskrcnn" / "cutpaste" / "model.int8.onnx").is_file()
+    assert "int8 heads:" in output and meta["int8"]["calibration_images"] > 0
 
 
 def test_detect_writes_bop_detections_and_scores(cli_model, tmp_path):
@@ -50,6 +52,7 @@ def test_detect_writes_bop_detections_and_scores(cli_model, tmp_path):
     keys = BopDataset(root).split("test").target_keys()[:2]
     # BOP's format has entries only for images with detections.
     assert "in 2 images" in res.output and set(times) <= set(keys) and all(t > 0 for t in times.values())
+    assert "s per image, int8 heads)" in res.output
     raw = json.loads(out.read_text())
     assert raw and {"scene_id", "image_id", "category_id", "score", "bbox", "segmentation", "time"} <= set(raw[0])
     assert {d.obj_id for v in dets.values() for d in v} <= {1, 2}
@@ -61,7 +64,7 @@ def test_detect_uses_the_store_by_default(cli_model, tmp_path):
     res = run("detect", "--dataset", root, "--detector", "maskrcnn", "--store", work / "store",
               "--runtime", "torch", "--out", tmp_path / "d.json", "--limit", 1, "--quiet")
     assert res.exit_code == 0, res.output
-    assert "in 1 image (" in res.output
+    assert "in 1 image (" in res.output and "float32)" in res.output  # the torch runtime runs float32
 
 
 def test_detect_without_a_trained_model_is_a_clear_error(tiny_root, tmp_path, capsys, monkeypatch):
