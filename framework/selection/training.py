@@ -77,6 +77,17 @@ def is_complete(folder: Path, digest: str) -> bool:
     return same and bool(meta.get("complete", True)) and all((folder / n).is_file() for n in MODEL_FILES)
 
 
+def _has_int8(folder: Path) -> bool:
+    """``folder``'s model has its int8 heads (:mod:`posekit.training.quantize`), made from its model.onnx."""
+    from ..training.quantize import int8_status
+    from ..training.store import ONNX_FILE, load_meta
+
+    try:
+        return int8_status(folder, load_meta(folder), ONNX_FILE)[0] is not None
+    except (OSError, PosekitError):
+        return False
+
+
 def clear_training(folder: Path) -> None:
     """Forget a candidate's model, checkpoint and race score (``--retrain``), so its next task trains afresh.
 
@@ -147,6 +158,9 @@ def _train_and_score(dataset: BopDataset, job: DetectorJob, echo) -> dict[str, A
         train_detector(dataset, config, folder, store=store, save_to_store=False, progress=False, echo=echo,
                        stop_after=job.stop_after, resume=True)
         trained, seconds = True, time.perf_counter() - t0
+    elif not _has_int8(folder):  # trained before the int8 heads: the resume finds it finished and writes them
+        train_detector(dataset, config, folder, store=store, save_to_store=False, progress=False, echo=echo,
+                       resume=True)
     val = val_split(dataset)
     if val is not None:
         mask, box = score_detector(dataset, val, job.detector, {**dict(job.params), "model": str(folder)})

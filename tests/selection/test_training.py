@@ -1,6 +1,8 @@
 """Selection's detector jobs: what counts as trained already, the longest-first cost, --retrain's clearing."""
 from __future__ import annotations
 
+import json
+
 from posekit.selection.training import DetectorJob, clear_training, is_complete, job_cost, train_config
 from posekit.training.store import write_meta
 
@@ -42,3 +44,37 @@ def test_cost_is_epoch_cost_times_epochs():
     assert job_cost(DetectorJob("r", "retinamask", "cutpaste", **quick)) == 4 * 1.35
     assert job_cost(DetectorJob("r", "maskrcnn", "cutpaste", stop_after=1, **quick)) == 1.0
     assert job_cost(DetectorJob("r", "precomputed")) == 0.0
+
+
+def test_a_complete_model_without_int8_heads_gets_them_without_training(tmp_path, monkeypatch):
+    import posekit.selection.training as training
+    import posekit.training as posekit_training
+    from posekit.training.quantize import file_digest
+
+    job = DetectorJob(str(tmp_path / "data"), "maskrcnn", "cutpaste", setting="quick", store=str(tmp_path / "store"))
+    calls = []
+
+    def fake_train(dataset, config, folder, **kw):
+        calls.append(kw)
+        meta = json.loads((folder / "meta.json").read_text())
+        meta["int8"] = {"file": "model.int8.onnx", "source_sha256": file_digest(folder / "model.onnx")}
+        (folder / "model.int8.onnx").write_bytes(b"q")
+        write_meta(folder, meta)
+
+    class Dataset:
+        name = "d"
+
+    store = posekit_training.ModelStore(job.store)
+    folder = store.entry_dir("d", "maskrcnn", "cutpaste")
+    folder.parent.mkdir(parents=True)
+    made = _folder(tmp_path, train_config(job))
+    made.rename(folder)
+    monkeypatch.setattr(posekit_training, "train_detector", fake_train)
+    monkeypatch.setattr(training, "score_detector", lambda *a, **k: (0.5, 0.4))
+    monkeypatch.setattr(training, "val_split", lambda dataset: "val")
+    out = training._train_and_score(Dataset(), job, lambda *_: None)
+    assert out["trained"] is False and out["map50"] == 0.5
+    assert len(calls) == 1 and calls[0]["resume"] is True and "stop_after" not in calls[0]
+    assert (folder / "model.int8.onnx").is_file()
+    training._train_and_score(Dataset(), job, lambda *_: None)  # now it has them: nothing to do
+    assert len(calls) == 1
