@@ -82,7 +82,8 @@ def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], in
         float32 node counts, the calibration images and the seconds taken.
 
     Raises:
-        PluginError: the model has no head operator to quantize, or no calibration input was given.
+        PluginError: no calibration input was given, the model has no backbone body (node names under
+            :data:`BODY_PREFIX`) to keep in float32, or no head operator to quantize.
     """
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -104,6 +105,9 @@ def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], in
             graph = onnx.load(str(pre), load_external_data=False).graph
             ops = [n for n in graph.node if n.op_type in HEAD_OPS]
             body = [n.name for n in ops if n.name.startswith(BODY_PREFIX)]
+            if not body:  # another network's layout: its backbone cannot be told apart, and would lose accuracy
+                raise PluginError(f"{src}: no backbone body ({BODY_PREFIX}...) to keep in float32; only networks "
+                                  "built on posekit's backbones get int8 heads")
             if len(ops) == len(body):
                 raise PluginError(f"{src}: no {' or '.join(HEAD_OPS)} outside the backbone to quantize")
             reader = _Images(itertools.chain([first], inputs))

@@ -69,3 +69,22 @@ def test_quantize_errors(tmp_path):
     x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
     info = quantize_heads(folder / "model.onnx", tmp_path / "q.onnx", [x, x])
     assert info["calibration_images"] == 2 and (tmp_path / "q.onnx").is_file()
+
+
+def test_a_network_without_posekit_s_backbone_gets_no_int8_heads(tmp_path):
+    import torch
+
+    class Plain(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 4, 3)
+
+        def forward(self, image):
+            return self.conv(image)
+
+    path = tmp_path / "plain.onnx"
+    torch.onnx.export(Plain(), (torch.rand(1, 3, 16, 16),), str(path), dynamo=False, input_names=["image"])
+    x = np.random.default_rng(0).random((1, 3, 16, 16), dtype=np.float32)
+    with pytest.raises(PluginError, match="no backbone body"):
+        quantize_heads(path, tmp_path / "q.onnx", [x])
+    assert not (tmp_path / "q.onnx").exists()
