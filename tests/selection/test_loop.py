@@ -36,6 +36,7 @@ def fakes(monkeypatch, tmp_path):
     import posekit.selection.loop as loop
     import posekit.selection.training as jobs
     import posekit.training as training
+    from posekit.training.quantize import file_digest
 
     calls = {"train": [], "combos": [], "race_map": {}}
 
@@ -43,12 +44,13 @@ def fakes(monkeypatch, tmp_path):
               resume=True):
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)
-        for name in ("weights.pt", "model.onnx"):
+        for name in ("weights.pt", "model.onnx", "model.int8.onnx"):  # int8 heads too, as training writes them
             (folder / name).write_bytes(b"x")
         write_meta(folder, {"dataset": dataset.name, "detector": config.detector, "trainset": config.trainset,
                             "obj_ids": dataset.obj_ids, "input_size": [320, 240], "spec": {}, "setting": config.setting,
                             "val_map50": 0.5, "complete": stop_after is None, "config": config.to_dict(),
-                            "epochs_run": stop_after or config.epochs})
+                            "epochs_run": stop_after or config.epochs,
+                            "int8": {"file": "model.int8.onnx", "source_sha256": file_digest(folder / "model.onnx")}})
         calls["train"].append((config.detector, config.trainset, stop_after))
 
     real_score = jobs.score_detector
