@@ -77,13 +77,13 @@ def is_complete(folder: Path, digest: str) -> bool:
     return same and bool(meta.get("complete", True)) and all((folder / n).is_file() for n in MODEL_FILES)
 
 
-def _has_int8(folder: Path) -> bool:
-    """``folder``'s model has its int8 heads (:mod:`posekit.training.quantize`), made from its model.onnx."""
-    from ..training.quantize import int8_status
+def _int8_decided(folder: Path) -> bool:
+    """``folder``'s model has had its int8 heads made (:mod:`posekit.training.quantize`): kept, or dropped."""
+    from ..training.quantize import int8_decided
     from ..training.store import ONNX_FILE, load_meta
 
     try:
-        return int8_status(folder, load_meta(folder), ONNX_FILE)[0] is not None
+        return int8_decided(folder, load_meta(folder), ONNX_FILE)
     except (OSError, PosekitError):
         return False
 
@@ -158,7 +158,7 @@ def _train_and_score(dataset: BopDataset, job: DetectorJob, echo) -> dict[str, A
         train_detector(dataset, config, folder, store=store, save_to_store=False, progress=False, echo=echo,
                        stop_after=job.stop_after, resume=True)
         trained, seconds = True, time.perf_counter() - t0
-    elif not _has_int8(folder):  # trained before the int8 heads: the resume finds it finished and writes them
+    elif not _int8_decided(folder):  # trained before the int8 heads: a resume finds it finished and makes them
         train_detector(dataset, config, folder, store=store, save_to_store=False, progress=False, echo=echo,
                        resume=True)
     val = val_split(dataset)

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import PluginError
 
-__all__ = ["HEAD_OPS", "BODY_PREFIX", "quantize_heads", "file_digest", "int8_status"]
+__all__ = ["HEAD_OPS", "BODY_PREFIX", "quantize_heads", "file_digest", "int8_status", "int8_decided", "held_out_map"]
 
 #: Operators quantized (outside the backbone's body).
 HEAD_OPS = ("Conv", "Gemm")
@@ -126,9 +126,27 @@ def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], in
             "seconds": round(time.perf_counter() - t0, 2)}
 
 
+def held_out_map(onnx_file: str | os.PathLike[str], samples, input_size: tuple[int, int], in_channels: int,
+                 obj_ids, threads: int = 0) -> float:
+    """Mask mAP@0.5 of an exported detector, run by ONNX Runtime, on training samples (image and masks)."""
+    from ..metrics.detection import detection_map
+    from .runtime import _OnnxBackend, preprocess, to_detections
+
+    run = _OnnxBackend(Path(onnx_file), "cpu", threads)
+    ids = np.asarray([int(o) for o in obj_ids], np.int64)
+    gt, pred = [], []
+    for s in samples:
+        h, w = s.image.shape[:2]
+        pred.append(to_detections(run(preprocess(s.image, input_size, in_channels)), h, w, input_size, ids))
+        gt.append([(int(o), m) for o, m in zip(s.obj_ids, s.masks)])
+    return float(detection_map(gt, pred).mask_map50)
+
+
 def int8_status(folder: str | os.PathLike[str], meta: dict[str, Any], onnx_file: str) -> tuple[Path | None, str]:
     """The folder's int8-heads model, if it is there and made from its float32 one; else None and why not."""
     info = meta.get("int8")
+    if isinstance(info, dict) and info.get("dropped"):
+        return None, f"they were dropped at export: {info['dropped']}"
     if not isinstance(info, dict) or not info.get("file"):
         return None, "the model was exported without int8 heads"
     path = Path(folder) / str(info["file"])
@@ -137,3 +155,13 @@ def int8_status(folder: str | os.PathLike[str], meta: dict[str, Any], onnx_file:
     if info.get("source_sha256") != file_digest(Path(folder) / onnx_file):
         return None, f"{path} was made from another {onnx_file}"
     return path, ""
+
+
+def int8_decided(folder: str | os.PathLike[str], meta: dict[str, Any], onnx_file: str) -> bool:
+    """Whether the folder's float32 model has had its int8 heads made: kept (and there) or dropped."""
+    info = meta.get("int8")
+    if not isinstance(info, dict):
+        return False
+    if info.get("dropped"):
+        return info.get("source_sha256") == file_digest(Path(folder) / onnx_file)
+    return int8_status(folder, meta, onnx_file)[0] is not None

@@ -22,7 +22,7 @@ from ..threads import budget
 from ..types import Detection
 from .store import ONNX_FILE, WEIGHTS_FILE, load_meta
 
-__all__ = ["DetectorRuntime", "RUNTIMES", "PRECISIONS", "preprocess", "paste_masks", "RawOutput"]
+__all__ = ["DetectorRuntime", "RUNTIMES", "PRECISIONS", "to_detections", "preprocess", "paste_masks", "RawOutput"]
 
 RUNTIMES = ("onnx", "torch")
 #: Values of ``precision``: auto = the int8 heads where they run (ONNX Runtime on the CPU, the folder has them).
@@ -211,18 +211,30 @@ class DetectorRuntime:
             warnings.warn(f"{self.path}: the network keeps at most {kept} detections per image (trained with "
                           f"max_detections={kept}), fewer than the {max_detections} asked for; train with "
                           f"--param train.max_detections={max_detections} for more", stacklevel=2)
-        boxes, labels, scores, masks = self.raw(rgb)
-        keep = np.flatnonzero(scores >= score_threshold)
-        keep = keep[np.argsort(-scores[keep], kind="stable")][:max_detections]
-        sx, sy = width / self.input_size[0], height / self.input_size[1]
-        full_boxes = boxes[keep].astype(np.float64) * np.array([sx, sy, sx, sy])
-        full_boxes = np.clip(full_boxes, 0, [width, height, width, height])
-        pasted = paste_masks(masks[keep, 0], full_boxes, height, width, mask_threshold)
-        out = []
-        for box, label, score, mask in zip(full_boxes, labels[keep], scores[keep], pasted):
-            if not mask.any() or not 1 <= label <= len(self.obj_ids):
-                continue
-            x0, y0, x1, y1 = box
-            out.append(Detection(int(self.obj_ids[label - 1]), float(np.clip(score, 0.0, 1.0)), mask,
-                                 (x0, y0, x1 - x0, y1 - y0)))
-        return out
+        return to_detections(self.raw(rgb), height, width, self.input_size, self.obj_ids, score_threshold,
+                             mask_threshold, max_detections)
+
+
+def to_detections(raw: RawOutput, height: int, width: int, input_size: tuple[int, int], obj_ids: np.ndarray,
+                  score_threshold: float = 0.0, mask_threshold: float = 0.5,
+                  max_detections: int | None = None) -> list[Detection]:
+    """The graph's outputs (in ``input_size`` pixels) as Detections of a (height, width) frame, best first.
+
+    Boxes scaled to the frame, masks pasted at its size and thresholded, class k + 1 as ``obj_ids[k]``;
+    detections below ``score_threshold``, with an empty mask or an unknown class are dropped.
+    """
+    boxes, labels, scores, masks = raw
+    keep = np.flatnonzero(scores >= score_threshold)
+    keep = keep[np.argsort(-scores[keep], kind="stable")][:max_detections]
+    sx, sy = width / input_size[0], height / input_size[1]
+    full_boxes = boxes[keep].astype(np.float64) * np.array([sx, sy, sx, sy])
+    full_boxes = np.clip(full_boxes, 0, [width, height, width, height])
+    pasted = paste_masks(masks[keep, 0], full_boxes, height, width, mask_threshold)
+    out = []
+    for box, label, score, mask in zip(full_boxes, labels[keep], scores[keep], pasted):
+        if not mask.any() or not 1 <= label <= len(obj_ids):
+            continue
+        x0, y0, x1, y1 = box
+        out.append(Detection(int(obj_ids[label - 1]), float(np.clip(score, 0.0, 1.0)), mask,
+                             (x0, y0, x1 - x0, y1 - y0)))
+    return out

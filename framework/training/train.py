@@ -316,6 +316,10 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
 
 #: Training images whose outputs set the int8 heads' activation ranges.
 CALIBRATION_IMAGES = 16
+#: Held-out images the int8 heads are checked on against float32 (spread over the run's validation items).
+INT8_CHECK_IMAGES = 64
+#: The int8 heads are dropped when their held-out mask mAP@0.5 is lower than float32's by more than this.
+INT8_TOLERANCE = 0.03
 
 
 def _int8_heads(out: Path, onnx: Path, data: TrainingData, spec: ModelSpec,
@@ -323,9 +327,12 @@ def _int8_heads(out: Path, onnx: Path, data: TrainingData, spec: ModelSpec,
     """The int8-heads model next to ``onnx`` (:mod:`.quantize`): kept when made from this ``onnx``, else written.
 
     Calibrated on :data:`CALIBRATION_IMAGES` training images spread over the run's items (their
-    plain samples, without the epoch's randomisation). A failure leaves the float32 model alone.
+    plain samples, without the epoch's randomisation), then checked against float32 in ONNX
+    Runtime on up to :data:`INT8_CHECK_IMAGES` of its validation images: more than
+    :data:`INT8_TOLERANCE` lower in mask mAP@0.5 and they are dropped (meta.json says so and
+    why; the float32 model runs). A failure leaves the float32 model alone.
     """
-    from .quantize import int8_status, quantize_heads
+    from .quantize import held_out_map, int8_decided, quantize_heads
     from .runtime import preprocess
     from .store import INT8_FILE, load_meta
 
@@ -333,19 +340,32 @@ def _int8_heads(out: Path, onnx: Path, data: TrainingData, spec: ModelSpec,
         old = load_meta(out)
     except Exception:  # noqa: BLE001 - a first export has no meta yet
         old = {}
-    if int8_status(out, old, ONNX_FILE)[0] is not None:
+    if int8_decided(out, old, ONNX_FILE):
         return old["int8"]
     items = data.train_items
     picks = np.unique(np.linspace(0, len(items) - 1, min(CALIBRATION_IMAGES, len(items))).round().astype(int))
     inputs = (preprocess(data.sample(items[i]).image, spec.input_size, spec.in_channels) for i in picks)
     try:
         info = quantize_heads(onnx, out / INT8_FILE, inputs)
+        val = data.val_items
+        picks = np.unique(np.linspace(0, len(val) - 1, min(INT8_CHECK_IMAGES, len(val))).round().astype(int))
+        samples = [data.sample(val[i]) for i in picks]
+        fp32, int8 = (held_out_map(f, samples, spec.input_size, spec.in_channels, data.obj_ids)
+                      for f in (onnx, out / INT8_FILE))
     except Exception as exc:  # noqa: BLE001 - an optional speed-up: the float32 model still runs
         (out / INT8_FILE).unlink(missing_ok=True)
         echo(f"int8 heads not written ({type(exc).__name__}: {exc}); the float32 model runs")
         return None
+    info.update(checked_on=len(samples), val_map50_fp32=round(fp32, 4), val_map50=round(int8, 4))
+    if int8 < fp32 - INT8_TOLERANCE:
+        (out / INT8_FILE).unlink(missing_ok=True)
+        why = (f"validation mask mAP@0.5 {int8:.3f} against {fp32:.3f} in float32 on {len(samples)} images, "
+               f"more than {INT8_TOLERANCE} lower")
+        echo(f"int8 heads dropped ({why}); the float32 model runs")
+        return {**info, "file": None, "dropped": why}
     echo(f"int8 heads: {info['quantized_nodes']} operators in 8 bits, calibrated on {info['calibration_images']} "
-         f"training images ({info['seconds']:.1f} s)")
+         f"training images ({info['seconds']:.1f} s); validation mask mAP@0.5 {int8:.3f} (float32 {fp32:.3f}, "
+         f"{len(samples)} images)")
     return info
 
 

@@ -88,3 +88,32 @@ def test_a_network_without_posekit_s_backbone_gets_no_int8_heads(tmp_path):
     with pytest.raises(PluginError, match="no backbone body"):
         quantize_heads(path, tmp_path / "q.onnx", [x])
     assert not (tmp_path / "q.onnx").exists()
+
+
+def test_int8_heads_are_checked_against_float32_and_dropped_when_worse(tmp_path, monkeypatch):
+    import posekit.training.train as train
+    from posekit.training.quantize import int8_decided
+    from posekit.training.runtime import DetectorRuntime
+
+    base = tmp_path.parent
+    kept = load_meta(trained_model(base, "maskrcnn"))["int8"]
+    assert kept["checked_on"] > 0 and 0.0 <= kept["val_map50"] <= 1.0 and 0.0 <= kept["val_map50_fp32"] <= 1.0
+    out = tmp_path / "m"
+    shutil.copytree(trained_model(base, "maskrcnn"), out)
+    (out / INT8_FILE).unlink()
+    monkeypatch.setattr(train, "INT8_TOLERANCE", -1.0)  # any int8 model is "worse": dropped
+    lines: list[str] = []
+    train.train_detector(tiny_dataset(base), tiny_config("maskrcnn"), out, save_to_store=False, progress=False,
+                         echo=lines.append)
+    info = load_meta(out)["int8"]
+    assert info["file"] is None and "validation mask mAP@0.5" in info["dropped"] and not (out / INT8_FILE).exists()
+    assert any(line.startswith("int8 heads dropped") for line in lines)
+    assert DetectorRuntime(out).precision == "fp32"
+    with pytest.raises(PluginError, match="dropped at export"):
+        DetectorRuntime(out, precision="int8")
+    # Decided for this model.onnx: a resume does not try again.
+    assert int8_decided(out, load_meta(out), "model.onnx")
+    lines.clear()
+    train.train_detector(tiny_dataset(base), tiny_config("maskrcnn"), out, save_to_store=False, progress=False,
+                         echo=lines.append)
+    assert not any(line.startswith("int8 heads") for line in lines)
