@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import PluginError
+from ..fileio import atomic_write
 
 __all__ = ["HEAD_OPS", "BODY_PREFIX", "quantize_heads", "file_digest", "int8_status", "int8_decided", "held_out_map"]
 
@@ -116,9 +117,8 @@ def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], in
                             op_types_to_quantize=list(HEAD_OPS), nodes_to_exclude=body,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                             calibrate_method=CalibrationMethod.MinMax)
-            part = dest.with_name(dest.name + ".part")
-            shutil.copyfile(out, part)
-            os.replace(part, dest)
+            with open(out, "rb") as fh:
+                atomic_write(dest, lambda dst: shutil.copyfileobj(fh, dst), binary=True)
         finally:
             logging.getLogger().setLevel(quiet)
     return {"file": dest.name, "source_sha256": file_digest(src), "ops": list(HEAD_OPS),
@@ -142,26 +142,29 @@ def held_out_map(onnx_file: str | os.PathLike[str], samples, input_size: tuple[i
     return float(detection_map(gt, pred).mask_map50)
 
 
-def int8_status(folder: str | os.PathLike[str], meta: dict[str, Any], onnx_file: str) -> tuple[Path | None, str]:
-    """The folder's int8-heads model, if it is there and made from its float32 one; else None and why not."""
+def _int8_record(folder: str | os.PathLike[str], meta: dict[str, Any],
+                 onnx_file: str) -> tuple[Path | None, str, bool]:
+    """(the int8-heads model to run or None, why not, whether this float32 model's int8 heads were decided:
+    made and there, or dropped at export)."""
     info = meta.get("int8")
-    if isinstance(info, dict) and info.get("dropped"):
-        return None, f"they were dropped at export: {info['dropped']}"
-    if not isinstance(info, dict) or not info.get("file"):
-        return None, "the model was exported without int8 heads"
+    if not isinstance(info, dict) or not (info.get("file") or info.get("dropped")):
+        return None, "the model was exported without int8 heads", False
+    same = info.get("source_sha256") == file_digest(Path(folder) / onnx_file)
+    if info.get("dropped"):
+        return None, f"they were dropped at export: {info['dropped']}", same
     path = Path(folder) / str(info["file"])
     if not path.is_file():
-        return None, f"{path} is missing"
-    if info.get("source_sha256") != file_digest(Path(folder) / onnx_file):
-        return None, f"{path} was made from another {onnx_file}"
-    return path, ""
+        return None, f"{path} is missing", False
+    if not same:
+        return None, f"{path} was made from another {onnx_file}", False
+    return path, "", True
+
+
+def int8_status(folder: str | os.PathLike[str], meta: dict[str, Any], onnx_file: str) -> tuple[Path | None, str]:
+    """The folder's int8-heads model, if it is there and made from its float32 one; else None and why not."""
+    return _int8_record(folder, meta, onnx_file)[:2]
 
 
 def int8_decided(folder: str | os.PathLike[str], meta: dict[str, Any], onnx_file: str) -> bool:
     """Whether the folder's float32 model has had its int8 heads made: kept (and there) or dropped."""
-    info = meta.get("int8")
-    if not isinstance(info, dict):
-        return False
-    if info.get("dropped"):
-        return info.get("source_sha256") == file_digest(Path(folder) / onnx_file)
-    return int8_status(folder, meta, onnx_file)[0] is not None
+    return _int8_record(folder, meta, onnx_file)[2]

@@ -184,11 +184,11 @@ class DetectorRuntime:
     def raw(self, rgb: np.ndarray) -> RawOutput:
         """The graph's outputs for one (H, W, 3) uint8 frame, in input-size pixels."""
         x = preprocess(rgb, self.input_size, self.in_channels)
-        if self.precision != "int8":
-            return self._run(x)
         try:
             return self._run(x)
         except Exception as exc:  # noqa: BLE001 - ONNX Runtime's own error types; float32 answers instead
+            if self.precision != "int8":
+                raise
             if self._fp32 is None:
                 warnings.warn(f"{self._file}: ONNX Runtime failed on a frame with the int8 heads ({exc}); that "
                               f"frame, and any other it fails on, runs the float32 {ONNX_FILE}", stacklevel=2)

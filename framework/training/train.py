@@ -342,14 +342,14 @@ def _int8_heads(out: Path, onnx: Path, data: TrainingData, spec: ModelSpec,
         old = {}
     if int8_decided(out, old, ONNX_FILE):
         return old["int8"]
-    items = data.train_items
-    picks = np.unique(np.linspace(0, len(items) - 1, min(CALIBRATION_IMAGES, len(items))).round().astype(int))
-    inputs = (preprocess(data.sample(items[i]).image, spec.input_size, spec.in_channels) for i in picks)
+    def spread(items: list, count: int) -> list:  # up to ``count`` items, evenly spaced
+        return [items[i] for i in np.unique(np.linspace(0, len(items) - 1, min(count, len(items))).round().astype(int))]
+
+    inputs = (preprocess(data.sample(it).image, spec.input_size, spec.in_channels)
+              for it in spread(data.train_items, CALIBRATION_IMAGES))
     try:
         info = quantize_heads(onnx, out / INT8_FILE, inputs)
-        val = data.val_items
-        picks = np.unique(np.linspace(0, len(val) - 1, min(INT8_CHECK_IMAGES, len(val))).round().astype(int))
-        samples = [data.sample(val[i]) for i in picks]
+        samples = [data.sample(it) for it in spread(data.val_items, INT8_CHECK_IMAGES)]
         fp32, int8 = (held_out_map(f, samples, spec.input_size, spec.in_channels, data.obj_ids)
                       for f in (onnx, out / INT8_FILE))
     except Exception as exc:  # noqa: BLE001 - an optional speed-up: the float32 model still runs
