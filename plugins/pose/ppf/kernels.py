@@ -98,7 +98,7 @@ def warm_kernels() -> None:
 
     grid = SimpleNamespace(origin=torch.zeros(1, 3), inv_res=torch.ones(1), high=torch.ones(1, 3),
                            strides=torch.tensor([[4, 2, 1]]), cell_base=torch.zeros(1, dtype=torch.int64),
-                           index=torch.zeros(2, 8, dtype=torch.int64), surface=torch.tensor([[0.0, 0, 0, 0, 0, 1]]))
+                           index=torch.zeros(2, 8, dtype=torch.int32), surface=torch.tensor([[0.0, 0, 0, 0, 0, 1]]))
     q = torch.zeros(1, 8, 3)
     icp_cpu(torch.eye(3, dtype=torch.float64)[None], torch.zeros(1, 3, dtype=torch.float64), q, q, None, grid,
             torch.zeros(1, dtype=torch.int64), torch.ones(1), torch.ones(1, dtype=torch.float64), 0.5, 1, 1e-4)
@@ -127,6 +127,25 @@ def warm_kernels() -> None:
                    f32(500.0), f32(500.0), f32(4.0), f32(4.0), f32(1.0), f32(0.8), 0, 0, out)
 
 
+def grid_arrays(grids) -> tuple[np.ndarray, ...]:
+    """A :class:`~.neighbours.GridStack`'s arrays as the ICP kernel reads them, made once per stack.
+
+    origin, inv_res, high (float32), strides, cell_base (int64), the cells' sample numbers (int32: half
+    the memory of the stack's int64 index, and the kernel's random reads of it are most of its cache
+    misses) and the samples with their normals (float32).
+    """
+    cached = getattr(grids, "_kernel_arrays", None)
+    if cached is None:
+        if len(grids.surface) >= 2**31:
+            raise ValueError(f"ICP grids: {len(grids.surface)} samples do not fit the kernel's int32 index")
+        f32, i64 = torch.float32, torch.int64
+        cached = tuple(x.to(dtype).contiguous().numpy() for x, dtype in (
+            (grids.origin, f32), (grids.inv_res, f32), (grids.high, f32), (grids.strides, i64), (grids.cell_base, i64),
+            (grids.index, torch.int32), (grids.surface, f32)))
+        grids._kernel_arrays = cached
+    return cached
+
+
 def icp_cpu(R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, qn: torch.Tensor, use: torch.Tensor | None,
             grids, which: torch.Tensor, reach2: torch.Tensor, n_use: torch.Tensor, cos_lim: float,
             iterations: int, tolerance: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -143,10 +162,7 @@ def icp_cpu(R: torch.Tensor, t: torch.Tensor, q: torch.Tensor, qn: torch.Tensor,
     _icp_kernel()(
         Rn, tn, q.to(torch.float32).contiguous().numpy(), qn.to(torch.float32).contiguous().numpy(), use_np,
         use is not None, which.to(torch.int64).contiguous().numpy(), reach2.to(torch.float32).contiguous().numpy(),
-        n_use.to(torch.float64).contiguous().numpy(), grids.origin.to(torch.float32).contiguous().numpy(),
-        grids.inv_res.to(torch.float32).contiguous().numpy(), grids.high.to(torch.float32).contiguous().numpy(),
-        grids.strides.to(torch.int64).contiguous().numpy(), grids.cell_base.to(torch.int64).contiguous().numpy(),
-        grids.index.contiguous().numpy(), grids.surface.to(torch.float32).contiguous().numpy(),
+        n_use.to(torch.float64).contiguous().numpy(), *grid_arrays(grids),
         np.float32(cos_lim), int(iterations), float(tolerance), frac,
     )
     dt = R.dtype

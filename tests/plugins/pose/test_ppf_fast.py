@@ -275,6 +275,24 @@ def test_icp_finds_no_match_where_its_own_grid_stores_no_sample(kernels):
     assert float(frac[0]) > 0.9 and abs(float(t[0, 2])) < 0.05
 
 
+def test_the_icp_kernel_reads_the_stack_as_int32_made_once():
+    # The kernel's copy of a stack: the same sample numbers (-1 where a cell stores none) in half the bytes,
+    # the same grid geometry, made on first use and reused by every later ICP of that stack.
+    from posekit.plugins.pose.ppf.kernels import grid_arrays
+
+    xy = torch.stack(torch.meshgrid(torch.arange(-10.0, 11.0, 2.0), torch.arange(-10.0, 11.0, 2.0), indexing="ij"), -1)
+    patch = torch.cat([xy.reshape(-1, 2), torch.zeros(len(xy.reshape(-1, 2)), 1)], 1)
+    up = torch.tensor([0.0, 0.0, 1.0]).expand_as(patch).contiguous()
+    grids = GridStack([ClosestPointGrid(patch, up, 1.0, 3.0), ClosestPointGrid(patch + 50.0, up, 1.0, 3.0)])
+    arrays = grid_arrays(grids)
+    assert grid_arrays(grids) is arrays
+    origin, inv_res, high, strides, cell_base, index, surface = arrays
+    assert index.dtype == np.int32 and np.array_equal(index, grids.index.numpy())
+    assert (index == -1).any() and index.max() == len(grids.surface) - 1
+    assert np.array_equal(cell_base, grids.cell_base.numpy()) and np.array_equal(strides, grids.strides.numpy())
+    assert np.allclose(origin, grids.origin.numpy()) and np.allclose(surface, grids.surface.numpy())
+
+
 def test_compiled_icp_kernel_matches_the_torch_code():
     # Two objects in one batch (a stacked grid each), each pose with its own points and usable prefix: the
     # compiled kernel and the torch code do the same arithmetic (the kernel sums its 6x6 systems in float64,
