@@ -46,8 +46,10 @@ def _csv(value: str) -> list[str]:
                  env=["POSEKIT_STORE", "POSEKIT_CACHE", "POSEKIT_DISABLE_PLUGIN_AUTOLOAD"])
 @out_dir_option(default="demo-out", help="Folder for everything the demo writes (data, models, caches, results).")
 @click.option("--profiles", default=",".join(PROFILES), help="Synthetic profiles to run.")
-# 4: on 2 images per profile the AR of one profile moved by +-0.3 between seeds; 2 more cost about 20 s.
-@click.option("--images", type=click.IntRange(min=1), default=4,
+# 20, every test image of the quick profiles: on the first 4 the speed-up moved with which images they were
+# (tless-like's first four are its slowest for the hybrid): 8.6x median on 4, 9.9x on all 20 (seeds 0-2, 2026-12-24),
+# and on 2 images one profile's AR moved by +-0.3 between seeds. The 16 more cost about half a minute.
+@click.option("--images", type=click.IntRange(min=1), default=20,
               help="Test images per dataset on which baseline and hybrid are compared.")
 @click.option("--detectors", default="", metavar="A,B,...", show_default="every installed trainable detector",
               help="Trainable detectors raced on each dataset.")
