@@ -47,8 +47,9 @@ def _csv(value: str) -> list[str]:
 @out_dir_option(default="demo-out", help="Folder for everything the demo writes (data, models, caches, results).")
 @click.option("--profiles", default=",".join(PROFILES), help="Synthetic profiles to run.")
 # 20, every test image of the quick profiles: on the first 4 the speed-up moved with which images they were
-# (tless-like's first four are its slowest for the hybrid): 8.6x median on 4, 9.9x on all 20 (seeds 0-2, 2026-12-24),
-# and on 2 images one profile's AR moved by +-0.3 between seeds. The 16 more cost about half a minute.
+# (tless-like's first four are its slowest for the hybrid; within one run 8.1 / 11.4 / 9.2x on 4 against 8.6 / 12.4 /
+# 9.7x on 20, seeds 0-2, 2026-12-24), and on 2 images one profile's AR moved by +-0.3 between seeds. The 16 more
+# images a profile took the comparison from 0.7-0.8 to 2.1-2.3 min (in a slow hour of the host).
 @click.option("--images", type=click.IntRange(min=1), default=20,
               help="Test images per dataset on which baseline and hybrid are compared.")
 @click.option("--detectors", default="", metavar="A,B,...", show_default="every installed trainable detector",

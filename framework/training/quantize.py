@@ -149,13 +149,15 @@ def _int8_record(folder: str | os.PathLike[str], meta: dict[str, Any],
     info = meta.get("int8")
     if not isinstance(info, dict) or not (info.get("file") or info.get("dropped")):
         return None, "the model was exported without int8 heads", False
-    same = info.get("source_sha256") == file_digest(Path(folder) / onnx_file)
+    def same() -> bool:  # hashes the float32 model: only where it decides
+        return info.get("source_sha256") == file_digest(Path(folder) / onnx_file)
+
     if info.get("dropped"):
-        return None, f"they were dropped at export: {info['dropped']}", same
+        return None, f"they were dropped at export: {info['dropped']}", same()
     path = Path(folder) / str(info["file"])
     if not path.is_file():
         return None, f"{path} is missing", False
-    if not same:
+    if not same():
         return None, f"{path} was made from another {onnx_file}", False
     return path, "", True
 

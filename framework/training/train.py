@@ -322,6 +322,11 @@ INT8_CHECK_IMAGES = 64
 INT8_TOLERANCE = 0.03
 
 
+def _spread(items: list, count: int) -> list:
+    """Up to ``count`` of ``items``, evenly spaced (all of them when there are no more)."""
+    return [items[i] for i in np.unique(np.linspace(0, len(items) - 1, min(count, len(items))).round().astype(int))]
+
+
 def _int8_heads(out: Path, onnx: Path, data: TrainingData, spec: ModelSpec,
                 echo: Callable[[str], None]) -> dict[str, Any] | None:
     """The int8-heads model next to ``onnx`` (:mod:`.quantize`): kept when made from this ``onnx``, else written.
@@ -342,14 +347,11 @@ def _int8_heads(out: Path, onnx: Path, data: TrainingData, spec: ModelSpec,
         old = {}
     if int8_decided(out, old, ONNX_FILE):
         return old["int8"]
-    def spread(items: list, count: int) -> list:  # up to ``count`` items, evenly spaced
-        return [items[i] for i in np.unique(np.linspace(0, len(items) - 1, min(count, len(items))).round().astype(int))]
-
     inputs = (preprocess(data.sample(it).image, spec.input_size, spec.in_channels)
-              for it in spread(data.train_items, CALIBRATION_IMAGES))
+              for it in _spread(data.train_items, CALIBRATION_IMAGES))
     try:
         info = quantize_heads(onnx, out / INT8_FILE, inputs)
-        samples = [data.sample(it) for it in spread(data.val_items, INT8_CHECK_IMAGES)]
+        samples = [data.sample(it) for it in _spread(data.val_items, INT8_CHECK_IMAGES)]
         fp32, int8 = (held_out_map(f, samples, spec.input_size, spec.in_channels, data.obj_ids)
                       for f in (onnx, out / INT8_FILE))
     except Exception as exc:  # noqa: BLE001 - an optional speed-up: the float32 model still runs
