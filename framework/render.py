@@ -17,7 +17,7 @@ from .threads import budget
 from .types import CameraIntrinsics, Mesh, Pose
 
 __all__ = ["Light", "RenderOutput", "Renderer", "ModelRaycaster", "render_depth", "pixel_rays", "projected_window",
-           "hull_vertices"]
+           "hull_vertices", "closed_outward"]
 
 _INVALID = np.uint32(0xFFFFFFFF)
 
@@ -210,6 +210,40 @@ def hull_vertices(vertices: np.ndarray) -> np.ndarray:
         return v
 
 
+def closed_outward(vertices: np.ndarray, faces: np.ndarray, rel: float = 1e-6) -> bool:
+    """Whether a mesh bounds solids with its faces wound outward, so that from outside only front faces are seen.
+
+    Vertices are one where their positions agree to ``rel`` of the mesh's size (seams
+    of texture charts split them); then every directed edge must occur exactly once
+    and its reverse too (each edge joins two faces of opposite winding), no face may
+    be degenerate, and the enclosed volume must be positive. Several closed parts,
+    overlapping or not, pass. A ray from outside first meets such a surface on a face
+    turned towards it, so a renderer may skip the faces turned away (back-face culling)
+    and still see what a ray cast sees.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0 or len(v) == 0:
+        return False
+    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
+    _, ids = np.unique(np.round(v / (scale * rel)).astype(np.int64), axis=0, return_inverse=True)
+    g = ids.reshape(-1)[f]
+    if ((g[:, 0] == g[:, 1]) | (g[:, 1] == g[:, 2]) | (g[:, 2] == g[:, 0])).any():
+        return False
+    n = int(g.max()) + 1
+    a = np.concatenate([g[:, 0], g[:, 1], g[:, 2]])
+    b = np.concatenate([g[:, 1], g[:, 2], g[:, 0]])
+    forward = np.sort(a * n + b)
+    if (forward[1:] == forward[:-1]).any():
+        return False
+    backward = b * n + a
+    at = np.minimum(np.searchsorted(forward, backward), len(forward) - 1)
+    if not (forward[at] == backward).all():
+        return False
+    volume = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0
+    return bool(volume > 0)
+
+
 def projected_window(vertices: np.ndarray, pose: Pose, camera: CameraIntrinsics) -> Window | None:
     """(x0, y0, x1, y1), exclusive ends, of the pixels a posed model can cover; None if none.
 
@@ -242,12 +276,14 @@ class ModelRaycaster:
         self._meshes: dict[Hashable, Mesh] = dict(meshes or {})
         self._scenes: dict[Hashable, object] = {}
         self._hulls: dict[Hashable, np.ndarray] = {}
+        self._closed: dict[Hashable, bool] = {}
         self.renders = 0
 
     def add_mesh(self, key: Hashable, mesh: Mesh) -> None:
         self._meshes[key] = mesh
         self._scenes.pop(key, None)
         self._hulls.pop(key, None)
+        self._closed.pop(key, None)
 
     def __contains__(self, key: Hashable) -> bool:
         return key in self._meshes
@@ -255,10 +291,23 @@ class ModelRaycaster:
     def vertices(self, key: Hashable) -> np.ndarray:
         return self._meshes[key].vertices
 
+    def faces(self, key: Hashable) -> np.ndarray:
+        return self._meshes[key].faces
+
+    def closed(self, key: Hashable) -> bool:
+        """:func:`closed_outward` of ``key``'s mesh (checked once): whether a rasteriser may cull its back faces."""
+        found = self._closed.get(key)
+        if found is None:
+            mesh = self._meshes[key]
+            found = self._closed[key] = closed_outward(mesh.vertices, mesh.faces)
+        return found
+
     def warm(self, key: Hashable) -> None:
-        """Build ``key``'s acceleration structure and hull now (and import open3d), not at the first render."""
+        """Build ``key``'s acceleration structure, hull and closedness now (and import open3d), not at the first
+        render."""
         self.scene(key)
         self._hull(key)
+        self.closed(key)
 
     def scene(self, key: Hashable):
         """The open3d ``RaycastingScene`` of ``key``'s mesh in its own frame (mm), built once and kept.

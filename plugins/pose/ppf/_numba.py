@@ -6,7 +6,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["cluster_assign", "icp", "vote_peaks"]
+__all__ = ["cluster_assign", "icp", "raster_windows", "vote_peaks"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -884,3 +884,89 @@ def mask_scores(t_hit, windows, steps, depth, mask, tol):
         if n_r > 0 and with_depth > 0:
             out[p] = min(max(agree / with_depth * (1.0 - violate / n_r), 0.0), 1.0)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def raster_windows(V, F, cull, R, t, windows, steps, fx, fy, cx, cy):
+    """Depth of a mesh at several poses, each in its window at its step, by z-buffered rasterisation.
+
+    The same samples as :func:`window_rays` cast into the mesh: pixel (x0 + s i, y0 + s j) of
+    pose p's window is the ray through that pixel's centre, and its depth is the nearest
+    triangle's there, interpolated in 1/z (exact for the triangle's plane). A sample on a shared
+    edge counts for both triangles (no gaps). ``cull``: skip the triangles turned away from the
+    camera, valid for closed, outward-wound meshes (``render.closed_outward``), about half the work.
+
+    V: (N, 3) float64 vertices; F: (M, 3) int32 faces; R: (P, 3, 3) float64 and t: (P, 3) float64
+    object-to-camera poses; windows: (P, 4) x0, y0, x1, y1; steps: (P,).
+    Returns (n,) float32 depths (inf: no triangle), pose after pose and row-major in each as
+    :func:`window_rays` lays out its rays, and (P,) bool: False for a pose with a vertex at or behind
+    the camera plane, whose samples are left at inf (cast rays for it instead).
+    """
+    P = R.shape[0]
+    N = V.shape[0]
+    M = F.shape[0]
+    n = 0
+    for p in range(P):
+        s = steps[p]
+        n += ((windows[p, 2] - windows[p, 0] + s - 1) // s) * ((windows[p, 3] - windows[p, 1] + s - 1) // s)
+    out = np.full(n, np.inf, dtype=np.float32)
+    ok = np.ones(P, dtype=np.bool_)
+    gu = np.empty(N)
+    gv = np.empty(N)
+    iz = np.empty(N)
+    k = 0
+    for p in range(P):
+        x0 = windows[p, 0]
+        y0 = windows[p, 1]
+        s = steps[p]
+        w = (windows[p, 2] - x0 + s - 1) // s
+        h = (windows[p, 3] - y0 + s - 1) // s
+        base = k
+        k += w * h
+        ax, bx, ay, by = fx / s, (cx - x0) / s, fy / s, (cy - y0) / s  # camera coordinates -> sample grid
+        behind = False
+        for i in range(N):
+            z = R[p, 2, 0] * V[i, 0] + R[p, 2, 1] * V[i, 1] + R[p, 2, 2] * V[i, 2] + t[p, 2]
+            if z <= 1e-6:
+                behind = True
+                break
+            q = 1.0 / z
+            iz[i] = q
+            gu[i] = ax * (R[p, 0, 0] * V[i, 0] + R[p, 0, 1] * V[i, 1] + R[p, 0, 2] * V[i, 2] + t[p, 0]) * q + bx
+            gv[i] = ay * (R[p, 1, 0] * V[i, 0] + R[p, 1, 1] * V[i, 1] + R[p, 1, 2] * V[i, 2] + t[p, 1]) * q + by
+        if behind:
+            ok[p] = False
+            continue
+        for f in range(M):
+            a, b, c = F[f, 0], F[f, 1], F[f, 2]
+            ua, ub, uc = gu[a], gu[b], gu[c]
+            va, vb, vc = gv[a], gv[b], gv[c]
+            area = (ub - ua) * (vc - va) - (uc - ua) * (vb - va)
+            if area == 0.0 or (cull and area > 0.0):  # image y points down: front faces wind negatively
+                continue
+            i0 = max(0, int(math.ceil(min(ua, min(ub, uc)))))
+            i1 = min(w - 1, int(math.floor(max(ua, max(ub, uc)))))
+            j0 = max(0, int(math.ceil(min(va, min(vb, vc)))))
+            j1 = min(h - 1, int(math.floor(max(va, max(vb, vc)))))
+            if i0 > i1 or j0 > j1:
+                continue
+            inv = 1.0 / area
+            # Barycentrics of a and b, affine in the sample (i, j): l = c + di * i + dj * j.
+            d0i, d0j = (vb - vc) * inv, (uc - ub) * inv
+            c0 = ((vc - vb) * ub - (uc - ub) * vb) * inv
+            d1i, d1j = (vc - va) * inv, (ua - uc) * inv
+            c1 = ((va - vc) * uc - (ua - uc) * vc) * inv
+            za, zb, zc = iz[a], iz[b], iz[c]
+            for j in range(j0, j1 + 1):
+                row = base + j * w
+                l0 = c0 + d0j * j + d0i * i0
+                l1 = c1 + d1j * j + d1i * i0
+                for i in range(i0, i1 + 1):
+                    l2 = 1.0 - l0 - l1
+                    if l0 >= -1e-9 and l1 >= -1e-9 and l2 >= -1e-9:
+                        depth = np.float32(1.0 / (l0 * za + l1 * zb + l2 * zc))
+                        if depth < out[row + i]:
+                            out[row + i] = depth
+                    l0 += d0i
+                    l1 += d1i
+    return out, ok

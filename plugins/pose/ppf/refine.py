@@ -327,11 +327,15 @@ def render_scores(
         todo.append(i)
         windows.append(win)
     steps = [_window_step(win, step, max_rays) for win in windows]
-    if mask is not None and todo and kernels == "auto" and available():
+    compiled = bool(todo) and kernels == "auto" and available()
+    if mask is not None and compiled:
         out[todo] = _mask_scores_compiled(raycaster, key, [poses[i] for i in todo], windows, steps, depth, mask,
                                           camera, tolerance)
         return np.clip(out, 0.0, 1.0)
-    renders = raycaster.depth_many(key, [poses[i] for i in todo], camera, windows, steps)
+    if compiled:
+        renders = _raster_depths(raycaster, key, [poses[i] for i in todo], windows, steps, camera)
+    else:
+        renders = raycaster.depth_many(key, [poses[i] for i in todo], camera, windows, steps)
     for i, win, st, rendered in zip(todo, windows, steps, renders):
         x0, y0, x1, y1 = win
         observed = depth[y0:y1:st, x0:x1:st]
@@ -343,19 +347,55 @@ def render_scores(
 
 
 def _mask_scores_compiled(raycaster, key, poses, windows, steps, depth, mask, camera, tolerance) -> np.ndarray:
-    from ._numba import mask_scores, window_rays
+    from ._numba import mask_scores
+
+    win, st = np.asarray(windows, np.int64), np.asarray(steps, np.int64)
+    z = rasterise(raycaster, key, poses, win, st, camera)
+    return mask_scores(z, win, st, np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(mask, np.bool_),
+                       np.float32(tolerance))
+
+
+def rasterise(raycaster, key, poses, windows: np.ndarray, steps: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
+    """Depths of ``key``'s mesh at ``poses``, each in its window at its step, as one flat array.
+
+    The samples of :meth:`posekit.render.ModelRaycaster.depth_many` (float32 mm, inf where no
+    triangle), pose after pose and row-major in each, from the compiled z-buffer
+    (``_numba.raster_windows``: 2-3x quicker than casting the rays for the few thousand pixels
+    of a hypothesis' window; back faces culled where the mesh is closed). A pose with a vertex
+    at or behind the camera plane has its rays cast instead. Counts in the raycaster's ``renders``.
+    """
+    from ._numba import raster_windows, window_rays
 
     R = np.stack([np.asarray(p.R, np.float64) for p in poses])
     t = np.stack([np.asarray(p.t, np.float64) for p in poses])
-    origins = -np.einsum("pji,pj->pi", R, t)  # R^T (0 - t)
-    f32 = np.float32
-    win = np.asarray(windows, np.int64)
-    st = np.asarray(steps, np.int64)
-    rays = window_rays(win, st, R.astype(np.float32), origins.astype(np.float32), f32(camera.fx), f32(camera.fy),
-                       f32(camera.cx), f32(camera.cy))
-    t_hit = raycaster.cast(key, rays, len(poses))
-    return mask_scores(t_hit, win, st, np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(mask, np.bool_),
-                       f32(tolerance))
+    f64 = np.float64
+    V = raycaster.vertices(key).astype(np.float64)
+    z, ok = raster_windows(V, raycaster.faces(key), raycaster.closed(key), R, t, windows, steps, f64(camera.fx),
+                           f64(camera.fy), f64(camera.cx), f64(camera.cy))
+    raycaster.renders += len(poses)
+    if not ok.all():  # a pose reaching behind the camera: the ray cast handles it
+        sizes = -(-(windows[:, 2] - windows[:, 0]) // steps) * -(-(windows[:, 3] - windows[:, 1]) // steps)
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        origins = -np.einsum("pji,pj->pi", R, t)  # R^T (0 - t)
+        f32 = np.float32
+        for p in np.flatnonzero(~ok):
+            rays = window_rays(windows[p:p + 1], steps[p:p + 1], R[p:p + 1].astype(f32), origins[p:p + 1].astype(f32),
+                               f32(camera.fx), f32(camera.fy), f32(camera.cx), f32(camera.cy))
+            z[starts[p]:starts[p + 1]] = raycaster.cast(key, rays, 0)
+    return z
+
+
+def _raster_depths(raycaster, key, poses, windows, steps, camera: CameraIntrinsics) -> list[np.ndarray]:
+    """:meth:`posekit.render.ModelRaycaster.depth_many`'s arrays (0 = background), from :func:`rasterise`."""
+    win, st = np.asarray(windows, np.int64), np.asarray(steps, np.int64)
+    z = rasterise(raycaster, key, poses, win, st, camera)
+    z[~np.isfinite(z)] = 0.0
+    out, at = [], 0
+    for (x0, y0, x1, y1), s in zip(win, st):
+        h, w = -(-(y1 - y0) // s), -(-(x1 - x0) // s)
+        out.append(z[at:at + h * w].reshape(h, w))
+        at += h * w
+    return out
 
 
 def _window_step(win, step: int, max_rays: int) -> int:
