@@ -119,6 +119,13 @@ class FeaturePointVerifier(Verifier):
         """Prepare every object of the split (symmetries, raycaster) before the first frame."""
         for model in split.models.values():
             self._prep(model)
+        if any(prep.views is not None for prep in self._objects.values()):
+            from .views import _support_kernel
+
+            if _support_kernel() is not None:  # compiled now, not in the first image's time
+                from ._views import warm
+
+                warm()
 
     def verify(self, frame: Frame, hypotheses: Sequence[PoseHypothesis],
                models: Mapping[int, ObjectModel]) -> list[PoseHypothesis]:

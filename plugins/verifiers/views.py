@@ -20,6 +20,7 @@ runs load it instead of rendering it again.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import warnings
@@ -43,8 +44,20 @@ __all__ = ["ViewDatabase", "sphere_directions", "look_at", "cache_file"]
 #: Bump when the database's contents change for the same inputs.
 _VERSION = 1
 
+_NO_NORMS = np.zeros(0, np.float32)
+
 #: Database keypoints a scene keypoint's typical (median) descriptor distance is taken over.
 REFERENCE_COLUMNS = 511
+
+
+@functools.lru_cache(maxsize=1)
+def _support_kernel():
+    """The compiled scoring pass (:mod:`._views`), or None where numba does not import (numpy scores)."""
+    try:
+        from ._views import view_support
+    except Exception:  # noqa: BLE001 - no numba, or no cache folder: the numpy path gives the same counts
+        return None
+    return view_support
 
 
 def _spread(n: int, k: int) -> np.ndarray:
@@ -106,6 +119,15 @@ class ViewDatabase:
 
     def __len__(self) -> int:
         return len(self.points)
+
+    @functools.cached_property
+    def _desc32(self) -> np.ndarray:
+        return np.ascontiguousarray(self.desc, np.float32)
+
+    @functools.cached_property
+    def _norms(self) -> np.ndarray:
+        """(M,) float32 squared norms of the descriptors, as :func:`.features.distances` sums them."""
+        return (self._desc32 * self._desc32).sum(1)
 
     @classmethod
     def cached(cls, raycaster: TexturedRaycaster, scorer: EvidenceScorer, mesh: Mesh, diameter: float, *,
@@ -190,6 +212,19 @@ class ViewDatabase:
         hard, soft = np.zeros(J, np.int64), np.zeros(J)
         if len(self) == 0 or len(scene) == 0 or J == 0:
             return hard, soft
+        kernel = _support_kernel()
+        if kernel is not None:  # the compiled pass, from the descriptors' dot products (:mod:`._views`)
+            T = pose[None] @ np.asarray(transforms, np.float64)
+            if binary:
+                d, na, nb = distances(scene.desc, self.desc, True), _NO_NORMS, _NO_NORMS
+            else:
+                a = np.asarray(scene.desc, np.float32)
+                d, na, nb = a @ self._desc32.T, (a * a).sum(1), self._norms
+            return kernel(np.ascontiguousarray(d, np.float32), na, nb, _spread(len(self), REFERENCE_COLUMNS),
+                          int(nearest), float(ratio), bool(binary), np.ascontiguousarray(self.points, np.float64),
+                          np.ascontiguousarray(self.seen_from, np.float64), np.ascontiguousarray(T),
+                          np.ascontiguousarray(scene_img, np.float64), np.ascontiguousarray(K, np.float64),
+                          float(tol), float(np.cos(np.radians(max_angle_deg))))
         # Squared L2 keeps the order, so the nearest are found without a square root of every distance.
         d = distances(scene.desc, self.desc, binary, squared=True)  # (Ns, M)
         m = d.shape[1]

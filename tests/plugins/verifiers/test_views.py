@@ -296,3 +296,36 @@ def test_database_score_is_the_brute_force_evidence(m):
     np.testing.assert_allclose(soft, want.sum(axis=1), rtol=1e-4)
     assert hard.tolist() == (want > 0).sum(axis=1).tolist()
     assert int(np.argmax(soft)) == 1 and hard[1] >= 10
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_compiled_database_score_equals_the_numpy_score(binary, monkeypatch):
+    # The compiled pass (nearest descriptors, typical distance, projections, best weight per keypoint) against
+    # the numpy path on the same random database: the same counts, the soft counts to the last bits.
+    from posekit.plugins.verifiers import views
+    from posekit.plugins.verifiers.features import Features
+
+    if views._support_kernel() is None:
+        pytest.skip("numba does not import here")
+    rng = np.random.default_rng(7)
+    m, n = 900, 60
+    K = np.array([[500.0, 0, 80], [0, 500.0, 60], [0, 0, 1]])
+    points = rng.normal(0, 30, (m, 3))
+    seen = np.array([0.0, 0.0, -400.0]) - points + rng.normal(0, 150, (m, 3))  # about towards the input's camera
+    seen /= np.linalg.norm(seen, axis=1, keepdims=True)
+    desc = rng.integers(0, 256, (m, 32)).astype(np.uint8) if binary else rng.random((m, 32), np.float32) * 50
+    db = ViewDatabase(points, desc, seen, 8)
+    pick = rng.choice(m, n, replace=False)
+    pose = np.eye(4)
+    pose[2, 3] = 400.0
+    transforms = np.stack([about_z(a) for a in range(0, 360, 15)])
+    cam = (pose @ np.column_stack([points[pick], np.ones(n)]).T).T[:, :3]
+    img = (cam @ K.T)[:, :2] / cam[:, 2:3] + rng.normal(0, 1.0, (n, 2))
+    noisy = desc[pick] ^ (rng.random(desc[pick].shape) < 0.02).astype(np.uint8) if binary else \
+        desc[pick] + rng.normal(0, 2, desc[pick].shape).astype(np.float32)
+    scene = Features(img, noisy, np.zeros((n, 3)))
+    got = db.score(scene, img, pose, transforms, K, 6.0, ratio=0.7, binary=binary)
+    monkeypatch.setattr(views, "_support_kernel", lambda: None)
+    want = db.score(scene, img, pose, transforms, K, 6.0, ratio=0.7, binary=binary)
+    assert got[0].tolist() == want[0].tolist() and want[0].max() > 10
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-12, atol=1e-12)
