@@ -118,13 +118,14 @@ def vote(
     for start in range(0, len(ref_index), chunk):
         refs = ref_index[start:start + chunk]
         if compiled:
+            ref_R = align_to_x(normals[refs])  # the references' frames, for the pairs and the peaks' poses
             pairs = _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
-                                 compiled=True)
+                                 compiled=True, ref_R=ref_R)
             clock.lap("vote")
             if pairs is None:
                 continue
             peaks = vote_peaks_cpu(*pairs, model.entry_code, len(refs), n_model, n_alpha, peaks_per_ref)
-            R, t, v = _poses(model, points[refs], normals[refs], *peaks)
+            R, t, v = _poses(model, points[refs], normals[refs], *peaks, ref_R=ref_R)
             clock.lap("peaks")  # votes and peaks in one kernel: its time counts here
         else:
             got = _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
@@ -186,14 +187,16 @@ def _partner_share(r_ok: torch.Tensor, n_refs: int, max_partners: int) -> torch.
     return (max_partners / n_ok.float()).clamp(max=1.0)
 
 
-def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen):
+def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen, ref_R=None):
     """:func:`_chunk_pairs` by two compiled passes: the pairs and their geometry (``_numba.scene_pairs``),
     then, after the seeded partner sample, their keys, alpha bins and buckets (``_numba.pair_keys``). The
-    same float32 arithmetic, the same sample, the same result."""
+    same float32 arithmetic, the same sample, the same result. ``ref_R``: ``align_to_x`` of the references'
+    normals, if the caller has it."""
     from ._numba import pair_keys, scene_pairs
 
     tol = model.params.skip_planar_deg
-    ref_R = align_to_x(normals[refs])
+    if ref_R is None:
+        ref_R = align_to_x(normals[refs])
     r_np, pos_np, geo_np, total = scene_pairs(
         points.contiguous().numpy(), normals.contiguous().numpy(), refs.contiguous().numpy(),
         ref_R.contiguous().numpy(), np.float32(radius * radius), np.float32(math.sin(math.radians(tol))),
@@ -217,14 +220,15 @@ def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, ma
 
 
 def _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
-                 compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+                 compiled: bool = False, ref_R=None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
     """The chunk's voting scene pairs: (reference position in ``refs``, scene alpha bin, first entry of
     the feature's bucket of model pairs, bucket size), every bucket non-empty; None if no pair votes.
     ``compiled``: on the CPU, a dense search runs as two compiled passes (:func:`_compiled_pairs`, the same result)."""
     dev = points.device
     n_alpha = model.params.alpha_bins
     if compiled and grid is None and points.dtype == torch.float32:
-        return _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen)
+        return _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen, ref_R)
     r_local, j = radius_pairs(points, refs, radius, grid)
     keep = (j != refs[r_local])
     r_local, j = r_local[keep], j[keep]
@@ -353,12 +357,13 @@ def _peaks(model: PPFModel, acc: torch.Tensor, ref_pts: torch.Tensor, ref_nrm: t
     return _poses(model, ref_pts, ref_nrm, r_i, m_r[r_i, k_i], a[r_i, k_i], val[r_i, k_i])
 
 
-def _poses(model: PPFModel, ref_pts, ref_nrm, r_i, m_r, a, val):
-    """Poses of the peaks (reference r_i, model point m_r, alpha bin a) with their votes ``val``."""
+def _poses(model: PPFModel, ref_pts, ref_nrm, r_i, m_r, a, val, ref_R=None):
+    """Poses of the peaks (reference r_i, model point m_r, alpha bin a) with their votes ``val``;
+    ``ref_R``: ``align_to_x(ref_nrm)``, if the caller has it (the same rows)."""
     n_alpha = model.params.alpha_bins
     # Bin b holds a_s - a_m = b (mod n): alpha = theta_s - theta_m ~ b bin widths.
     alpha = a.to(ref_pts.dtype) * (2.0 * math.pi / n_alpha)
-    R_s = align_to_x(ref_nrm[r_i])
+    R_s = align_to_x(ref_nrm[r_i]) if ref_R is None else ref_R[r_i]
     # pose = T_s^-1 R_x(alpha) T_m :  R = R_s^T R_x(alpha) R_m,  t = s_r - R m_r
     R = R_s.transpose(1, 2) @ rot_x(alpha) @ model.ref_R[m_r]
     t = ref_pts[r_i] - (R @ model.points[m_r][..., None])[..., 0]
