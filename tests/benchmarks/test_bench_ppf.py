@@ -172,3 +172,63 @@ def test_one_image_on_two_threads(benchmark, datasets):
     for name, th, t in rows:
         print(f"{name:<12} {th:>7}  {t:>8.3f}")
     benchmark.extra_info["table"] = rows
+
+
+def test_render_raster_against_ray_cast(benchmark, datasets):
+    """The final scoring's renders: the compiled z-buffer against open3d's ray cast, on the same windows
+    (each model at 60 random poses 500-1000 mm away, three poses a call as a search renders them)."""
+    from posekit.plugins.pose.ppf.kernels import available
+    from posekit.plugins.pose.ppf.refine import _window_step, rasterise
+
+    if not available():
+        pytest.skip("numba does not import here")
+    from posekit.plugins.pose.ppf._numba import window_rays
+    from posekit.render import ModelRaycaster
+    from posekit.types import Pose
+    from tests.plugins.pose.conftest import rot
+
+    ds = datasets["lmo-like"]
+    split = ds.split("test")
+    cam = split.frame(*split.image_keys()[0]).camera
+    rng = np.random.default_rng(0)
+    rows = []
+
+    def run():
+        rows.clear()
+        for obj_id, model in sorted(split.models.items()):
+            rc = ModelRaycaster({1: model.mesh})
+            rc.warm(1)
+            poses = [Pose(rot(rng.normal(size=3), rng.uniform(0, 360)),
+                          np.array([rng.uniform(-100, 100), rng.uniform(-80, 80), rng.uniform(500, 1000)]))
+                     for _ in range(60)]
+            wins = [rc.window(1, p, cam) for p in poses]
+            keep = [i for i, w in enumerate(wins) if w is not None]
+            poses, wins = [poses[i] for i in keep], [wins[i] for i in keep]
+            steps = [_window_step(w, 1, 16384) for w in wins]
+            times = {}
+            for how in ("ray cast", "raster"):
+                rasterise(rc, 1, poses[:3], np.asarray(wins[:3], np.int64), np.asarray(steps[:3], np.int64), cam)
+                t0 = time.perf_counter()
+                for at in range(0, len(poses), 3):
+                    sl = slice(at, at + 3)
+                    if how == "raster":
+                        rasterise(rc, 1, poses[sl], np.asarray(wins[sl], np.int64), np.asarray(steps[sl], np.int64),
+                                  cam)
+                    else:  # the rays of every pose in one cast, as the kernels made them before
+                        R = np.stack([p.R for p in poses[sl]])
+                        t = np.stack([p.t for p in poses[sl]])
+                        rays = window_rays(np.asarray(wins[sl], np.int64), np.asarray(steps[sl], np.int64),
+                                           R.astype(np.float32), (-np.einsum("pji,pj->pi", R, t)).astype(np.float32),
+                                           *(np.float32(v) for v in (cam.fx, cam.fy, cam.cx, cam.cy)))
+                        rc.cast(1, rays, len(R))
+                times[how] = (time.perf_counter() - t0) / len(poses)
+            pixels = np.mean([(w[2] - w[0]) * (w[3] - w[1]) / s ** 2 for w, s in zip(wins, steps)])
+            rows.append((obj_id, len(model.mesh.faces), rc.closed(1), pixels, times["ray cast"], times["raster"]))
+
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    print("\nrenders of the final scoring, ms per pose (lmo-like models)")
+    print(f"{'obj':>4} {'faces':>6} {'closed':>7} {'pixels':>7} {'ray cast':>9} {'raster':>8} {'ratio':>6}")
+    for obj_id, faces, closed, pixels, cast, raster in rows:
+        print(f"{obj_id:>4} {faces:>6} {str(closed):>7} {pixels:>7.0f} {1000 * cast:>9.3f} {1000 * raster:>8.3f} "
+              f"{cast / raster:>6.1f}")
+    benchmark.extra_info["raster_speedup_median"] = float(np.median([r[4] / r[5] for r in rows]))
