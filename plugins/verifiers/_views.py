@@ -53,9 +53,8 @@ def view_support(d, na, nb, ref_cols, nearest, ratio, binary, points, seen, T, s
                 continue
             pos = n_in if n_in < k else k - 1
             while pos > 0 and val[pos - 1] > x:
-                if pos < k:
-                    val[pos] = val[pos - 1]
-                    idx[pos] = idx[pos - 1]
+                val[pos] = val[pos - 1]
+                idx[pos] = idx[pos - 1]
                 pos -= 1
             val[pos] = x
             idx[pos] = c

@@ -9,6 +9,7 @@ uvs) or the vertex colours, shaded by a light at the camera plus ambient.
 from __future__ import annotations
 
 import functools
+import importlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,14 +25,19 @@ _EMPTY2 = np.zeros((1, 2), np.float32)
 _EMPTY3 = np.zeros((1, 1, 3), np.float32)
 
 
-@functools.lru_cache(maxsize=1)
-def _shade_kernel():
-    """The compiled shading pass (:mod:`._shade`), or None where numba does not import (numpy shades)."""
+@functools.lru_cache(maxsize=None)
+def compiled_pass(module: str, name: str):
+    """This package's compiled pass ``name`` of ``module`` (``_shade``, ``_views``: numba, imported only
+    when asked for), or None where numba does not import; the callers' numpy paths give the same results."""
     try:
-        from ._shade import shade
-    except Exception:  # noqa: BLE001 - no numba, or no cache folder: the numpy path gives the same renders
+        return getattr(importlib.import_module(f"{__package__}.{module}"), name)
+    except Exception:  # noqa: BLE001 - no numba, or no cache folder
         return None
-    return shade
+
+
+def _shade_kernel():
+    """The compiled shading pass (:mod:`._shade`), or None (numpy shades)."""
+    return compiled_pass("_shade", "shade")
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from posekit.types import Mesh
 
 from .evidence import Crop, EvidenceScorer
 from .features import Features, distances
-from .raycast import TexturedRaycaster, pixel_grid
+from .raycast import TexturedRaycaster, compiled_pass, pixel_grid
 from .symmetry_search import project
 
 __all__ = ["ViewDatabase", "sphere_directions", "look_at", "cache_file"]
@@ -50,14 +50,9 @@ _NO_NORMS = np.zeros(0, np.float32)
 REFERENCE_COLUMNS = 511
 
 
-@functools.lru_cache(maxsize=1)
 def _support_kernel():
-    """The compiled scoring pass (:mod:`._views`), or None where numba does not import (numpy scores)."""
-    try:
-        from ._views import view_support
-    except Exception:  # noqa: BLE001 - no numba, or no cache folder: the numpy path gives the same counts
-        return None
-    return view_support
+    """The compiled scoring pass (:mod:`._views`), or None (numpy scores)."""
+    return compiled_pass("_views", "view_support")
 
 
 def _spread(n: int, k: int) -> np.ndarray:

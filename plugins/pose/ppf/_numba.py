@@ -896,7 +896,8 @@ def raster_windows(V, F, cull, R, t, windows, steps, fx, fy, cx, cy):
     edge counts for both triangles (no gaps). ``cull``: skip the triangles turned away from the
     camera, valid for closed, outward-wound meshes (``render.closed_outward``), about half the work.
 
-    V: (N, 3) float64 vertices; F: (M, 3) int32 faces; R: (P, 3, 3) float64 and t: (P, 3) float64
+    V: (N, 3) vertices (float32 as a Mesh holds them, read as float64); F: (M, 3) int32 faces;
+    R: (P, 3, 3) float64 and t: (P, 3) float64
     object-to-camera poses; windows: (P, 4) x0, y0, x1, y1; steps: (P,).
     Returns (n,) float32 depths (inf: no triangle), pose after pose and row-major in each as
     :func:`window_rays` lays out its rays, and (P,) bool: False for a pose with a vertex at or behind
@@ -926,14 +927,15 @@ def raster_windows(V, F, cull, R, t, windows, steps, fx, fy, cx, cy):
         ax, bx, ay, by = fx / s, (cx - x0) / s, fy / s, (cy - y0) / s  # camera coordinates -> sample grid
         behind = False
         for i in range(N):
-            z = R[p, 2, 0] * V[i, 0] + R[p, 2, 1] * V[i, 1] + R[p, 2, 2] * V[i, 2] + t[p, 2]
+            v0, v1, v2 = np.float64(V[i, 0]), np.float64(V[i, 1]), np.float64(V[i, 2])
+            z = R[p, 2, 0] * v0 + R[p, 2, 1] * v1 + R[p, 2, 2] * v2 + t[p, 2]
             if z <= 1e-6:
                 behind = True
                 break
             q = 1.0 / z
             iz[i] = q
-            gu[i] = ax * (R[p, 0, 0] * V[i, 0] + R[p, 0, 1] * V[i, 1] + R[p, 0, 2] * V[i, 2] + t[p, 0]) * q + bx
-            gv[i] = ay * (R[p, 1, 0] * V[i, 0] + R[p, 1, 1] * V[i, 1] + R[p, 1, 2] * V[i, 2] + t[p, 1]) * q + by
+            gu[i] = ax * (R[p, 0, 0] * v0 + R[p, 0, 1] * v1 + R[p, 0, 2] * v2 + t[p, 0]) * q + bx
+            gv[i] = ay * (R[p, 1, 0] * v0 + R[p, 1, 1] * v1 + R[p, 1, 2] * v2 + t[p, 1]) * q + by
         if behind:
             ok[p] = False
             continue

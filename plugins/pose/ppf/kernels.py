@@ -122,10 +122,10 @@ def warm_kernels() -> None:
     rays = nb.window_rays(win, st, np.eye(3, dtype=np.float32)[None], pts[:1], f32(500.0), f32(500.0), f32(1.0), f32(1.0))
     nb.mask_scores(rays[:, 2].copy(), win, st, np.ones((2, 2), np.float32), np.ones((2, 2), np.bool_), f32(1.0))
     f64 = np.float64
-    faces = np.array([[0, 1, 2]], np.int32)
-    faces.flags.writeable = False  # as a Mesh holds them
+    verts, faces = pts.copy(), np.array([[0, 1, 2]], np.int32)
+    verts.flags.writeable = faces.flags.writeable = False  # as a Mesh holds them
     for cull in (False, True):
-        nb.raster_windows(pts.astype(f64), faces, cull, np.eye(3)[None],
+        nb.raster_windows(verts, faces, cull, np.eye(3)[None],
                           np.array([[0.0, 0.0, 500.0]]), win, st, f64(500.0), f64(500.0), f64(1.0), f64(1.0))
     out = np.zeros(1, np.float32)
     nb.consistency(np.eye(3, dtype=np.float32)[None], pts[:1], pts, nrm, np.full((8, 8), 500.0, np.float32),

@@ -369,8 +369,8 @@ def rasterise(raycaster, key, poses, windows: np.ndarray, steps: np.ndarray, cam
     R = np.stack([np.asarray(p.R, np.float64) for p in poses])
     t = np.stack([np.asarray(p.t, np.float64) for p in poses])
     f64 = np.float64
-    V = raycaster.vertices(key).astype(np.float64)
-    z, ok = raster_windows(V, raycaster.faces(key), raycaster.closed(key), R, t, windows, steps, f64(camera.fx),
+    z, ok = raster_windows(raycaster.vertices(key), raycaster.faces(key), raycaster.closed(key), R, t, windows, steps,
+                           f64(camera.fx),
                            f64(camera.fy), f64(camera.cx), f64(camera.cy))
     raycaster.renders += len(poses)
     if not ok.all():  # a pose reaching behind the camera: the ray cast handles it
