@@ -79,3 +79,16 @@ def shade(t_hit, normals, prim, bary, local, origins, sel, faces, uv, texture, c
                 elif val > 255.0:
                     val = 255.0
                 rgb[k, p, ch] = np.uint8(val)
+
+
+def warm() -> None:
+    """Compile :func:`shade` (or load it from numba's cache) before the first image: one tiny hit, with
+    read-only texture coordinates (a textured mesh's) and with writable ones (the untextured modes')."""
+    f32 = np.float32
+    uv = np.zeros((3, 2), f32)
+    for writable in (True, False):
+        uv.flags.writeable = writable
+        shade(np.ones((1, 1), f32), np.ones((1, 1, 3), f32), np.zeros((1, 1), np.uint32), np.zeros((1, 1, 2), f32),
+              np.ones((1, 1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.arange(3, dtype=np.int64)[None], uv,
+              np.zeros((1, 1, 3), f32), np.zeros((1, 3), f32), 0, 0.45, np.zeros((1, 1, 3), np.uint8),
+              np.zeros((1, 1), f32), np.zeros((1, 1, 3), f32))

@@ -52,6 +52,7 @@ def icp(R, t, q, qn, use, has_use, which, reach2, n_use, origin, inv_res, high, 
     Ri = np.empty((3, 3))
     ti = np.empty(3)
     tf = np.empty(3, dtype=np.float32)
+    zero = np.float32(0.0)
     for h in range(H):
         g = which[h]
         row = 0 if shared else h
@@ -62,6 +63,14 @@ def icp(R, t, q, qn, use, has_use, which, reach2, n_use, origin, inv_res, high, 
                     Rf[i, j] = np.float32(R[h, i, j])
             M[:, :] = 0.0
             count = 0
+            # the pose's grid, read once: the per-point cell arithmetic stays in float32 (math.floor
+            # would take each coordinate through float64 and an integer, a third of the kernel's time)
+            og0, og1, og2 = origin[g, 0], origin[g, 1], origin[g, 2]
+            ir = inv_res[g]
+            hi0, hi1, hi2 = high[g, 0], high[g, 1], high[g, 2]
+            st0, st1, st2 = strides[g, 0], strides[g, 1], strides[g, 2]
+            cb = cell_base[g]
+            r2 = reach2[h]
             for s in range(S):
                 if has_use and not use[h, s]:
                     continue
@@ -77,11 +86,10 @@ def icp(R, t, q, qn, use, has_use, which, reach2, n_use, origin, inv_res, high, 
                 n1 = a0 * Rf[0, 1] + a1 * Rf[1, 1] + a2 * Rf[2, 1]
                 n2 = a0 * Rf[0, 2] + a1 * Rf[1, 2] + a2 * Rf[2, 2]
                 # the grid cell, clamped onto the grid (its border cells are empty)
-                c0 = min(max(math.floor((x0 - origin[g, 0]) * inv_res[g]), 0.0), high[g, 0])
-                c1 = min(max(math.floor((x1 - origin[g, 1]) * inv_res[g]), 0.0), high[g, 1])
-                c2 = min(max(math.floor((x2 - origin[g, 2]) * inv_res[g]), 0.0), high[g, 2])
-                key = (np.int64(c0) * strides[g, 0] + np.int64(c1) * strides[g, 1]
-                       + np.int64(c2) * strides[g, 2] + cell_base[g])
+                c0 = np.int64(min(max(np.floor((x0 - og0) * ir), zero), hi0))
+                c1 = np.int64(min(max(np.floor((x1 - og1) * ir), zero), hi1))
+                c2 = np.int64(min(max(np.floor((x2 - og2) * ir), zero), hi2))
+                key = c0 * st0 + c1 * st1 + c2 * st2 + cb
                 k = index[0, key]
                 kf = max(k, 0)
                 if surface[kf, 3] * n0 + surface[kf, 4] * n1 + surface[kf, 5] * n2 < 0:
@@ -91,7 +99,7 @@ def icp(R, t, q, qn, use, has_use, which, reach2, n_use, origin, inv_res, high, 
                 e0 = x0 - surface[k, 0]
                 e1 = x1 - surface[k, 1]
                 e2 = x2 - surface[k, 2]
-                if e0 * e0 + e1 * e1 + e2 * e2 >= reach2[h]:
+                if e0 * e0 + e1 * e1 + e2 * e2 >= r2:
                     continue
                 m0, m1, m2 = surface[k, 3], surface[k, 4], surface[k, 5]
                 if m0 * n0 + m1 * n1 + m2 * n2 <= cos_lim:
@@ -319,7 +327,7 @@ def voxel_pick(points, normals, step):
     cell = np.empty((n, 3), dtype=np.int64)
     for i in range(n):
         for k in range(3):
-            cell[i, k] = np.int64(math.floor(points[i, k] / step))
+            cell[i, k] = np.int64(np.floor(points[i, k] / step))  # float32 throughout (math.floor: via float64)
     lo = np.empty(3, dtype=np.int64)
     dims = np.empty(3, dtype=np.int64)
     for k in range(3):
@@ -453,7 +461,7 @@ def scene_pairs(points, normals, refs, ref_R, radius2, sin_tol, cos_tol, skip_pl
                 continue
             pos = total
             total += 1
-            dist = np.float32(math.sqrt(dd))
+            dist = np.sqrt(dd)  # float32 (correctly rounded, as float64's sqrt rounded to float32)
             if not (dist > 0):
                 continue
             inv = one / max(dist, tiny)
@@ -626,16 +634,16 @@ def pair_keys(r_local, geo, dist_step, angle_step, n_angle, n_alpha, n_keys, off
     als = np.empty(n, dtype=np.int64)
     m = 0
     for i in range(n):
-        q1 = min(max(f32(math.floor(_angle32(geo[i, 1]) / angle_step)), zero), top)
-        q2 = min(max(f32(math.floor(_angle32(geo[i, 2]) / angle_step)), zero), top)
-        q3 = min(max(f32(math.floor(_angle32(geo[i, 3]) / angle_step)), zero), top)
-        key = f32(math.floor(geo[i, 0] / dist_step)) * na + q1
+        q1 = min(max(np.floor(_angle32(geo[i, 1]) / angle_step), zero), top)
+        q2 = min(max(np.floor(_angle32(geo[i, 2]) / angle_step), zero), top)
+        q3 = min(max(np.floor(_angle32(geo[i, 3]) / angle_step), zero), top)
+        key = np.floor(geo[i, 0] / dist_step) * na + q1
         key = (key * na + q2) * na + q3
         k = np.int64(key)
         if k >= n_keys:
             continue
         theta = f32(math.atan2(np.float64(geo[i, 5]), np.float64(geo[i, 4])))
-        a = np.int64(math.floor((theta + pi) / two_pi * nal))
+        a = np.int64(np.floor((theta + pi) / two_pi * nal))
         a = min(max(a, 0), n_alpha - 1)
         rs[m] = r_local[i]
         ks[m] = k
@@ -946,10 +954,11 @@ def raster_windows(V, F, cull, R, t, windows, steps, fx, fy, cx, cy):
             area = (ub - ua) * (vc - va) - (uc - ua) * (vb - va)
             if area == 0.0 or (cull and area > 0.0):  # image y points down: front faces wind negatively
                 continue
-            i0 = max(0, int(math.ceil(min(ua, min(ub, uc)))))
-            i1 = min(w - 1, int(math.floor(max(ua, max(ub, uc)))))
-            j0 = max(0, int(math.ceil(min(va, min(vb, vc)))))
-            j1 = min(h - 1, int(math.floor(max(va, max(vb, vc)))))
+            # np.floor / np.ceil: one instruction each (math.floor and math.ceil go through libm calls)
+            i0 = max(0, int(np.ceil(min(ua, min(ub, uc)))))
+            i1 = min(w - 1, int(np.floor(max(ua, max(ub, uc)))))
+            j0 = max(0, int(np.ceil(min(va, min(vb, vc)))))
+            j1 = min(h - 1, int(np.floor(max(va, max(vb, vc)))))
             if i0 > i1 or j0 > j1:
                 continue
             inv = 1.0 / area

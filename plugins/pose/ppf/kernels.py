@@ -120,7 +120,10 @@ def warm_kernels() -> None:
     nb.near_sample(pts, nrm, pts[:2], f32(10.0), np.zeros((2, 3), np.float32), 2)
     win, st = np.array([[0, 0, 2, 2]], np.int64), np.ones(1, np.int64)
     rays = nb.window_rays(win, st, np.eye(3, dtype=np.float32)[None], pts[:1], f32(500.0), f32(500.0), f32(1.0), f32(1.0))
-    nb.mask_scores(rays[:, 2].copy(), win, st, np.ones((2, 2), np.float32), np.ones((2, 2), np.bool_), f32(1.0))
+    depth, mask = np.ones((2, 2), np.float32), np.ones((2, 2), np.bool_)
+    nb.mask_scores(rays[:, 2].copy(), win, st, depth, mask, f32(1.0))
+    depth.flags.writeable = mask.flags.writeable = False  # as a Frame and a Detection hold them
+    nb.mask_scores(rays[:, 2].copy(), win, st, depth, mask, f32(1.0))
     f64 = np.float64
     verts, faces = pts.copy(), np.array([[0, 1, 2]], np.int32)
     verts.flags.writeable = faces.flags.writeable = False  # as a Mesh holds them
