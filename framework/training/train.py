@@ -266,7 +266,7 @@ def _epoch(model, optimizer, data: TrainingData, spec: ModelSpec, config: TrainC
 def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: dict, data: TrainingData,
             run: _Run, echo: Callable[[str], None] = print) -> dict[str, Any]:
     from .. import __version__
-    from .export import export_onnx
+    from .export import export_onnx, roi_sampling_of
 
     onnx, weights = out / ONNX_FILE, out / WEIGHTS_FILE
     if not onnx.is_file() or onnx.stat().st_mtime < weights.stat().st_mtime:  # a resumed, finished run is exported
@@ -307,6 +307,7 @@ def _finish(out: Path, dataset, config: TrainConfig, spec: ModelSpec, anchors: d
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "weights": WEIGHTS_FILE,
         "onnx": ONNX_FILE,
+        "roi_sampling": roi_sampling_of(onnx),  # RoIAlign's points per bin and axis in the ONNX file (training: 2)
     }
     if int8:
         meta["int8"] = int8

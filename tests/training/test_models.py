@@ -155,6 +155,31 @@ def test_onnx_and_torch_graphs_agree(detector, backbone, box_head_norm, pool_fro
     assert blank[3].ndim == 4
 
 
+@pytest.mark.parametrize("detector", ["maskrcnn", "retinamask"])
+def test_deployed_graph_takes_one_roialign_sample_per_bin(detector, tmp_path):
+    import onnx
+
+    from posekit.training.export import INFERENCE_ROI_SAMPLING, roi_sampling_of
+    from posekit.training.roi_pool import BagRoIAlign
+
+    spec = ModelSpec(detector, 3, levels=(3, 4), **SMALL)
+    ratios = {}
+    for name, roi_sampling in (("deployed", INFERENCE_ROI_SAMPLING), ("training", None)):
+        model = build_model(spec).eval()
+        assert {m.sampling_ratio for m in model.modules() if isinstance(m, BagRoIAlign)} == {2}  # training's
+        path = export_onnx(model, spec, tmp_path / f"{name}.onnx", roi_sampling=roi_sampling)
+        nodes = [n for n in onnx.load(str(path)).graph.node if n.op_type == "RoiAlign"]
+        assert nodes  # Mask R-CNN: box and mask pools; RetinaMask: the mask pool
+        ratios[name] = {onnx.helper.get_attribute_value(a) for n in nodes for a in n.attribute
+                        if a.name == "sampling_ratio"}
+        assert roi_sampling_of(path) == ratios[name].copy().pop()
+    assert INFERENCE_ROI_SAMPLING == 1 and ratios == {"deployed": {1}, "training": {2}}
+    # The torch runtime's graph is the exported one: its pools sample as the ONNX file's.
+    model = build_model(spec).eval()
+    InferenceGraph(model, spec)
+    assert {m.sampling_ratio for m in model.modules() if isinstance(m, BagRoIAlign)} == {1}
+
+
 def test_auto_norm_follows_the_checkpoint(tmp_path):
     from posekit.training.config import TrainConfig
     from posekit.training.train import save_weights
