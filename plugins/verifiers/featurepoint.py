@@ -53,7 +53,7 @@ from posekit.types import Frame, ObjectModel, Pose, PoseHypothesis
 from .defaults import FEATUREPOINT_PARAMS
 from .evidence import Crop, EvidenceScorer
 from .features import Features, make_detector
-from .raycast import TexturedRaycaster, _shade_kernel, pixel_grid
+from .raycast import TexturedRaycaster, compiled_pass, pixel_grid
 from .symmetry_search import CandidateSet, distinct_modulo, transform_distance
 from .views import ViewDatabase
 
@@ -119,17 +119,13 @@ class FeaturePointVerifier(Verifier):
         """Prepare every object of the split (symmetries, raycaster) before the first frame."""
         for model in split.models.values():
             self._prep(model)
-        # the compiled passes are compiled (or loaded from numba's cache) now, not in the first image's time
-        if any(prep.raycaster is not None for prep in self._objects.values()) and _shade_kernel() is not None:
-            from ._shade import warm
-
-            warm()
-        if any(prep.views is not None for prep in self._objects.values()):
-            from .views import _support_kernel
-
-            if _support_kernel() is not None:
-                from ._views import warm
-
+        # The compiled passes the objects need are compiled (or loaded from numba's cache) now, not in the
+        # first image's time: the shading of the renders, the keypoint database's scoring.
+        preps = list(self._objects.values())
+        for module, needed in (("_shade", any(p.raycaster is not None for p in preps)),
+                               ("_views", any(p.views is not None for p in preps))):
+            warm = compiled_pass(module, "warm") if needed else None
+            if warm is not None:  # None: no numba here, the numpy paths run
                 warm()
 
     def verify(self, frame: Frame, hypotheses: Sequence[PoseHypothesis],

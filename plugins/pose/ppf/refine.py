@@ -370,8 +370,7 @@ def rasterise(raycaster, key, poses, windows: np.ndarray, steps: np.ndarray, cam
     t = np.stack([np.asarray(p.t, np.float64) for p in poses])
     f64 = np.float64
     z, ok = raster_windows(raycaster.vertices(key), raycaster.faces(key), raycaster.closed(key), R, t, windows, steps,
-                           f64(camera.fx),
-                           f64(camera.fy), f64(camera.cx), f64(camera.cy))
+                           f64(camera.fx), f64(camera.fy), f64(camera.cx), f64(camera.cy))
     raycaster.renders += len(poses)
     if not ok.all():  # a pose reaching behind the camera: the ray cast handles it
         sizes = -(-(windows[:, 2] - windows[:, 0]) // steps) * -(-(windows[:, 3] - windows[:, 1]) // steps)
