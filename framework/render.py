@@ -306,7 +306,7 @@ class ModelRaycaster:
         """Build ``key``'s acceleration structure, hull and closedness now (and import open3d), not at the first
         render."""
         self.scene(key)
-        self._hull(key)
+        self.hull(key)
         self.closed(key)
 
     def scene(self, key: Hashable):
@@ -325,9 +325,10 @@ class ModelRaycaster:
         return self._scenes[key]
 
     def window(self, key: Hashable, pose: Pose, camera: CameraIntrinsics) -> Window | None:
-        return projected_window(self._hull(key), pose, camera)
+        return projected_window(self.hull(key), pose, camera)
 
-    def _hull(self, key: Hashable) -> np.ndarray:
+    def hull(self, key: Hashable) -> np.ndarray:
+        """(V, 3) float64 vertices of ``key``'s convex hull (made once): they give :meth:`window`."""
         hull = self._hulls.get(key)
         if hull is None:
             hull = self._hulls[key] = hull_vertices(self._meshes[key].vertices)

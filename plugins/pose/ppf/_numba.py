@@ -271,6 +271,75 @@ def vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, pe
 
 
 @numba.njit(cache=True, nogil=True)
+def align_rows(n):
+    """:func:`.geometry.align_to_x` of (N, 3) float32 unit vectors: (N, 3, 3) float32, the same arithmetic
+    (Rodrigues' formula from ``v = n x e_x``, the 3 x 3 products summed in order)."""
+    N = n.shape[0]
+    R = np.empty((N, 3, 3), dtype=np.float32)
+    vx = np.zeros((3, 3), dtype=np.float32)
+    zero, one = np.float32(0.0), np.float32(1.0)
+    for i in range(N):
+        v0 = n[i, 1] * zero - n[i, 2] * zero
+        v1 = n[i, 2] * one - n[i, 0] * zero
+        v2 = n[i, 0] * zero - n[i, 1] * one
+        c = n[i, 0]
+        vx[0, 1], vx[0, 2] = -v2, v1
+        vx[1, 0], vx[1, 2] = v2, -v0
+        vx[2, 0], vx[2, 1] = -v1, v0
+        safe = max(one + c, np.float32(1e-9))
+        for a in range(3):
+            for b in range(3):
+                s = vx[a, 0] * vx[0, b]
+                s = s + vx[a, 1] * vx[1, b]
+                s = s + vx[a, 2] * vx[2, b]
+                e = one if a == b else zero
+                R[i, a, b] = e + vx[a, b] + s / safe
+        if c < np.float32(-1.0 + 1e-6):  # antiparallel: the rotation by pi about z
+            for a in range(3):
+                for b in range(3):
+                    R[i, a, b] = zero
+            R[i, 0, 0], R[i, 1, 1], R[i, 2, 2] = -one, -one, one
+    return R
+
+
+@numba.njit(cache=True, nogil=True)
+def peak_poses(ref_pts, ref_R, model_ref_R, model_points, r_i, m_r, a, cos_a, sin_a, votes):
+    """:func:`.voting._poses` of P peaks: R = R_s^T R_x(alpha) R_m, t = s_r - R m_r (float32, products summed in
+    order, as torch's small batched matrix products), with cos and sin of each alpha bin from ``cos_a``,
+    ``sin_a``. Returns (P, 3, 3) R, (P, 3) t and (P,) float32 votes."""
+    P = r_i.shape[0]
+    R = np.empty((P, 3, 3), dtype=np.float32)
+    t = np.empty((P, 3), dtype=np.float32)
+    v = np.empty(P, dtype=np.float32)
+    rx = np.zeros((3, 3), dtype=np.float32)
+    A = np.empty((3, 3), dtype=np.float32)
+    rx[0, 0] = np.float32(1.0)
+    for p in range(P):
+        r, m = r_i[p], m_r[p]
+        c, s = cos_a[a[p]], sin_a[a[p]]
+        rx[1, 1], rx[1, 2], rx[2, 1], rx[2, 2] = c, -s, s, c
+        for i in range(3):  # A = R_s^T R_x
+            for j in range(3):
+                acc = ref_R[r, 0, i] * rx[0, j]
+                acc = acc + ref_R[r, 1, i] * rx[1, j]
+                acc = acc + ref_R[r, 2, i] * rx[2, j]
+                A[i, j] = acc
+        for i in range(3):  # R = A R_m
+            for j in range(3):
+                acc = A[i, 0] * model_ref_R[m, 0, j]
+                acc = acc + A[i, 1] * model_ref_R[m, 1, j]
+                acc = acc + A[i, 2] * model_ref_R[m, 2, j]
+                R[p, i, j] = acc
+        for i in range(3):
+            acc = R[p, i, 0] * model_points[m, 0]
+            acc = acc + R[p, i, 1] * model_points[m, 1]
+            acc = acc + R[p, i, 2] * model_points[m, 2]
+            t[p, i] = ref_pts[r, i] - acc
+        v[p] = np.float32(votes[p])
+    return R, t, v
+
+
+@numba.njit(cache=True, nogil=True)
 def cluster_assign(q_var, t_var, cos_half, dist_thresh, max_clusters):
     """The greedy assignment of :func:`.clustering.cluster_poses`, one pass per cluster over the free poses.
 
@@ -382,6 +451,32 @@ def voxel_pick(points, normals, step):
 
 
 @numba.njit(cache=True, nogil=True)
+def region_points(points, normals, ok, region, core):
+    """The cloud's valid points inside ``region``, row by row (as boolean indexing orders them): (N, 3) points,
+    (N, 3) normals and (N,) bool, whether each is in ``core`` as well. points, normals: (h, w, 3) float32;
+    ok, region, core: (h, w) bool."""
+    h, w = ok.shape
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            if ok[y, x] and region[y, x]:
+                n += 1
+    pts = np.empty((n, 3), dtype=np.float32)
+    nrm = np.empty((n, 3), dtype=np.float32)
+    inner = np.empty(n, dtype=np.bool_)
+    k = 0
+    for y in range(h):
+        for x in range(w):
+            if ok[y, x] and region[y, x]:
+                for c in range(3):
+                    pts[k, c] = points[y, x, c]
+                    nrm[k, c] = normals[y, x, c]
+                inner[k] = core[y, x]
+                k += 1
+    return pts, nrm, inner
+
+
+@numba.njit(cache=True, nogil=True)
 def consistency(R, t, mp, mn, depth, normals, normal_valid, region, has_region, fx, fy, cx, cy, tol, cos_lim,
                 x0, y0, out):
     """:func:`.refine.consistency_scores` per pose (float32 arithmetic), into ``out`` (H,)."""
@@ -485,6 +580,34 @@ def scene_pairs(points, normals, refs, ref_R, radius2, sin_tol, cos_tol, skip_pl
             geo[n, 5] = ref_R[r, 2, 0] * d0 + ref_R[r, 2, 1] * d1 + ref_R[r, 2, 2] * d2
             n += 1
     return r_out[:n], pos_out[:n], geo[:n], total
+
+
+@numba.njit(cache=True, nogil=True)
+def partner_pick(u, pos, r_local, geo, n_refs, max_partners):
+    """The seeded partner sample of :func:`.voting._compiled_pairs`: pair i stays if ``u[pos[i]]`` is below its
+    reference's share, ``max_partners`` over the reference's informative pairs (at most 1; float32, as torch's
+    ``max_partners / n``, a reciprocal times ``max_partners``). Returns the kept pairs' r_local and geo rows."""
+    count = np.zeros(n_refs, dtype=np.int64)
+    for i in range(r_local.shape[0]):
+        count[r_local[i]] += 1
+    one = np.float32(1.0)
+    share = np.empty(n_refs, dtype=np.float32)
+    for r in range(n_refs):
+        share[r] = min(one / np.float32(max(count[r], 1)) * np.float32(max_partners), one)
+    n = 0
+    for i in range(r_local.shape[0]):
+        if u[pos[i]] < share[r_local[i]]:
+            n += 1
+    r_out = np.empty(n, dtype=np.int64)
+    geo_out = np.empty((n, geo.shape[1]), dtype=np.float32)
+    k = 0
+    for i in range(r_local.shape[0]):
+        if u[pos[i]] < share[r_local[i]]:
+            r_out[k] = r_local[i]
+            for c in range(geo.shape[1]):
+                geo_out[k, c] = geo[i, c]
+            k += 1
+    return r_out, geo_out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -857,6 +980,44 @@ def window_rays(windows, steps, R, origins, fx, fy, cx, cy):
                     rays[k, 3 + j] = dx * R[p, 0, j] + dy * R[p, 1, j] + R[p, 2, j]
                 k += 1
     return rays
+
+
+@numba.njit(cache=True, nogil=True)
+def hull_windows(hull, R, t, fx, fy, cx, cy, width, height):
+    """:func:`posekit.render.projected_window` of each of P poses: (P, 4) int64 x0, y0, x1, y1 and (P,) bool, False
+    where the window is None.
+
+    hull: (V, 3) float64 vertices; R: (P, 3, 3), t: (P, 3) float64. The same arithmetic, point by point.
+    """
+    P = R.shape[0]
+    out = np.zeros((P, 4), dtype=np.int64)
+    ok = np.zeros(P, dtype=np.bool_)
+    for p in range(P):
+        front = 0
+        behind = 0
+        u0, v0, u1, v1 = np.inf, np.inf, -np.inf, -np.inf
+        for i in range(hull.shape[0]):
+            x = hull[i, 0] * R[p, 0, 0] + hull[i, 1] * R[p, 0, 1] + hull[i, 2] * R[p, 0, 2] + t[p, 0]
+            y = hull[i, 0] * R[p, 1, 0] + hull[i, 1] * R[p, 1, 1] + hull[i, 2] * R[p, 1, 2] + t[p, 1]
+            z = hull[i, 0] * R[p, 2, 0] + hull[i, 1] * R[p, 2, 1] + hull[i, 2] * R[p, 2, 2] + t[p, 2]
+            if z <= 1e-6:
+                behind += 1
+                continue
+            front += 1
+            u = fx * x / z + cx
+            v = fy * y / z + cy
+            u0, v0, u1, v1 = min(u0, u), min(v0, v), max(u1, u), max(v1, v)
+        if behind > 0:
+            if front > 0:
+                out[p, 2], out[p, 3] = width, height
+                ok[p] = True
+            continue
+        x0, y0 = max(0, int(np.floor(u0))), max(0, int(np.floor(v0)))
+        x1, y1 = min(width, int(np.ceil(u1)) + 1), min(height, int(np.ceil(v1)) + 1)
+        if x1 > x0 and y1 > y0:
+            out[p, 0], out[p, 1], out[p, 2], out[p, 3] = x0, y0, x1, y1
+            ok[p] = True
+    return out, ok
 
 
 @numba.njit(cache=True, nogil=True)

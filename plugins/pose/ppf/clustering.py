@@ -9,7 +9,7 @@ import torch
 
 from .geometry import matrix_to_quaternion, quaternion_to_matrix
 
-__all__ = ["Cluster", "cluster_poses", "symmetric_distance"]
+__all__ = ["Cluster", "cluster_arrays", "cluster_poses", "symmetric_distance"]
 
 
 @dataclass
@@ -105,8 +105,9 @@ def _cluster_all_pairs(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
     return _weighted_means(q_var, t_var, votes, m, ids_t, best[seed_t, m], sign, len(seeds))
 
 
-def _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters) -> list[Cluster]:
-    """Variants, greedy assignment and means in one compiled float64 pass (``_numba.cluster_full``)."""
+def _cluster_compiled(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters):
+    """Variants, greedy assignment and means in one compiled float64 pass (``_numba.cluster_full``):
+    R, t (in the poses' dtype), votes and sizes of the clusters, most votes first (ties in seeding order)."""
     from ._numba import cluster_full
 
     dt = R.dtype
@@ -115,10 +116,13 @@ def _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_
                                     votes.detach().to(torch.float64).contiguous().numpy(),
                                     syms.detach().to(torch.float64).contiguous().numpy(),
                                     math.cos(math.radians(angle_thresh_deg) / 2.0), float(dist_thresh), int(max_clusters))
-    Rt, tt = torch.from_numpy(Rm).to(dt), torch.from_numpy(tm).to(dt)
-    clusters = [Cluster(Rt[c], tt[c], float(w[c]), int(sizes[c])) for c in range(len(w))]
-    clusters.sort(key=lambda c: -c.votes)
-    return clusters
+    rank = np.argsort(-w, kind="stable")
+    return torch.from_numpy(Rm[rank]).to(dt), torch.from_numpy(tm[rank]).to(dt), w[rank], sizes[rank]
+
+
+def _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters) -> list[Cluster]:
+    Rt, tt, w, sizes = _cluster_compiled(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters)
+    return [Cluster(Rt[c], tt[c], float(w[c]), int(sizes[c])) for c in range(len(w))]
 
 
 def _weighted_means(q_var, t_var, votes, m, ids, best, sign, n_clusters: int) -> list[Cluster]:
@@ -178,3 +182,32 @@ def cluster_poses(
         clusters = _cluster_greedy(q_var, t_var, votes, cos_half, dist_thresh, max_clusters)
     clusters.sort(key=lambda c: -c.votes)
     return clusters
+
+
+def cluster_arrays(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    votes: torch.Tensor,
+    syms: torch.Tensor,
+    *,
+    dist_thresh: float,
+    angle_thresh_deg: float = 18.0,
+    max_clusters: int = 30,
+    max_poses: int = 4000,
+    kernel: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`cluster_poses` as arrays: the clusters' R (k, 3, 3), t (k, 3) and float64 votes (k,), in its order.
+
+    The compiled pass's clusters go straight into the arrays (no :class:`Cluster` per cluster).
+    """
+    if kernel and R.device.type == "cpu" and len(votes):
+        order = torch.argsort(votes, descending=True)[:max_poses]
+        Rt, tt, w, _ = _cluster_compiled(R[order], t[order], votes[order], syms, dist_thresh, angle_thresh_deg,
+                                         max_clusters)
+        return Rt, tt, torch.from_numpy(w)
+    clusters = cluster_poses(R, t, votes, syms, dist_thresh=dist_thresh, angle_thresh_deg=angle_thresh_deg,
+                             max_clusters=max_clusters, max_poses=max_poses, kernel=kernel)
+    if not clusters:
+        return R[:0], t[:0], torch.zeros(0, dtype=torch.float64, device=R.device)
+    return (torch.stack([c.R for c in clusters]), torch.stack([c.t for c in clusters]),
+            torch.tensor([c.votes for c in clusters], dtype=torch.float64, device=R.device))

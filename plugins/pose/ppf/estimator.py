@@ -30,7 +30,7 @@ from posekit.interfaces import PoseEstimator
 from posekit.render import ModelRaycaster
 from posekit.types import Detection, Frame, ObjectModel, Pose, PoseHypothesis
 
-from .clustering import Cluster, cluster_poses, symmetric_distance
+from .clustering import cluster_arrays, symmetric_distance
 from .defaults import DEFAULTS_FULL, DEFAULTS_MASKED, PARAMS_FULL, PARAMS_MASKED
 from .features import dot3
 from .kernels import use_kernels, warm_kernels
@@ -87,6 +87,16 @@ class _Candidates:
     sparse: tuple[torch.Tensor, torch.Tensor]  # voting samples (points, normals)
     dense: tuple[torch.Tensor, torch.Tensor]  # the search's valid points
     key: int = 0  # the search's number in its image: seeds its ICP samples, whatever else shares the batch
+    mask_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) of the detection mask's pixels
+
+
+class _Posed:
+    """R and t of a candidate pose, for the final scores: what they read of a :class:`Pose`, without its checks."""
+
+    __slots__ = ("R", "t")
+
+    def __init__(self, R: np.ndarray, t: np.ndarray) -> None:
+        self.R, self.t = R, t
 
 
 class _Region:
@@ -441,7 +451,7 @@ class PPFVoting(PoseEstimator):
         clock("sample")
         refs = self._references(torch.arange(len(s_pts), device=s_pts.device))
         clusters = self._vote_and_cluster(model, s_pts, s_nrm, refs, clock)
-        if not clusters:
+        if clusters is None:
             return None
         return self._best_clusters(scene.frame, scene.depth, scene.cloud, None, clusters, model, None,
                                    (s_pts, s_nrm), (scene.pts, scene.nrm), clock)
@@ -459,7 +469,7 @@ class PPFVoting(PoseEstimator):
         H, W = mask.shape
         x0, y0 = max(0, x - margin), max(0, y - margin)
         x1, y1 = min(W, x + w + margin), min(H, y + h + margin)
-        core_np = np.ascontiguousarray(mask[y0:y1, x0:x1])
+        core_np = np.array(mask[y0:y1, x0:x1], dtype=bool)  # its own (writable) copy
         if r > 0:
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
             region_np = cv2.dilate(core_np.astype(np.uint8), kernel).astype(bool)
@@ -467,23 +477,36 @@ class PPFVoting(PoseEstimator):
             region_np = core_np
         cloud = organised_cloud(depth, frame.camera, (x0, y0, x1, y1), clock=clock, kernels=str(p["kernels"]))
         region = torch.from_numpy(region_np).to(self.device)
-        core = torch.from_numpy(core_np).to(self.device)
-        valid = cloud.valid & region
-        pts, nrm = cloud.points[valid], cloud.normals[valid]
-        if len(pts) < 10:
-            return None
-        keep = voxel_downsample_index(pts, nrm, model.step, str(p["kernels"]))
-        s_pts, s_nrm = pts[keep], nrm[keep]
-        candidates = torch.nonzero(core[valid][keep]).squeeze(1)
+        if use_kernels(str(p["kernels"]), cloud.points.device) and cloud.points.dtype == torch.float32:
+            from ._numba import region_points, voxel_pick  # the same points, samples and order in two passes
+
+            got = region_points(cloud.points.numpy(), cloud.normals.numpy(), cloud.valid.numpy(), region_np, core_np)
+            if len(got[0]) < 10:
+                return None
+            keep_np = voxel_pick(got[0], got[1], np.float32(model.step))
+            pts, nrm = torch.from_numpy(got[0]), torch.from_numpy(got[1])
+            s_pts, s_nrm = torch.from_numpy(got[0][keep_np]), torch.from_numpy(got[1][keep_np])
+            candidates = torch.from_numpy(np.flatnonzero(got[2][keep_np]))
+        else:
+            core = torch.from_numpy(core_np).to(self.device)
+            valid = cloud.valid & region
+            pts, nrm = cloud.points[valid], cloud.normals[valid]
+            if len(pts) < 10:
+                return None
+            keep = voxel_downsample_index(pts, nrm, model.step, str(p["kernels"]))
+            s_pts, s_nrm = pts[keep], nrm[keep]
+            candidates = torch.nonzero(core[valid][keep]).squeeze(1)
         clock("sample")
         if len(candidates) == 0 or len(s_pts) < 3:
             return None
         refs = self._references(candidates)
         clusters = self._vote_and_cluster(model, s_pts, s_nrm, refs, clock)
-        if not clusters:
+        if clusters is None:
             return None
-        return self._best_clusters(frame, depth, cloud, region, clusters, model, det, (s_pts, s_nrm), (pts, nrm),
-                                   clock)
+        found = self._best_clusters(frame, depth, cloud, region, clusters, model, det, (s_pts, s_nrm), (pts, nrm),
+                                    clock)
+        found.mask_box = (x, y, x + w, y + h)
+        return found
 
     # -- shared search ------------------------------------------------------------
     def _references(self, candidates: torch.Tensor) -> torch.Tensor:
@@ -495,7 +518,7 @@ class PPFVoting(PoseEstimator):
             refs = refs[: int(p["max_refs"])]
         return refs
 
-    def _vote_and_cluster(self, model: PPFModel, s_pts, s_nrm, refs, clock: _Clock) -> list[Cluster]:
+    def _vote_and_cluster(self, model: PPFModel, s_pts, s_nrm, refs, clock: _Clock):
         p = self.params
         stage_times: dict[str, float] = {}
         R, t, votes = vote(model, s_pts, s_nrm, refs, peaks_per_ref=int(p["peaks_per_ref"]),
@@ -504,20 +527,20 @@ class PPFVoting(PoseEstimator):
         clock("vote")  # the remainder not attributed to peaks
         clock.timings["vote"] -= stage_times.get("peaks", 0.0)
         clock.timings["peaks"] += stage_times.get("peaks", 0.0)
-        clusters = cluster_poses(R, t, votes, model.symmetries.to(R.dtype),
-                                 dist_thresh=p["cluster_dist"] * model.diameter,
-                                 angle_thresh_deg=p["cluster_angle_deg"], max_clusters=int(p["max_clusters"]),
-                                 kernel=use_kernels(str(p["kernels"]), R.device))
+        clusters = cluster_arrays(R, t, votes, model.symmetries.to(R.dtype),
+                                  dist_thresh=p["cluster_dist"] * model.diameter,
+                                  angle_thresh_deg=p["cluster_angle_deg"], max_clusters=int(p["max_clusters"]),
+                                  kernel=use_kernels(str(p["kernels"]), R.device))
         clock("cluster")
-        return clusters
+        return clusters if len(clusters[2]) else None
 
-    def _best_clusters(self, frame, depth, cloud: SceneCloud, region, clusters: list[Cluster], model: PPFModel,
+    def _best_clusters(self, frame, depth, cloud: SceneCloud, region, clusters, model: PPFModel,
                        det, sparse, dense, clock: _Clock) -> _Candidates:
-        """The clusters worth ICP, by a coarse point-based score; ``region`` is in the cloud's window."""
+        """The clusters (R, t, votes: :func:`.clustering.cluster_arrays`) worth ICP, by a coarse point-based score;
+        ``region`` is in the cloud's window."""
         p = self.params
         tol = p["support_tol"] * model.diameter
-        Rs = torch.stack([c.R for c in clusters]).double()
-        ts = torch.stack([c.t for c in clusters]).double()
+        Rs, ts, cluster_votes = clusters[0].double(), clusters[1].double(), clusters[2]
         # Inside a mask the voting samples rank the few clusters well enough (the same AR as the 4x denser
         # ICP samples, issue 16); in the whole scene, where 16 of 50 clusters go on, the denser ones rank
         # better (6 ycbv-like images: AR 0.294 vs 0.262).
@@ -526,7 +549,7 @@ class PPFVoting(PoseEstimator):
                                     cloud.normals, cloud.valid, frame.camera, tol, region=region,
                                     normals_origin=(cloud.x0, cloud.y0), kernels=str(p["kernels"]))
         top = torch.argsort(coarse, descending=True)[: int(p["refine_top"])]
-        votes = torch.tensor([clusters[i].votes for i in top.tolist()], dtype=torch.float64)
+        votes = cluster_votes.cpu()[top.cpu()]
         clock("score")
         return _Candidates(frame, model, det, Rs[top], ts[top], votes, sparse, dense)
 
@@ -534,14 +557,15 @@ class PPFVoting(PoseEstimator):
         """Final scores from renders (the model against the observed depth, and the mask), then NMS."""
         p = self.params
         model, det = c.model, c.det
-        poses = [Pose(R, t_) for R, t_ in zip(c.R.cpu().numpy(), c.t.cpu().numpy())]
+        Rn, tn = c.R.cpu().numpy(), c.t.cpu().numpy()
+        poses = [_Posed(R, t_) for R, t_ in zip(Rn, tn)]  # a Pose (validated, copied) only for those returned
         mask = None if det is None else np.asarray(det.mask)
         surface = None if mask is not None else (model.dense_points.cpu().numpy().astype(np.float64),
                                                  model.dense_normals.cpu().numpy().astype(np.float64))
         scores = torch.from_numpy(render_scores(
             self._raycaster, model.obj_id, poses, np.asarray(c.frame.depth), c.frame.camera,
             p["render_tol"] * model.diameter, mask, surface, int(p["render_step"]), int(p["render_rays"]),
-            str(p["kernels"]),
+            str(p["kernels"]), mask_box=c.mask_box,
         ))
         clock("render")
         if det is None:
@@ -565,7 +589,7 @@ class PPFVoting(PoseEstimator):
                 break
         clock("score")
         det_score = 1.0 if det is None else det.score
-        return [PoseHypothesis(model.obj_id, poses[i], float(scores[i]) * det_score, det) for i in chosen]
+        return [PoseHypothesis(model.obj_id, Pose(Rn[i], tn[i]), float(scores[i]) * det_score, det) for i in chosen]
 
     def _icp(self, found: list[_Candidates], clock: _Clock) -> None:
         """Point-to-plane ICP of every search's best clusters in one batch: coarse on the voting

@@ -18,8 +18,8 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-__all__ = ["available", "consistency_cpu", "icp_cpu", "use_kernels", "voxel_pick_cpu",
-           "vote_peaks_cpu", "warm_kernels"]
+__all__ = ["align_to_x_cpu", "available", "consistency_cpu", "icp_cpu", "use_kernels", "voxel_pick_cpu",
+           "vote_peaks_cpu", "vote_poses_cpu", "warm_kernels"]
 
 
 @lru_cache(maxsize=1)
@@ -65,6 +65,42 @@ def vote_peaks_cpu(r_local: torch.Tensor, a_s: torch.Tensor, lo: torch.Tensor, c
     return r, m, a, v.to(torch.float32)
 
 
+def align_to_x_cpu(normals: torch.Tensor) -> torch.Tensor:
+    """:func:`.geometry.align_to_x` of (N, 3) float32 CPU normals in one compiled pass (the same values)."""
+    from ._numba import align_rows
+
+    return torch.from_numpy(align_rows(normals.to(torch.float32).contiguous().numpy()))
+
+
+@lru_cache(maxsize=32)
+def _alpha_trig(n_alpha: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of each alpha bin's angle, float32, as :func:`.voting._poses` computes them in torch."""
+    alpha = torch.arange(n_alpha).to(torch.float32) * (2.0 * np.pi / n_alpha)
+    return torch.cos(alpha).numpy(), torch.sin(alpha).numpy()
+
+
+def vote_poses_cpu(r_local: torch.Tensor, a_s: torch.Tensor, lo: torch.Tensor, count: torch.Tensor,
+                   entry_code: torch.Tensor, n_refs: int, n_model: int, n_alpha: int, peaks_per_ref: int,
+                   ref_pts: torch.Tensor, ref_R: torch.Tensor, model_ref_R: torch.Tensor,
+                   model_points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`vote_peaks_cpu`, then the peaks' poses (:func:`.voting._poses`) in a second compiled pass.
+
+    ref_pts, ref_R: the chunk's (n_refs, 3) reference points and (n_refs, 3, 3) frames; model_ref_R,
+    model_points: the model's. Returns (P, 3, 3) R, (P, 3) t and (P,) votes, float32.
+    """
+    from ._numba import peak_poses, vote_peaks
+
+    as64 = [x.to(torch.int64).contiguous().numpy() for x in (r_local, a_s, lo, count)]
+    r, m, a, v = vote_peaks(*as64, entry_code.to(torch.int32).contiguous().numpy(), int(n_refs), int(n_model),
+                            int(n_alpha), int(peaks_per_ref))
+    cos_a, sin_a = _alpha_trig(int(n_alpha))
+    f32 = torch.float32
+    R, t, votes = peak_poses(ref_pts.to(f32).contiguous().numpy(), ref_R.to(f32).contiguous().numpy(),
+                             model_ref_R.to(f32).contiguous().numpy(), model_points.to(f32).contiguous().numpy(),
+                             r, m, a, cos_a, sin_a, v)
+    return torch.from_numpy(R), torch.from_numpy(t), torch.from_numpy(votes)
+
+
 def voxel_pick_cpu(points: torch.Tensor, normals: torch.Tensor, step: float) -> torch.Tensor:
     """:func:`.model.voxel_downsample_index` of CPU float32 points in one compiled pass (``_numba.voxel_pick``)."""
     from ._numba import voxel_pick
@@ -104,6 +140,9 @@ def warm_kernels() -> None:
             torch.zeros(1, dtype=torch.int64), torch.ones(1), torch.ones(1, dtype=torch.float64), 0.5, 1, 1e-4)
     one = torch.zeros(1, dtype=torch.int64)
     vote_peaks_cpu(one, one, one, one + 1, torch.zeros(8, dtype=torch.int32), 1, 2, 4, 1)
+    frame = align_to_x_cpu(torch.tensor([[0.0, 0.0, 1.0]]))
+    vote_poses_cpu(one, one, one, one + 1, torch.zeros(8, dtype=torch.int32), 1, 2, 4, 1, torch.zeros(1, 3), frame,
+                   torch.cat([frame, frame]), torch.zeros(2, 3))
     from . import _numba as nb
 
     f32 = np.float32
@@ -114,7 +153,12 @@ def warm_kernels() -> None:
                                   f32(0.2), f32(0.98), True)
     nb.pair_keys(np.ascontiguousarray(r), np.ascontiguousarray(geo), f32(1.0), f32(0.2), 16, 4, 8 * 16**3,
                  np.zeros(8 * 16**3 + 1, np.int64), 0, True)
-    nb.organised(np.full((8, 8), 500.0, np.float32), 0, 0, f32(500.0), f32(500.0), f32(4.0), f32(4.0), 2, 2, f32(0.03))
+    r, geo = nb.partner_pick(np.zeros(4, np.float32), np.zeros(len(r), np.int64), r, geo, 1, 60)
+    nb.pair_keys(r, geo, f32(1.0), f32(0.2), 16, 4, 8 * 16**3, np.zeros(8 * 16**3 + 1, np.int64), 0, True)
+    cloud = nb.organised(np.full((8, 8), 500.0, np.float32), 0, 0, f32(500.0), f32(500.0), f32(4.0), f32(4.0), 2, 2,
+                         f32(0.03))
+    inside = np.ones((8, 8), np.bool_)
+    nb.region_points(cloud[0], cloud[1], cloud[2], inside, inside)
     nb.cluster_full(np.eye(3)[None], np.zeros((1, 3)), np.ones(1), np.eye(4)[None], 0.9, 1.0, 1)
     nb.near_any(pts, pts[:1], f32(10.0))
     nb.near_sample(pts, nrm, pts[:2], f32(10.0), np.zeros((2, 3), np.float32), 2)
@@ -127,6 +171,11 @@ def warm_kernels() -> None:
     f64 = np.float64
     verts, faces = pts.copy(), np.array([[0, 1, 2]], np.int32)
     verts.flags.writeable = faces.flags.writeable = False  # as a Mesh holds them
+    hull = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    for _ in range(2):  # a hull of its own, and a small mesh's read-only vertices
+        nb.hull_windows(hull, np.eye(3)[None], np.array([[0.0, 0.0, 500.0]]), f64(500.0), f64(500.0), f64(1.0),
+                        f64(1.0), 8, 8)
+        hull.flags.writeable = False
     for cull in (False, True):
         nb.raster_windows(verts, faces, cull, np.eye(3)[None],
                           np.array([[0.0, 0.0, 500.0]]), win, st, f64(500.0), f64(500.0), f64(1.0), f64(1.0))

@@ -271,6 +271,7 @@ def render_scores(
     step: int = 1,
     max_rays: int = 0,
     kernels: str = "torch",
+    mask_box: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
     """Scores in [0, 1] of poses from their rendered depth against the observed depth.
 
@@ -305,29 +306,44 @@ def render_scores(
             larger step that fits (big objects near the camera), small ones at ``step``.
         kernels: "auto": with a mask, the rays are made and the renders scored by compiled passes
             (``_numba.window_rays``, ``_numba.mask_scores``: the same windows and counts), in one cast.
+        mask_box: the mask's pixel bounds (x0, y0, x1, y1), exclusive ends, if the caller has them
+            (``cv2.boundingRect`` of ``mask`` otherwise).
     """
     out = np.zeros(len(poses))
-    mask_box = None
     if mask is not None:
-        import cv2
+        if mask_box is None:
+            import cv2
 
-        x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
-        if w == 0:
+            x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
+            mask_box = (x, y, x + w, y + h)
+        if mask_box[2] <= mask_box[0]:
             return out
-        mask_box = (x, y, x + w, y + h)
     elif surface is None:
         raise ValueError("render_scores needs the model surface samples when there is no mask")
-    todo, windows = [], []
-    for i, pose in enumerate(poses):
-        win = raycaster.window(key, pose, camera)
-        if win is None:
-            continue
-        if mask_box is not None:
-            win = (min(win[0], mask_box[0]), min(win[1], mask_box[1]), max(win[2], mask_box[2]), max(win[3], mask_box[3]))
-        todo.append(i)
-        windows.append(win)
+    compiled = bool(poses) and kernels == "auto" and available()
+    if compiled:  # every pose's window in one pass
+        from ._numba import hull_windows
+
+        R = np.stack([np.asarray(p.R, np.float64) for p in poses])
+        t = np.stack([np.asarray(p.t, np.float64) for p in poses])
+        f64 = np.float64
+        found, ok = hull_windows(raycaster.hull(key), R, t, f64(camera.fx), f64(camera.fy), f64(camera.cx),
+                                 f64(camera.cy), int(camera.width), int(camera.height))
+        todo = [int(i) for i in np.flatnonzero(ok)]
+        wins = [tuple(int(v) for v in found[i]) for i in todo]
+    else:
+        todo, wins = [], []
+        for i, pose in enumerate(poses):
+            win = raycaster.window(key, pose, camera)
+            if win is not None:
+                todo.append(i)
+                wins.append(win)
+    if mask_box is not None:
+        wins = [(min(w[0], mask_box[0]), min(w[1], mask_box[1]), max(w[2], mask_box[2]), max(w[3], mask_box[3]))
+                for w in wins]
+    windows = wins
     steps = [_window_step(win, step, max_rays) for win in windows]
-    compiled = bool(todo) and kernels == "auto" and available()
+    compiled = compiled and bool(todo)
     if mask is not None and compiled:
         out[todo] = _mask_scores_compiled(raycaster, key, [poses[i] for i in todo], windows, steps, depth, mask,
                                           camera, tolerance)

@@ -17,7 +17,7 @@ import torch
 
 from .features import alpha_bin, dot3, feature_key, pair_geometry, planar
 from .geometry import align_to_x, rot_x
-from .kernels import use_kernels, vote_peaks_cpu
+from .kernels import align_to_x_cpu, use_kernels, vote_peaks_cpu, vote_poses_cpu
 from .model import PPFModel
 from .neighbours import VoxelHash
 
@@ -90,9 +90,10 @@ def vote(
         grid: a :class:`VoxelHash` of ``points`` with cell :func:`voting_radius` (built if None
             and the problem is large).
         timings: if given, seconds are added under "vote" and "peaks".
-        kernels: "auto": on the CPU (numba importing), the votes are added and the peaks read by one
-            compiled kernel per chunk (:func:`.kernels.vote_peaks_cpu`; the same peaks, up to the
-            order of equal vote counts), the pairs still found here; "torch": torch code only.
+        kernels: "auto": on the CPU (numba importing), compiled passes per chunk: the references'
+            frames, the pairs of a dense search, the votes and peaks (:func:`.kernels.vote_peaks_cpu`;
+            the same peaks, up to the order of equal vote counts) and, for float32 points, the
+            peaks' poses (:func:`.kernels.vote_poses_cpu`); "torch": torch code only.
 
     Returns:
         R (P, 3, 3), t (P, 3) object-to-camera poses and their votes (P,) float.
@@ -114,19 +115,26 @@ def vote(
     if chunk <= 0:
         chunk = max(1, max_accumulator // cells_per_ref)
     compiled = use_kernels(kernels, dev)
+    single = compiled and points.dtype == torch.float32 and model.points.dtype == torch.float32
     out_R, out_t, out_v = [], [], []
     for start in range(0, len(ref_index), chunk):
         refs = ref_index[start:start + chunk]
         if compiled:
-            ref_R = align_to_x(normals[refs])  # the references' frames, for the pairs and the peaks' poses
+            # the references' frames, for the pairs and the peaks' poses
+            ref_R = align_to_x_cpu(normals[refs]) if single else align_to_x(normals[refs])
             pairs = _chunk_pairs(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
                                  compiled=True, ref_R=ref_R)
             clock.lap("vote")
             if pairs is None:
                 continue
-            peaks = vote_peaks_cpu(*pairs, model.entry_code, len(refs), n_model, n_alpha, peaks_per_ref)
-            R, t, v = _poses(model, points[refs], normals[refs], *peaks, ref_R=ref_R)
-            clock.lap("peaks")  # votes and peaks in one kernel: its time counts here
+            # votes and peaks in one kernel, their poses in another (float32): their time counts here
+            if single:
+                R, t, v = vote_poses_cpu(*pairs, model.entry_code, len(refs), n_model, n_alpha, peaks_per_ref,
+                                         points[refs], ref_R, model.ref_R, model.points)
+            else:
+                peaks = vote_peaks_cpu(*pairs, model.entry_code, len(refs), n_model, n_alpha, peaks_per_ref)
+                R, t, v = _poses(model, points[refs], normals[refs], *peaks, ref_R=ref_R)
+            clock.lap("peaks")
         else:
             got = _chunk_votes(model, points, normals, refs, grid, radius, dedupe, max_bucket, max_partners, gen,
                                max_votes_per_chunk)
@@ -189,10 +197,11 @@ def _partner_share(r_ok: torch.Tensor, n_refs: int, max_partners: int) -> torch.
 
 def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, max_partners, gen, ref_R=None):
     """:func:`_chunk_pairs` by two compiled passes: the pairs and their geometry (``_numba.scene_pairs``),
-    then, after the seeded partner sample, their keys, alpha bins and buckets (``_numba.pair_keys``). The
+    then, after the seeded partner sample (``_numba.partner_pick``), their keys, alpha bins and buckets
+    (``_numba.pair_keys``). The
     same float32 arithmetic, the same sample, the same result. ``ref_R``: ``align_to_x`` of the references'
     normals, if the caller has it."""
-    from ._numba import pair_keys, scene_pairs
+    from ._numba import pair_keys, partner_pick, scene_pairs
 
     tol = model.params.skip_planar_deg
     if ref_R is None:
@@ -203,15 +212,12 @@ def _compiled_pairs(model, points, normals, refs, radius, dedupe, max_bucket, ma
         np.float32(math.cos(math.radians(tol))), tol > 0)
     if len(r_np) == 0:
         return None
-    r_local, geo = torch.from_numpy(r_np), torch.from_numpy(geo_np)
     if max_partners > 0:
-        sel = torch.rand(int(total), generator=gen)[torch.from_numpy(pos_np)] < _partner_share(
-            r_local, len(refs), max_partners)[r_local]
-        idx = torch.nonzero(sel).squeeze(1)
-        if len(idx) == 0:
+        r_np, geo_np = partner_pick(torch.rand(int(total), generator=gen).numpy(), pos_np, r_np, geo_np, len(refs),
+                                    int(max_partners))
+        if len(r_np) == 0:
             return None
-        r_local, geo = r_local[idx], geo[idx]
-    got = pair_keys(r_local.numpy(), geo.contiguous().numpy(), np.float32(model.dist_step), np.float32(model.angle_step),
+    got = pair_keys(r_np, geo_np, np.float32(model.dist_step), np.float32(model.angle_step),
                     int(model.n_angle), int(model.params.alpha_bins), int(model.n_keys),
                     model.offsets.to(torch.int64).contiguous().numpy(), int(max_bucket), bool(dedupe))
     if len(got[0]) == 0:
