@@ -911,6 +911,19 @@ def near_any(points, centres, reach2):
 
 
 @numba.njit(cache=True, nogil=True)
+def near_pick(points, normals, centres, reach2, step):
+    """:func:`near_any`'s points (and normals), then their :func:`voxel_pick` at ``step``: the fine ICP samples of
+    ``PPFVoting._fine_points`` in one call."""
+    near = near_any(points, centres, reach2)
+    idx = np.flatnonzero(near)
+    if len(idx) == 0:
+        return np.zeros((0, 3), dtype=np.float32), np.zeros((0, 3), dtype=np.float32)
+    p, n = points[idx], normals[idx]
+    keep = voxel_pick(p, n, step)
+    return p[keep], n[keep]
+
+
+@numba.njit(cache=True, nogil=True)
 def near_sample(points, normals, centres, reach2, prio, max_points):
     """Each pose's scene points near its model centre, a seeded sample of at most ``max_points``.
 

@@ -646,12 +646,13 @@ class PPFVoting(PoseEstimator):
         reach2 = (0.75 * model.diameter) ** 2
         pts = c.dense[0]
         if use_kernels(kernels, pts.device) and pts.dtype == torch.float32:
-            from ._numba import near_any
+            from ._numba import near_pick  # the same points in one pass
 
-            near = torch.from_numpy(near_any(pts.contiguous().numpy(), cen.contiguous().numpy(), np.float32(reach2)))
-        else:
-            d = pts[:, None] - cen[None]
-            near = (dot3(d, d) < reach2).any(1)
+            got = near_pick(pts.contiguous().numpy(), c.dense[1].contiguous().numpy(), cen.contiguous().numpy(),
+                            np.float32(reach2), np.float32(0.5 * model.step))
+            return torch.from_numpy(got[0]), torch.from_numpy(got[1])
+        d = pts[:, None] - cen[None]
+        near = (dot3(d, d) < reach2).any(1)
         d_pts, d_nrm = pts[near], c.dense[1][near]
         keep = voxel_downsample_index(d_pts, d_nrm, 0.5 * model.step, kernels)
         return d_pts[keep], d_nrm[keep]
@@ -687,19 +688,20 @@ class PPFVoting(PoseEstimator):
 
 
 def _pad_cat(parts):
-    """Concatenate (H_i, S_i, 3) points, normals and (H_i, S_i) use masks along H, padding S with unused points."""
+    """Concatenate (H_i, S_i, 3) points, normals and (H_i, S_i) use masks along H, padding S with unused points
+    (zeros), into arrays made once."""
     S = max(p[0].shape[1] for p in parts)
-    out_q, out_n, out_u = [], [], []
+    H = sum(p[0].shape[0] for p in parts)
+    q0, n0, u0 = parts[0]
+    out_q, out_n, out_u = q0.new_zeros((H, S, 3)), n0.new_zeros((H, S, 3)), u0.new_zeros((H, S))
+    at = 0
     for q, n, u in parts:
-        pad = S - q.shape[1]
-        if pad:
-            q = torch.nn.functional.pad(q, (0, 0, 0, pad))
-            n = torch.nn.functional.pad(n, (0, 0, 0, pad))
-            u = torch.nn.functional.pad(u, (0, pad))
-        out_q.append(q)
-        out_n.append(n)
-        out_u.append(u)
-    return torch.cat(out_q), torch.cat(out_n), torch.cat(out_u)
+        h, s = q.shape[0], q.shape[1]
+        out_q[at:at + h, :s] = q
+        out_n[at:at + h, :s] = n
+        out_u[at:at + h, :s] = u
+        at += h
+    return out_q, out_n, out_u
 
 
 class PPFFull(PPFVoting):

@@ -161,6 +161,7 @@ def warm_kernels() -> None:
     nb.region_points(cloud[0], cloud[1], cloud[2], inside, inside)
     nb.cluster_full(np.eye(3)[None], np.zeros((1, 3)), np.ones(1), np.eye(4)[None], 0.9, 1.0, 1)
     nb.near_any(pts, pts[:1], f32(10.0))
+    nb.near_pick(pts, nrm, pts[:1], f32(10.0), f32(1.0))
     nb.near_sample(pts, nrm, pts[:2], f32(10.0), np.zeros((2, 3), np.float32), 2)
     win, st = np.array([[0, 0, 2, 2]], np.int64), np.ones(1, np.int64)
     rays = nb.window_rays(win, st, np.eye(3, dtype=np.float32)[None], pts[:1], f32(500.0), f32(500.0), f32(1.0), f32(1.0))

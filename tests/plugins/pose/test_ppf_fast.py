@@ -682,3 +682,137 @@ def test_icp_samples_the_same_points_compiled_and_in_torch():
     cand = _Candidates(None, ppm, None, Rs, ts, torch.ones(3), (q, qn), (q, qn))
     fa, ft = PPFVoting._fine_points(cand, "auto"), PPFVoting._fine_points(cand, "torch")
     assert torch.equal(fa[0], ft[0]) and torch.equal(fa[1], ft[1]) and 0 < len(fa[0]) < len(q)
+
+
+def _needs_kernels():
+    from posekit.plugins.pose.ppf.kernels import available
+
+    if not available():
+        pytest.skip("numba does not import here")
+
+
+def test_compiled_frames_and_peak_poses_equal_the_torch_values():
+    # The references' frames and the peaks' poses of the CPU path: torch's float32 values, bit for bit,
+    # antiparallel normals (the rotation by pi about z) and +x included.
+    _needs_kernels()
+    from posekit.plugins.pose.ppf.kernels import align_to_x_cpu, vote_poses_cpu
+    from posekit.plugins.pose.ppf.voting import _poses
+
+    g = torch.Generator().manual_seed(3)
+    n = torch.nn.functional.normalize(torch.randn(500, 3, generator=g), dim=1)
+    n[:3] = torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 1e-4, 0.0]])
+    n[:3] = torch.nn.functional.normalize(n[:3], dim=1)
+    frames = align_to_x_cpu(n)
+    assert torch.equal(frames, align_to_x(n))
+    assert torch.allclose(frames[0], torch.diag(torch.tensor([-1.0, -1.0, 1.0])))
+    x = torch.tensor([1.0, 0.0, 0.0])
+    assert torch.allclose(frames[10:] @ n[10:, :, None], x[:, None].expand(490, 3, 1), atol=1e-3)  # n onto +x
+    _, ppm = _drill_surface()
+    refs = torch.arange(0, 60, 3)
+    pts = torch.randn(100, 3, generator=g) * 30 + torch.tensor([0.0, 0.0, 600.0])
+    nrm = n[:100]
+    # pairs that vote: each reference once per its first model entries, so the peaks are known to exist
+    r_local = torch.arange(len(refs)).repeat_interleave(4)
+    a_s = torch.randint(0, ppm.params.alpha_bins, (len(r_local),), generator=g)
+    lo = torch.randint(0, len(ppm.entry_code) - 50, (len(r_local),), generator=g)
+    count = torch.randint(1, 40, (len(r_local),), generator=g)
+    args = (r_local, a_s, lo, count, ppm.entry_code, len(refs), len(ppm.points), ppm.params.alpha_bins, 3)
+    from posekit.plugins.pose.ppf.kernels import vote_peaks_cpu
+
+    peaks = vote_peaks_cpu(*args)
+    assert len(peaks[0]) >= len(refs)
+    R, t, v = vote_poses_cpu(*args, pts[refs], align_to_x(nrm[refs]), ppm.ref_R, ppm.points)
+    Rt, tt, vt = _poses(ppm, pts[refs], nrm[refs], *peaks, ref_R=align_to_x(nrm[refs]))
+    assert torch.equal(R, Rt) and torch.equal(t, tt) and torch.equal(v, vt)
+
+
+def test_compiled_windows_equal_projected_window():
+    # Every pose's window in one pass: projected_window's, None where nothing is in front of the camera,
+    # the whole image where the model reaches behind it.
+    _needs_kernels()
+    from posekit.plugins.pose.ppf._numba import hull_windows
+    from posekit.render import hull_vertices, projected_window
+
+    hull = hull_vertices(ycb_mesh().vertices)
+    g = np.random.default_rng(0)
+    poses = [Pose(rot(g.normal(size=3), g.uniform(0, 180)), np.array([g.uniform(-300, 300), g.uniform(-200, 200),
+                                                                      g.uniform(300, 1500)])) for _ in range(60)]
+    poses += [Pose(np.eye(3), np.array([0.0, 0.0, 20.0])), Pose(np.eye(3), np.array([0.0, 0.0, -500.0])),
+              Pose(np.eye(3), np.array([5000.0, 0.0, 600.0]))]  # straddling the camera, behind it, off the image
+    R, t = np.stack([p.R for p in poses]), np.stack([p.t for p in poses])
+    got, ok = hull_windows(hull, R, t, CAM.fx, CAM.fy, CAM.cx, CAM.cy, CAM.width, CAM.height)
+    want = [projected_window(hull, p, CAM) for p in poses]
+    assert [w is not None for w in want] == ok.tolist()
+    assert all(tuple(int(v) for v in got[i]) == w for i, w in enumerate(want) if w is not None)
+    assert want[-3] == (0, 0, CAM.width, CAM.height) and want[-2] is None and want[-1] is None
+
+
+def test_compiled_region_points_and_partner_sample_equal_the_torch_code():
+    _needs_kernels()
+    from posekit.plugins.pose.ppf._numba import near_pick, partner_pick, region_points
+    from posekit.plugins.pose.ppf.voting import _partner_share
+
+    g = torch.Generator().manual_seed(1)
+    pts = torch.randn(30, 40, 3, generator=g)
+    nrm = torch.nn.functional.normalize(torch.randn(30, 40, 3, generator=g), dim=-1)
+    ok, region, core = (torch.rand(30, 40, generator=g) < f for f in (0.8, 0.6, 0.4))
+    got = region_points(pts.numpy(), nrm.numpy(), ok.numpy(), region.numpy(), core.numpy())
+    valid = ok & region
+    assert np.array_equal(got[0], pts[valid].numpy()) and np.array_equal(got[1], nrm[valid].numpy())
+    assert np.array_equal(got[2], core[valid].numpy())
+    # the partner sample: torch's draws against each reference's share (torch's reciprocal-times-n rounding)
+    r_local = torch.sort(torch.randint(0, 7, (3000,), generator=g)).values
+    pos = torch.sort(torch.randperm(5000, generator=g)[:3000]).values
+    geo = torch.randn(3000, 6, generator=g)
+    u = torch.rand(5000, generator=g)
+    r_np, geo_np = partner_pick(u.numpy(), pos.numpy(), r_local.numpy(), geo.numpy(), 7, 60)
+    keep = torch.nonzero(u[pos] < _partner_share(r_local, 7, 60)[r_local]).squeeze(1)
+    assert np.array_equal(r_np, r_local[keep].numpy()) and np.array_equal(geo_np, geo[keep].numpy())
+    assert 7 * 40 < len(r_np) < 7 * 80
+    # the fine ICP samples: near any centre, then thinned on the voxel grid
+    p, n = pts.reshape(-1, 3) * 50, nrm.reshape(-1, 3)
+    centres = p[:2].clone()
+    fine = near_pick(p.numpy(), n.numpy(), centres.numpy(), np.float32(60.0**2), np.float32(10.0))
+    d = p[:, None] - centres[None]
+    near = ((d * d).sum(-1) < 60.0**2).any(1)
+    keep = voxel_downsample_index(p[near], n[near], 10.0)
+    assert np.array_equal(fine[0], p[near][keep].numpy()) and np.array_equal(fine[1], n[near][keep].numpy())
+    assert 0 < len(fine[0]) < int(near.sum())
+
+
+def test_cluster_arrays_are_the_clusters_of_cluster_poses():
+    from posekit.plugins.pose.ppf.clustering import cluster_arrays
+
+    R, t, v = _random_poses(90, 5)
+    syms = torch.eye(4)[None]
+    for kernel in (True, False):
+        clusters = cluster_poses(R, t, v, syms, dist_thresh=15.0, angle_thresh_deg=18.0, max_clusters=10,
+                                 kernel=kernel)
+        Ra, ta, va = cluster_arrays(R, t, v, syms, dist_thresh=15.0, angle_thresh_deg=18.0, max_clusters=10,
+                                    kernel=kernel)
+        assert len(clusters) == len(va) >= 3
+        assert torch.equal(Ra, torch.stack([c.R for c in clusters]))
+        assert torch.equal(ta, torch.stack([c.t for c in clusters]))
+        assert va.tolist() == [c.votes for c in clusters] and va.dtype == torch.float64
+        assert va.tolist() == sorted(va.tolist(), reverse=True)
+    empty = cluster_arrays(R[:0], t[:0], v[:0], syms, dist_thresh=15.0, kernel=True)
+    assert [len(x) for x in empty] == [0, 0, 0]
+
+
+@pytest.mark.parametrize("cls", [PPFMasked, PPFFull])
+def test_compiled_and_torch_searches_give_the_same_hypotheses(cls):
+    # One scene, both code paths: the compiled passes reproduce the torch code's search (float rounding aside).
+    mesh = ycb_mesh()
+    models = {1: object_model(1, mesh)}
+    frame, inst = table_scene(mesh, DRILL_POSES[0], models[1].diameter)
+    dets = [Detection.from_mask(1, 1.0, inst == 0)] if cls is PPFMasked else None
+    extra = {} if cls is PPFMasked else {"ref_stride": 20}
+    auto = cls(kernels="auto", **extra).estimate(frame, dets, models)
+    plain = cls(kernels="torch", **extra).estimate(frame, dets, models)
+    assert len(auto) == len(plain) > 0
+    a, b = auto[0], plain[0]
+    assert a.score == pytest.approx(b.score, abs=0.02)
+    assert np.degrees(np.arccos(np.clip((np.trace(a.pose.R.T @ b.pose.R) - 1) / 2, -1, 1))) < 1.0
+    assert np.linalg.norm(a.pose.t - b.pose.t) < 2.0
+    truth = DRILL_POSES[0]
+    assert np.linalg.norm(a.pose.t - truth.t) < 10.0
