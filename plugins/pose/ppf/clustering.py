@@ -120,11 +120,6 @@ def _cluster_compiled(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clus
     return torch.from_numpy(Rm[rank]).to(dt), torch.from_numpy(tm[rank]).to(dt), w[rank], sizes[rank]
 
 
-def _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters) -> list[Cluster]:
-    Rt, tt, w, sizes = _cluster_compiled(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters)
-    return [Cluster(Rt[c], tt[c], float(w[c]), int(sizes[c])) for c in range(len(w))]
-
-
 def _weighted_means(q_var, t_var, votes, m, ids, best, sign, n_clusters: int) -> list[Cluster]:
     """Clusters from an assignment: pose ``m[i]`` joins cluster ``ids[i]`` through its variant ``best[i]``
     (quaternion sign ``sign[i]``); vote-weighted mean rotation and translation of each."""
@@ -170,7 +165,8 @@ def cluster_poses(
     R, t, votes = R[order], t[order], votes[order]
     dt = R.dtype
     if kernel and R.device.type == "cpu":
-        return _cluster_compiled_all(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters)
+        Rt, tt, w, sizes = _cluster_compiled(R, t, votes, syms, dist_thresh, angle_thresh_deg, max_clusters)
+        return [Cluster(Rt[c], tt[c], float(w[c]), int(sizes[c])) for c in range(len(w))]
     syms = syms.to(dt)
     q_var = _quat_mul(matrix_to_quaternion(R)[:, None], matrix_to_quaternion(syms[:, :3, :3])[None])  # (P, K, 4)
     t_var = t[:, None] + (R[:, None] @ syms[None, :, :3, 3, None])[..., 0]  # (P, K, 3)

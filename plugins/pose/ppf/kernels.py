@@ -56,13 +56,18 @@ def vote_peaks_cpu(r_local: torch.Tensor, a_s: torch.Tensor, lo: torch.Tensor, c
 
     Returns (P,) int64 reference positions, model points, alpha bins and (P,) float32 votes.
     """
+    r, m, a, v = (torch.from_numpy(x) for x in _vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model,
+                                                            n_alpha, peaks_per_ref))
+    return r, m, a, v.to(torch.float32)
+
+
+def _vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, peaks_per_ref):
+    """``_numba.vote_peaks`` of the tensors: numpy reference positions, model points, alpha bins, float64 votes."""
     from ._numba import vote_peaks
 
     as64 = [x.to(torch.int64).contiguous().numpy() for x in (r_local, a_s, lo, count)]
-    got = vote_peaks(*as64, entry_code.to(torch.int32).contiguous().numpy(), int(n_refs), int(n_model), int(n_alpha),
-                     int(peaks_per_ref))
-    r, m, a, v = (torch.from_numpy(x) for x in got)
-    return r, m, a, v.to(torch.float32)
+    return vote_peaks(*as64, entry_code.to(torch.int32).contiguous().numpy(), int(n_refs), int(n_model), int(n_alpha),
+                      int(peaks_per_ref))
 
 
 def align_to_x_cpu(normals: torch.Tensor) -> torch.Tensor:
@@ -88,11 +93,9 @@ def vote_poses_cpu(r_local: torch.Tensor, a_s: torch.Tensor, lo: torch.Tensor, c
     ref_pts, ref_R: the chunk's (n_refs, 3) reference points and (n_refs, 3, 3) frames; model_ref_R,
     model_points: the model's. Returns (P, 3, 3) R, (P, 3) t and (P,) votes, float32.
     """
-    from ._numba import peak_poses, vote_peaks
+    from ._numba import peak_poses
 
-    as64 = [x.to(torch.int64).contiguous().numpy() for x in (r_local, a_s, lo, count)]
-    r, m, a, v = vote_peaks(*as64, entry_code.to(torch.int32).contiguous().numpy(), int(n_refs), int(n_model),
-                            int(n_alpha), int(peaks_per_ref))
+    r, m, a, v = _vote_peaks(r_local, a_s, lo, count, entry_code, n_refs, n_model, n_alpha, peaks_per_ref)
     cos_a, sin_a = _alpha_trig(int(n_alpha))
     f32 = torch.float32
     R, t, votes = peak_poses(ref_pts.to(f32).contiguous().numpy(), ref_R.to(f32).contiguous().numpy(),
@@ -153,8 +156,7 @@ def warm_kernels() -> None:
                                   f32(0.2), f32(0.98), True)
     nb.pair_keys(np.ascontiguousarray(r), np.ascontiguousarray(geo), f32(1.0), f32(0.2), 16, 4, 8 * 16**3,
                  np.zeros(8 * 16**3 + 1, np.int64), 0, True)
-    r, geo = nb.partner_pick(np.zeros(4, np.float32), np.zeros(len(r), np.int64), r, geo, 1, 60)
-    nb.pair_keys(r, geo, f32(1.0), f32(0.2), 16, 4, 8 * 16**3, np.zeros(8 * 16**3 + 1, np.int64), 0, True)
+    nb.partner_pick(np.zeros(4, np.float32), np.zeros(len(r), np.int64), r, geo, 1, 60)
     cloud = nb.organised(np.full((8, 8), 500.0, np.float32), 0, 0, f32(500.0), f32(500.0), f32(4.0), f32(4.0), 2, 2,
                          f32(0.03))
     inside = np.ones((8, 8), np.bool_)

@@ -330,18 +330,17 @@ def render_scores(
         found, ok = hull_windows(raycaster.hull(key), R, t, f64(camera.fx), f64(camera.fy), f64(camera.cx),
                                  f64(camera.cy), int(camera.width), int(camera.height))
         todo = [int(i) for i in np.flatnonzero(ok)]
-        wins = [tuple(int(v) for v in found[i]) for i in todo]
+        windows = [tuple(int(v) for v in found[i]) for i in todo]
     else:
-        todo, wins = [], []
+        todo, windows = [], []
         for i, pose in enumerate(poses):
             win = raycaster.window(key, pose, camera)
             if win is not None:
                 todo.append(i)
-                wins.append(win)
+                windows.append(win)
     if mask_box is not None:
-        wins = [(min(w[0], mask_box[0]), min(w[1], mask_box[1]), max(w[2], mask_box[2]), max(w[3], mask_box[3]))
-                for w in wins]
-    windows = wins
+        windows = [(min(w[0], mask_box[0]), min(w[1], mask_box[1]), max(w[2], mask_box[2]), max(w[3], mask_box[3]))
+                   for w in windows]
     steps = [_window_step(win, step, max_rays) for win in windows]
     compiled = compiled and bool(todo)
     if mask is not None and compiled:
