@@ -25,7 +25,7 @@ from .pipeline import NoDetectorError, Pipeline
 from .registry import Combination, Registry
 from .fileio import atomic_write
 from .results import read_results, results_filename
-from .runner import RunSummary, run_split
+from .runner import RunSummary, run_split, run_splits
 
 __all__ = ["BASELINE", "Comparison", "MethodScores", "compare"]
 
@@ -118,13 +118,17 @@ def compare(
     executor: Executor | None = None,
     fresh: bool = False,
     echo: Callable[[str], None] | None = None,
+    interleave: bool = True,
 ) -> Comparison:
     """Run and evaluate baseline and hybrid on each dataset's first ``limit`` test images.
 
     Every pipeline (both methods, every dataset) is built first, so that a bad
     parameter or a dataset without a detector stops before any work. ``executor``
     (default: this process) runs both methods, so their times per image are
-    measured alike. ``echo`` gets one line per dataset naming the hybrid and
+    measured alike: ``interleave`` (the default) hands it their images image by
+    image (baseline, hybrid, baseline, ...; :func:`~posekit.runner.run_splits`),
+    so that a host that slows down or speeds up during the run moves both
+    methods' times alike; False runs the baseline's images, then the hybrid's. ``echo`` gets one line per dataset naming the hybrid and
     where it came from. ``fresh`` starts every results file over.
 
     Raises:
@@ -158,10 +162,15 @@ def compare(
     for dataset, keys, pipelines in planned:
         comp.datasets[dataset.name] = {}
         comp.n_images[dataset.name] = len(keys)
+        csvs = {m: out_dir / results_filename(p.method, dataset.name, split) for m, p in pipelines.items()}
+        if interleave:
+            summaries = dict(zip(pipelines, run_splits(dataset, split, [(p, csvs[m]) for m, p in pipelines.items()],
+                                                       keys=keys, progress=progress, executor=executor, fresh=fresh)))
+        else:
+            summaries = {m: run_split(dataset, split, p, csvs[m], keys=keys, progress=progress, executor=executor,
+                                      fresh=fresh) for m, p in pipelines.items()}
         for method, pipeline in pipelines.items():
-            csv = out_dir / results_filename(pipeline.method, dataset.name, split)
-            summary = run_split(dataset, split, pipeline, csv, keys=keys, progress=progress, executor=executor,
-                                fresh=fresh)
+            csv, summary = csvs[method], summaries[method]
             if keys and summary.n_images + summary.n_resumed == 0:  # no AR or time to compare: say why
                 first = summary.skipped[0] if summary.skipped else None
                 why = f"; the first: {first.stage}: {first.error}" if first is not None else ""

@@ -45,7 +45,9 @@ Rules of the API:
   first task could run (``init_args``' callable, starting workers).
 
 **Images of a split** (:meth:`Executor.run`, what
-:func:`posekit.runner.run_split` uses): the task function is
+:func:`posekit.runner.run_split` uses; :meth:`Executor.run_many` for several
+pipelines in one pool, image by image, what :func:`posekit.runner.run_splits`
+and ``posekit compare`` use): the task function is
 :func:`posekit.pipeline.process_image`, the per-worker state a pipeline set up
 on the split. Distributed executors set the pipeline up once on the driver and
 ship the object models and the plugins'
@@ -223,34 +225,54 @@ class Executor(ABC):
             tasks: (key, target obj_ids) per image.
             keep_hyps: results carry their hypotheses (for ``on_image``).
         """
+        results = self.run_many(split, [pipeline], [(0, k, o) for k, o in tasks], keep_hyps=keep_hyps)
+        try:
+            for _, result in results:
+                yield result
+        finally:
+            results.close()
+
+    def run_many(self, split: BopSplit, pipelines: Sequence[Pipeline], tasks: Sequence[tuple[int, Any, Any]], *,
+                 keep_hyps: bool = False) -> Iterator[tuple[int, ImageResult]]:
+        """:meth:`run` for several pipelines at once: every worker holds all of them, set up on ``split``.
+
+        Each task (i, key, target obj_ids) is an image for ``pipelines[i]``; yields
+        (i, :class:`~posekit.pipeline.ImageResult`) as each finishes. Tasks start in
+        the order given, so interleaving the pipelines' images (image by image) has
+        both measured under the same load, which a host's drift would otherwise skew.
+        """
         from .pipeline import ImageResult, Skipped
 
-        image_tasks = [(tuple(k), list(o), keep_hyps) for k, o in tasks]
+        pipelines = list(pipelines)
+        image_tasks = [(int(i), tuple(k), list(o), keep_hyps) for i, k, o in tasks]
         if self.in_process:
-            init, init_args, preload = _LocalImages, (split, pipeline), ()
+            init, init_args, preload = _LocalImages, (split, *pipelines), ()
         else:
-            spec = worker_spec(split, pipeline)
+            specs = [worker_spec(split, p) for p in pipelines]
 
             def init_args() -> tuple:  # on the driver, while the workers start
-                pipeline.setup(split)
-                return spec, {"models": split.models,
-                              "states": {k: p.export_state() for k, p in pipeline.plugins.items()}}
+                parts = []
+                for spec, pipeline in zip(specs, pipelines):
+                    pipeline.setup(split)
+                    parts.append((spec, {"models": split.models,
+                                         "states": {k: p.export_state() for k, p in pipeline.plugins.items()}}))
+                return tuple(parts)
 
-            init, preload = PipelineWorker, _plugin_modules(pipeline)
+            init, preload = _PipelineWorkers, tuple(sorted({m for p in pipelines for m in _plugin_modules(p)}))
         outcomes = self.map(_image_task, image_tasks, init=init, init_args=init_args, preload=preload)
         try:
             for out in outcomes:
-                key = image_tasks[out.index][0]
+                which, key = image_tasks[out.index][:2]
                 if out.ok:
-                    yield out.value
+                    yield which, out.value
                 elif out.lost:
-                    yield ImageResult(key, skipped=Skipped(key, "worker", out.lost, reason="worker lost"))
+                    yield which, ImageResult(key, skipped=Skipped(key, "worker", out.lost, reason="worker lost"))
                 else:
                     err = out.error
                     if isinstance(err, (KeyboardInterrupt, MemoryError)):
                         raise err
-                    yield ImageResult(key, skipped=Skipped(key, "worker", f"{type(err).__name__}: {err}",
-                                                           reason="worker error"))
+                    yield which, ImageResult(key, skipped=Skipped(key, "worker", f"{type(err).__name__}: {err}",
+                                                                  reason="worker error"))
         finally:
             outcomes.close()
 
@@ -261,21 +283,22 @@ def _plugin_modules(pipeline: Pipeline) -> tuple[str, ...]:
 
 
 class _LocalImages:
-    """The local executor's per-"worker" state: the driver's own pipeline, set up here."""
+    """The local executor's per-"worker" state: the driver's own pipelines, set up here."""
 
-    def __init__(self, split: BopSplit, pipeline: Pipeline) -> None:
-        pipeline.setup(split)
-        self.split, self.pipeline = split, pipeline
+    def __init__(self, split: BopSplit, *pipelines: Pipeline) -> None:
+        for pipeline in pipelines:
+            pipeline.setup(split)
+        self.split, self.pipelines = split, pipelines
 
-    def process(self, key: tuple[int, int], obj_ids: Sequence[int], keep_hyps: bool) -> ImageResult:
+    def process(self, which: int, key: tuple[int, int], obj_ids: Sequence[int], keep_hyps: bool) -> ImageResult:
         from .pipeline import process_image
 
-        return process_image(self.split, self.pipeline, key, obj_ids, keep_hyps=keep_hyps)
+        return process_image(self.split, self.pipelines[which], key, obj_ids, keep_hyps=keep_hyps)
 
 
 def _image_task(state: Any, task: tuple) -> ImageResult:
-    key, obj_ids, keep_hyps = task
-    return state.process(tuple(key), obj_ids, keep_hyps)
+    which, key, obj_ids, keep_hyps = task
+    return state.process(which, tuple(key), obj_ids, keep_hyps)
 
 
 class LocalExecutor(Executor):
@@ -342,6 +365,16 @@ class PipelineWorker:
         from .pipeline import process_image
 
         return process_image(self.split, self.pipeline, tuple(key), obj_ids, keep_hyps=keep_hyps)
+
+
+class _PipelineWorkers:
+    """A distributed worker's state for :meth:`Executor.run_many`: one :class:`PipelineWorker` per pipeline."""
+
+    def __init__(self, *parts: tuple[dict[str, Any], dict[str, Any]]) -> None:
+        self.workers = [PipelineWorker(spec, shipped) for spec, shipped in parts]
+
+    def process(self, which: int, key: tuple[int, int], obj_ids: Sequence[int], keep_hyps: bool) -> ImageResult:
+        return self.workers[which].process(key, obj_ids, keep_hyps)
 
 
 def worker_spec(split: BopSplit, pipeline: Pipeline) -> dict[str, Any]:

@@ -5,11 +5,14 @@ second run, checks that what an earlier run left was produced with the same
 settings (:mod:`posekit.journal`), hands the remaining images to an executor
 (:mod:`posekit.executors`) and journals each result as it comes; when the
 split is finished the journal becomes the results CSV, rows in the split's
-file order, whatever executor ran them. :class:`RunSummary` counts what was
-done, skipped (and why), dropped, and the time per stage.
+file order, whatever executor ran them. :func:`run_splits` does the same for
+several pipelines on the same images, interleaved image by image in one pool
+(what ``posekit compare`` measures its methods with). :class:`RunSummary`
+counts what was done, skipped (and why), dropped, and the time per stage.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections import Counter
@@ -28,7 +31,7 @@ from .types import PoseHypothesis
 if TYPE_CHECKING:  # pragma: no cover
     from .executors import Executor
 
-__all__ = ["RunInterrupted", "RunSummary", "run_split"]
+__all__ = ["RunInterrupted", "RunSummary", "run_split", "run_splits"]
 
 
 def _n(count: int, word: str) -> str:
@@ -53,6 +56,8 @@ class RunSummary:
         wall_seconds: wall-clock time of the processing loop, setup included.
         startup_seconds: of which before the first image (setup, starting workers).
         interrupted: the run was stopped (Ctrl-C) before it finished.
+        alongside: the other results files of an interleaved run (:func:`run_splits`), whose images
+            shared the loop (and its wall clock) with this one's.
     """
 
     out: Path
@@ -68,6 +73,7 @@ class RunSummary:
     wall_seconds: float = 0.0
     startup_seconds: float = 0.0
     interrupted: bool = False
+    alongside: list[str] = field(default_factory=list)
 
     def skipped_by_reason(self) -> Counter:
         return Counter(f"{s.stage}: {s.reason}" for s in self.skipped)
@@ -100,6 +106,8 @@ class RunSummary:
             steady = self.wall_seconds - self.startup_seconds
             if self.startup_seconds > 0 and steady > 0:
                 line += f"; {self.startup_seconds:.1f} s setting up, then {done / steady:.2f} images/s"
+            if self.alongside:
+                line += f"; interleaved with {', '.join(Path(a).name for a in self.alongside)}"
             out.append(line + ")")
         if self.retried:
             out.append(f"{_n(self.retried, 'task')} retried after worker failures ({self.executor} executor)")
@@ -126,22 +134,25 @@ class RunSummary:
             "skipped_by_reason": dict(self.skipped_by_reason()),
             "dropped_by_reason": dict(self.dropped_by_reason()),
             "retried": self.retried, "executor": self.executor, "wall_seconds": self.wall_seconds,
-            "startup_seconds": self.startup_seconds, "interrupted": self.interrupted,
+            "startup_seconds": self.startup_seconds, "interrupted": self.interrupted, "alongside": self.alongside,
         }
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during :func:`run_split`; the journal keeps what was done.
+    """Ctrl-C during :func:`run_split` (or :func:`run_splits`); the journals keep what was done.
 
     Attributes:
         summary: what the run did before it stopped.
         journal: the journal file that holds the finished images (resume by running again).
         saved: images finished by this run (journalled).
+        parts: (summary, journal, saved) of every results file (:func:`run_splits`; the one above for one).
     """
 
-    def __init__(self, summary: RunSummary, journal: Path, saved: int) -> None:
+    def __init__(self, summary: RunSummary, journal: Path, saved: int,
+                 parts: list[tuple[RunSummary, Path, int]] | None = None) -> None:
         super().__init__(f"interrupted: {_n(saved, 'image')} saved in {journal}")
         self.summary, self.journal, self.saved = summary, journal, saved
+        self.parts = parts if parts is not None else [(summary, journal, saved)]
 
 
 def _resume_state(journal: ResultsJournal) -> tuple[list[ResultRow], set[tuple[int, int]]]:
@@ -184,6 +195,55 @@ def run_split(
         PosekitError: a bad limit, an unreadable split, depth in another unit than the ground truth
             (:meth:`BopSplit.check_depth_scale`), a refused resume.
     """
+    return _run(dataset, split_name, [(pipeline, out)], limit=limit, keys=keys, progress=progress,
+                on_image=on_image, executor=executor, fresh=fresh)[0]
+
+
+def run_splits(
+    dataset: BopDataset,
+    split_name: str,
+    runs: Sequence[tuple[Pipeline, str | os.PathLike[str]]],
+    *,
+    limit: int | None = None,
+    keys: Sequence[tuple[int, int]] | None = None,
+    progress: bool = True,
+    executor: Executor | None = None,
+    fresh: bool = False,
+) -> list[RunSummary]:
+    """:func:`run_split` for several (pipeline, results file) pairs on the same images, interleaved.
+
+    The images go to the executor image by image, each pipeline's in turn
+    (image 1 for every pipeline, then image 2, ...), in one pool whose workers
+    hold every pipeline: the methods' times per image are measured under the
+    same load, which a host's drift between two sequential runs would skew.
+    Each results file is its own journalled, resumable, locked run, the same file
+    :func:`run_split` writes. Returns one summary per pair, in their order.
+
+    Raises:
+        RunInterrupted: on Ctrl-C, after journalling what was finished (its ``summaries``: every pair's).
+        PosekitError: as :func:`run_split`; two pairs naming one results file.
+    """
+    outs = [Path(out).resolve() for _, out in runs]
+    if len(set(outs)) != len(outs):
+        raise PosekitError(f"results files {', '.join(str(Path(o)) for _, o in runs)}: each run needs its own file")
+    return _run(dataset, split_name, list(runs), limit=limit, keys=keys, progress=progress, on_image=None,
+                executor=executor, fresh=fresh)
+
+
+@dataclass
+class _Run:
+    """One results file of a run: its pipeline, journal and what is left to do."""
+
+    pipeline: Pipeline
+    journal: ResultsJournal
+    header: dict[str, Any]
+    rows: list[ResultRow]
+    summary: RunSummary
+    remaining: list[tuple[int, int]]
+
+
+def _run(dataset: BopDataset, split_name: str, pairs: list[tuple[Pipeline, Any]], *, limit, keys, progress,
+         on_image, executor, fresh) -> list[RunSummary]:
     from tqdm import tqdm
 
     from .executors import LocalExecutor, check_not_bootstrapping
@@ -193,64 +253,81 @@ def run_split(
         raise PosekitError(f"limit {limit!r}: give a number of images >= 1 (or none for all)")
     executor = executor if executor is not None else LocalExecutor()
     split = dataset.split(split_name)
-    out = Path(out)
     targets = image_targets(split)
     todo = list(keys) if keys is not None else list(targets)
     if limit is not None:
         todo = todo[:limit]
     split.check_depth_scale(todo)  # depth in another unit than the ground truth's: refused before any work
-    out.parent.mkdir(parents=True, exist_ok=True)
-    journal = ResultsJournal(out)
-    header = provenance(dataset, split_name, pipeline)
-    with journal.lock:
-        if fresh:
-            journal.discard()
-        journal.check_resumable(header)
-        rows, done = _resume_state(journal)
-        summary = RunSummary(out=out, n_resumed=sum(1 for k in todo if k in done), executor=executor.name)
-        remaining = [k for k in todo if k not in done]
+    with contextlib.ExitStack() as locks:
+        runs = []
+        for pipeline, out in pairs:
+            out = Path(out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            journal = ResultsJournal(out)
+            header = provenance(dataset, split_name, pipeline)
+            locks.enter_context(journal.lock)
+            if fresh:
+                journal.discard()
+            journal.check_resumable(header)
+            rows, done = _resume_state(journal)
+            summary = RunSummary(out=out, n_resumed=sum(1 for k in todo if k in done), executor=executor.name)
+            runs.append(_Run(pipeline, journal, header, rows, summary, [k for k in todo if k not in done]))
+        if len(runs) > 1:
+            for run in runs:
+                run.summary.alongside = [str(r.summary.out) for r in runs if r is not run]
         try:
-            if remaining:
-                journal.start(header)
-                _process(executor, split, pipeline, remaining, targets, journal, summary, rows, on_image,
-                         tqdm(total=len(remaining), desc=f"{pipeline.label} on {dataset.name}/{split_name}",
-                              unit="img", disable=not progress))
+            active = [run for run in runs if run.remaining]
+            for run in active:
+                run.journal.start(run.header)
+            if active:
+                label = " + ".join(run.pipeline.label for run in active)
+                total = sum(len(run.remaining) for run in active)
+                _process(executor, split, runs, todo, targets, on_image,
+                         tqdm(total=total, desc=f"{label} on {dataset.name}/{split_name}", unit="img",
+                              disable=not progress))
         except KeyboardInterrupt:
-            summary.interrupted = True
-            journal.abandon()
-            raise RunInterrupted(summary, journal.path, journal.appended) from None
+            for run in runs:
+                run.summary.interrupted = True
+                run.journal.abandon()
+            parts = [(r.summary, r.journal.path, r.journal.appended) for r in runs]
+            raise RunInterrupted(*parts[0], parts=parts) from None
         except BaseException:
-            journal.abandon()
+            for run in runs:
+                run.journal.abandon()
             raise
         order = {k: i for i, k in enumerate(split.image_keys())}
-        rows.sort(key=lambda r: (order.get((r.scene_id, r.im_id), len(order)), r.key, -r.score))
-        journal.finish(rows, header, summary.as_dict())
-    return summary
+        for run in runs:
+            run.rows.sort(key=lambda r: (order.get((r.scene_id, r.im_id), len(order)), r.key, -r.score))
+            run.journal.finish(run.rows, run.header, run.summary.as_dict())
+    return [run.summary for run in runs]
 
 
-def _process(executor: Executor, split, pipeline: Pipeline, remaining: list[tuple[int, int]],
-             targets: dict[tuple[int, int], list[int]], journal: ResultsJournal, summary: RunSummary,
-             rows: list[ResultRow], on_image, bar) -> None:
-    """Hand ``remaining`` to the executor; journal and count each result as it comes."""
+def _process(executor: Executor, split, runs: list[_Run], todo: list[tuple[int, int]],
+             targets: dict[tuple[int, int], list[int]], on_image, bar) -> None:
+    """Hand every run's remaining images to the executor, image by image; journal and count each result."""
     t_start = time.perf_counter()
-    tasks = [(k, list(targets.get(k, []))) for k in remaining]
-    results = executor.run(split, pipeline, tasks, keep_hyps=on_image is not None)
+    left = [set(run.remaining) for run in runs]
+    tasks = [(i, k, list(targets.get(k, []))) for k in todo for i in range(len(runs)) if k in left[i]]
+    results = executor.run_many(split, [run.pipeline for run in runs], tasks, keep_hyps=on_image is not None)
     try:
-        for result in results:
+        for which, result in results:
+            run = runs[which]
             if result.skipped is None or result.skipped.stage != "worker":
-                journal.append(result.key, result.rows)  # a lost image is not done: a rerun retries it
-            _account(summary, result)
-            rows += result.rows
+                run.journal.append(result.key, result.rows)  # a lost image is not done: a rerun retries it
+            _account(run.summary, result)
+            run.rows += result.rows
             if on_image is not None and result.skipped is None:
                 on_image(result.key, result.hyps or [])
             bar.update(1)
-            if summary.n_images:
-                bar.set_postfix(s_per_img=f"{summary.seconds / summary.n_images:.2f}")
+            timed = [r.summary for r in runs if r.summary.n_images]
+            if timed:
+                bar.set_postfix(s_per_img="/".join(f"{s.seconds / s.n_images:.2f}" for s in timed))
     finally:
         results.close()  # stops a distributed executor's workers even when interrupted
-        summary.retried = executor.retried
-        summary.startup_seconds = executor.startup_seconds
-        summary.wall_seconds = time.perf_counter() - t_start
+        for run in (r for r in runs if r.remaining):
+            run.summary.retried = executor.retried
+            run.summary.startup_seconds = executor.startup_seconds
+            run.summary.wall_seconds = time.perf_counter() - t_start
         bar.close()
 
 

@@ -52,9 +52,15 @@ def test_compare_stops_when_a_method_processed_no_image(tiny_lmo, tmp_path, monk
     def nothing_done(dataset, split, pipeline, csv, keys, **kw):
         return RunSummary(csv, skipped=[Skipped(k, "worker", "lost 3 times with its worker") for k in keys])
 
+    def nothing_done_interleaved(dataset, split, runs, keys, **kw):
+        return [nothing_done(dataset, split, pipeline, csv, keys) for pipeline, csv in runs]
+
     monkeypatch.setattr(cmp, "run_split", nothing_done)
+    monkeypatch.setattr(cmp, "run_splits", nothing_done_interleaved)
     registry = tmp_path / "registry.toml"
     registry.write_text('[defaults]\ndetector = "oracle"\n')
-    with pytest.raises(PosekitError, match=r"baseline ppf-full on lmo-like: none of the 2 images could be "
-                                           r"processed \(2 skipped; the first: worker: lost 3 times"):
-        cmp.compare([tiny_lmo], tmp_path / "out", registry=Registry.load(registry), limit=2, progress=False)
+    for interleave in (True, False):
+        with pytest.raises(PosekitError, match=r"baseline ppf-full on lmo-like: none of the 2 images could be "
+                                               r"processed \(2 skipped; the first: worker: lost 3 times"):
+            cmp.compare([tiny_lmo], tmp_path / "out", registry=Registry.load(registry), limit=2, progress=False,
+                        interleave=interleave)

@@ -51,9 +51,12 @@ from ._common import (
               help="Baseline (ppf-full) parameter, pose.KEY=VALUE, e.g. pose.ref_stride=10 (repeatable).")
 @executor_options
 @click.option("--fresh", is_flag=True, help="Start both methods' results files over.")
+@click.option("--sequential", is_flag=True,
+              help="Run all the baseline's images, then the hybrid's. Without it the two take turns, image by "
+                   "image, so that a host's drift moves both methods' times alike.")
 @quiet_option()
 def command(dataset, split, limit, out_dir, json_out, plot_out, overlays, registry, params, baseline_params,
-            executor_name, address, workers, fresh, quiet) -> None:
+            executor_name, address, workers, fresh, sequential, quiet) -> None:
     """Run the registry's combination and ppf-full on the same test images; print AR and time.
 
     The hybrid is registry.toml's combination for each dataset: one without an
@@ -79,11 +82,12 @@ def command(dataset, split, limit, out_dir, json_out, plot_out, overlays, regist
                            baseline_overrides=parse_params(baseline_params, kinds=("pose",),
                                                            flag="--baseline-param"),
                            hybrid_overrides=parse_params(params), progress=progress, executor=executor,
-                           fresh=fresh, echo=lambda m: click.echo(m, err=True))
+                           fresh=fresh, echo=lambda m: click.echo(m, err=True), interleave=not sequential)
         except RunInterrupted as stop:
             args = shlex.join(["posekit", *[a for a in sys.argv[1:] if a != "--fresh"]])
-            click.echo(f"interrupted: {stop.saved} image{'s' if stop.saved != 1 else ''} of {stop.summary.out.name} "
-                       f"saved by this run (in {stop.journal}); resume with: {args}", err=True)
+            saved = "; ".join(f"{n} image{'s' if n != 1 else ''} of {summary.out.name} (in {journal})"
+                              for summary, journal, n in stop.parts)
+            click.echo(f"interrupted: {saved} saved by this run; resume with: {args}", err=True)
             raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
         click.echo(comp.table())
         if json_out:
