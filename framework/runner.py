@@ -220,7 +220,7 @@ def run_splits(
     :func:`run_split` writes. Returns one summary per pair, in their order.
 
     Raises:
-        RunInterrupted: on Ctrl-C, after journalling what was finished (its ``summaries``: every pair's).
+        RunInterrupted: on Ctrl-C, after journalling what was finished (its ``parts``: every pair's).
         PosekitError: as :func:`run_split`; two pairs naming one results file.
     """
     outs = [Path(out).resolve() for _, out in runs]
@@ -272,17 +272,17 @@ def _run(dataset: BopDataset, split_name: str, pairs: list[tuple[Pipeline, Any]]
             rows, done = _resume_state(journal)
             summary = RunSummary(out=out, n_resumed=sum(1 for k in todo if k in done), executor=executor.name)
             runs.append(_Run(pipeline, journal, header, rows, summary, [k for k in todo if k not in done]))
-        if len(runs) > 1:
-            for run in runs:
-                run.summary.alongside = [str(r.summary.out) for r in runs if r is not run]
+        active = [run for run in runs if run.remaining]  # a finished file's pipeline is not even set up
+        if len(active) > 1:
+            for run in active:
+                run.summary.alongside = [str(r.summary.out) for r in active if r is not run]
         try:
-            active = [run for run in runs if run.remaining]
             for run in active:
                 run.journal.start(run.header)
             if active:
                 label = " + ".join(run.pipeline.label for run in active)
                 total = sum(len(run.remaining) for run in active)
-                _process(executor, split, runs, todo, targets, on_image,
+                _process(executor, split, active, todo, targets, on_image,
                          tqdm(total=total, desc=f"{label} on {dataset.name}/{split_name}", unit="img",
                               disable=not progress))
         except KeyboardInterrupt:
@@ -324,7 +324,7 @@ def _process(executor: Executor, split, runs: list[_Run], todo: list[tuple[int, 
                 bar.set_postfix(s_per_img="/".join(f"{s.seconds / s.n_images:.2f}" for s in timed))
     finally:
         results.close()  # stops a distributed executor's workers even when interrupted
-        for run in (r for r in runs if r.remaining):
+        for run in runs:
             run.summary.retried = executor.retried
             run.summary.startup_seconds = executor.startup_seconds
             run.summary.wall_seconds = time.perf_counter() - t_start

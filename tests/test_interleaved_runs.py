@@ -67,6 +67,13 @@ def test_a_file_done_earlier_resumes_and_only_its_missing_images_run(fakes, tiny
     again = run_splits(ds, "test", [(a, tmp_path / "a.csv"), (b, tmp_path / "b.csv")], keys=keys, progress=False)
     assert seen == [] and [s.n_resumed for s in again] == [3, 3]
     assert got_rows(tmp_path / "a.csv") == expected_rows(split, keys)
+    # one file finished, the other gone: only its pipeline is set up and run, alone
+    (tmp_path / "b.csv").unlink()
+    setups = len(log_lines(tmp_path / "a.log", "setup"))
+    sa, sb = run_splits(ds, "test", [(a, tmp_path / "a.csv"), (b, tmp_path / "b.csv")], keys=keys, progress=False)
+    assert seen == [("b", k) for k in keys] and len(log_lines(tmp_path / "a.log", "setup")) == setups
+    assert (sa.n_images, sb.n_images, sa.alongside, sb.alongside) == (0, 3, [], [])
+    assert got_rows(tmp_path / "b.csv") == expected_rows(split, keys)
 
 
 def test_two_runs_into_one_file_are_refused(fakes, tiny_lmo, tmp_path):
