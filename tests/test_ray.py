@@ -89,6 +89,23 @@ def test_state_is_built_once_and_every_image_done_once(ray_cluster, fakes, tiny_
     assert sorted((int(e[1]), int(e[2])) for e in estimates) == split.target_keys()
 
 
+def test_two_pipelines_interleaved_on_ray_workers(ray_cluster, fakes, tiny_lmo, tmp_path):
+    """run_splits over Ray: every actor holds both pipelines, each built once on the driver; both files complete."""
+    from posekit.runner import run_splits
+
+    ds = BopDataset(tiny_lmo)
+    split = ds.split("test")
+    logs = [tmp_path / "a.log", tmp_path / "b.log"]
+    summaries = run_splits(ds, "test", [(Pipeline(counting(log)), log.with_suffix(".csv")) for log in logs],
+                           progress=False, executor=RayExecutor(workers=2))
+    for log, summary in zip(logs, summaries):
+        assert got_rows(log.with_suffix(".csv")) == expected_rows(split, split.target_keys())
+        assert summary.executor == "ray" and summary.n_images == 3 and not summary.skipped
+        built, estimates = log_lines(log, "built"), log_lines(log, "estimate")
+        assert len(built) == 1 and built[0][1] == str(os.getpid())
+        assert sorted((int(e[1]), int(e[2])) for e in estimates) == split.target_keys()
+
+
 def test_a_worker_dying_in_a_task_is_retried_on_a_fresh_worker(ray_cluster, fakes, tiny_lmo, tmp_path):
     ds = BopDataset(tiny_lmo)
     split = ds.split("test")
