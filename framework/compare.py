@@ -128,8 +128,9 @@ def compare(
     measured alike: ``interleave`` (the default) hands it their images image by
     image (baseline, hybrid, baseline, ...; :func:`~posekit.runner.run_splits`),
     so that a host that slows down or speeds up during the run moves both
-    methods' times alike; False runs the baseline's images, then the hybrid's. ``echo`` gets one line per dataset naming the hybrid and
-    where it came from. ``fresh`` starts every results file over.
+    methods' times alike; False runs the baseline's images, then the hybrid's.
+    ``echo`` gets one line per dataset naming the hybrid and where it came from.
+    ``fresh`` starts every results file over.
 
     Raises:
         PosekitError: a limit < 1, a dataset whose registry entry names no detector, a bad parameter.

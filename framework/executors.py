@@ -44,12 +44,11 @@ Rules of the API:
 * :attr:`Executor.startup_seconds`: seconds of the last ``map`` before the
   first task could run (``init_args``' callable, starting workers).
 
-**Images of a split** (:meth:`Executor.run`, what
-:func:`posekit.runner.run_split` uses; :meth:`Executor.run_many` for several
-pipelines in one pool, image by image, what :func:`posekit.runner.run_splits`
-and ``posekit compare`` use): the task function is
-:func:`posekit.pipeline.process_image`, the per-worker state a pipeline set up
-on the split. Distributed executors set the pipeline up once on the driver and
+**Images of a split** (:meth:`Executor.run_many`, what
+:func:`posekit.runner.run_split` and :func:`~posekit.runner.run_splits` use:
+one or several pipelines in one pool, their images in the order given): the
+task function is :func:`posekit.pipeline.process_image`, the per-worker state
+the pipelines set up on the split. Distributed executors set the pipeline up once on the driver and
 ship the object models and the plugins'
 :meth:`~posekit.interfaces.Plugin.export_state` (PPF tables) to every worker,
 which reads its own frames from the dataset folder (a filesystem all nodes
@@ -99,8 +98,8 @@ __all__ = [
     "worker_spec",
 ]
 
-#: One image task: an image key and its target obj_ids (empty: every object).
-Task = tuple[tuple[int, int], Sequence[int]]
+#: One image task: the pipeline's index, an image key and its target obj_ids (empty: every object).
+Task = tuple[int, tuple[int, int], Sequence[int]]
 
 
 class ExecutorError(PosekitError):
@@ -175,7 +174,7 @@ def _limit_threads(threads: int) -> None:
 
 
 class Executor(ABC):
-    """Runs tasks (:meth:`map`) or the images of a split (:meth:`run`); results as they finish."""
+    """Runs tasks (:meth:`map`) or the images of a split (:meth:`run_many`); results as they finish."""
 
     #: Short name for summaries ("local", "processes", "ray").
     name: str = ""
@@ -215,31 +214,15 @@ class Executor(ABC):
         return f"lost {attempts[index]} times with its worker; last: {error}"
 
     # -- images of a split ---------------------------------------------------------------
-    def run(self, split: BopSplit, pipeline: Pipeline, tasks: Sequence[Task], *,
-            keep_hyps: bool = False) -> Iterator[ImageResult]:
-        """Yield one :class:`~posekit.pipeline.ImageResult` per image task, as each finishes.
-
-        Args:
-            split: the split the keys belong to.
-            pipeline: the combination (not yet set up on ``split``).
-            tasks: (key, target obj_ids) per image.
-            keep_hyps: results carry their hypotheses (for ``on_image``).
-        """
-        results = self.run_many(split, [pipeline], [(0, k, o) for k, o in tasks], keep_hyps=keep_hyps)
-        try:
-            for _, result in results:
-                yield result
-        finally:
-            results.close()
-
-    def run_many(self, split: BopSplit, pipelines: Sequence[Pipeline], tasks: Sequence[tuple[int, Any, Any]], *,
+    def run_many(self, split: BopSplit, pipelines: Sequence[Pipeline], tasks: Sequence[Task], *,
                  keep_hyps: bool = False) -> Iterator[tuple[int, ImageResult]]:
-        """:meth:`run` for several pipelines at once: every worker holds all of them, set up on ``split``.
+        """Yield (i, :class:`~posekit.pipeline.ImageResult`) per image task, as each finishes.
 
-        Each task (i, key, target obj_ids) is an image for ``pipelines[i]``; yields
-        (i, :class:`~posekit.pipeline.ImageResult`) as each finishes. Tasks start in
+        Every worker holds all ``pipelines`` (not yet set up on ``split``); task
+        (i, key, target obj_ids) is an image for ``pipelines[i]``. Tasks start in
         the order given, so interleaving the pipelines' images (image by image) has
-        both measured under the same load, which a host's drift would otherwise skew.
+        them measured under the same load, which a host's drift would otherwise skew.
+        ``keep_hyps``: results carry their hypotheses (for ``on_image``).
         """
         from .pipeline import ImageResult, Skipped
 
