@@ -5,10 +5,10 @@ Run with ``make bench``. Both estimators run on the same frames of synthetic
 icbin-like: a bin of many instances) in one process. Printed: the per-stage
 table of both variants, each variant's per-image and per-instance times with
 their spread, the 5 slowest images with their stage times (the long tail),
-the full/masked ratio, the model build time per object, and the voting time
-against the number of scene points. Timings are wall-clock seconds of this
-process at its torch thread count; on a shared machine they are only
-comparable within one run.
+the full/masked ratio, the model build time per object, the voting time
+against the number of scene points, and ppf-full's main knobs' AR against
+time. Timings are wall-clock seconds of this process at its torch thread
+count; on a shared machine they are only comparable within one run.
 """
 import time
 
@@ -74,6 +74,24 @@ def test_stage_profile_both_variants(benchmark, datasets, profile):
                                 masked_s_per_instance=masked / max(1, n_inst),
                                 full_s_per_image=full / len(prof.images["full"]), ratio=full / max(masked, 1e-9))
     print(f"full / masked per image: {full / max(masked, 1e-9):.1f}x")
+
+
+def test_baseline_knobs_ar_against_time(benchmark, datasets):
+    """ppf-full's main knobs, one at a time, on the lmo-like frames: AR and time against the defaults (the
+    README's table, on the demo's data, comes from the same sweep: ``python -m posekit.plugins.pose.ppf.knobs``)."""
+    from posekit.plugins.pose.ppf.knobs import format_sweep, sweep
+
+    holder = {}
+
+    def run():
+        holder["s"] = sweep(datasets["lmo-like"], variant="full",
+                            knobs={"ref_stride": [20, 80], "sample_step": [0.06], "max_partners": [2000]})
+
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    settings = holder["s"]
+    print(f"\n{format_sweep(settings, 'lmo-like (bench)', 'full')}")
+    benchmark.extra_info.update({s.label: {"ar": s.ar, "s_per_image": float(np.median(s.seconds)),
+                                           "ratio": float(np.median(s.ratios))} for s in settings})
 
 
 @pytest.mark.parametrize("profile", list(PROFILES))
