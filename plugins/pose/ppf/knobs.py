@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -91,8 +92,11 @@ def sweep(
 
     Raises:
         posekit.errors.ParamError: a knob or value the estimator does not accept (before any image runs).
+        posekit.errors.DatasetError: not one image could be run (an image that fails, its frame or any
+            setting's estimate, is left out for every setting, with a message on stderr).
     """
     from posekit.datasets import BopDataset
+    from posekit.errors import DatasetError
     from posekit.manager import get_plugin
     from posekit.metrics import evaluate
     from posekit.pipeline import image_targets
@@ -118,25 +122,36 @@ def sweep(
     for est in estimators:
         est.setup(sp)  # model tables built (or loaded) before any clock runs
     n = len(settings)
+    done = []
     for i, key in enumerate(keys):
-        frame = sp.frame(*key)
-        models = {o: sp.models[o] for o in targets.get(key, sorted(sp.models)) if o in sp.models}
-        dets = None if oracle is None else [d for d in oracle.detect(frame) if d.obj_id in models]
-        took = [0.0] * n
-        for j in [(i + k) % n for k in range(n)]:  # each image starts with another setting
-            t0 = clock()
-            hyps = estimators[j].estimate(frame, dets, models)
-            took[j] = clock() - t0
-            settings[j].rows += [ResultRow(key[0], key[1], h.obj_id, h.score, h.pose.R, h.pose.t, took[j])
-                                 for h in hyps]
+        took, rows = [0.0] * n, [[] for _ in range(n)]
+        try:
+            frame = sp.frame(*key)
+            models = {o: sp.models[o] for o in targets.get(key, sorted(sp.models)) if o in sp.models}
+            dets = None if oracle is None else [d for d in oracle.detect(frame) if d.obj_id in models]
+            for j in [(i + k) % n for k in range(n)]:  # each image starts with another setting
+                t0 = clock()
+                hyps = estimators[j].estimate(frame, dets, models)
+                took[j] = clock() - t0
+                rows[j] = [ResultRow(key[0], key[1], h.obj_id, h.score, h.pose.R, h.pose.t, took[j]) for h in hyps]
+        except (KeyboardInterrupt, MemoryError):
+            raise
+        except Exception as exc:  # one bad frame must not end the sweep: it is left out for every setting
+            print(f"scene {key[0]} image {key[1]}: skipped for every setting ({type(exc).__name__}: {exc})",
+                  file=sys.stderr, flush=True)
+            continue
+        done.append(key)
         for j, s in enumerate(settings):
+            s.rows += rows[j]
             s.seconds.append(took[j])
             s.ratios.append(took[j] / max(took[0], 1e-9))
         if progress:
             print(f"[{i + 1}/{len(keys)}] scene {key[0]} image {key[1]}: "
                   + ", ".join(f"{s.label} {t:.2f} s" for s, t in zip(settings, took)), flush=True)
+    if not done:
+        raise DatasetError(f"{ds.root}: no {split} image could be run ({len(keys)} tried; see the messages above)")
     for s in settings:
-        s.ar = evaluate(ds, split, s.rows, progress=False, keys=keys).ar
+        s.ar = evaluate(ds, split, s.rows, progress=False, keys=done).ar
     return settings
 
 

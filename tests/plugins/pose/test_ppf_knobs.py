@@ -109,3 +109,27 @@ def test_the_command_prints_the_table_and_writes_json(tiny_lmo, tmp_path, capsys
     assert [g["setting"] for g in got] == ["defaults", "ref_stride=120"] and len(got[0]["seconds"]) == 1
     with pytest.raises(SystemExit):
         knobs.main(["--dataset", str(tiny_lmo)])  # no --knob
+
+
+def test_a_bad_frame_is_left_out_for_every_setting_and_the_sweep_goes_on(tiny_lmo, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "lmo-like"
+    shutil.copytree(tiny_lmo, root)
+    keys = BopDataset(root).split("test").target_keys()[:2]
+    scene, im = keys[0]
+    bad = next((root / "test" / f"{scene:06d}" / "depth").glob(f"{im:06d}.*"))
+    bad.write_bytes(b"not an image")
+    settings = knobs.sweep(root, variant="full", knobs={"ref_stride": [120]}, params={"ref_stride": 80}, limit=2)
+    assert f"scene {scene} image {im}: skipped for every setting" in capsys.readouterr().err
+    for s in settings:
+        assert len(s.seconds) == 1 and {(r.scene_id, r.im_id) for r in s.rows} <= {keys[1]}
+    # AR over the image that ran, as if it had been the only one
+    ds = BopDataset(root)
+    assert settings[0].ar == pytest.approx(evaluate(ds, "test", settings[0].rows, progress=False, keys=[keys[1]]).ar)
+    bad2 = next((root / "test" / f"{keys[1][0]:06d}" / "depth").glob(f"{keys[1][1]:06d}.*"))
+    bad2.write_bytes(b"not an image either")
+    from posekit.errors import DatasetError
+
+    with pytest.raises(DatasetError, match="no test image could be run"):
+        knobs.sweep(root, variant="full", knobs={"ref_stride": [120]}, params={"ref_stride": 80}, limit=2)
