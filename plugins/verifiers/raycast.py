@@ -1,10 +1,16 @@
-"""Batched colour renders of one textured model at many poses (open3d ray casting, CPU).
+"""Batched colour renders of one textured model at many poses, on the CPU.
 
-The rays move into the object's frame instead of the mesh into the camera's,
-in the scene :class:`posekit.render.ModelRaycaster` builds once per mesh, so
-one acceleration structure serves every pose, and the rays of all K poses go
-through a single ``cast_rays`` call. Colour comes from the texture (through per-vertex
-uvs) or the vertex colours, shaded by a light at the camera plus ambient.
+By default a compiled z-buffer rasterises the mesh on the pixel grid
+(:func:`._shade.raster_hits`): per pixel the nearest triangle, the hit's
+depth and its perspective-correct barycentric coordinates, which is what a
+ray cast through the pixel's centre reports. Without numba, and with
+``kernels="cast"`` or ``"numpy"``, open3d casts the rays instead: they move
+into the object's frame instead of the mesh into the camera's, in the scene
+:class:`posekit.render.ModelRaycaster` builds once per mesh, so one
+acceleration structure serves every pose, and the rays of all K poses go
+through a single ``cast_rays`` call. Colour comes from the texture (through
+per-vertex uvs) or the vertex colours, shaded by a light at the camera plus
+ambient.
 """
 from __future__ import annotations
 
@@ -38,6 +44,15 @@ def compiled_pass(module: str, name: str):
 def _shade_kernel():
     """The compiled shading pass (:mod:`._shade`), or None (numpy shades)."""
     return compiled_pass("_shade", "shade")
+
+
+def _raster_kernel():
+    """The compiled rasteriser (:func:`._shade.raster_hits`), or None (the ray cast)."""
+    return compiled_pass("_shade", "raster_hits")
+
+
+#: Values of :class:`TexturedRaycaster`'s ``kernels``.
+KERNELS = ("auto", "cast", "numpy")
 
 
 @dataclass(frozen=True)
@@ -82,9 +97,12 @@ class TexturedRaycaster:
     """
 
     def __init__(self, mesh: Mesh, ambient: float = 0.45, kernels: str = "auto") -> None:
-        if kernels not in ("auto", "numpy"):
-            raise ValueError(f"kernels must be 'auto' or 'numpy', got {kernels!r}")
-        #: "auto": the shading pass is compiled (numba) when it imports; "numpy": numpy only. Same renders.
+        if kernels not in KERNELS:
+            raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, got {kernels!r}")
+        #: "auto": rasterised and shaded by compiled passes (numba) when it imports, else as "numpy";
+        #: "cast": open3d's ray cast, shaded by the compiled pass (the "numpy" renders bit for bit);
+        #: "numpy": the ray cast, shaded by numpy. The rasterised renders are the cast's up to float
+        #: rounding and the pixel centres that lie on the silhouette's edge.
         self.kernels = kernels
         self._o3d = open3d()
         self._scene = ModelRaycaster({0: mesh}).scene(0)
@@ -93,6 +111,12 @@ class TexturedRaycaster:
         self._texture = None if mesh.texture is None else np.asarray(mesh.texture, np.float32)
         self._colors = None if mesh.vertex_colors is None else np.asarray(mesh.vertex_colors, np.float32)
         self.ambient = float(ambient)
+        self._vertices = np.ascontiguousarray(mesh.vertices, np.float32)
+        corner = self._vertices[self._faces].astype(np.float64)
+        normal = np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0])
+        #: (M, 3) float32 unit triangle normals (model frame): what the ray cast reports per hit.
+        self._face_normals = (normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+                              ).astype(np.float32)
 
     def render(self, fx: float, fy: float, cx: float, cy: float, u: np.ndarray, v: np.ndarray,
                poses: np.ndarray, max_rays: int = 2_000_000, where: np.ndarray | None = None) -> BatchRender:
@@ -116,12 +140,18 @@ class TexturedRaycaster:
         depth = np.zeros((k_all, h * w), np.float32)
         points = np.zeros((k_all, h * w, 3), np.float32)
         chunk = max(1, max_rays // max(1, n))
-        shade = _shade_kernel() if self.kernels == "auto" else None
+        shade = _shade_kernel() if self.kernels in ("auto", "cast") else None
+        raster = _raster_kernel() if self.kernels == "auto" and shade is not None else None
         if shade is not None and where is None:
             sel = np.arange(h * w)
+        grid = (float(u[0, 0]), float(v[0, 0]), float(u[0, 1] - u[0, 0]) if w > 1 else 1.0,
+                float(v[1, 0] - v[0, 0]) if h > 1 else 1.0, w, h)
         for start in range(0, k_all if n else 0, chunk):
             sl = slice(start, min(k_all, start + chunk))
-            if shade is not None:
+            if raster is not None:
+                self._raster_compiled(raster, shade, (fx, fy, cx, cy), grid, dirs, poses[sl], sel,
+                                      rgb[sl], depth[sl], points[sl])
+            elif shade is not None:
                 self._cast_compiled(shade, dirs, poses[sl], sel, rgb[sl], depth[sl], points[sl])
             else:
                 rgb[sl, sel], depth[sl, sel], points[sl, sel] = self._cast(dirs, poses[sl])
@@ -156,15 +186,33 @@ class TexturedRaycaster:
         """:meth:`_cast`'s renders written into ``rgb``/``depth``/``points`` at pixels ``sel``, shaded in one
         compiled pass (the numpy path's values, bit for bit)."""
         origins, local, hit = self._rays(dirs, poses)
-        if self._texture is not None:
-            mode, texture, uv, colors = 0, self._texture, self._uv, _EMPTY2
-        elif self._colors is not None:
-            mode, texture, uv, colors = 1, _EMPTY3, _EMPTY2, self._colors
-        else:
-            mode, texture, uv, colors = 2, _EMPTY3, _EMPTY2, _EMPTY2
+        mode, texture, uv, colors = self._shading_mode()
         shade(hit["t_hit"].numpy(), hit["primitive_normals"].numpy(), hit["primitive_ids"].numpy(),
               hit["primitive_uvs"].numpy(), local, origins, np.asarray(sel, np.int64), self._faces, uv, texture,
               colors, mode, self.ambient, rgb, depth, points)
+
+    def _raster_compiled(self, raster, shade, intrinsics, grid, dirs, poses, sel, rgb, depth, points) -> None:
+        """:meth:`_cast_compiled` with the hits rasterised (:func:`._shade.raster_hits`) instead of ray cast;
+        a pose with a vertex behind the camera plane is ray cast."""
+        R, t = poses[:, :3, :3], poses[:, :3, 3]
+        sel = np.asarray(sel, np.int64)
+        t_hit, normals, prim, bary, ok = raster(self._vertices, self._faces, self._face_normals,
+                                                np.ascontiguousarray(R), np.ascontiguousarray(t),
+                                                *map(float, intrinsics), *grid, sel)
+        origins = -np.einsum("kji,kj->ki", R, t)
+        local = np.matmul(dirs[None], R)
+        mode, texture, uv, colors = self._shading_mode()
+        shade(t_hit, normals, prim, bary, local, origins, sel, self._faces, uv, texture, colors, mode, self.ambient,
+              rgb, depth, points)
+        for k in np.flatnonzero(~ok):  # behind the camera plane: the ray cast
+            self._cast_compiled(shade, dirs, poses[k:k + 1], sel, rgb[k:k + 1], depth[k:k + 1], points[k:k + 1])
+
+    def _shading_mode(self):
+        if self._texture is not None:
+            return 0, self._texture, self._uv, _EMPTY2
+        if self._colors is not None:
+            return 1, _EMPTY3, _EMPTY2, self._colors
+        return 2, _EMPTY3, _EMPTY2, _EMPTY2
 
     def _albedo(self, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """(n, 3) float32 colours 0..255 at hits on triangles ``prim`` with barycentric (b1, b2)."""

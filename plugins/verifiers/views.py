@@ -42,7 +42,7 @@ from .symmetry_search import project
 __all__ = ["ViewDatabase", "sphere_directions", "look_at", "cache_file"]
 
 #: Bump when the database's contents change for the same inputs.
-_VERSION = 1
+_VERSION = 2  # 2: the views rendered by the rasteriser (raycast.TexturedRaycaster), no longer ray cast
 
 _NO_NORMS = np.zeros(0, np.float32)
 

@@ -65,7 +65,7 @@ def test_where_casts_only_those_pixels_and_leaves_the_rest_empty():
 
 @pytest.mark.parametrize("kind", ["texture", "colours", "gray"])
 def test_the_compiled_shading_gives_the_numpy_renders_bit_for_bit(kind):
-    """The compiled pass (plugins/verifiers/_shade.py) repeats numpy's types and summation order."""
+    """The compiled shading pass (plugins/verifiers/_shade.py) repeats numpy's types and summation order."""
     from posekit.plugins.verifiers.raycast import _shade_kernel
 
     if _shade_kernel() is None:
@@ -83,11 +83,12 @@ def test_the_compiled_shading_gives_the_numpy_renders_bit_for_bit(kind):
     where = rng.random(u.shape) < 0.6
     for wh in (None, where):
         ref = TexturedRaycaster(mesh, kernels="numpy").render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=wh)
-        got = TexturedRaycaster(mesh).render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=wh, max_rays=20000)
+        got = TexturedRaycaster(mesh, kernels="cast").render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=wh,
+                                                             max_rays=20000)
         assert ref.hit.sum() > 2000  # enough of the model in view to tell
         for a, b in ((got.rgb, ref.rgb), (got.depth, ref.depth), (got.points, ref.points)):
             np.testing.assert_array_equal(a, b)
-    with pytest.raises(ValueError, match="kernels must be"):
+    with pytest.raises(ValueError, match="kernels must be one of auto, cast, numpy"):
         TexturedRaycaster(mesh, kernels="cuda")
 
 
@@ -96,3 +97,65 @@ def _tilt(deg: float) -> np.ndarray:
     out = np.eye(4)
     out[1:3, 1:3] = [[c, -s], [s, c]]
     return out
+
+
+@pytest.mark.parametrize("kind", ["texture", "colours"])
+def test_the_rasterised_renders_are_the_ray_cast_ones(kind):
+    """The default (compiled z-buffer, then the same shading) against open3d's ray cast, pixel for pixel."""
+    from posekit.plugins.verifiers.raycast import _raster_kernel
+
+    if _raster_kernel() is None:
+        pytest.skip("numba does not import here")
+    rng = np.random.default_rng(2)
+    mesh = cylinder(texture=label_texture()) if kind == "texture" else cylinder()
+    if kind == "colours":
+        from dataclasses import replace
+
+        mesh = replace(mesh, vertex_colors=rng.integers(0, 256, (len(mesh.vertices), 3)).astype(np.uint8))
+    poses = np.stack([base_pose(float(z)).matrix @ about_z(float(a)) @ _tilt(float(b))
+                      for z, a, b in zip(rng.uniform(300, 700, 8), rng.uniform(0, 360, 8), rng.uniform(-60, 60, 8))])
+    cam = CAMERA
+    # the whole image at 0.75, and a window resized by a step that is no simple fraction (a crop's)
+    for u, v in (pixel_grid(0, 0, cam.width, cam.height, 0.75), pixel_grid(60, 40, 291, 217, 160 / 231)):
+        where = rng.random(u.shape) < 0.7
+        for wh in (None, where):
+            ref = TexturedRaycaster(mesh, kernels="cast").render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=wh)
+            got = TexturedRaycaster(mesh).render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses, where=wh)
+            assert ref.hit.sum() > 2000
+            # the same pixels hit, up to centres on the silhouette's edge
+            assert (ref.hit ^ got.hit).sum() <= 0.001 * ref.hit.sum()
+            both = ref.hit & got.hit
+            # depth and model points to the cast's float32 rounding (about 1e-5 of the distance)
+            np.testing.assert_allclose(got.depth[both], ref.depth[both], atol=0.01)
+            np.testing.assert_allclose(got.points[both], ref.points[both], atol=0.01)
+            # the same colours but where a texel or a rounding boundary falls between the two
+            diff = np.abs(got.rgb[both].astype(int) - ref.rgb[both].astype(int)).max(axis=1)
+            assert (diff > 1).mean() < 0.001
+            if wh is not None:
+                assert not got.hit[:, ~wh].any()
+
+
+def test_a_pose_behind_the_camera_plane_is_ray_cast(monkeypatch):
+    """A vertex at or behind z = 0 cannot be projected: that pose falls back to the ray cast."""
+    from posekit.plugins.verifiers.raycast import _raster_kernel
+
+    if _raster_kernel() is None:
+        pytest.skip("numba does not import here")
+    cast = []
+    real = TexturedRaycaster._cast_compiled
+    monkeypatch.setattr(TexturedRaycaster, "_cast_compiled", lambda self, shade, dirs, poses, *a: (
+        cast.append(len(poses)), real(self, shade, dirs, poses, *a))[1])
+    mesh = cylinder(texture=label_texture())
+    near = base_pose(20.0).matrix  # the cylinder (radius 30, length 80) reaches 10 mm behind the camera plane
+    poses = np.stack([base_pose(500.0).matrix, near])
+    cam = CAMERA
+    u, v = pixel_grid(0, 0, cam.width, cam.height, 0.5)
+    ref = TexturedRaycaster(mesh, kernels="cast").render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses)
+    cast.clear()
+    got = TexturedRaycaster(mesh).render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses)
+    assert cast == [1]  # the near pose alone was cast
+    assert ref.hit[1].sum() > 100
+    # pose 1 is the cast's (a one-pose cast: its float32 rays may round apart from the batch's by 1e-6 mm)
+    np.testing.assert_array_equal(got.hit[1], ref.hit[1])
+    np.testing.assert_allclose(got.depth[1], ref.depth[1], atol=1e-4)
+    assert (np.abs(got.rgb[1].astype(int) - ref.rgb[1].astype(int)) > 1).mean() < 0.001
