@@ -51,6 +51,22 @@ def _raster_kernel():
     return compiled_pass("_shade", "raster_hits")
 
 
+def _regular_grid(u: np.ndarray, v: np.ndarray) -> tuple[float, float, float, float, int, int] | None:
+    """(u0, v0, su, sv, w, h) when pixel (i, j) of the grid is image point (u0 + su j, v0 + sv i), su and sv
+    positive (what :func:`pixel_grid` makes, and what the rasteriser samples); else None."""
+    h, w = u.shape
+    u0, v0 = float(u[0, 0]), float(v[0, 0])
+    su = float(u[0, 1] - u[0, 0]) if w > 1 else 1.0
+    sv = float(v[1, 0] - v[0, 0]) if h > 1 else 1.0
+    if not (su > 0 and sv > 0):
+        return None
+    tol = 1e-6 * max(1.0, abs(u0) + su * w, abs(v0) + sv * h)
+    if (np.abs(u - (u0 + su * np.arange(w))[None]).max() > tol
+            or np.abs(v - (v0 + sv * np.arange(h))[:, None]).max() > tol):
+        return None
+    return u0, v0, su, sv, w, h
+
+
 #: Values of :class:`TexturedRaycaster`'s ``kernels``.
 KERNELS = ("auto", "cast", "numpy")
 
@@ -144,8 +160,9 @@ class TexturedRaycaster:
         raster = _raster_kernel() if self.kernels == "auto" and shade is not None else None
         if shade is not None and where is None:
             sel = np.arange(h * w)
-        grid = (float(u[0, 0]), float(v[0, 0]), float(u[0, 1] - u[0, 0]) if w > 1 else 1.0,
-                float(v[1, 0] - v[0, 0]) if h > 1 else 1.0, w, h)
+        grid = _regular_grid(u, v) if raster is not None else None
+        if grid is None:  # not a regular grid of pixel centres (pixel_grid's): the rays are cast
+            raster = None
         for start in range(0, k_all if n else 0, chunk):
             sl = slice(start, min(k_all, start + chunk))
             if raster is not None:

@@ -159,3 +159,27 @@ def test_a_pose_behind_the_camera_plane_is_ray_cast(monkeypatch):
     np.testing.assert_array_equal(got.hit[1], ref.hit[1])
     np.testing.assert_allclose(got.depth[1], ref.depth[1], atol=1e-4)
     assert (np.abs(got.rgb[1].astype(int) - ref.rgb[1].astype(int)) > 1).mean() < 0.001
+
+
+def test_pixels_off_a_regular_grid_are_ray_cast(monkeypatch):
+    """The rasteriser samples a regular grid of pixel centres; other pixel coordinates go to the ray cast."""
+    from posekit.plugins.verifiers.raycast import _raster_kernel, _regular_grid
+
+    if _raster_kernel() is None:
+        pytest.skip("numba does not import here")
+    u, v = pixel_grid(60, 40, 291, 217, 160 / 231)
+    assert _regular_grid(u, v)[4:] == (u.shape[1], u.shape[0])
+    jitter = u.copy()
+    jitter[3, 5] += 0.25
+    assert _regular_grid(jitter, v) is None and _regular_grid(u[:, ::-1], v) is None
+    cast = []
+    real = TexturedRaycaster._cast_compiled
+    monkeypatch.setattr(TexturedRaycaster, "_cast_compiled", lambda self, shade, dirs, poses, *a: (
+        cast.append(len(poses)), real(self, shade, dirs, poses, *a))[1])
+    mesh = cylinder(texture=label_texture())
+    poses = np.stack([base_pose(500.0).matrix])
+    cam = CAMERA
+    TexturedRaycaster(mesh).render(cam.fx, cam.fy, cam.cx, cam.cy, u, v, poses)
+    assert cast == []
+    TexturedRaycaster(mesh).render(cam.fx, cam.fy, cam.cx, cam.cy, jitter, v, poses)
+    assert cast == [1]
