@@ -71,13 +71,7 @@ def test_the_compiled_shading_gives_the_numpy_renders_bit_for_bit(kind):
     if _shade_kernel() is None:
         pytest.skip("numba does not import here")
     rng = np.random.default_rng(1)
-    mesh = cylinder(texture=label_texture()) if kind == "texture" else cylinder()
-    if kind == "colours":
-        from dataclasses import replace
-
-        mesh = replace(mesh, vertex_colors=rng.integers(0, 256, (len(mesh.vertices), 3)).astype(np.uint8))
-    poses = np.stack([base_pose(float(z)).matrix @ about_z(float(a)) @ _tilt(float(b))
-                      for z, a, b in zip(rng.uniform(300, 700, 8), rng.uniform(0, 360, 8), rng.uniform(-60, 60, 8))])
+    mesh, poses = _mesh_and_poses(kind, rng)
     cam = CAMERA
     u, v = pixel_grid(0, 0, CAMERA.width, CAMERA.height, 0.75)
     where = rng.random(u.shape) < 0.6
@@ -90,6 +84,27 @@ def test_the_compiled_shading_gives_the_numpy_renders_bit_for_bit(kind):
             np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="kernels must be one of auto, cast, numpy"):
         TexturedRaycaster(mesh, kernels="cuda")
+
+
+def _mesh_and_poses(kind: str, rng: np.random.Generator):
+    """The cylinder (textured, vertex-coloured from ``rng``, or gray) and 8 random poses in front of the camera."""
+    mesh = cylinder(texture=label_texture()) if kind == "texture" else cylinder()
+    if kind == "colours":
+        from dataclasses import replace
+
+        mesh = replace(mesh, vertex_colors=rng.integers(0, 256, (len(mesh.vertices), 3)).astype(np.uint8))
+    poses = np.stack([base_pose(float(z)).matrix @ about_z(float(a)) @ _tilt(float(b))
+                      for z, a, b in zip(rng.uniform(300, 700, 8), rng.uniform(0, 360, 8), rng.uniform(-60, 60, 8))])
+    return mesh, poses
+
+
+def _count_casts(monkeypatch) -> list:
+    """The pose counts of every ray cast a TexturedRaycaster makes from now on (the cast still runs)."""
+    cast = []
+    real = TexturedRaycaster._cast_compiled
+    monkeypatch.setattr(TexturedRaycaster, "_cast_compiled", lambda self, shade, dirs, poses, *a: (
+        cast.append(len(poses)), real(self, shade, dirs, poses, *a))[1])
+    return cast
 
 
 def _tilt(deg: float) -> np.ndarray:
@@ -107,13 +122,7 @@ def test_the_rasterised_renders_are_the_ray_cast_ones(kind):
     if _raster_kernel() is None:
         pytest.skip("numba does not import here")
     rng = np.random.default_rng(2)
-    mesh = cylinder(texture=label_texture()) if kind == "texture" else cylinder()
-    if kind == "colours":
-        from dataclasses import replace
-
-        mesh = replace(mesh, vertex_colors=rng.integers(0, 256, (len(mesh.vertices), 3)).astype(np.uint8))
-    poses = np.stack([base_pose(float(z)).matrix @ about_z(float(a)) @ _tilt(float(b))
-                      for z, a, b in zip(rng.uniform(300, 700, 8), rng.uniform(0, 360, 8), rng.uniform(-60, 60, 8))])
+    mesh, poses = _mesh_and_poses(kind, rng)
     cam = CAMERA
     # the whole image at 0.75, and a window resized by a step that is no simple fraction (a crop's)
     for u, v in (pixel_grid(0, 0, cam.width, cam.height, 0.75), pixel_grid(60, 40, 291, 217, 160 / 231)):
@@ -141,10 +150,7 @@ def test_a_pose_behind_the_camera_plane_is_ray_cast(monkeypatch):
 
     if _raster_kernel() is None:
         pytest.skip("numba does not import here")
-    cast = []
-    real = TexturedRaycaster._cast_compiled
-    monkeypatch.setattr(TexturedRaycaster, "_cast_compiled", lambda self, shade, dirs, poses, *a: (
-        cast.append(len(poses)), real(self, shade, dirs, poses, *a))[1])
+    cast = _count_casts(monkeypatch)
     mesh = cylinder(texture=label_texture())
     near = base_pose(20.0).matrix  # the cylinder (radius 30, length 80) reaches 10 mm behind the camera plane
     poses = np.stack([base_pose(500.0).matrix, near])
@@ -172,10 +178,7 @@ def test_pixels_off_a_regular_grid_are_ray_cast(monkeypatch):
     jitter = u.copy()
     jitter[3, 5] += 0.25
     assert _regular_grid(jitter, v) is None and _regular_grid(u[:, ::-1], v) is None
-    cast = []
-    real = TexturedRaycaster._cast_compiled
-    monkeypatch.setattr(TexturedRaycaster, "_cast_compiled", lambda self, shade, dirs, poses, *a: (
-        cast.append(len(poses)), real(self, shade, dirs, poses, *a))[1])
+    cast = _count_casts(monkeypatch)
     mesh = cylinder(texture=label_texture())
     poses = np.stack([base_pose(500.0).matrix])
     cam = CAMERA
