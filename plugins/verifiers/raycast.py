@@ -190,11 +190,17 @@ class TexturedRaycaster:
             rgb[ok] = np.clip(albedo * light[:, None], 0, 255).astype(np.uint8)
         return rgb, depth, pts
 
-    def _rays(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-        """Model-frame ray origins (K, 3) and directions (K, P, 3), float64, and the cast's results."""
+    @staticmethod
+    def _model_frame(dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Model-frame ray origins (K, 3) and directions (K, P, 3), float64."""
         R, t = poses[:, :3, :3], poses[:, :3, 3]
         origins = -np.einsum("kji,kj->ki", R, t)  # R^T (0 - t)
         local = np.matmul(dirs[None], R)  # rows R^T d: z = 1 in the camera, so t_hit = depth (BLAS, not einsum)
+        return origins, local
+
+    def _rays(self, dirs: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+        """:meth:`_model_frame`'s origins and directions, and the cast's results."""
+        origins, local = self._model_frame(dirs, poses)
         rays = np.concatenate([np.broadcast_to(origins[:, None], local.shape), local], axis=-1)
         hit = self._scene.cast_rays(self._o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)), nthreads=budget())
         return origins, local, hit
@@ -216,8 +222,7 @@ class TexturedRaycaster:
         t_hit, normals, prim, bary, ok = raster(self._vertices, self._faces, self._face_normals,
                                                 np.ascontiguousarray(R), np.ascontiguousarray(t),
                                                 *map(float, intrinsics), *grid, sel)
-        origins = -np.einsum("kji,kj->ki", R, t)
-        local = np.matmul(dirs[None], R)
+        origins, local = self._model_frame(dirs, poses)
         mode, texture, uv, colors = self._shading_mode()
         shade(t_hit, normals, prim, bary, local, origins, sel, self._faces, uv, texture, colors, mode, self.ambient,
               rgb, depth, points)
