@@ -96,3 +96,48 @@ def test_the_graph_sees_real_imports():
     # training's config and models do not import each other, not even inside functions.
     assert "from .config" not in modules["posekit.training.models"].read_text()
     assert "from .models" not in modules["posekit.training.config"].read_text()
+
+
+def _imports_anywhere(name: str, path: Path, known: set[str]) -> set[str]:
+    """Modules of posekit that ``name`` imports anywhere (inside functions too)."""
+    base = name.split(".")[:-1]
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            stem = (".".join(base[: len(base) - node.level + 1] + ([node.module] if node.module else []))
+                    if node.level else node.module or "")
+            found.add(stem)
+            found.update(f"{stem}.{a.name}" for a in node.names)
+    return {m for m in found if m in known and m != name}
+
+
+def _caches_kernels(path: Path) -> bool:
+    """Whether the module compiles numba functions with ``cache=True``."""
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and any(k.arg == "cache" and isinstance(k.value, ast.Constant)
+                                              and k.value.value is True for k in node.keywords):
+            func = node.func
+            if isinstance(func, ast.Attribute) and isinstance(func.value, ast.Name) and func.value.id == "numba":
+                return True
+    return False
+
+
+def test_cached_kernels_call_only_their_own_module():
+    # numba's on-disk cache does not notice an edit of a compiled function imported from another
+    # file: a cached kernel calling it would keep the old code. So such modules import no posekit module.
+    modules = _modules()
+    cached = {name: path for name, path in modules.items() if _caches_kernels(path)}
+    assert {"posekit.plugins.pose.ppf._numba", "posekit.plugins.verifiers._shade"} <= set(cached)
+    bad = {name: sorted(deps) for name, path in cached.items() if (deps := _imports_anywhere(name, path, set(modules)))}
+    assert not bad, f"modules of cached numba kernels import other posekit modules: {bad}"
+
+
+def test_the_kernel_check_sees_an_import(tmp_path):
+    path = tmp_path / "k.py"
+    path.write_text("import numba\nfrom .helpers import f\n\n@numba.njit(cache=True)\ndef g():\n    return f()\n")
+    assert _caches_kernels(path)
+    assert _imports_anywhere("posekit.plugins.x.k", path, {"posekit.plugins.x.helpers"}) == {"posekit.plugins.x.helpers"}
+    path.write_text("import numba\n\n@numba.njit(cache=False)\ndef g():\n    return 1\n")
+    assert not _caches_kernels(path)

@@ -7,6 +7,11 @@ shading). Every value is computed with numpy's own types and operation order (fl
 coordinates and albedo, float64 shading, numpy's rounding, and the order in which numpy's
 reductions and einsum add three terms), so the renders are the numpy path's bit for bit;
 tests/plugins/verifiers/test_raycast.py checks that.
+
+:func:`raster_hits` sets up its triangles as the PPF plugin's ``raster_windows`` does, written
+again on purpose: numba's on-disk cache (``cache=True``) does not notice a change in a compiled
+function imported from another file, so a kernel calling a shared helper would keep running the
+helper's old code after an edit. Each module of compiled kernels therefore calls only its own.
 """
 from __future__ import annotations
 
