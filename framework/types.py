@@ -90,8 +90,22 @@ class CameraIntrinsics:
 
     @classmethod
     def from_K(cls, K: Any, width: int, height: int) -> CameraIntrinsics:
-        """Build from a (3, 3) matrix (or its 9 row-major values)."""
+        """Build from a (3, 3) matrix (or its 9 row-major values).
+
+        ValueError unless K has the layout of a pinhole camera without skew, ``[[fx, 0, cx],
+        [0, fy, cy], [0, 0, 1]]``: a transposed (column-major) K, or one of another model, would
+        otherwise be read as some other camera and give wrong poses without a word.
+        """
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+        values = ", ".join(f"{v:g}" for v in K.ravel())
+        if K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1 or K[1, 0] != 0:
+            hint = (" (it looks transposed: list K row by row)" if K[0, 1] == 0 and K[0, 2] == 0 and K[1, 2] == 0
+                    and K[2, 2] == 1 else "")
+            raise ValueError(f"cam_K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] row by row, got [{values}]{hint}")
+        if abs(K[0, 1]) > 1e-3 * abs(K[0, 0]):
+            raise ValueError(f"cam_K has a skew of {K[0, 1]:g} (its second value, [{values}]); posekit's camera "
+                             "model has none: set it to 0 where it is negligible, else resample the images to a "
+                             "camera without skew")
         return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
 
     def scaled(self, factor: float) -> CameraIntrinsics:

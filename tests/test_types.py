@@ -20,6 +20,19 @@ def test_camera_K_and_from_K_roundtrip():
     assert CameraIntrinsics.from_K(K.ravel(), 640, 480) == CAM
 
 
+@pytest.mark.parametrize("K, message", [
+    (CAM.K.T, r"row by row, got \[500, 0, 0, 0, 500, 0, 319.5, 239.5, 1\] \(it looks transposed"),
+    (CAM.K * 2, r"row by row, got \[1000, 0, 639, 0, 1000, 479, 0, 0, 2\]$"),
+    (np.array([[500, 0, 319.5], [3, 500, 239.5], [0, 0, 1]]), "row by row"),
+    (np.array([[500, 2, 319.5], [0, 500, 239.5], [0, 0, 1]]), "cam_K has a skew of 2 .*model has none"),
+])
+def test_from_K_refuses_a_matrix_of_another_layout(K, message):
+    with pytest.raises(ValueError, match=message):
+        CameraIntrinsics.from_K(K, 640, 480)
+    # a skew below a thousandth of fx is read as none
+    assert CameraIntrinsics.from_K([500, 0.4, 319.5, 0, 500, 239.5, 0, 0, 1], 640, 480) == CAM
+
+
 def test_project_by_hand():
     # x = 100 mm right at z = 1000 mm -> u = 500 * 0.1 + 319.5 = 369.5
     uv = CAM.project(np.array([[100.0, -50.0, 1000.0]]))

@@ -79,6 +79,11 @@ def _at_entry(path: Path, im_id: int) -> str:
 _ENTRY_ERRORS = (KeyError, ValueError, TypeError, AttributeError, IndexError)
 
 
+class _FormatError(DatasetError):
+    """An image's camera or depth in a form posekit cannot use (a bad cam_K, 8-bit depth), as opposed to
+    a file that is missing or unreadable: when no checked image escapes it, the run is refused up front."""
+
+
 def _read_image(path: Path, flags: int) -> np.ndarray:
     import cv2
 
@@ -283,11 +288,14 @@ class BopSplit:
         width, height = self._image_size(scene_id, im_id)
         try:
             cam = CameraIntrinsics.from_K(K, width, height)
+            if not (-0.5 <= cam.cx <= width - 0.5 and -0.5 <= cam.cy <= height - 0.5):
+                raise ValueError(f"cam_K's principal point (cx {cam.cx:g}, cy {cam.cy:g}) lies outside the "
+                                 f"{width}x{height} image: is cam_K that of another image size?")
             depth_scale = float(entry.get("depth_scale", 1.0))
             if not (np.isfinite(depth_scale) and depth_scale > 0):
                 raise ValueError(f"depth_scale must be a positive number, got {depth_scale}")
         except _ENTRY_ERRORS as exc:
-            raise DatasetError(f"{_at_entry(scene.path / 'scene_camera.json', im_id)}: image {im_id}: {exc}") from None
+            raise _FormatError(f"{_at_entry(scene.path / 'scene_camera.json', im_id)}: image {im_id}: {exc}") from None
         return cam, depth_scale
 
     def image_file(self, scene_id: int, im_id: int, folder: str = "depth") -> Path:
@@ -325,6 +333,9 @@ class BopSplit:
         raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
         if raw.ndim != 2:
             raise DatasetError(f"{depth_path}: depth must be a single-channel image, got shape {raw.shape}")
+        if raw.dtype == np.uint8:  # 255 steps: a picture of the depth, not the measurement (BOP's is 16-bit)
+            raise _FormatError(f"{depth_path}: depth is an 8-bit image; it must be the sensor's 16-bit depth "
+                               "(or 32-bit float), in units of scene_camera.json's depth_scale millimetres")
         return raw.astype(np.float32) * depth_scale
 
     def check_depth_scale(self, keys: Sequence[tuple[int, int]] | None = None, images: int = 3) -> None:
@@ -346,7 +357,9 @@ class BopSplit:
             return
         keys = list(keys) if keys is not None else self.target_keys()
         ratios, inside, total, used = [], 0, 0, []
+        boxes: list[tuple[float, float]] = []  # per instance: projected / recorded box size, centre offset
         vertices: dict[int, np.ndarray] = {}
+        format_errors: list[_FormatError] = []
         for sid, im in keys[: 10 * images]:
             if len(used) == images:
                 break
@@ -359,22 +372,32 @@ class BopSplit:
                 for g in gts:
                     if g.obj_id not in vertices:
                         vertices[g.obj_id] = self.dataset.model_vertices(g.obj_id)
+            except _FormatError as exc:
+                format_errors.append(exc)
+                continue
             except DatasetError:
                 continue
             if depth.shape != (cam.height, cam.width):
                 continue  # frame() says so when the image is run
             used.append((sid, im, depth_scale))
+            infos = self._scene(sid).gt_info_json.get(int(im), [])
             for g in gts:
                 v = vertices[g.obj_id]
                 p = g.pose.apply(v)
                 p = p[p[:, 2] > 0]
-                u, w = np.round(cam.project(p)).astype(np.int64).T
+                uv = cam.project(p)
+                u, w = np.round(uv).astype(np.int64).T
                 ok = (u >= 0) & (u < cam.width) & (w >= 0) & (w < cam.height)
                 total += len(v)
                 inside += int(ok.sum())
                 d = depth[w[ok], u[ok]]
                 ratios.append(d[d > 0] / p[ok][d > 0, 2])
+                box = _recorded_box(infos, g.gt_index, cam)
+                if box is not None and len(uv):
+                    boxes.append(_box_agreement(uv, box))
         self._depth_checked = True
+        if not used and format_errors:
+            raise format_errors[0]  # no checked image has a usable camera and depth: refused before any work
         if not used or total == 0:
             return
         sid, im, depth_scale = used[0]
@@ -386,10 +409,9 @@ class BopSplit:
                 f"images {images_used} (scene/image) with their cam_K: check cam_K (fx, fy, cx, cy in pixels, "
                 f"for this image size) and the poses in scene_gt.json")
         r = np.concatenate(ratios) if ratios else np.empty(0)
-        if len(r) < 50:
-            return  # too little depth on the objects to tell
-        ratio = float(np.median(r))
+        ratio = float(np.median(r)) if len(r) >= 50 else 1.0  # too little depth on the objects: not told
         if 1 / DEPTH_TOLERANCE <= ratio <= DEPTH_TOLERANCE:
+            self._check_boxes(boxes, where, images_used)
             return
         suggest = depth_scale / ratio
         nice = 10.0 ** np.round(np.log10(suggest))
@@ -401,6 +423,37 @@ class BopSplit:
             f"{where}: with depth_scale {depth_scale:g} the depth at the ground-truth objects is {ratio:.3g}x "
             f"their distance from the camera (median of {len(r)} mesh points in images {images_used}, scene/image); "
             f"{hint}")
+
+    def _check_boxes(self, boxes: list[tuple[float, float]], where: Path, images_used: str) -> None:
+        """Refuse ground-truth objects whose projection disagrees with scene_gt_info.json's ``bbox_obj``.
+
+        Depth agrees with the ground truth's distances whatever the meshes' unit, so a mesh in metres
+        (with a models_info.json in metres too) passes every other check and gives no poses. Its
+        projection at the ground-truth pose, though, is 1000x smaller than the box BOP recorded for it.
+        A cam_K of another image size scales and shifts the projections likewise.
+        """
+        if len(boxes) < 3:
+            return
+        size, offset = (float(np.median(col)) for col in np.asarray(boxes).T)
+        info = where.parent / "scene_gt_info.json"
+        said = (f"the ground-truth objects' meshes, projected with their poses and cam_K, are {size:.3g}x the size "
+                f"of their boxes in {info} (bbox_obj; median of {len(boxes)} instances in images {images_used}, "
+                "scene/image)")
+        if not 1 / BOX_TOLERANCE <= size <= BOX_TOLERANCE:
+            from ..geometry import likely_unit
+
+            unit = likely_unit(1 / size)
+            if unit is not None:
+                hint = (f"the meshes look like they are in {unit[1]}: BOP meshes are in millimetres, so scale the "
+                        f"vertices of models/ and models_eval/ and models_info.json's sizes by {unit[0]:g}")
+            else:
+                hint = f"check cam_K in {where} (is it for this image size?) and the meshes' unit (millimetres)"
+            raise DatasetError(f"{said}; {hint}")
+        if offset > 0.5:
+            raise DatasetError(f"the ground-truth objects' meshes, projected with their poses and cam_K, lie "
+                               f"{offset:.2f} box sizes away from their boxes in {info} (bbox_obj; median of "
+                               f"{len(boxes)} instances in images {images_used}, scene/image): check cam_K (cx, "
+                               f"cy) in {where}, and that scene_gt_info.json belongs to these poses")
 
     def frames(self, keys: Sequence[tuple[int, int]] | None = None) -> Iterator[Frame]:
         """Frames one at a time (never all in memory), in file order by default."""
@@ -593,8 +646,42 @@ class BopDataset:
 #: How far (as a ratio, either way) models_info.json's diameter may be from the mesh's own before it is an error.
 DIAMETER_TOLERANCE = 1.5
 
+#: A mesh smaller than this (mm, largest distance between two vertices) is refused as one in metres.
+MIN_DIAMETER_MM = 1.0
+
 #: :meth:`BopSplit.check_depth_scale` refuses depth at more than this factor from the ground truth's distance.
 DEPTH_TOLERANCE = 2.0
+
+#: ... and projected ground-truth objects at more than this factor from the size of their recorded boxes.
+BOX_TOLERANCE = 1.5
+
+#: Recorded boxes (bbox_obj) smaller than this many pixels on a side are not compared (rounding).
+MIN_BOX_PX = 8
+
+
+def _recorded_box(infos: Any, index: int, cam: CameraIntrinsics) -> tuple[float, float, float, float] | None:
+    """scene_gt_info.json's ``bbox_obj`` (x, y, w, h) of instance ``index`` when it is well inside the image
+    (a box the image border clips says less about the object's size) and at least :data:`MIN_BOX_PX` wide."""
+    try:
+        x, y, w, h = (float(v) for v in infos[index]["bbox_obj"])
+    except (*_ENTRY_ERRORS, OverflowError):
+        return None
+    if min(w, h) < MIN_BOX_PX or x < 1 or y < 1 or x + w > cam.width - 1 or y + h > cam.height - 1:
+        return None
+    return x, y, w, h
+
+
+def _box_agreement(uv: np.ndarray, box: tuple[float, float, float, float]) -> tuple[float, float]:
+    """(size ratio, centre offset) of the projected vertices' box against a recorded (x, y, w, h) box of
+    whole pixels: the ratio of the square roots of the areas, and the distance between the centres over
+    the recorded box's size."""
+    x, y, w, h = box
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    pw, ph = hi - lo  # from the first pixel centre to the last: a box of w whole pixels spans w - 1
+    size = float(np.sqrt(pw * ph / ((w - 1) * (h - 1))))
+    centre = (lo + hi) / 2.0
+    offset = float(np.hypot(centre[0] - (x + (w - 1) / 2.0), centre[1] - (y + (h - 1) / 2.0)) / np.sqrt(w * h))
+    return size, offset
 
 
 def check_diameter(info_path: Path, obj_id: int, mesh_path: Path, vertices: np.ndarray, diameter: float) -> None:
@@ -611,6 +698,11 @@ def check_diameter(info_path: Path, obj_id: int, mesh_path: Path, vertices: np.n
         raise DatasetError(f"{mesh_path}: object {obj_id}'s mesh has all its vertices at one point")
     ratio = float(diameter) / actual
     if 1 / DIAMETER_TOLERANCE <= ratio <= DIAMETER_TOLERANCE:
+        if actual < MIN_DIAMETER_MM:  # the diameter in the same wrong unit: no ground truth needed to tell
+            raise DatasetError(f"{mesh_path}: object {obj_id} measures {actual:.4g} across (and {info_path.name} "
+                               f"says {float(diameter):.4g}): under {MIN_DIAMETER_MM:g} mm, so the mesh is likely in "
+                               "metres; BOP meshes and diameters are in millimetres: scale the vertices and "
+                               f"{info_path.name}'s sizes by 1000")
         return
     unit = likely_unit(ratio)
     if unit is not None:

@@ -238,6 +238,20 @@ def test_a_mesh_that_disagrees_with_its_diameter_is_an_error(tmp_path, capsys, f
     assert exit_.value.code == 2 and "obj_000001.ply measures" in capsys.readouterr().err
 
 
+def test_a_mesh_in_metres_with_its_diameter_in_metres_too_is_an_error(tmp_path):
+    """The mesh and models_info.json agree, both in metres: no ground truth is needed to refuse it."""
+    root = handmade(tmp_path / "x")
+    _rescale_mesh(root, 1e-3)
+    info_path = root / "models" / "models_info.json"
+    info = json.loads(info_path.read_text())
+    info["1"]["diameter"] *= 1e-3
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"obj_000001\.ply: object 1 measures 0\.1414 across \(and "
+                                           r"models_info\.json says 0\.1414\): under 1 mm, so the mesh is likely in "
+                                           r"metres.*by 1000"):
+        BopDataset(root).models()
+
+
 def test_a_diameter_within_the_tolerance_of_the_mesh_is_kept(tmp_path):
     root = handmade(tmp_path / "x")
     _rescale_mesh(root, 1.4)  # 141.42 given, 198 measured: within 1.5x, the given one is used

@@ -88,9 +88,120 @@ def test_a_wrong_cam_K_is_refused(tiny_lmo, tmp_path):
     def shift(entry):
         entry["cam_K"][2] += 5000  # cx far outside the image
     _edit(root, "scene_camera.json", shift)
-    with pytest.raises(DatasetError,
-                       match=r"only 0.0 % of the ground-truth objects' points project into images 1/0, .*check cam_K"):
+    with pytest.raises(DatasetError, match=r"scene_camera.json, line \d+: image 0: cam_K's principal point \(cx "
+                                           r"5\d{3}(\.\d+)?, cy [\d.]+\) lies outside the 320x240 image"):
         BopDataset(root).split("test").check_depth_scale()
+
+
+def test_a_transposed_cam_K_is_refused_before_any_image(tiny_lmo, tmp_path, capsys):
+    root = _copy(tiny_lmo, tmp_path)
+
+    def transpose(entry):
+        entry["cam_K"] = np.asarray(entry["cam_K"]).reshape(3, 3).T.ravel().tolist()
+    _edit(root, "scene_camera.json", transpose)
+    out = tmp_path / "res.csv"
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
+              "--quiet"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "cam_K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] row by row" in err
+    assert "(it looks transposed: list K row by row)" in err and not out.exists()
+
+
+def test_one_image_with_a_bad_cam_K_is_a_skipped_image(tiny_lmo, tmp_path):
+    root = _copy(tiny_lmo, tmp_path)
+    split = BopDataset(root).split("test")
+    sid, im = split.target_keys()[0]
+    path = root / "test" / f"{sid:06d}" / "scene_camera.json"
+    data = json.loads(path.read_text())
+    data[str(im)]["cam_K"][1] = 40.0  # a skew
+    path.write_text(json.dumps(data))
+    split = BopDataset(root).split("test")
+    split.check_depth_scale()  # the other images have a good camera
+    with pytest.raises(DatasetError, match=r"cam_K has a skew of 40 .*posekit's camera model has none"):
+        split.frame(sid, im)
+
+
+def _scale_models(root, factor):
+    """The meshes and models_info.json in another unit, consistently (every other check passes)."""
+    from dataclasses import replace
+
+    for folder in ("models", "models_eval"):
+        info_path = root / folder / "models_info.json"
+        if not info_path.exists():
+            continue
+        info = json.loads(info_path.read_text())
+        for entry in info.values():
+            for key in list(entry):
+                if key == "diameter" or key.startswith(("min_", "size_")):
+                    entry[key] *= factor
+        info_path.write_text(json.dumps(info))
+        for ply in sorted((root / folder).glob("obj_*.ply")):
+            mesh = read_mesh(ply)
+            write_ply(ply, replace(mesh, vertices=(mesh.vertices * factor).astype(mesh.vertices.dtype)))
+
+
+@pytest.mark.parametrize("factor, unit, scale", [(0.001, "metres", "1000"), (0.1, "centimetres", "10")])
+def test_meshes_in_another_unit_are_refused(tiny_lmo, tmp_path, factor, unit, scale):
+    root = _copy(tiny_lmo, tmp_path)
+    _scale_models(root, factor)
+    with pytest.raises(DatasetError) as err:
+        BopDataset(root).split("test").check_depth_scale()
+    message = str(err.value)
+    assert "scene_gt_info.json (bbox_obj; median of" in message
+    size = float(message.split(" are ")[1].split("x the size")[0])
+    assert 0.9 * factor < size < 1.1 * factor
+    assert f"the meshes look like they are in {unit}" in message and f"models_info.json's sizes by {scale}" in message
+
+
+def test_a_cam_K_of_half_the_image_size_is_refused(tiny_lmo, tmp_path):
+    root = _copy(tiny_lmo, tmp_path)
+
+    def halve(entry):
+        K = np.asarray(entry["cam_K"]).reshape(3, 3)
+        K[:2] /= 2  # the principal point stays inside the image
+        entry["cam_K"] = K.ravel().tolist()
+    _edit(root, "scene_camera.json", halve)
+    with pytest.raises(DatasetError, match=r"(are 0\.[45]\d*x the size of their boxes .*check cam_K|"
+                                           r"the depth at the ground-truth objects)"):
+        BopDataset(root).split("test").check_depth_scale()
+
+
+def test_boxes_elsewhere_than_the_projections_are_refused(tiny_lmo, tmp_path):
+    root = _copy(tiny_lmo, tmp_path)
+
+    def shift(entries):
+        for inst in entries:
+            inst["bbox_obj"][0] += inst["bbox_obj"][2]  # one box width to the right
+    _edit(root, "scene_gt_info.json", shift)
+    with pytest.raises(DatasetError, match=r"lie \d\.\d\d box sizes away from their boxes in .*scene_gt_info.json"):
+        BopDataset(root).split("test").check_depth_scale()
+
+
+def test_the_box_check_agrees_with_the_generator_and_needs_scene_gt_info(tiny_lmo, tmp_path):
+    from posekit.datasets.bop import _box_agreement, _recorded_box
+
+    split = BopDataset(tiny_lmo).split("test")
+    agreements = []
+    for sid, im in split.target_keys():
+        cam, _ = split.camera(sid, im)
+        infos = split._scene(sid).gt_info_json.get(im, [])
+        for g in split.gt(sid, im):
+            box = _recorded_box(infos, g.gt_index, cam)
+            if box is not None:
+                v = split.models[g.obj_id].mesh.vertices.astype(np.float64)
+                agreements.append(_box_agreement(cam.project(g.pose.apply(v)), box))
+    size, offset = np.asarray(agreements).T
+    assert len(size) >= 3 and np.all(np.abs(size - 1) < 0.1) and np.all(offset < 0.05)
+    # by hand: a 10 x 20 px box of whole pixels spans 9 x 19 between pixel centres
+    uv = np.array([[5.0, 7.0], [14.0, 26.0]])
+    assert _box_agreement(uv, (5, 7, 10, 20)) == (1.0, 0.0)
+    assert _box_agreement(uv + [9, 0], (5, 7, 10, 20))[1] == pytest.approx(9 / np.sqrt(200))
+    root = _copy(tiny_lmo, tmp_path)
+    _scale_models(root, 0.001)
+    for path in (root / "test").glob("*/scene_gt_info.json"):
+        path.unlink()
+    BopDataset(root).split("test").check_depth_scale()  # nothing recorded to compare with: not checked
 
 
 def test_unreadable_images_and_splits_without_ground_truth_are_passed_over(tiny_lmo, tmp_path):
@@ -140,3 +251,19 @@ def test_read_vertices_reads_the_files_vertices_without_trimesh(tmp_path, textur
     truncated.write_bytes(path.read_bytes()[:-len(mesh.faces) * 13 - 20])
     with pytest.raises(DatasetError, match=r"cut.ply: file ends after \d+ of its \d+ vertices"):
         read_vertices(truncated)
+
+
+def test_8_bit_depth_is_refused_naming_the_file(tiny_lmo, tmp_path, capsys):
+    import cv2
+
+    root = _copy(tiny_lmo, tmp_path)
+    for path in sorted((root / "test").glob("*/depth/*.png")):
+        depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(path), np.clip(depth // 64, 0, 255).astype(np.uint8))  # a picture of the depth
+    out = tmp_path / "res.csv"
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
+              "--quiet"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and not out.exists()
+    assert "test/000001/depth/000000.png: depth is an 8-bit image; it must be the sensor's 16-bit depth" in err
