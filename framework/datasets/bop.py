@@ -672,15 +672,16 @@ def _recorded_box(infos: Any, index: int, cam: CameraIntrinsics) -> tuple[float,
 
 
 def _box_agreement(uv: np.ndarray, box: tuple[float, float, float, float]) -> tuple[float, float]:
-    """(size ratio, centre offset) of the projected vertices' box against a recorded (x, y, w, h) box of
-    whole pixels: the ratio of the square roots of the areas, and the distance between the centres over
-    the recorded box's size."""
+    """(size ratio, centre offset) of the projected vertices' box against a recorded (x, y, w, h) box:
+    the ratio of the square roots of the areas, and the distance between the centres over the recorded
+    box's size. bop_toolkit records a box as its first pixel and the distance to its last (w = x_max - x_min),
+    which is the span of the projected vertices to within a pixel."""
     x, y, w, h = box
     lo, hi = uv.min(axis=0), uv.max(axis=0)
-    pw, ph = hi - lo  # from the first pixel centre to the last: a box of w whole pixels spans w - 1
-    size = float(np.sqrt(pw * ph / ((w - 1) * (h - 1))))
+    pw, ph = hi - lo
+    size = float(np.sqrt(pw * ph / (w * h)))
     centre = (lo + hi) / 2.0
-    offset = float(np.hypot(centre[0] - (x + (w - 1) / 2.0), centre[1] - (y + (h - 1) / 2.0)) / np.sqrt(w * h))
+    offset = float(np.hypot(centre[0] - (x + w / 2.0), centre[1] - (y + h / 2.0)) / np.sqrt(w * h))
     return size, offset
 
 

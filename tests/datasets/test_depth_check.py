@@ -193,10 +193,11 @@ def test_the_box_check_agrees_with_the_generator_and_needs_scene_gt_info(tiny_lm
                 agreements.append(_box_agreement(cam.project(g.pose.apply(v)), box))
     size, offset = np.asarray(agreements).T
     assert len(size) >= 3 and np.all(np.abs(size - 1) < 0.1) and np.all(offset < 0.05)
-    # by hand: a 10 x 20 px box of whole pixels spans 9 x 19 between pixel centres
-    uv = np.array([[5.0, 7.0], [14.0, 26.0]])
-    assert _box_agreement(uv, (5, 7, 10, 20)) == (1.0, 0.0)
-    assert _box_agreement(uv + [9, 0], (5, 7, 10, 20))[1] == pytest.approx(9 / np.sqrt(200))
+    # by hand: bop_toolkit's box of pixels 5..14 x 7..26 is (5, 7, 9, 19), centre (9.5, 16.5)
+    uv = np.array([[5.0, 7.0], [14.0, 26.0], [8.0, 20.0]])
+    assert _box_agreement(uv, (5, 7, 9, 19)) == (1.0, 0.0)
+    assert _box_agreement(uv + [9, 0], (5, 7, 9, 19))[1] == pytest.approx(9 / np.sqrt(9 * 19))
+    assert _box_agreement(uv * [0.5, 2.0], (5, 7, 9, 19))[0] == pytest.approx(1.0)  # half as wide, twice as tall
     root = _copy(tiny_lmo, tmp_path)
     _scale_models(root, 0.001)
     for path in (root / "test").glob("*/scene_gt_info.json"):
