@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["likely_unit", "mesh_diameter"]
+__all__ = ["closed", "enclosed_volume", "likely_unit", "mesh_diameter"]
 
 #: Millimetres per unit, for :func:`likely_unit`.
 _MM_PER_UNIT = ((1000.0, "metres"), (100.0, "decimetres"), (25.4, "inches"), (10.0, "centimetres"))
@@ -42,3 +42,41 @@ def mesh_diameter(vertices: np.ndarray, chunk: int = 2048) -> float:
         d2 = ((v[start:start + chunk, None, :] - v[None, :, :]) ** 2).sum(-1)
         best = max(best, float(d2.max()))
     return float(np.sqrt(best))
+
+
+def closed(vertices: np.ndarray, faces: np.ndarray, rel: float = 1e-6) -> bool:
+    """Whether a mesh's faces bound solids, wound consistently (either way).
+
+    Vertices are one where their positions agree to ``rel`` of the mesh's size (seams
+    of texture charts split them); then every directed edge must occur exactly once
+    and its reverse too (each edge joins two faces of opposite winding), and no face may
+    be degenerate.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0 or len(v) == 0:
+        return False
+    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
+    _, ids = np.unique(np.round(v / (scale * rel)).astype(np.int64), axis=0, return_inverse=True)
+    g = ids.reshape(-1)[f]
+    if ((g[:, 0] == g[:, 1]) | (g[:, 1] == g[:, 2]) | (g[:, 2] == g[:, 0])).any():
+        return False
+    n = int(g.max()) + 1
+    a = np.concatenate([g[:, 0], g[:, 1], g[:, 2]])
+    b = np.concatenate([g[:, 1], g[:, 2], g[:, 0]])
+    forward = np.sort(a * n + b)
+    if (forward[1:] == forward[:-1]).any():
+        return False
+    backward = b * n + a
+    at = np.minimum(np.searchsorted(forward, backward), len(forward) - 1)
+    return bool((forward[at] == backward).all())
+
+
+def enclosed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The signed volume a mesh's faces enclose (cubic units of the vertices): positive when they are wound
+    counter-clockwise seen from outside, negative inside out; for an open mesh it depends on its holes."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return 0.0
+    return float(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._open3d import open3d
+from .geometry import closed, enclosed_volume
 from .threads import budget
 from .types import CameraIntrinsics, Mesh, Pose
 
@@ -213,35 +214,12 @@ def hull_vertices(vertices: np.ndarray) -> np.ndarray:
 def closed_outward(vertices: np.ndarray, faces: np.ndarray, rel: float = 1e-6) -> bool:
     """Whether a mesh bounds solids with its faces wound outward, so that from outside only front faces are seen.
 
-    Vertices are one where their positions agree to ``rel`` of the mesh's size (seams
-    of texture charts split them); then every directed edge must occur exactly once
-    and its reverse too (each edge joins two faces of opposite winding), no face may
-    be degenerate, and the enclosed volume must be positive. Several closed parts,
-    overlapping or not, pass. A ray from outside first meets such a surface on a face
-    turned towards it, so a renderer may skip the faces turned away (back-face culling)
-    and still see what a ray cast sees.
+    It must be :func:`closed`, and the volume its faces enclose positive. Several closed parts,
+    overlapping or not, pass. A ray from outside first meets such a surface on a face turned
+    towards it, so a renderer may skip the faces turned away (back-face culling) and still see
+    what a ray cast sees.
     """
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    if len(f) == 0 or len(v) == 0:
-        return False
-    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
-    _, ids = np.unique(np.round(v / (scale * rel)).astype(np.int64), axis=0, return_inverse=True)
-    g = ids.reshape(-1)[f]
-    if ((g[:, 0] == g[:, 1]) | (g[:, 1] == g[:, 2]) | (g[:, 2] == g[:, 0])).any():
-        return False
-    n = int(g.max()) + 1
-    a = np.concatenate([g[:, 0], g[:, 1], g[:, 2]])
-    b = np.concatenate([g[:, 1], g[:, 2], g[:, 0]])
-    forward = np.sort(a * n + b)
-    if (forward[1:] == forward[:-1]).any():
-        return False
-    backward = b * n + a
-    at = np.minimum(np.searchsorted(forward, backward), len(forward) - 1)
-    if not (forward[at] == backward).all():
-        return False
-    volume = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0
-    return bool(volume > 0)
+    return closed(vertices, faces, rel) and enclosed_volume(vertices, faces) > 0
 
 
 def projected_window(vertices: np.ndarray, pose: Pose, camera: CameraIntrinsics) -> Window | None:

@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from posekit.geometry import mesh_diameter
+from posekit.geometry import closed, enclosed_volume, mesh_diameter
+from posekit.testing import box_model
 
 
 def test_box_diameter_is_its_space_diagonal():
@@ -21,3 +22,12 @@ def test_chunks_and_flat_sets_give_the_exact_maximum():
     assert mesh_diameter(np.array([[1.0, 2.0, 3.0]])) == 0.0
     with pytest.raises(ValueError, match="no vertices"):
         mesh_diameter(np.zeros((0, 3)))
+
+
+def test_enclosed_volume_of_a_box_by_hand_and_its_sign():
+    mesh = box_model(1, (60.0, 40.0, 30.0)).mesh
+    v, f = mesh.vertices, mesh.faces
+    assert enclosed_volume(v, f) == pytest.approx(60 * 40 * 30)
+    assert enclosed_volume(v, f[:, ::-1]) == pytest.approx(-60 * 40 * 30)  # inside out
+    assert enclosed_volume(v + [500.0, -70.0, 20.0], f) == pytest.approx(60 * 40 * 30)  # wherever it lies
+    assert closed(v, f) and closed(v, f[:, ::-1]) and not closed(v, f[:-2])

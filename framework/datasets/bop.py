@@ -591,6 +591,7 @@ class BopDataset:
             except _ENTRY_ERRORS as exc:
                 raise DatasetError(f"{info_path}: object {obj_id}: {exc}") from None
             check_diameter(info_path, obj_id, path, mesh.vertices, models[obj_id].diameter)
+            check_orientation(path, obj_id, mesh.vertices, mesh.faces)
         return models
 
     def model_vertices(self, obj_id: int, count: int = 400) -> np.ndarray:
@@ -646,6 +647,9 @@ class BopDataset:
 #: How far (as a ratio, either way) models_info.json's diameter may be from the mesh's own before it is an error.
 DIAMETER_TOLERANCE = 1.5
 
+#: A mesh whose faces enclose a negative volume beyond this fraction of its convex hull's is inside out.
+INSIDE_OUT_FRACTION = 0.2
+
 #: A mesh smaller than this (mm, largest distance between two vertices) is refused as one in metres.
 MIN_DIAMETER_MM = 1.0
 
@@ -683,6 +687,35 @@ def _box_agreement(uv: np.ndarray, box: tuple[float, float, float, float]) -> tu
     centre = (lo + hi) / 2.0
     offset = float(np.hypot(centre[0] - (x + w / 2.0), centre[1] - (y + h / 2.0)) / np.sqrt(w * h))
     return size, offset
+
+
+def check_orientation(mesh_path: Path, obj_id: int, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """A :class:`DatasetError` when the mesh is inside out: its faces wound clockwise seen from outside.
+
+    The pose search takes the model's surface normals from the faces' winding; wound the other way they
+    point inwards, where the depth image's point outwards, and no pose matches (AR 0.03 instead of 0.77
+    on three lmo-like images, silently). The enclosed (signed) volume tells: positive for a mesh wound
+    outwards, negative inside out. A closed mesh with a negative volume is refused; an open one's volume
+    depends on its holes, so only one below -:data:`INSIDE_OUT_FRACTION` of its convex hull's volume.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    from ..geometry import closed, enclosed_volume
+
+    v = np.asarray(vertices, np.float64)
+    volume = enclosed_volume(v, faces)
+    if volume >= 0 or len(v) < 4:
+        return
+    try:
+        hull = float(ConvexHull(v).volume)
+    except (QhullError, ValueError):
+        return  # flat: no inside
+    if volume < -INSIDE_OUT_FRACTION * hull or closed(v, faces):
+        raise DatasetError(
+            f"{mesh_path}: object {obj_id}'s mesh is inside out: its faces are wound clockwise seen from outside "
+            f"(the volume they enclose is {volume:.4g} mm^3, its convex hull's {hull:.4g}), so its normals point "
+            "inwards and no pose would match the depth; reverse the vertex order of every face (BOP meshes wind "
+            "counter-clockwise seen from outside)")
 
 
 def check_diameter(info_path: Path, obj_id: int, mesh_path: Path, vertices: np.ndarray, diameter: float) -> None:

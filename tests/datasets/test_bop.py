@@ -252,6 +252,39 @@ def test_a_mesh_in_metres_with_its_diameter_in_metres_too_is_an_error(tmp_path):
         BopDataset(root).models()
 
 
+def test_an_inside_out_mesh_is_an_error(tmp_path):
+    """Faces wound clockwise seen from outside gave AR 0.03 instead of 0.77 (three lmo-like images), silently."""
+    from dataclasses import replace
+
+    from posekit.datasets.bop import check_orientation
+    from posekit.synth.generator import _load_models
+    from posekit.testing import box_model
+
+    root = handmade(tmp_path / "x")
+    box = box_model(1, (100.0, 100.0, 100.0)).mesh
+    path = root / "models" / "obj_000001.ply"
+    write_ply(path, replace(box, faces=box.faces[:, ::-1].copy()))
+    message = (r"obj_000001\.ply: object 1's mesh is inside out: its faces are wound clockwise seen from outside "
+               r"\(the volume they enclose is -1e\+06 mm\^3, its convex hull's 1e\+06\).*reverse the vertex order")
+    with pytest.raises(DatasetError, match=message):
+        BopDataset(root).models()
+    with pytest.raises(DatasetError, match=message):
+        _load_models(root / "models")  # posekit synth --models
+    write_ply(path, box)
+    BopDataset(root).models()  # wound outwards: kept
+    # Open meshes: one side missing still encloses 5/6 of the box (wound either way); a single face nothing.
+    v, f = box.vertices, box.faces
+    check_orientation(path, 1, v, f[:-2])
+    with pytest.raises(DatasetError, match="inside out"):
+        check_orientation(path, 1, v, f[:-2, ::-1])
+    check_orientation(path, 1, v, f[:1, ::-1])  # no volume to tell: kept
+    # a closed mesh inside out is refused however little it encloses against its hull (a thin ring)
+    ring_v = np.concatenate([v * [1.0, 1.0, 0.02], v * [0.02, 1.0, 1.0]])
+    ring_f = np.concatenate([f, f + 8])[:, ::-1]
+    with pytest.raises(DatasetError, match="inside out"):
+        check_orientation(path, 1, ring_v, ring_f)
+
+
 def test_a_diameter_within_the_tolerance_of_the_mesh_is_kept(tmp_path):
     root = handmade(tmp_path / "x")
     _rescale_mesh(root, 1.4)  # 141.42 given, 198 measured: within 1.5x, the given one is used

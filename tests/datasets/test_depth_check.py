@@ -268,3 +268,19 @@ def test_8_bit_depth_is_refused_naming_the_file(tiny_lmo, tmp_path, capsys):
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and not out.exists()
     assert "test/000001/depth/000000.png: depth is an 8-bit image; it must be the sensor's 16-bit depth" in err
+
+
+def test_posekit_run_refuses_an_inside_out_mesh(tiny_lmo, tmp_path, capsys):
+    from dataclasses import replace
+
+    root = _copy(tiny_lmo, tmp_path)
+    for folder in ("models", "models_eval"):
+        for path in sorted((root / folder).glob("obj_000002.ply")):
+            mesh = read_mesh(path)
+            write_ply(path, replace(mesh, faces=mesh.faces[:, ::-1].copy()))
+    out = tmp_path / "res.csv"
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
+              "--quiet"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "models/obj_000002.ply: object 2's mesh is inside out" in err
