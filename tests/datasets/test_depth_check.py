@@ -1,7 +1,8 @@
-"""Depth in another unit than the ground truth's is refused before a run (BopSplit.check_depth_scale).
+"""Inputs that gave no poses without a word are refused before a run (BopSplit.check_depth_scale, the readers).
 
 A scene_camera.json without depth_scale (read as 1) on depth stored in 0.1 mm gave "0 rows" from
-`posekit run`, and AR 0 from eval, with no word of why.
+`posekit run`, and AR 0 from eval, with no word of why. So did a transposed cam_K, a cam_K of another
+image size, meshes and models_info.json both in metres, 8-bit depth, and an inside-out mesh.
 """
 import json
 import shutil
@@ -34,6 +35,16 @@ def _scale_depth(root, depth_scale):
     def edit(entry):
         entry["depth_scale"] = depth_scale
     _edit(root, "scene_camera.json", edit)
+
+
+def _refused_run(root, tmp_path, capsys):
+    """`posekit run` on ``root``: it must stop with exit code 2 before writing results; its stderr."""
+    out = tmp_path / "res.csv"
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
+              "--quiet"])
+    assert exit_.value.code == 2 and not out.exists()
+    return capsys.readouterr().err
 
 
 def test_the_generators_depth_agrees_with_its_ground_truth(tiny_lmo):
@@ -99,13 +110,9 @@ def test_a_transposed_cam_K_is_refused_before_any_image(tiny_lmo, tmp_path, caps
     def transpose(entry):
         entry["cam_K"] = np.asarray(entry["cam_K"]).reshape(3, 3).T.ravel().tolist()
     _edit(root, "scene_camera.json", transpose)
-    out = tmp_path / "res.csv"
-    with pytest.raises(SystemExit) as exit_:
-        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
-              "--quiet"])
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and "cam_K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] row by row" in err
-    assert "(it looks transposed: list K row by row)" in err and not out.exists()
+    err = _refused_run(root, tmp_path, capsys)
+    assert "cam_K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] row by row" in err
+    assert "(it looks transposed: list K row by row)" in err
 
 
 def test_one_image_with_a_bad_cam_K_is_a_skipped_image(tiny_lmo, tmp_path):
@@ -221,13 +228,8 @@ def test_unreadable_images_and_splits_without_ground_truth_are_passed_over(tiny_
 def test_posekit_run_refuses_before_any_image(tiny_lmo, tmp_path, capsys):
     root = _copy(tiny_lmo, tmp_path)
     _scale_depth(root, 1.0)
-    out = tmp_path / "res.csv"
-    with pytest.raises(SystemExit) as exit_:
-        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
-              "--quiet"])
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and "depth_scale 1 the depth at the ground-truth objects is" in err
-    assert not out.exists()
+    err = _refused_run(root, tmp_path, capsys)
+    assert "depth_scale 1 the depth at the ground-truth objects is" in err
 
 
 @pytest.mark.parametrize("textured", [False, True])
@@ -261,12 +263,7 @@ def test_8_bit_depth_is_refused_naming_the_file(tiny_lmo, tmp_path, capsys):
     for path in sorted((root / "test").glob("*/depth/*.png")):
         depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         cv2.imwrite(str(path), np.clip(depth // 64, 0, 255).astype(np.uint8))  # a picture of the depth
-    out = tmp_path / "res.csv"
-    with pytest.raises(SystemExit) as exit_:
-        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
-              "--quiet"])
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and not out.exists()
+    err = _refused_run(root, tmp_path, capsys)
     assert "test/000001/depth/000000.png: depth is an 8-bit image; it must be the sensor's 16-bit depth" in err
 
 
@@ -278,9 +275,5 @@ def test_posekit_run_refuses_an_inside_out_mesh(tiny_lmo, tmp_path, capsys):
         for path in sorted((root / folder).glob("obj_000002.ply")):
             mesh = read_mesh(path)
             write_ply(path, replace(mesh, faces=mesh.faces[:, ::-1].copy()))
-    out = tmp_path / "res.csv"
-    with pytest.raises(SystemExit) as exit_:
-        main(["run", "--dataset", str(root), "--detector", "oracle", "--pose", "ppf-masked", "--out", str(out),
-              "--quiet"])
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and "models/obj_000002.ply: object 2's mesh is inside out" in err
+    err = _refused_run(root, tmp_path, capsys)
+    assert "models/obj_000002.ply: object 2's mesh is inside out" in err
