@@ -58,7 +58,7 @@ READS = {"run": {"POSEKIT_REGISTRY", "POSEKIT_STORE", "POSEKIT_CACHE"},
          "select": {"POSEKIT_REGISTRY", "POSEKIT_STORE"}, "detect": {"POSEKIT_STORE"},
          "train-detector": {"POSEKIT_STORE"}, "plugins": {"POSEKIT_DISABLE_PLUGIN_AUTOLOAD"}}
 #: Commands that draw no progress bar (every other one takes --quiet).
-NO_PROGRESS = {"plugins", "show"}
+NO_PROGRESS = {"plugins", "show", "check"}
 
 
 def _command(name):

@@ -96,6 +96,26 @@ def _read_image(path: Path, flags: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class GroundTruthCheck:
+    """What :meth:`BopSplit.check_depth_scale` measured on a split's ground truth.
+
+    Attributes:
+        images: the images compared ("scene/image, ...").
+        depth_ratio: median depth at the objects' projected mesh points over their distance (about 1;
+            None with under 50 such points); points: how many.
+        box_size, box_offset: median size ratio and centre offset of the projected meshes against
+            scene_gt_info.json's ``bbox_obj`` (None with fewer than 3 boxes); boxes: how many.
+    """
+
+    images: str
+    depth_ratio: float | None
+    points: int
+    box_size: float | None
+    box_offset: float | None
+    boxes: int
+
+
+@dataclass(frozen=True)
 class GtInstance:
     """One ground-truth object instance of an image.
 
@@ -180,6 +200,7 @@ class BopSplit:
         self._size_cache: dict[int, tuple[int, int]] = {}
         self._target_counts: dict[tuple[int, int], dict[int, int]] | None = None
         self._depth_checked = False  # check_depth_scale ran
+        self._depth_report: GroundTruthCheck | None = None
 
     def __repr__(self) -> str:
         return f"BopSplit({self.dataset.name!r}, {self.name!r}, {len(self._scenes)} scenes)"
@@ -338,7 +359,8 @@ class BopSplit:
                                "(or 32-bit float), in units of scene_camera.json's depth_scale millimetres")
         return raw.astype(np.float32) * depth_scale
 
-    def check_depth_scale(self, keys: Sequence[tuple[int, int]] | None = None, images: int = 3) -> None:
+    def check_depth_scale(self, keys: Sequence[tuple[int, int]] | None = None,
+                          images: int = 3) -> GroundTruthCheck | None:
         """A :class:`DatasetError` when the depth images disagree with the ground truth by a unit factor.
 
         The pose search reads depth in millimetres (the depth image times scene_camera.json's
@@ -352,9 +374,11 @@ class BopSplit:
         Checks the first ``images`` images of ``keys`` (default: the split's targets) that have
         ground truth and readable depth, once per split object; a split without ground truth is not
         checked. Images that fail to read are passed over (a run reports them itself).
+
+        Returns what it measured (:class:`GroundTruthCheck`), or None when nothing could be compared.
         """
         if self._depth_checked:
-            return
+            return self._depth_report
         keys = list(keys) if keys is not None else self.target_keys()
         ratios, inside, total, used = [], 0, 0, []
         boxes: list[tuple[float, float]] = []  # per instance: projected / recorded box size, centre offset
@@ -411,8 +435,10 @@ class BopSplit:
         r = np.concatenate(ratios) if ratios else np.empty(0)
         ratio = float(np.median(r)) if len(r) >= 50 else 1.0  # too little depth on the objects: not told
         if 1 / DEPTH_TOLERANCE <= ratio <= DEPTH_TOLERANCE:
-            self._check_boxes(boxes, where, images_used)
-            return
+            size, offset = self._check_boxes(boxes, where, images_used)
+            self._depth_report = GroundTruthCheck(images_used, float(np.median(r)) if len(r) >= 50 else None,
+                                                  len(r), size, offset, len(boxes))
+            return self._depth_report
         suggest = depth_scale / ratio
         nice = 10.0 ** np.round(np.log10(suggest))
         hint = (f"if the depth is right, scene_gt.json's cam_t_m2c is in another unit than millimetres; "
@@ -424,16 +450,18 @@ class BopSplit:
             f"their distance from the camera (median of {len(r)} mesh points in images {images_used}, scene/image); "
             f"{hint}")
 
-    def _check_boxes(self, boxes: list[tuple[float, float]], where: Path, images_used: str) -> None:
+    def _check_boxes(self, boxes: list[tuple[float, float]], where: Path,
+                     images_used: str) -> tuple[float | None, float | None]:
         """Refuse ground-truth objects whose projection disagrees with scene_gt_info.json's ``bbox_obj``.
 
         Depth agrees with the ground truth's distances whatever the meshes' unit, so a mesh in metres
         (with a models_info.json in metres too) passes every other check and gives no poses. Its
         projection at the ground-truth pose, though, is 1000x smaller than the box BOP recorded for it.
-        A cam_K of another image size scales and shifts the projections likewise.
+        A cam_K of another image size scales and shifts the projections likewise. Returns the
+        median size ratio and centre offset, (None, None) with fewer than 3 boxes to compare.
         """
         if len(boxes) < 3:
-            return
+            return None, None
         size, offset = (float(np.median(col)) for col in np.asarray(boxes).T)
         info = where.parent / "scene_gt_info.json"
         said = (f"the ground-truth objects' meshes, projected with their poses and cam_K, are {size:.3g}x the size "
@@ -454,6 +482,7 @@ class BopSplit:
                                f"{offset:.2f} box sizes away from their boxes in {info} (bbox_obj; median of "
                                f"{len(boxes)} instances in images {images_used}, scene/image): check cam_K (cx, "
                                f"cy) in {where}, and that scene_gt_info.json belongs to these poses")
+        return size, offset
 
     def frames(self, keys: Sequence[tuple[int, int]] | None = None) -> Iterator[Frame]:
         """Frames one at a time (never all in memory), in file order by default."""

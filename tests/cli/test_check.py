@@ -1,0 +1,52 @@
+"""``posekit check``: the figures of a good dataset, and every problem of a bad one, each naming its file."""
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+
+from posekit.cli import main
+from posekit.datasets.ply import read_mesh, write_ply
+
+
+def _check(root, capsys, *args):
+    """(exit code, stdout, stderr) of `posekit check`."""
+    try:
+        main(["check", "--dataset", str(root), *args])
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_a_good_dataset_shows_what_was_compared(tiny_lmo, capsys):
+    code, out, err = _check(tiny_lmo, capsys, "--split", "test")
+    assert code == 0 and not err
+    lines = out.splitlines()
+    assert lines[0].startswith("ok: models: ") and "objects, diameters" in lines[0]
+    test = next(line for line in lines if line.startswith("ok: test: "))
+    depth = float(test.split("depth ")[1].split("x the ground truth")[0])
+    size = float(test.split("meshes ")[1].split("x their bbox_obj")[0])
+    assert 0.8 < depth <= 1.0 and 0.95 < size < 1.05  # occluded points make depth a little nearer
+    assert lines[-1].endswith("no problem found")
+
+
+def test_every_problem_is_listed_once_naming_its_file(tiny_lmo, tmp_path, capsys):
+    root = tmp_path / "bad"
+    shutil.copytree(tiny_lmo, root)
+    path = root / "models" / "obj_000002.ply"
+    mesh = read_mesh(path)
+    write_ply(path, replace(mesh, faces=mesh.faces[:, ::-1].copy()))  # inside out
+    for cameras in sorted((root / "test").glob("*/scene_camera.json")):
+        data = json.loads(cameras.read_text())
+        for entry in data.values():
+            entry["cam_K"] = np.asarray(entry["cam_K"]).reshape(3, 3).T.ravel().tolist()
+        cameras.write_text(json.dumps(data))
+    code, out, err = _check(root, capsys)
+    problems = [line for line in err.splitlines() if line.startswith("problem: ")]
+    assert code == 2 and err.splitlines()[-1].startswith(f"error: {len(problems)} problems in ")
+    assert any("models/obj_000002.ply: object 2's mesh is inside out" in p for p in problems)
+    transposed = [p for p in problems if "test/000001/scene_camera.json" in p and "it looks transposed" in p]
+    assert len(transposed) == 1 and "more images like it" in transposed[0]
+    assert "ok: val: " in out  # the other splits are checked all the same
