@@ -35,7 +35,7 @@ def check_dataset(dataset_dir: Path, splits: tuple[str, ...] = ()) -> tuple[list
             continue
         sizes = [m.diameter for m in models.values()]
         lines.append(f"{folder}: {len(models)} objects, diameters {min(sizes):.1f}-{max(sizes):.1f} mm, "
-                     "each mesh wound outwards")
+                     "none inside out")
     for name in splits or tuple(ds.splits):
         try:
             split = ds.split(name)
