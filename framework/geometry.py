@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["closed", "enclosed_volume", "likely_unit", "mesh_diameter"]
+__all__ = ["closed", "enclosed_volume", "inconsistent_faces", "likely_unit", "mesh_diameter"]
 
 #: Millimetres per unit, for :func:`likely_unit`.
 _MM_PER_UNIT = ((1000.0, "metres"), (100.0, "decimetres"), (25.4, "inches"), (10.0, "centimetres"))
@@ -44,6 +44,17 @@ def mesh_diameter(vertices: np.ndarray, chunk: int = 2048) -> float:
     return float(np.sqrt(best))
 
 
+def _directed_edges(vertices: np.ndarray, faces: np.ndarray, rel: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Each face's three edges as (a, b) ids of vertices merged where their positions agree to ``rel`` of the
+    mesh's size (texture seams split vertices), face by face: (3M,) a, (3M,) b, and the merged vertex count."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
+    _, ids = np.unique(np.round(v / (scale * rel)).astype(np.int64), axis=0, return_inverse=True)
+    g = ids.reshape(-1)[f]
+    return np.concatenate([g[:, 0], g[:, 1], g[:, 2]]), np.concatenate([g[:, 1], g[:, 2], g[:, 0]]), int(g.max()) + 1
+
+
 def closed(vertices: np.ndarray, faces: np.ndarray, rel: float = 1e-6) -> bool:
     """Whether a mesh's faces bound solids, wound consistently (either way).
 
@@ -52,24 +63,29 @@ def closed(vertices: np.ndarray, faces: np.ndarray, rel: float = 1e-6) -> bool:
     and its reverse too (each edge joins two faces of opposite winding), and no face may
     be degenerate.
     """
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    if len(f) == 0 or len(v) == 0:
+    if len(faces) == 0 or len(vertices) == 0:
         return False
-    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
-    _, ids = np.unique(np.round(v / (scale * rel)).astype(np.int64), axis=0, return_inverse=True)
-    g = ids.reshape(-1)[f]
-    if ((g[:, 0] == g[:, 1]) | (g[:, 1] == g[:, 2]) | (g[:, 2] == g[:, 0])).any():
+    a, b, n = _directed_edges(vertices, faces, rel)
+    if (a == b).any():
         return False
-    n = int(g.max()) + 1
-    a = np.concatenate([g[:, 0], g[:, 1], g[:, 2]])
-    b = np.concatenate([g[:, 1], g[:, 2], g[:, 0]])
     forward = np.sort(a * n + b)
     if (forward[1:] == forward[:-1]).any():
         return False
     backward = b * n + a
     at = np.minimum(np.searchsorted(forward, backward), len(forward) - 1)
     return bool((forward[at] == backward).all())
+
+
+def inconsistent_faces(vertices: np.ndarray, faces: np.ndarray, rel: float = 1e-6) -> int:
+    """How many faces share a directed edge with another face: two neighbours wound opposite ways
+    (0 for a consistently wound mesh, open or closed)."""
+    if len(faces) == 0 or len(vertices) == 0:
+        return 0
+    a, b, n = _directed_edges(vertices, faces, rel)
+    key = a * n + b
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    shared = (counts[inverse] > 1).reshape(3, -1).any(axis=0)
+    return int(shared.sum())
 
 
 def enclosed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:

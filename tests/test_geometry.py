@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from posekit.geometry import closed, enclosed_volume, mesh_diameter
+from posekit.geometry import closed, enclosed_volume, inconsistent_faces, mesh_diameter
 from posekit.testing import box_model
 
 
@@ -31,3 +31,15 @@ def test_enclosed_volume_of_a_box_by_hand_and_its_sign():
     assert enclosed_volume(v, f[:, ::-1]) == pytest.approx(-60 * 40 * 30)  # inside out
     assert enclosed_volume(v + [500.0, -70.0, 20.0], f) == pytest.approx(60 * 40 * 30)  # wherever it lies
     assert closed(v, f) and closed(v, f[:, ::-1]) and not closed(v, f[:-2])
+
+
+def test_inconsistent_faces_counts_the_faces_beside_a_reversed_one():
+    mesh = box_model(1).mesh
+    v, f = mesh.vertices, mesh.faces
+    assert inconsistent_faces(v, f) == 0 and inconsistent_faces(v, f[:, ::-1]) == 0  # consistent either way
+    assert inconsistent_faces(v, f[:-2]) == 0  # open, but consistent
+    one = f.copy()
+    one[0] = one[0][::-1]
+    assert inconsistent_faces(v, one) == 4  # the reversed face and its three neighbours
+    seams = v[f.reshape(-1)]  # every face with its own vertices: the edges still meet by position
+    assert inconsistent_faces(seams, np.arange(len(seams)).reshape(-1, 3)[[0] + list(range(1, 12))][:, ::-1]) == 0

@@ -607,7 +607,7 @@ class BopDataset:
         info_path = self.root / info_folder / "models_info.json"
         for obj_id, info in self._models_info(info_folder).items():
             path = self.root / folder / f"obj_{obj_id:06d}.ply"
-            mesh = read_mesh(path)
+            mesh = consistently_wound(read_mesh(path), path, obj_id)
             if "diameter" not in info:
                 raise DatasetError(f"{info_path}: object {obj_id} has no diameter")
             try:
@@ -716,6 +716,42 @@ def _box_agreement(uv: np.ndarray, box: tuple[float, float, float, float]) -> tu
     centre = (lo + hi) / 2.0
     offset = float(np.hypot(centre[0] - (x + w / 2.0), centre[1] - (y + h / 2.0)) / np.sqrt(w * h))
     return size, offset
+
+
+def consistently_wound(mesh: Any, mesh_path: Path, obj_id: int) -> Any:
+    """The mesh with its faces wound consistently and outwards, where some were wound against their neighbours.
+
+    The pose search takes its model normals from the winding: 30 % of the faces of lmo-like's object 1
+    reversed at random cost AR 0.774 -> 0.723 on three images, silently. Such faces are reversed here
+    (trimesh's winding repair, then outwards by the enclosed volume), with a RuntimeWarning naming the
+    file; the file itself is left as it is. A mesh wound consistently, open or closed, is returned as it
+    is (an inside-out one is :func:`check_orientation`'s to refuse).
+    """
+    from dataclasses import replace
+
+    from ..geometry import enclosed_volume, inconsistent_faces
+
+    if inconsistent_faces(mesh.vertices, mesh.faces) == 0:
+        return mesh
+    import warnings
+
+    import trimesh
+
+    tm = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), process=False)
+    tm.merge_vertices()  # texture seams: one vertex where the positions agree, the faces in their order
+    before = tm.faces.copy()
+    trimesh.repair.fix_winding(tm)
+    flip = (tm.faces != before).any(axis=1)
+    faces = np.array(mesh.faces)
+    faces[flip] = faces[flip][:, ::-1]
+    if enclosed_volume(mesh.vertices, faces) < 0:
+        faces, flip = faces[:, ::-1].copy(), ~flip
+    if not flip.any():
+        return mesh
+    warnings.warn(f"{mesh_path}: {int(flip.sum())} of object {obj_id}'s {len(faces)} faces were wound against "
+                  "their neighbours; posekit reverses them as it reads the mesh (the file is left as it is: "
+                  "another tool may read it wrong)", RuntimeWarning, stacklevel=2)
+    return replace(mesh, faces=faces.astype(np.asarray(mesh.faces).dtype))
 
 
 def check_orientation(mesh_path: Path, obj_id: int, vertices: np.ndarray, faces: np.ndarray) -> None:

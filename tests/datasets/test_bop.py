@@ -285,6 +285,31 @@ def test_an_inside_out_mesh_is_an_error(tmp_path):
         check_orientation(path, 1, ring_v, ring_f)
 
 
+@pytest.mark.parametrize("reversed_faces", [[0, 5], list(range(2, 12))])
+def test_faces_wound_against_their_neighbours_are_reversed_with_a_warning(tmp_path, reversed_faces):
+    """Two faces against the rest, or all but two: either way the reversed ones are those wound inwards."""
+    from dataclasses import replace
+
+    from posekit.render import closed_outward
+    from posekit.synth.generator import _load_models
+    from posekit.testing import box_model
+
+    root = handmade(tmp_path / "x")
+    box = box_model(1, (100.0, 100.0, 100.0)).mesh
+    faces = box.faces.copy()
+    faces[reversed_faces] = faces[reversed_faces][:, ::-1]
+    path = root / "models" / "obj_000001.ply"
+    write_ply(path, replace(box, faces=faces))
+    message = rf"obj_000001\.ply: {len(reversed_faces)} of object 1's 12 faces were wound against their neighbours"
+    with pytest.warns(RuntimeWarning, match=message):
+        mesh = BopDataset(root).models()[1].mesh
+    assert closed_outward(mesh.vertices, mesh.faces)
+    assert np.array_equal(mesh.vertices, box.vertices) and np.array_equal(np.sort(mesh.faces, 1), np.sort(faces, 1))
+    with pytest.warns(RuntimeWarning, match=message):
+        _load_models(root / "models")  # posekit synth --models
+    assert np.array_equal(read_mesh(path).faces, faces)  # the file is left as it is
+
+
 def test_a_diameter_within_the_tolerance_of_the_mesh_is_kept(tmp_path):
     root = handmade(tmp_path / "x")
     _rescale_mesh(root, 1.4)  # 141.42 given, 198 measured: within 1.5x, the given one is used
