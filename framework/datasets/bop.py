@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import DatasetError
 from ..fileio import load_json
-from ..types import CameraIntrinsics, Frame, ObjectModel, Pose
+from ..types import CameraIntrinsics, Frame, Mesh, ObjectModel, Pose
 from .symmetry import BOP_EVAL_STEP, symmetry_transforms
 
 __all__ = ["GEOMETRIC_SYMMETRIES_FILE", "BopDataset", "BopSplit", "GtInstance", "Target", "load_json"]
@@ -433,11 +433,11 @@ class BopSplit:
                 f"images {images_used} (scene/image) with their cam_K: check cam_K (fx, fy, cx, cy in pixels, "
                 f"for this image size) and the poses in scene_gt.json")
         r = np.concatenate(ratios) if ratios else np.empty(0)
-        ratio = float(np.median(r)) if len(r) >= 50 else 1.0  # too little depth on the objects: not told
+        measured = float(np.median(r)) if len(r) >= 50 else None  # None: too little depth on the objects to tell
+        ratio = 1.0 if measured is None else measured
         if 1 / DEPTH_TOLERANCE <= ratio <= DEPTH_TOLERANCE:
             size, offset = self._check_boxes(boxes, where, images_used)
-            self._depth_report = GroundTruthCheck(images_used, float(np.median(r)) if len(r) >= 50 else None,
-                                                  len(r), size, offset, len(boxes))
+            self._depth_report = GroundTruthCheck(images_used, measured, len(r), size, offset, len(boxes))
             return self._depth_report
         suggest = depth_scale / ratio
         nice = 10.0 ** np.round(np.log10(suggest))
@@ -619,8 +619,7 @@ class BopDataset:
                 models[obj_id] = ObjectModel(obj_id, mesh, float(info["diameter"]), syms, geo_syms)
             except _ENTRY_ERRORS as exc:
                 raise DatasetError(f"{info_path}: object {obj_id}: {exc}") from None
-            check_diameter(info_path, obj_id, path, mesh.vertices, models[obj_id].diameter)
-            check_orientation(path, obj_id, mesh.vertices, mesh.faces)
+            check_mesh(info_path, obj_id, path, mesh, models[obj_id].diameter)
         return models
 
     def model_vertices(self, obj_id: int, count: int = 400) -> np.ndarray:
@@ -718,7 +717,7 @@ def _box_agreement(uv: np.ndarray, box: tuple[float, float, float, float]) -> tu
     return size, offset
 
 
-def consistently_wound(mesh: Any, mesh_path: Path, obj_id: int) -> Any:
+def consistently_wound(mesh: Mesh, mesh_path: Path, obj_id: int) -> Mesh:
     """The mesh with its faces wound consistently and outwards, where some were wound against their neighbours.
 
     The pose search takes its model normals from the winding: 30 % of the faces of lmo-like's object 1
@@ -752,6 +751,13 @@ def consistently_wound(mesh: Any, mesh_path: Path, obj_id: int) -> Any:
                   "their neighbours; posekit reverses them as it reads the mesh (the file is left as it is: "
                   "another tool may read it wrong)", RuntimeWarning, stacklevel=2)
     return replace(mesh, faces=faces.astype(np.asarray(mesh.faces).dtype))
+
+
+def check_mesh(info_path: Path, obj_id: int, mesh_path: Path, mesh: Mesh, diameter: float) -> None:
+    """Every check of an object's mesh as it is read (after :func:`consistently_wound`): its size against
+    ``diameter`` and its unit (:func:`check_diameter`), and its orientation (:func:`check_orientation`)."""
+    check_diameter(info_path, obj_id, mesh_path, mesh.vertices, diameter)
+    check_orientation(mesh_path, obj_id, mesh.vertices, mesh.faces)
 
 
 def check_orientation(mesh_path: Path, obj_id: int, vertices: np.ndarray, faces: np.ndarray) -> None:

@@ -386,7 +386,7 @@ def _models_root(path: Path) -> tuple[Path, Path]:
 
 
 def _load_models(models_dir: Path) -> dict[int, tuple[Mesh, float]]:
-    from ..datasets.bop import check_diameter, check_orientation, consistently_wound, load_json
+    from ..datasets.bop import check_mesh, consistently_wound, load_json
     from ..datasets.ply import read_mesh
     from ..errors import DatasetError
 
@@ -399,8 +399,7 @@ def _load_models(models_dir: Path) -> dict[int, tuple[Mesh, float]]:
             raise DatasetError(f"{models_dir / 'models_info.json'}: object {key!r} needs an integer id and a diameter")
         mesh_path = models_dir / f"obj_{obj_id:06d}.ply"
         mesh = consistently_wound(read_mesh(mesh_path), mesh_path, obj_id)
-        check_diameter(models_dir / "models_info.json", obj_id, mesh_path, mesh.vertices, diameter)
-        check_orientation(mesh_path, obj_id, mesh.vertices, mesh.faces)
+        check_mesh(models_dir / "models_info.json", obj_id, mesh_path, mesh, diameter)
         out[obj_id] = (mesh, diameter)
     if not out:
         raise DatasetError(f"{models_dir / 'models_info.json'}: no objects")
