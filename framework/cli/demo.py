@@ -28,7 +28,7 @@ PROFILES = ("lmo-like", "tless-like", "icbin-like", "ycbv-like")
 #: The quick setting as the demo trims it to fit its 15 minutes, besides the images and epochs
 #: (options): Mask R-CNN's box MLP at 128 units instead of the quick setting's 1024, which train
 #: a quarter to two fifths longer and add about 30 ms per image (84 -> 113 ms: 300 proposals
-#: through a 3136 x 1024 layer); the 4-convolution mask head stays (README, the quick setting's heads).
+#: through a 3136 x 1024 layer); the 4-convolution mask head stays (docs/detectors.md, the quick setting's heads).
 DEMO_TRAINING = {"box_width": 128}
 _START = time.perf_counter()
 

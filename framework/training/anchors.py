@@ -17,7 +17,7 @@ middle of the gap between l's largest and l + 1's smallest anchor. Until
 level): an object of 22.6 px went to P3, whose smallest anchor (32 px) it
 overlaps by an IoU of 0.5, under the RPN's positive threshold of 0.7, rather
 than to P2, whose largest (25.4 px) it overlaps by 0.79. The RoI heads lost
-P2 with it (README, Detectors: lmo-like at 400 x 300, val / test mask mAP@0.5
+P2 with it (docs/detectors.md: lmo-like at 400 x 300, val / test mask mAP@0.5
 0.34 / 0.19 against 0.59 / 0.38).
 """
 from __future__ import annotations

@@ -211,28 +211,28 @@ class TrainConfig:
             # AR (seed 0: 0.431 vs 0.461, seed 1: 0.497 vs 0.644; seed 1's ycbv-like val mAP 0.33 vs 0.76).
             # 6 epochs, not 3: at 3 the val mAP was still rising steeply (lmo-like 0.24 / 0.49 / 0.59 on the
             # held-out images); 6 took lmo-like val / test mask mAP@0.5 from a median of 0.390 / 0.202 to
-            # 0.630 / 0.322 over five training seeds (README, the quick setting's epochs, with every profile)
+            # 0.630 / 0.322 over five training seeds (docs/detectors.md, the quick setting's epochs, with every profile)
             # in about twice the time. The same image passes spread over more images or fewer epochs did
             # worse (900 x 1: 0.491 against 0.618 at 300 x 3, seed 0).
             # Light heads but for a 4-conv mask head and a 1024-unit box MLP: with 2 convs and 128 units the weak
             # seeds' masks were the loss (seeds 2 and 4: a quarter of the found boxes had masks of IoU < 0.5); lmo-like
             # val / test medians over five training seeds went 0.638 / 0.296 -> 0.659 / 0.366 with the 4 convs alone
-            # and 0.713 / 0.427 with the wider MLP too (README, the quick setting's heads), for a third more training
-            # time and 40 ms more per 640x480 image (74 -> 113 ms in onnxruntime, 1 thread).
+            # and 0.713 / 0.427 with the wider MLP too (docs/detectors.md, the quick setting's heads), for a third
+            # more training time and 40 ms more per 640x480 image (74 -> 113 ms in onnxruntime, 1 thread).
             # The per-object randomisation (relighting, material, soft edges, occluders) is off: on lmo-like it cost
             # val and test mask mAP@0.5 on all five training seeds, on the raycast scenes and more on path-traced
             # renders of the same scenes, a look no training image has (medians 0.713 / 0.398 with it at
             # 0.5 / 0.5 / 0.5 / 0.3 -> 0.763 / 0.484 without; path-traced 0.635 / 0.311 -> 0.694 / 0.393; half
             # those probabilities gained nothing on val); val rose on the other three profiles on both looks. The
-            # full setting, ten thousand images, keeps it (unmeasured at that length). README, a second look.
+            # full setting, ten thousand images, keeps it (unmeasured at that length). docs/detectors.md, a second look.
             # 7 epochs with bfloat16 steps, in the time that 6 took in float32: five lmo-like training seeds, val / test
             # mask mAP@0.5 medians 0.763 / 0.484 (6, float32) -> 0.776 / 0.526, path-traced 0.694 / 0.393 -> 0.708 /
-            # 0.413; test higher on 4 of 5 seeds on both looks (README, bfloat16 training steps).
+            # 0.413; test higher on 4 of 5 seeds on both looks (docs/detectors.md, bfloat16 training steps).
             # precision auto: bfloat16 steps where the CPU runs them natively (AVX512-BF16 or AMX), float32 elsewhere.
             # On this host's AVX512-BF16 a step took 184 -> 139 ms (1 thread) and lmo-like's training 179-186 ->
             # 142-152 s (two side by side); five training seeds, val / test mask mAP@0.5 medians 0.763 / 0.484 ->
             # 0.775 / 0.465, path-traced 0.694 / 0.393 -> 0.679 / 0.395: the seeds' spread, no consistent loss
-            # (README, bfloat16 training steps). The full setting stays float32 (unmeasured at its length).
+            # (docs/detectors.md, bfloat16 training steps). The full setting stays float32 (unmeasured at its length).
             follow = dict(stages=2, scratch_norm="bn")
             backbone = _default_backbone(detector, "efficientnet-lite0")
             base = cls(detector, trainset, "quick", backbone=backbone, **_backbone_defaults(backbone, **follow),

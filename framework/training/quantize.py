@@ -12,7 +12,7 @@ mAP@0.5 0.790 -> 0.756 with it quantized too) and gain no time.
 Measured on this project's quick detectors (1 thread, 320 x 240), fp32 -> int8
 heads: Mask R-CNN 34-41 -> 23-27 ms, RetinaMask 32-33 -> 18-21 ms, tiny 38-41 ->
 23-25 ms, val and test mask mAP@0.5 within 0.012 of float32 on every profile
-(README, "Int8 heads"). The float32 model stays next to it: the torch runtime,
+(docs/detectors.md, "int8 heads"). The float32 model stays next to it: the torch runtime,
 CUDA and ``precision=fp32`` run that one.
 """
 from __future__ import annotations

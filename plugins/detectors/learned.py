@@ -33,7 +33,7 @@ LEARNED_PARAMS = ParamSpec(
     Param("trainset", "", "with model \"\": the store entry's training set; \"\" = the best by validation mAP"),
     Param("store", "", "the model store folder; \"\" = $POSEKIT_STORE or ~/.cache/posekit/models"),
     Param("runtime", "onnx", "ONNX Runtime or torch", choices=("onnx", "torch")),
-    # auto by measurement (README, "Int8 heads"): the quick detectors' inference 35-42 % faster on the CPU,
+    # auto by measurement (docs/detectors.md, "int8 heads"): the quick detectors' inference 35-42 % faster on the CPU,
     # val and test mask mAP@0.5 within 0.012 of float32 on all four profiles.
     Param("precision", "auto", "int8: the heads' convolutions and matrix products in 8-bit integers (ONNX Runtime "
           "on the CPU, a model exported with them); auto = int8 where it runs and the model has it; fp32",
