@@ -309,8 +309,8 @@ class LocalExecutor(Executor):
 class _ShippedDataset(BopDataset):
     """A dataset whose object models came with the task (not read from models/ again)."""
 
-    def __init__(self, root: str, models: dict[int, ObjectModel]) -> None:
-        super().__init__(root)
+    def __init__(self, root: str, models: dict[int, ObjectModel], models_folder: str | None = None) -> None:
+        super().__init__(root, models_folder)
         self._shipped = models
 
     def models(self) -> dict[int, ObjectModel]:  # type: ignore[override]
@@ -337,7 +337,7 @@ class PipelineWorker:
 
         self.spec = spec
         self.pipeline = Pipeline(spec["combination"], spec["overrides"])
-        self.split = _ShippedDataset(spec["root"], shipped["models"]).split(spec["split"])
+        self.split = _ShippedDataset(spec["root"], shipped["models"], spec.get("models_folder")).split(spec["split"])
         for kind, plugin in self.pipeline.plugins.items():
             state = shipped["states"].get(kind)
             if state is not None:
@@ -362,7 +362,8 @@ class _PipelineWorkers:
 
 def worker_spec(split: BopSplit, pipeline: Pipeline) -> dict[str, Any]:
     """What a :class:`PipelineWorker` in another process is built from (plain, picklable values)."""
-    return {"root": str(split.dataset.root.resolve()), "split": split.name,
+    return {"root": str(split.dataset.root.resolve()), "models_folder": split.dataset.models_folder,
+            "split": split.name,
             "combination": pipeline.combination, "overrides": pipeline.overrides,
             "sys_path": [p for p in sys.path if p], "env": _posekit_env()}
 

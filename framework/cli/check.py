@@ -25,7 +25,7 @@ def check_dataset(dataset_dir: Path, splits: tuple[str, ...] = ()) -> tuple[list
 
     ds = BopDataset(dataset_dir)
     lines, problems = [], []
-    for folder, load in (("models", ds.models), ("models_eval", ds.models_eval)):
+    for folder, load in ((ds.models_folder, ds.models), ("models_eval", ds.models_eval)):
         if folder == "models_eval" and not (ds.root / folder).is_dir():
             continue
         try:

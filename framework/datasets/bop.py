@@ -9,6 +9,7 @@ Layout::
       models/obj_000001.ply            meshes in mm (textures alongside)
       models/models_symmetries_geometric.json   posekit: shape-only symmetries (optional)
       models_eval/                     meshes used by the evaluation (optional)
+      (T-LESS ships models_cad/ and models_reconst/ instead of models/: see find_models_folder)
       SPLIT/000001/                    one folder per scene, for SPLIT in train_pbr, val, test, ...
         rgb/000000.png|jpg  (gray/ for ITODD)
         depth/000000.png    uint16, times depth_scale = mm
@@ -36,13 +37,44 @@ from ..fileio import load_json
 from ..types import CameraIntrinsics, Frame, Mesh, ObjectModel, Pose
 from .symmetry import BOP_EVAL_STEP, symmetry_transforms
 
-__all__ = ["GEOMETRIC_SYMMETRIES_FILE", "BopDataset", "BopSplit", "GtInstance", "Target", "load_json"]
+__all__ = ["GEOMETRIC_SYMMETRIES_FILE", "BopDataset", "BopSplit", "GtInstance", "Target", "find_models_folder",
+           "load_json"]
 
 GEOMETRIC_SYMMETRIES_FILE = "models_symmetries_geometric.json"
 #: BOP-style step parameter for continuous geometric symmetries: ceil(pi / step)
 #: rotations 2 pi / n apart, i.e. 72 rotations 5 degrees apart (for the featurepoint verifier).
 GEOMETRIC_STEP = np.radians(2.5)
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+
+
+def _is_models_folder(path: Path) -> bool:
+    return path.is_dir() and ((path / "models_info.json").is_file() or any(path.glob("obj_*.ply")))
+
+
+def find_models_folder(root: Path) -> str:
+    """The name of the folder of ``root`` whose meshes are the dataset's models.
+
+    ``models/`` when it exists. Otherwise the one ``models_*/`` folder besides
+    ``models_eval/`` that holds meshes or a models_info.json; of several,
+    ``models_cad/``, as bop_toolkit chooses for T-LESS (which ships
+    ``models_cad/``, ``models_reconst/`` and ``models_eval/``, no ``models/``).
+
+    Raises:
+        DatasetError: no such folder, or several with none preferred (naming them and
+            how to choose one).
+    """
+    if (root / "models").is_dir():
+        return "models"
+    found = sorted(p.name for p in root.glob("models_*") if p.name != "models_eval" and _is_models_folder(p))
+    if len(found) == 1:
+        return found[0]
+    if "models_cad" in found:
+        return "models_cad"
+    if not found:
+        raise DatasetError(f"{root}: not a BOP dataset (no models/ folder, nor models_cad/ or another models_*/ "
+                           "with meshes); see the README on BOP datasets")
+    raise DatasetError(f"{root}: no models/ folder, and {len(found)} candidates ({', '.join(f + '/' for f in found)}); "
+                       f"choose one by linking it as models/ (e.g. `ln -s {found[0]} {root / 'models'}`)")
 
 
 def _int_keyed(path: Path, raw: Any, what: str) -> dict[int, Any]:
@@ -283,7 +315,7 @@ class BopSplit:
         return sorted({(t.scene_id, t.im_id) for t in self.targets()})
 
     def _image_size(self, scene_id: int, im_id: int) -> tuple[int, int]:
-        cam = self.dataset.default_camera
+        cam = self.dataset.split_camera(self.path.name)
         if cam is not None:
             return cam.width, cam.height
         if scene_id not in self._size_cache:
@@ -541,15 +573,25 @@ class BopSplit:
 
 
 class BopDataset:
-    """A BOP dataset folder: models plus splits of scenes."""
+    """A BOP dataset folder: models plus splits of scenes.
 
-    def __init__(self, root: str | Path) -> None:
+    Args:
+        root: the dataset folder.
+        models_folder: the folder of ``root`` holding the object meshes and models_info.json;
+            default :func:`find_models_folder` (``models/``, or T-LESS's ``models_cad/``).
+    """
+
+    def __init__(self, root: str | Path, models_folder: str | None = None) -> None:
         root = Path(root)
         if not root.is_dir():
             raise DatasetError(f"{root}: dataset folder not found")
-        if not (root / "models").is_dir():
-            raise DatasetError(f"{root}: not a BOP dataset (no models/ folder); see the README on BOP datasets")
+        if models_folder is None:
+            models_folder = find_models_folder(root)
+        elif not (root / models_folder).is_dir():
+            raise DatasetError(f"{root / models_folder}: models folder not found")
         self.root = root
+        #: The folder of ``root`` with the object meshes (``models``, ``models_cad``, ...).
+        self.models_folder = models_folder
 
     @property
     def name(self) -> str:
@@ -560,8 +602,8 @@ class BopDataset:
 
     @functools.cached_property
     def models_info(self) -> dict[int, dict[str, Any]]:
-        """models/models_info.json: diameter and symmetries per obj_id."""
-        return self._models_info("models")
+        """models/models_info.json (in :attr:`models_folder`): diameter and symmetries per obj_id."""
+        return self._models_info(self.models_folder)
 
     @functools.cache
     def _models_info(self, folder: str) -> dict[int, dict[str, Any]]:
@@ -579,22 +621,44 @@ class BopDataset:
 
     @functools.cached_property
     def geometric_symmetry_info(self) -> dict[int, dict[str, Any]] | None:
-        path = self.root / "models" / GEOMETRIC_SYMMETRIES_FILE
+        path = self.root / self.models_folder / GEOMETRIC_SYMMETRIES_FILE
         if not path.exists():
             return None
         return _int_keyed(path, load_json(path), "object")
 
-    @functools.cached_property
-    def default_camera(self) -> CameraIntrinsics | None:
-        """Intrinsics of the root camera*.json (BOP ships one per dataset), if any."""
-        files = sorted(self.root.glob("camera*.json"))
-        if not files:
+    def camera_file(self, split_folder: str | None = None) -> Path | None:
+        """The root camera*.json that holds for ``split_folder``'s images, if one does.
+
+        ``camera_TYPE.json`` for a split folder ``NAME_TYPE`` (``test_primesense``: HB and
+        T-LESS ship one file per sensor, as bop_toolkit reads them), else ``camera.json``,
+        else the only camera*.json. None where that leaves several (YCB-V's camera_uw.json
+        and camera_cmu.json for its test/): the images then give their size.
+        """
+        files = {p.name: p for p in self.root.glob("camera*.json") if p.is_file()}
+        if split_folder and "_" in split_folder:
+            typed = f"camera_{split_folder.split('_', 1)[1]}.json"
+            if typed in files:
+                return files[typed]
+        if "camera.json" in files:
+            return files["camera.json"]
+        return next(iter(files.values())) if len(files) == 1 else None
+
+    @functools.cache
+    def split_camera(self, split_folder: str | None = None) -> CameraIntrinsics | None:
+        """Intrinsics and image size of :meth:`camera_file` (``split_folder``'s images), if any."""
+        path = self.camera_file(split_folder)
+        if path is None:
             return None
-        raw = load_json(files[0])
+        raw = load_json(path)
         try:
             return CameraIntrinsics(raw["fx"], raw["fy"], raw["cx"], raw["cy"], raw["width"], raw["height"])
         except _ENTRY_ERRORS as exc:
-            raise DatasetError(f"{files[0]}: needs fx, fy, cx, cy, width, height ({exc})") from None
+            raise DatasetError(f"{path}: needs fx, fy, cx, cy, width, height ({exc})") from None
+
+    @property
+    def default_camera(self) -> CameraIntrinsics | None:
+        """Intrinsics of the root camera.json (or the only camera*.json), if any."""
+        return self.split_camera(None)
 
     def _load_models(self, folder: str) -> dict[int, ObjectModel]:
         """The meshes of ``folder``, with diameters and symmetries from its own models_info.json
@@ -603,7 +667,7 @@ class BopDataset:
 
         models = {}
         geo = self.geometric_symmetry_info
-        info_folder = folder if (self.root / folder / "models_info.json").is_file() else "models"
+        info_folder = folder if (self.root / folder / "models_info.json").is_file() else self.models_folder
         info_path = self.root / info_folder / "models_info.json"
         for obj_id, info in self._models_info(info_folder).items():
             path = self.root / folder / f"obj_{obj_id:06d}.ply"
@@ -628,14 +692,14 @@ class BopDataset:
         from .ply import read_vertices
 
         if int(obj_id) not in self.models_info:
-            raise DatasetError(f"{self.root / 'models' / 'models_info.json'}: no object {obj_id}")
-        v = read_vertices(self.root / "models" / f"obj_{int(obj_id):06d}.ply")
+            raise DatasetError(f"{self.root / self.models_folder / 'models_info.json'}: no object {obj_id}")
+        v = read_vertices(self.root / self.models_folder / f"obj_{int(obj_id):06d}.ply")
         return v[:: max(1, len(v) // count)].astype(np.float64)
 
     @functools.cache
     def models(self) -> dict[int, ObjectModel]:
-        """All object models (meshes from models/), loaded once."""
-        return self._load_models("models")
+        """All object models (meshes from models/, or :attr:`models_folder`), loaded once."""
+        return self._load_models(self.models_folder)
 
     @functools.cache
     def models_eval(self) -> dict[int, ObjectModel]:
@@ -646,7 +710,7 @@ class BopDataset:
 
     @property
     def splits(self) -> list[str]:
-        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name not in ("models", "models_eval")
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("models")
                       and any(c.is_dir() and c.name.isdigit() for c in p.iterdir()))
 
     def has_split(self, name: str) -> bool:

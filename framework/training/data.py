@@ -182,7 +182,7 @@ def cached_inputs(dataset, config, obj_ids: Sequence[int]) -> tuple[list[Crop], 
 
     root = Path(dataset.root)
     stamp = []
-    for sub, pattern in (("models", "*"), ("train_pbr", "*/scene_*.json"), ("val", "*/scene_*.json")):
+    for sub, pattern in ((dataset.models_folder, "*"), ("train_pbr", "*/scene_*.json"), ("val", "*/scene_*.json")):
         for f in sorted(p for p in (root / sub).glob(pattern) if p.is_file()):
             st = f.stat()
             stamp.append([str(f.relative_to(root)), st.st_size, st.st_mtime_ns])

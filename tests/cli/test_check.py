@@ -50,3 +50,26 @@ def test_every_problem_is_listed_once_naming_its_file(tiny_lmo, tmp_path, capsys
     transposed = [p for p in problems if "test/000001/scene_camera.json" in p and "it looks transposed" in p]
     assert len(transposed) == 1 and "more images like it" in transposed[0]
     assert "ok: val: " in out  # the other splits are checked all the same
+
+
+def test_a_tless_layout_is_checked_run_and_evaluated_from_its_cad_models(tiny_lmo, tmp_path, capsys):
+    """T-LESS's download has models_cad/, models_reconst/ and models_eval/ but no models/: every command
+    reads the CAD models, as bop_toolkit does; the results are those of the same meshes in models/."""
+    from tests._helpers import empty_registry
+
+    root = tmp_path / "tless-layout"
+    shutil.copytree(tiny_lmo, root)
+    shutil.copytree(root / "models", root / "models_reconst")
+    (root / "models").rename(root / "models_cad")
+    code, out, err = _check(root, capsys, "--split", "test")
+    assert code == 0 and not err and out.splitlines()[0].startswith("ok: models_cad: ")
+    rows = {}
+    for name, data in (("tless", root), ("lmo", tiny_lmo)):
+        out_csv = tmp_path / f"{name}.csv"
+        main(["run", "--dataset", str(data), "--registry", empty_registry(tmp_path), "--detector", "oracle",
+              "--limit", "1", "--out", str(out_csv), "--quiet"])
+        rows[name] = [line.split(",")[:-1] for line in out_csv.read_text().splitlines()]  # without the time
+    assert len(rows["tless"]) > 1 and rows["tless"] == rows["lmo"]
+    capsys.readouterr()
+    main(["eval", "--dataset", str(root), "--split", "test", "--results", str(tmp_path / "tless.csv"), "--quiet"])
+    assert "AR" in capsys.readouterr().out

@@ -314,3 +314,79 @@ def test_a_diameter_within_the_tolerance_of_the_mesh_is_kept(tmp_path):
     root = handmade(tmp_path / "x")
     _rescale_mesh(root, 1.4)  # 141.42 given, 198 measured: within 1.5x, the given one is used
     assert BopDataset(root).models()[1].diameter == pytest.approx(141.42)
+
+
+def _tless_layout(root, folders=("models_cad", "models_reconst")):
+    """A handmade dataset with its meshes in T-LESS's folders instead of models/ (models_eval/ too)."""
+    import shutil
+
+    handmade(root)
+    for name in folders:
+        shutil.copytree(root / "models", root / name)
+    shutil.copytree(root / "models", root / "models_eval")
+    shutil.rmtree(root / "models")
+    return root
+
+
+def test_tless_layout_reads_its_cad_models(tmp_path):
+    """T-LESS ships models_cad/, models_reconst/ and models_eval/, no models/: the CAD models, as bop_toolkit."""
+    ds = BopDataset(_tless_layout(tmp_path / "tless"))
+    assert ds.models_folder == "models_cad"
+    assert sorted(ds.models()) == [1] and ds.models()[1].diameter == pytest.approx(141.42)
+    assert ds.models_eval()[1].mesh.vertices.shape == (4, 3)
+    assert ds.splits == ["test"]  # no models_* folder is taken for a split
+    assert ds.split("test").frame(2, 7).rgb.shape == (4, 6, 3)
+    reconst = BopDataset(tmp_path / "tless", models_folder="models_reconst")
+    assert reconst.models_folder == "models_reconst" and sorted(reconst.models()) == [1]
+    with pytest.raises(DatasetError, match="models_fine: models folder not found"):
+        BopDataset(tmp_path / "tless", models_folder="models_fine")
+
+
+def test_the_only_models_folder_is_taken_and_several_are_an_error_naming_them(tmp_path):
+    assert BopDataset(_tless_layout(tmp_path / "one", ("models_reconst",))).models_folder == "models_reconst"
+    with pytest.raises(DatasetError, match=r"2 candidates \(models_a/, models_b/\).*ln -s models_a"):
+        BopDataset(_tless_layout(tmp_path / "two", ("models_a", "models_b")))
+    (tmp_path / "none" / "models_eval").mkdir(parents=True)
+    with pytest.raises(DatasetError, match="not a BOP dataset"):
+        BopDataset(tmp_path / "none")
+
+
+def test_a_worker_reads_the_drivers_models_folder(tmp_path):
+    from posekit.executors import _ShippedDataset, worker_spec
+    from posekit.pipeline import Pipeline
+    from posekit.registry import Combination
+
+    ds = BopDataset(_tless_layout(tmp_path / "tless"), models_folder="models_reconst")
+    spec = worker_spec(ds.split("test"), Pipeline(Combination("oracle", "ppf-masked", "none")))
+    assert spec["models_folder"] == "models_reconst"
+    assert _ShippedDataset(spec["root"], ds.models(), spec["models_folder"]).models_folder == "models_reconst"
+
+
+def _camera_json(root, name, width, height):
+    (root / name).write_text(json.dumps({"fx": 500.0, "fy": 500.0, "cx": width / 2, "cy": height / 2,
+                                         "width": width, "height": height, "depth_scale": 0.1}))
+
+
+def test_a_sensors_camera_file_gives_its_splits_image_size(tmp_path):
+    """HB ships camera_kinect.json (1920x1080) and camera_primesense.json (640x480) beside test_primesense/:
+    the split's images are the primesense's, as bop_toolkit reads them, not the first file's in name order."""
+    root = handmade(tmp_path / "hb", split="test_primesense")
+    _camera_json(root, "camera_kinect.json", 1920, 1080)
+    _camera_json(root, "camera_primesense.json", 6, 4)
+    ds = BopDataset(root)
+    assert ds.camera_file("test_primesense").name == "camera_primesense.json"
+    frame = ds.split("test").frame(2, 7)
+    assert (frame.camera.width, frame.camera.height) == (6, 4) and frame.rgb.shape == (4, 6, 3)
+    assert ds.default_camera is None  # no camera.json, two sensors: none is the dataset's
+
+
+def test_two_camera_files_and_no_match_take_the_size_from_the_images(tmp_path):
+    """YCB-V ships camera_uw.json and camera_cmu.json; its test/ images give their own size."""
+    root = handmade(tmp_path / "ycbv")
+    _camera_json(root, "camera_cmu.json", 1920, 1080)
+    _camera_json(root, "camera_uw.json", 1280, 720)
+    ds = BopDataset(root)
+    assert ds.camera_file("test") is None
+    assert ds.split("test").camera(2, 7)[0].width == 6
+    _camera_json(root, "camera.json", 6, 4)  # a dataset's own camera.json holds for every split
+    assert BopDataset(root).camera_file("test").name == "camera.json"
