@@ -727,6 +727,14 @@ class BopDataset:
         typed = sorted(p for p in self.root.glob(f"{name}_*") if p.is_dir())  # test_primesense, ...
         if len(typed) == 1:
             return typed[0]
+        if typed:
+            # HB: val_kinect/ and val_primesense/ beside test_primesense/: the test split's sensor, as BOP evaluates
+            sensors = {p.name.split("_", 1)[1] for p in self.root.glob("test_*") if p.is_dir()}
+            match = [p for p in typed if p.name.split("_", 1)[1] in sensors]
+            if len(sensors) == 1 and len(match) == 1:
+                return match[0]
+            raise DatasetError(f"{self.root}: split {name!r} is one of {len(typed)} sensors' "
+                               f"({', '.join(p.name for p in typed)}); give one of them")
         have = ", ".join(self.splits) or "none"
         raise DatasetError(f"{self.root}: no split {name!r} (splits here: {have})")
 

@@ -390,3 +390,19 @@ def test_two_camera_files_and_no_match_take_the_size_from_the_images(tmp_path):
     assert ds.split("test").camera(2, 7)[0].width == 6
     _camera_json(root, "camera.json", 6, 4)  # a dataset's own camera.json holds for every split
     assert BopDataset(root).camera_file("test").name == "camera.json"
+
+
+def test_a_split_of_several_sensors_is_the_test_splits_one(tmp_path):
+    """HB: val_kinect/ and val_primesense/ beside test_primesense/: `val` is val_primesense, the sensor
+    BOP evaluates; with no test split to say which, the name is asked for."""
+    import shutil
+
+    root = handmade(tmp_path / "hb", split="test_primesense")
+    for name in ("val_primesense", "val_kinect"):
+        shutil.copytree(root / "test_primesense", root / name)
+    ds = BopDataset(root)
+    assert ds.split("val").path.name == "val_primesense" and ds.has_split("val")
+    assert ds.split("test").path.name == "test_primesense"
+    shutil.rmtree(root / "test_primesense")
+    with pytest.raises(DatasetError, match=r"split 'val' is one of 2 sensors' \(val_kinect, val_primesense\)"):
+        BopDataset(root).split("val")
