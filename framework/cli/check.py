@@ -43,19 +43,29 @@ def check_dataset(dataset_dir: Path, splits: tuple[str, ...] = ()) -> tuple[list
         except DatasetError as exc:
             problems.append(str(exc))
             continue
-        bad = []
+        bad, first_of_scene = [], {}
         for sid, im in keys:
             try:
                 split.camera(sid, im)
+                first_of_scene.setdefault(sid, im)
             except DatasetError as exc:
                 bad.append(str(exc))
-        if bad:
-            more = f" (and {len(bad) - 1} more images like it)" if len(bad) > 1 else ""
-            problems.append(bad[0] + more)
+        sized = []
+        for sid, im in first_of_scene.items():  # the images' size against the camera's, once per scene
+            try:
+                split.frame(sid, im)
+            except DatasetError as exc:
+                sized.append(str(exc))
+        for found, what in ((bad, "images"), (sized, "scenes")):
+            if found:
+                n = len(found) - 1
+                more = f" (and {n} more {what if n > 1 else what[:-1]} like it)" if n else ""
+                problems.append(found[0] + more)
         try:
             report = split.check_depth_scale(keys)
         except DatasetError as exc:
-            if not bad or str(exc) != bad[0]:  # the first bad camera stops the comparison too: said once
+            # the first bad camera or image size stops the comparison too: said once
+            if not (bad and str(exc) == bad[0]) and not (sized and "camera says" in str(exc)):
                 problems.append(str(exc))
             continue
         head = f"{name}: {len(keys)} images, {len(keys) - len(bad)} with a usable camera"

@@ -326,6 +326,14 @@ class BopSplit:
             self._size_cache[scene_id] = (img.shape[1], img.shape[0])
         return self._size_cache[scene_id]
 
+    def _size_mismatch(self, scene_id: int, im_id: int, what: str, shape: tuple[int, ...],
+                       cam: CameraIntrinsics) -> str:
+        """The message for an image whose size is not its camera's, naming where that size came from."""
+        source = self.dataset.camera_file(self.path.name)
+        where = f" ({source.name} gives the image size of {self.path.name}/)" if source is not None else ""
+        return (f"{self._scene(scene_id).path}: image {im_id}: {what} is {shape[1]}x{shape[0]}, "
+                f"camera says {cam.width}x{cam.height}{where}")
+
     def camera(self, scene_id: int, im_id: int) -> tuple[CameraIntrinsics, float]:
         """Intrinsics and depth_scale (mm per depth unit) of one image."""
         scene = self._scene(scene_id)
@@ -372,10 +380,7 @@ class BopSplit:
         depth = self._depth_mm(scene_id, im_id, depth_scale)
         for what, arr in (("rgb", rgb), ("depth", depth)):
             if arr.shape[:2] != (cam.height, cam.width):
-                raise DatasetError(
-                    f"{scene.path}: image {im_id}: {what} is {arr.shape[1]}x{arr.shape[0]}, "
-                    f"camera says {cam.width}x{cam.height}"
-                )
+                raise DatasetError(self._size_mismatch(scene_id, im_id, what, arr.shape, cam))
         return Frame(scene_id, im_id, cam, rgb, depth, self.instance_counts(scene_id, im_id))
 
     def _depth_mm(self, scene_id: int, im_id: int, depth_scale: float) -> np.ndarray:
@@ -433,8 +438,9 @@ class BopSplit:
                 continue
             except DatasetError:
                 continue
-            if depth.shape != (cam.height, cam.width):
-                continue  # frame() says so when the image is run
+            if depth.shape != (cam.height, cam.width):  # each image skipped by frame(); all of them: refused
+                format_errors.append(_FormatError(self._size_mismatch(sid, im, "depth", depth.shape, cam)))
+                continue
             used.append((sid, im, depth_scale))
             infos = self._scene(sid).gt_info_json.get(int(im), [])
             for g in gts:

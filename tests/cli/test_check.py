@@ -73,3 +73,29 @@ def test_a_tless_layout_is_checked_run_and_evaluated_from_its_cad_models(tiny_lm
     capsys.readouterr()
     main(["eval", "--dataset", str(root), "--split", "test", "--results", str(tmp_path / "tless.csv"), "--quiet"])
     assert "AR" in capsys.readouterr().out
+
+
+def test_images_of_another_size_than_their_camera_file_are_one_problem_and_refuse_a_run(tiny_lmo, tmp_path, capsys):
+    """A sensor's camera file that does not give its split's image size: `check` says so once per split
+    (naming the file), and a run stops before its first image instead of skipping every one."""
+    from tests._helpers import empty_registry
+
+    root = tmp_path / "sized"
+    shutil.copytree(tiny_lmo, root)
+    (root / "test").rename(root / "test_kinect")
+    cam = json.loads((root / "camera.json").read_text())
+    (root / "camera_kinect.json").write_text(json.dumps({**cam, "width": 1920, "height": 1080}))
+    code, out, err = _check(root, capsys, "--split", "test_kinect")
+    problems = [line for line in err.splitlines() if line.startswith("problem: ")]
+    assert code == 2 and len(problems) == 1
+    assert "test_kinect/000001: image 0: rgb is 320x240, camera says 1920x1080" in problems[0]
+    assert "camera_kinect.json gives the image size of test_kinect/" in problems[0]
+    try:
+        main(["run", "--dataset", str(root), "--split", "test", "--registry", empty_registry(tmp_path),
+              "--detector", "oracle", "--out", str(tmp_path / "r.csv"), "--quiet"])
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2 and "depth is 320x240, camera says 1920x1080 (camera_kinect.json" in err
+    assert not (tmp_path / "r.csv").exists()
