@@ -68,7 +68,9 @@ def check_dataset(dataset_dir: Path, splits: tuple[str, ...] = ()) -> tuple[list
             if not (bad and str(exc) == bad[0]) and not (sized and "camera says" in str(exc)):
                 problems.append(str(exc))
             continue
-        head = f"{name}: {len(keys)} images, {len(keys) - len(bad)} with a usable camera"
+        source = ds.camera_file(split.path.name)
+        head = (f"{name}: {len(keys)} images, {len(keys) - len(bad)} with a usable camera (image size from "
+                f"{source.name if source is not None else 'the images'})")
         if report is None:
             lines.append(f"{head}; no ground truth to compare the depth and meshes with")
             continue

@@ -17,10 +17,9 @@ from ._common import (
 
 def _models_folder(path: Path, dataset: bool) -> Path:
     """The meshes' folder: of a dataset root (models/, or T-LESS's models_cad/), or ``--models`` itself."""
-    from ..datasets.bop import find_models_folder
+    from ..datasets.bop import find_models_folder, is_models_folder
 
-    holds_meshes = (path / "models_info.json").is_file() or any(path.glob("obj_*.ply"))
-    if not dataset and (holds_meshes or not any(path.glob("models*"))):
+    if not dataset and (is_models_folder(path) or not any(path.glob("models*"))):
         return path  # a bare models folder (or none: _mesh_files says what is missing)
     return path / find_models_folder(path)
 

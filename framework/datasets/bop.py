@@ -38,7 +38,7 @@ from ..types import CameraIntrinsics, Frame, Mesh, ObjectModel, Pose
 from .symmetry import BOP_EVAL_STEP, symmetry_transforms
 
 __all__ = ["GEOMETRIC_SYMMETRIES_FILE", "BopDataset", "BopSplit", "GtInstance", "Target", "find_models_folder",
-           "load_json"]
+           "is_models_folder", "load_json"]
 
 GEOMETRIC_SYMMETRIES_FILE = "models_symmetries_geometric.json"
 #: BOP-style step parameter for continuous geometric symmetries: ceil(pi / step)
@@ -47,7 +47,8 @@ GEOMETRIC_STEP = np.radians(2.5)
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 
 
-def _is_models_folder(path: Path) -> bool:
+def is_models_folder(path: Path) -> bool:
+    """Whether ``path`` is a folder of object models (it holds models_info.json or obj_*.ply meshes)."""
     return path.is_dir() and ((path / "models_info.json").is_file() or any(path.glob("obj_*.ply")))
 
 
@@ -65,7 +66,7 @@ def find_models_folder(root: Path) -> str:
     """
     if (root / "models").is_dir():
         return "models"
-    found = sorted(p.name for p in root.glob("models_*") if p.name != "models_eval" and _is_models_folder(p))
+    found = sorted(p.name for p in root.glob("models_*") if p.name != "models_eval" and is_models_folder(p))
     if len(found) == 1:
         return found[0]
     if "models_cad" in found:
