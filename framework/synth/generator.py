@@ -379,9 +379,16 @@ def _models_root(path: Path) -> tuple[Path, Path]:
     """(dataset root, models folder) of a BOP models/ folder or a dataset root holding one."""
     if (path / "models_info.json").is_file():
         return path.parent, path
-    if (path / "models" / "models_info.json").is_file():
-        return path, path / "models"
-    raise PosekitError(f"{path}: no models_info.json here nor in {path / 'models'}; pass a BOP models/ folder "
+    from ..datasets.bop import find_models_folder
+    from ..errors import DatasetError
+
+    try:
+        folder = path / find_models_folder(path)  # models/, or T-LESS's models_cad/
+    except DatasetError:
+        folder = path / "models"
+    if (folder / "models_info.json").is_file():
+        return path, folder
+    raise PosekitError(f"{path}: no models_info.json here nor in {folder}; pass a BOP models/ folder "
                        "or the dataset folder that contains it")
 
 

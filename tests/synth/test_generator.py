@@ -171,3 +171,16 @@ def test_models_renders_are_relit_with_the_same_geometry(tiny_datasets, tmp_path
         objects |= a.mask(*key, g.gt_index)
     diff = np.abs(fa.rgb.astype(int) - fb.rgb).sum(-1)  # summed over RGB, 0-765
     assert objects.any() and diff[objects].mean() > 15
+
+
+def test_models_mode_takes_a_tless_root_by_its_cad_models(tiny_datasets, tmp_path):
+    """`posekit synth --models ~/bop/tless`: T-LESS's root has models_cad/ (and models_reconst/), no models/."""
+    import shutil
+
+    root = tmp_path / "tless"
+    shutil.copytree(tiny_datasets("icbin-like"), root)
+    shutil.copytree(root / "models", root / "models_reconst")
+    (root / "models").rename(root / "models_cad")
+    out = tmp_path / "tless-train"
+    generate_from_models(root, out, 3, sizes={"train_pbr": SplitSize(1, 1)}, progress=False)
+    assert BopDataset(out).obj_ids == [1, 2] and (out / "models" / "obj_000001.ply").is_file()
