@@ -91,6 +91,7 @@ def command(dataset: Path, split: str, detector: str, model_dir: Path | None, tr
     if keys and _has_gt(bop_split, keys):
         from ..metrics.detection import split_detection_map
 
-        scores = split_detection_map(bop_split, dets)
+        # a detector trained for some of the objects (train.objects) is scored on those
+        scores = split_detection_map(bop_split, dets, obj_ids=getattr(plugin, "obj_ids", None))
         click.echo(f"mask mAP@0.5 {scores.mask_map50:.4f}, box mAP@0.5 {scores.box_map50:.4f} "
                    f"({scores.n_gt} GT instances, {scores.n_det} detections)")

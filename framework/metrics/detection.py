@@ -9,7 +9,7 @@ have ground truth.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -147,6 +147,7 @@ def split_detection_map(
     *,
     class_agnostic: bool = False,
     progress: bool = False,
+    obj_ids: Collection[int] | None = None,
 ) -> DetectionScores:
     """:func:`detection_map` of detections on the images of a split (GT from mask_visib).
 
@@ -156,10 +157,14 @@ def split_detection_map(
             are scored (give an empty list for an image with no detections).
         class_agnostic: see :func:`detection_map`.
         progress: show a progress bar while loading GT masks.
+        obj_ids: score only these objects' GT (those a detector was trained for); None: every object.
     """
     from tqdm import tqdm
 
     order = {k: i for i, k in enumerate(split.image_keys())}
     keys = sorted(pred, key=lambda k: (order.get(tuple(k), len(order)), k))
     gt = [split_gt_masks(split, *k) for k in tqdm(keys, desc="GT masks", unit="img", disable=not progress)]
+    if obj_ids is not None:
+        wanted = {int(o) for o in obj_ids}
+        gt = [[g for g in image if int(g[0]) in wanted] for image in gt]
     return detection_map(gt, [list(pred[k]) for k in keys], class_agnostic=class_agnostic)

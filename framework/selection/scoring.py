@@ -55,7 +55,8 @@ def score_detector(dataset: BopDataset, split_name: str, detector: str, params: 
     det = get_plugin("detector", detector, **dict(params))
     det.setup(split)
     keys = split.target_keys()[:limit] if limit else split.target_keys()
-    scores = split_detection_map(split, {k: det.detect(split.frame(*k)) for k in keys})
+    scores = split_detection_map(split, {k: det.detect(split.frame(*k)) for k in keys},
+                                 obj_ids=getattr(det, "obj_ids", None))  # a detector's own objects (train.objects)
     return scores.mask_map50, scores.box_map50
 
 

@@ -66,6 +66,9 @@ class TrainConfig:
         scene_backgrounds: most train_pbr images made into backgrounds (0: procedural only).
         scene_fraction: share of backgrounds taken from those scenes (the rest procedural).
         distractors: random primitives rendered and pasted unlabelled on the backgrounds (0: none).
+        objects: the obj_ids to train for, comma-separated ("" = every object of models_info.json):
+            LM-O's models/ holds the 15 LM meshes, and its test targets 8 of them
+            (``1,5,6,8,9,10,11,12``). The others' instances in train_pbr images are background.
         weights: a pretrained checkpoint to start from (torchvision or posekit state dict), or "".
         norm: ``auto`` (GroupNorm from scratch, frozen BatchNorm with ``weights`` or an ImageNet
             backbone), ``gn``, ``bn``, ``frozen_bn``.
@@ -127,6 +130,7 @@ class TrainConfig:
     backgrounds: str = ""
     scene_backgrounds: int = 200
     distractors: int = 24
+    objects: str = ""
     weights: str = ""
     norm: str = "auto"
     trainable_stages: int = 5
@@ -184,6 +188,23 @@ class TrainConfig:
             check(f"aug_{name}", 0.0 <= getattr(self, f"aug_{name}") <= 1.0, "a probability")
         check("scene_fraction", 0.0 <= self.scene_fraction <= 1.0, "a fraction in [0, 1]")
         check("pbr_share", 0.0 <= self.pbr_share < 1.0, "a fraction in [0, 1)")
+        check("objects", _object_list(self.objects) is not None,
+              "comma-separated object ids, e.g. 1,5,6 (\"\": every object)")
+
+    def object_ids(self, available: list[int]) -> list[int]:
+        """The obj_ids to train for, of the dataset's ``available`` ones (models_info.json's), in its order.
+
+        Raises:
+            TrainingError: ``objects`` names an id the dataset does not have.
+        """
+        wanted = _object_list(self.objects) or []
+        if not wanted:
+            return list(available)
+        unknown = sorted(set(wanted) - set(available))
+        if unknown:
+            raise TrainingError(f"training setting objects={self.objects!r}: objects {unknown} are not in the "
+                                f"dataset's models_info.json (it has {', '.join(map(str, available))})")
+        return [o for o in available if o in set(wanted)]
 
     @classmethod
     def preset(cls, setting: str, detector: str, trainset: str = "cutpaste", device: str = "cpu",
@@ -335,7 +356,19 @@ class TrainConfig:
 #: Fields added after models were stored, at the value that trains as before: left out of the
 #: digest there, so that those models and checkpoints still match their settings.
 _ADDED_LATER = {"backbone_lr": 1.0, "max_detections": 100, "box_head_norm": "none", "mask_convs": 0,
-                "box_width": 0, "precision": "fp32"}
+                "box_width": 0, "precision": "fp32", "objects": ""}
+
+
+def _object_list(text: str) -> list[int] | None:
+    """``"1,5,6"`` -> [1, 5, 6]; ``""`` -> []; None when it is not a list of positive integers."""
+    if not isinstance(text, str):
+        return None
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    try:
+        ids = [int(p) for p in parts]
+    except ValueError:
+        return None
+    return ids if all(i > 0 for i in ids) else None
 
 #: Fields a ``--param train.KEY=VALUE`` cannot set (they have options and meanings of their own).
 _NOT_PARAMS = ("detector", "trainset", "setting")

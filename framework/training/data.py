@@ -49,23 +49,26 @@ def is_gray_dataset(dataset) -> bool:
     return False
 
 
-def load_pbr_sample(split, key: tuple[int, int], size: tuple[int, int], min_pixels: int = 20) -> Sample:
-    """One train_pbr image at ``size`` (width, height) with its GT visible masks."""
+def load_pbr_sample(split, key: tuple[int, int], size: tuple[int, int], min_pixels: int = 20,
+                    obj_ids: Sequence[int] | None = None) -> Sample:
+    """One train_pbr image at ``size`` (width, height) with its GT visible masks (of ``obj_ids`` only, if
+    given: the other objects are background)."""
     import cv2
 
     w, h = size
+    keep = None if obj_ids is None else {int(o) for o in obj_ids}
     rgb = cv2.resize(split.frame(*key).rgb, (w, h), interpolation=cv2.INTER_AREA)
     ids = np.full((h, w), -1, np.int16)
-    obj_ids = []
+    found = []
     for g in split.gt(*key):
-        if g.visib_fract == 0.0:
+        if g.visib_fract == 0.0 or (keep is not None and g.obj_id not in keep):
             continue
         mask = cv2.resize(split.mask(*key, g.gt_index).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
         mask &= ids < 0
         if mask.sum() >= min_pixels:
-            ids[mask] = len(obj_ids)
-            obj_ids.append(g.obj_id)
-    return Sample(rgb, ids, np.array(obj_ids, dtype=np.int64))
+            ids[mask] = len(found)
+            found.append(g.obj_id)
+    return Sample(rgb, ids, np.array(found, dtype=np.int64))
 
 
 def _jitter_colour(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -288,7 +291,7 @@ class TrainingData:
         key = tuple(key)[:2]  # a repeat (scene, im, k) is the same image
         if key in self._pbr_cache:
             return self._pbr_cache[key]
-        sample = load_pbr_sample(self.pbr, key, self.size)
+        sample = load_pbr_sample(self.pbr, key, self.size, obj_ids=self.obj_ids)
         size = sample.image.nbytes + sample.instance_map.nbytes
         if self._pbr_cache_bytes + size <= _PBR_CACHE_BYTES:
             self._pbr_cache[key] = sample

@@ -53,9 +53,9 @@ class TrainResult:
 
 def prepare(dataset, config: TrainConfig) -> tuple[TrainingData, ModelSpec, dict]:
     """The data and the architecture of a training run (levels and anchors from the object sizes)."""
-    obj_ids = dataset.obj_ids
-    if not obj_ids:
+    if not dataset.obj_ids:
         raise TrainingError(f"{dataset.root}: models_info.json lists no objects")
+    obj_ids = config.object_ids(dataset.obj_ids)
     data = TrainingData(dataset, config, obj_ids)
     picks = np.linspace(0, len(data.train_items) - 1, min(_ANCHOR_SAMPLES, len(data.train_items))).astype(int)
     sizes = np.concatenate([box_sizes(data.sample(data.train_items[i]).boxes()) for i in picks] or [np.zeros(0)])

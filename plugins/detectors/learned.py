@@ -89,6 +89,11 @@ class LearnedDetector(Detector):
         return None if self._runtime is None else self._runtime.precision
 
     @property
+    def obj_ids(self) -> list[int] | None:
+        """The objects the loaded model was trained for (meta.json's); None before a model is loaded."""
+        return None if self._runtime is None else [int(o) for o in self._runtime.meta["obj_ids"]]
+
+    @property
     def meta(self) -> dict[str, Any]:
         """The loaded model's meta.json (loads the ``model`` folder if not yet loaded)."""
         return self._loaded().meta

@@ -111,3 +111,21 @@ def test_split_detection_map_reads_mask_visib(tmp_path):
     assert s.mask_map50 == pytest.approx(1.0) and s.n_gt == 1  # the invisible one is ignored
     s = split_detection_map(split, {(1, 0): []})
     assert s.mask_map50 == 0.0 and s.n_det == 0
+
+
+def test_a_split_is_scored_on_the_objects_a_detector_was_trained_for(tiny_lmo):
+    """GT of objects a detector does not know (train.objects) is not its miss: the true masks of one
+    object score 1.0 on that object's GT, and less on every object's."""
+    from posekit.datasets import BopDataset
+    from posekit.metrics.detection import split_detection_map
+    from posekit.types import Detection
+
+    split = BopDataset(tiny_lmo).split("test")
+    keys = split.target_keys()
+    obj = split.gt(*keys[0])[0].obj_id
+    pred = {}
+    for k in keys:
+        pred[k] = [Detection.from_mask(obj, 1.0, split.mask(*k, g.gt_index, visible=True)) for g in split.gt(*k)
+                   if g.obj_id == obj and split.mask(*k, g.gt_index, visible=True).any()]
+    assert split_detection_map(split, pred, obj_ids=[obj]).mask_map50 == pytest.approx(1.0)
+    assert split_detection_map(split, pred).mask_map50 < 0.5

@@ -276,3 +276,26 @@ def test_bf16_steps_train_in_bfloat16_and_export_a_float32_network(detector, tin
     rgb = BopDataset(tiny_root).split("test").frame(1, 0).rgb
     dets = DetectorRuntime(tmp_path / "m", "onnx").detect(rgb, score_threshold=0.0)
     assert all(d.mask.shape == rgb.shape[:2] for d in dets)
+
+
+def test_objects_setting_trains_for_those_objects_and_leaves_the_others_to_the_background(tiny_root, tmp_path):
+    """`--param train.objects=2`: LM-O's models/ holds 15 meshes and its test 8 of them. The network learns
+    object 2 only; object 1's instances in the train_pbr images are background, its crops never pasted."""
+    from posekit.training.train import train_detector
+
+    ds = BopDataset(tiny_root)
+    assert ds.obj_ids == [1, 2]
+    split = ds.split("train_pbr")
+    both, only = load_pbr_sample(split, (1, 0), (128, 96)), load_pbr_sample(split, (1, 0), (128, 96), obj_ids=[2])
+    assert set(both.obj_ids) == {1, 2} and list(only.obj_ids) == [2]
+    np.testing.assert_array_equal(only.masks[0], both.masks[list(both.obj_ids).index(2)])
+    config = tiny_config("maskrcnn", trainset="cutpaste+pbr", objects="2")
+    data = TrainingData(ds, config, config.object_ids(ds.obj_ids))
+    assert {int(o) for it in data.train_items[:8] for o in data.sample(it).obj_ids} == {2}
+    meta = train_detector(ds, config, tmp_path / "m", store=ModelStore(tmp_path / "store"), progress=False,
+                          echo=lambda *_: None).meta
+    assert meta["obj_ids"] == [2] and list(meta["diameters"]) == ["2"]
+    with pytest.raises(TrainingError, match=r"objects \[7\] are not in the dataset's models_info.json"):
+        tiny_config("maskrcnn", objects="2,7").object_ids(ds.obj_ids)
+    with pytest.raises(TrainingError, match="comma-separated object ids"):
+        tiny_config("maskrcnn", objects="two")
