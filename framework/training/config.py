@@ -197,14 +197,14 @@ class TrainConfig:
         Raises:
             TrainingError: ``objects`` names an id the dataset does not have.
         """
-        wanted = _object_list(self.objects) or []
+        wanted = set(_object_list(self.objects) or [])
         if not wanted:
             return list(available)
-        unknown = sorted(set(wanted) - set(available))
+        unknown = sorted(wanted - set(available))
         if unknown:
             raise TrainingError(f"training setting objects={self.objects!r}: objects {unknown} are not in the "
                                 f"dataset's models_info.json (it has {', '.join(map(str, available))})")
-        return [o for o in available if o in set(wanted)]
+        return [o for o in available if o in wanted]
 
     @classmethod
     def preset(cls, setting: str, detector: str, trainset: str = "cutpaste", device: str = "cpu",
