@@ -176,8 +176,12 @@ def _trained_diameters(meta: Mapping[str, Any]) -> dict[int, float]:
     import json
     from pathlib import Path
 
+    from posekit.datasets.bop import find_models_folder
+    from posekit.errors import DatasetError
+
     try:
-        info = json.loads((Path(meta.get("dataset_root", "")) / "models" / "models_info.json").read_text())
+        root = Path(meta.get("dataset_root", ""))
+        info = json.loads((root / find_models_folder(root) / "models_info.json").read_text())
         return {int(o): float(info[str(o)]["diameter"]) for o in meta["obj_ids"] if str(o) in info}
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, DatasetError):
         return {}
