@@ -395,7 +395,10 @@ class BopSplit:
         if raw.dtype == np.uint8:  # 255 steps: a picture of the depth, not the measurement (BOP's is 16-bit)
             raise _FormatError(f"{depth_path}: depth is an 8-bit image; it must be the sensor's 16-bit depth "
                                "(or 32-bit float), in units of scene_camera.json's depth_scale millimetres")
-        return raw.astype(np.float32) * depth_scale
+        depth = raw.astype(np.float32) * depth_scale
+        if raw.dtype.kind == "f":  # float depth marks a missing measurement NaN (or inf): no depth, as 0 is
+            depth[~np.isfinite(depth)] = 0.0
+        return depth
 
     def check_depth_scale(self, keys: Sequence[tuple[int, int]] | None = None,
                           images: int = 3) -> GroundTruthCheck | None:

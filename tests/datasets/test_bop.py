@@ -406,3 +406,17 @@ def test_a_split_of_several_sensors_is_the_test_splits_one(tmp_path):
     shutil.rmtree(root / "test_primesense")
     with pytest.raises(DatasetError, match=r"split 'val' is one of 2 sensors' \(val_kinect, val_primesense\)"):
         BopDataset(root).split("val")
+
+
+def test_float_depth_marks_missing_measurements_nan_or_inf_and_reads_them_as_none(tmp_path):
+    """A 32-bit float depth (in depth_scale units) with NaN or inf where the sensor saw nothing: 0, as
+    BOP's 16-bit depth has it, for every reader (the pose search, the depth check, VSD)."""
+    root = handmade(tmp_path / "f")
+    path = root / "test" / "000002" / "depth" / "000007.png"
+    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    depth[0, 0], depth[0, 1], depth[0, 2] = np.nan, np.inf, -np.inf
+    path.unlink()
+    cv2.imwrite(str(path.with_suffix(".tif")), depth)
+    got = BopDataset(root).split("test").frame(2, 7).depth
+    assert np.isfinite(got).all() and (got[0, :3] == 0).all()
+    np.testing.assert_allclose(got[1:], 500.0)  # 5000 units of 0.1 mm
