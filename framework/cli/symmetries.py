@@ -15,15 +15,6 @@ from ._common import (
 )
 
 
-def _models_folder(path: Path, dataset: bool) -> Path:
-    """The meshes' folder: of a dataset root (models/, or T-LESS's models_cad/), or ``--models`` itself."""
-    from ..datasets.bop import find_models_folder, is_models_folder
-
-    if not dataset and (is_models_folder(path) or not any(path.glob("models*"))):
-        return path  # a bare models folder (or none: _mesh_files says what is missing)
-    return path / find_models_folder(path)
-
-
 def _mesh_files(folder: Path) -> dict[int, Path]:
     from ..errors import DatasetError
 
@@ -87,7 +78,9 @@ def command(dataset: Path | None, models_dir: Path | None, tolerance: float, sam
         raise PosekitError(f"--tolerance {tolerance}: give a fraction of the diameter in (0, 1), e.g. 0.01")
     if json_out is not None and str(json_out) != "-":
         check_out_file(json_out, "JSON file")
-    folder = _models_folder(dataset, True) if dataset is not None else _models_folder(models_dir, False)
+    from ..datasets.bop import find_models_folder, models_folder_of
+
+    folder = dataset / find_models_folder(dataset) if dataset is not None else models_folder_of(models_dir)
     files = _mesh_files(folder)
     info = {int(k): v for k, v in load_json(folder / "models_info.json").items()} \
         if (folder / "models_info.json").is_file() else {}

@@ -38,7 +38,7 @@ from ..types import CameraIntrinsics, Frame, Mesh, ObjectModel, Pose
 from .symmetry import BOP_EVAL_STEP, symmetry_transforms
 
 __all__ = ["GEOMETRIC_SYMMETRIES_FILE", "BopDataset", "BopSplit", "GtInstance", "Target", "find_models_folder",
-           "is_models_folder", "load_json"]
+           "is_models_folder", "load_json", "models_folder_of"]
 
 GEOMETRIC_SYMMETRIES_FILE = "models_symmetries_geometric.json"
 #: BOP-style step parameter for continuous geometric symmetries: ceil(pi / step)
@@ -50,6 +50,14 @@ _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 def is_models_folder(path: Path) -> bool:
     """Whether ``path`` is a folder of object models (it holds models_info.json or obj_*.ply meshes)."""
     return path.is_dir() and ((path / "models_info.json").is_file() or any(path.glob("obj_*.ply")))
+
+
+def models_folder_of(path: Path) -> Path:
+    """A models folder given itself (or a folder without models folders), else ``path``'s own
+    (:func:`find_models_folder`): what ``--models DIR`` means, a models folder or a dataset root."""
+    if is_models_folder(path) or not any(path.glob("models*")):
+        return path
+    return path / find_models_folder(path)
 
 
 def find_models_folder(root: Path) -> str:

@@ -377,17 +377,15 @@ def _check_pathtrace(pathtraced: PathTraceSettings | None, camera: CameraIntrins
 # --------------------------------------------------------------------------- --models
 def _models_root(path: Path) -> tuple[Path, Path]:
     """(dataset root, models folder) of a BOP models/ folder or a dataset root holding one."""
-    if (path / "models_info.json").is_file():
-        return path.parent, path
-    from ..datasets.bop import find_models_folder
+    from ..datasets.bop import models_folder_of
     from ..errors import DatasetError
 
     try:
-        folder = path / find_models_folder(path)  # models/, or T-LESS's models_cad/
+        folder = models_folder_of(path)  # itself, or the root's models/ (T-LESS's models_cad/)
     except DatasetError:
         folder = path / "models"
     if (folder / "models_info.json").is_file():
-        return path, folder
+        return folder.parent, folder
     raise PosekitError(f"{path}: no models_info.json here nor in {folder}; pass a BOP models/ folder "
                        "or the dataset folder that contains it")
 
