@@ -76,9 +76,13 @@ def command(dataset: Path, split: str, detector: str, model_dir: Path | None, tr
     plugin.setup(bop_split)
     keys = bop_split.image_keys() if all_images else bop_split.target_keys()
     keys = keys[:limit] if limit else keys
+    no_depth = sorted({sid for sid, _ in keys if not bop_split.has_depth(sid)})
+    if no_depth:
+        click.echo(f"note: {plural(len(no_depth), 'scene')} of {split} {'has' if len(no_depth) == 1 else 'have'} "
+                   "no depth/ folder: the detector sees the colour images, with no depth", err=True)
     dets, times = {}, {}
-    for frame in progress(bop_split.frames(keys), quiet=quiet, total=len(keys), desc=f"{detector} on {split}",
-                          unit="img"):
+    for frame in progress(bop_split.frames(keys, depth_optional=True), quiet=quiet, total=len(keys),
+                          desc=f"{detector} on {split}", unit="img"):
         start = time.perf_counter()
         dets[frame.key] = plugin.detect(frame)
         times[frame.key] = time.perf_counter() - start

@@ -372,8 +372,14 @@ class BopSplit:
         """The file of one image in ``folder`` ("depth", "rgb", "gray"); DatasetError when missing."""
         return self._scene(scene_id).image_path(folder, im_id)
 
-    def frame(self, scene_id: int, im_id: int) -> Frame:
-        """Load one image pair (RGB and depth in mm) as a :class:`Frame`, its targets' counts in ``instances``."""
+    def frame(self, scene_id: int, im_id: int, *, depth_optional: bool = False) -> Frame:
+        """Load one image pair (RGB and depth in mm) as a :class:`Frame`, its targets' counts in ``instances``.
+
+        ``depth_optional``: a scene with no ``depth/`` folder at all (an RGB-only split, such as
+        ``posekit lmo-photos`` writes) gives frames whose depth is 0 everywhere (no measurement),
+        for the stages that read the colour image only (``posekit detect``). A missing image
+        inside a ``depth/`` folder is an error either way.
+        """
         import cv2
 
         scene = self._scene(scene_id)
@@ -386,7 +392,10 @@ class BopSplit:
         elif img.shape[2] == 4:
             img = img[:, :, :3]
         rgb = np.ascontiguousarray(img[:, :, ::-1])
-        depth = self._depth_mm(scene_id, im_id, depth_scale)
+        if depth_optional and not self.has_depth(scene_id):
+            depth = np.zeros((cam.height, cam.width), np.float32)
+        else:
+            depth = self._depth_mm(scene_id, im_id, depth_scale)
         for what, arr in (("rgb", rgb), ("depth", depth)):
             if arr.shape[:2] != (cam.height, cam.width):
                 raise DatasetError(self._size_mismatch(scene_id, im_id, what, arr.shape, cam))
@@ -534,10 +543,16 @@ class BopSplit:
                                f"cy) in {where}, and that scene_gt_info.json belongs to these poses")
         return size, offset
 
-    def frames(self, keys: Sequence[tuple[int, int]] | None = None) -> Iterator[Frame]:
-        """Frames one at a time (never all in memory), in file order by default."""
+    def frames(self, keys: Sequence[tuple[int, int]] | None = None, *,
+               depth_optional: bool = False) -> Iterator[Frame]:
+        """Frames one at a time (never all in memory), in file order by default (``depth_optional``: see
+        :meth:`frame`)."""
         for sid, im in keys if keys is not None else self.image_keys():
-            yield self.frame(sid, im)
+            yield self.frame(sid, im, depth_optional=depth_optional)
+
+    def has_depth(self, scene_id: int) -> bool:
+        """Whether the scene has a ``depth/`` folder (an RGB-only split has none)."""
+        return (self._scene(scene_id).path / "depth").is_dir()
 
     # -- ground truth ----------------------------------------------------------
     def gt(self, scene_id: int, im_id: int) -> list[GtInstance]:
