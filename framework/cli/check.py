@@ -53,7 +53,7 @@ def check_dataset(dataset_dir: Path, splits: tuple[str, ...] = ()) -> tuple[list
         sized = []
         for sid, im in first_of_scene.items():  # the images' size against the camera's, once per scene
             try:
-                split.frame(sid, im)
+                split.frame(sid, im, depth_optional=True)  # a scene with no depth/ folder: said once, below
             except DatasetError as exc:
                 sized.append(str(exc))
         for found, what in ((bad, "images"), (sized, "scenes")):

@@ -435,9 +435,16 @@ class BopSplit:
 
         Returns what it measured (:class:`GroundTruthCheck`), or None when nothing could be compared.
         """
+        keys = list(keys) if keys is not None else self.target_keys()
+        rgb_only = sorted({sid for sid, _ in keys if not self.has_depth(sid)})
+        if rgb_only:  # every image would be skipped, one by one, after the models were built
+            folders = ", ".join(str(self._scene(sid).path) for sid in rgb_only[:3])
+            folders += " ..." if len(rgb_only) > 3 else ""
+            raise DatasetError(f"{folders}: no depth/ folder (an RGB-only split, such as `posekit lmo-photos` writes); "
+                               "the pose stage needs the depth images, while `posekit detect` scores a detector on "
+                               "the colour images alone")
         if self._depth_checked:
             return self._depth_report
-        keys = list(keys) if keys is not None else self.target_keys()
         ratios, inside, total, used = [], 0, 0, []
         boxes: list[tuple[float, float]] = []  # per instance: projected / recorded box size, centre offset
         vertices: dict[int, np.ndarray] = {}

@@ -125,3 +125,8 @@ def test_detect_scores_an_rgb_only_split_and_the_pose_stage_refuses_it(wheel, tm
     assert frame.rgb.shape == (H, W, 3) and not frame.depth.any()
     with pytest.raises(DatasetError, match="depth/000003.png: image not found"):
         split.frame(2, 3)
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--dataset", str(out), "--split", "test", "--detector", "oracle",
+              "--out", str(tmp_path / "r.csv")])
+    assert exit_.value.code == 2 and not (tmp_path / "r.csv").exists()
+    assert "000002: no depth/ folder (an RGB-only split" in capsys.readouterr().err
