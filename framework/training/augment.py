@@ -45,6 +45,8 @@ class Randomisation:
         motion_blur: image: linear motion blur of 3-7 px.
         noise: image: sensor noise (Gaussian, ISO colour noise or shot noise).
         jpeg: image: JPEG compression at quality 40-95.
+        white_balance: image: the camera's colour balance, a colour temperature of 3500-8000 K
+            and a gain of 0.8-1.2 on each channel (a gray object takes the tint the camera gives it).
     """
 
     light: float = 0.0
@@ -57,6 +59,7 @@ class Randomisation:
     motion_blur: float = 0.0
     noise: float = 0.0
     jpeg: float = 0.0
+    white_balance: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -77,7 +80,7 @@ class Randomisation:
     @property
     def per_image(self) -> bool:
         """Whether any randomisation of the composed image is on."""
-        return max(self.exposure, self.hsv, self.blur, self.motion_blur, self.noise, self.jpeg) > 0
+        return max(self.exposure, self.hsv, self.blur, self.motion_blur, self.noise, self.jpeg, self.white_balance) > 0
 
 
 class Randomiser:
@@ -99,7 +102,12 @@ class Randomiser:
             A.RandomBrightnessContrast(brightness_limit=(-0.25, 0.2), contrast_limit=(-0.25, 0.25), p=r.material),
             A.HueSaturationValue(hue_shift_limit=6, sat_shift_limit=25, val_shift_limit=0, p=r.material),
         ])
+        # the colour balance only when it is on: transforms at p=0 would still draw, and change the others' images
+        balance = [A.PlanckianJitter(mode="blackbody", temperature_limit=(3500, 8000), p=r.white_balance),
+                   A.MultiplicativeNoise(multiplier=(0.8, 1.2), per_channel=True, elementwise=False,
+                                         p=r.white_balance)] if r.white_balance > 0 else []
         self._image = A.Compose([
+            *balance,
             A.RandomBrightnessContrast(brightness_limit=(-0.2, 0.2), contrast_limit=(-0.2, 0.2), p=r.exposure),
             A.RandomGamma(gamma_limit=(70, 150), p=r.exposure),
             A.HueSaturationValue(hue_shift_limit=8, sat_shift_limit=25, val_shift_limit=15, p=r.hsv),

@@ -53,8 +53,8 @@ class TrainConfig:
         aug_light, aug_material, aug_edges, aug_occluders: probabilities of the per-object domain
             randomisation (relighting, recolouring, soft edges, occluders pasted over it); see
             :class:`~posekit.training.augment.Randomisation`.
-        aug_exposure, aug_hsv, aug_blur, aug_motion_blur, aug_noise, aug_jpeg: probabilities of
-            the camera effects applied to each composed training image.
+        aug_exposure, aug_hsv, aug_blur, aug_motion_blur, aug_noise, aug_jpeg, aug_white_balance:
+            probabilities of the camera effects applied to each composed training image.
         crops: where object crops come from: ``auto`` (train_pbr if the dataset has it, else
             rendered from the models), ``train_pbr``, ``val`` or ``render``.
         crops_per_object: most crops kept per object.
@@ -123,6 +123,7 @@ class TrainConfig:
     aug_motion_blur: float = 0.1
     aug_noise: float = 0.5
     aug_jpeg: float = 0.3
+    aug_white_balance: float = 0.0
     scene_fraction: float = 0.5
     crops: str = "auto"
     crops_per_object: int = 200
@@ -356,7 +357,7 @@ class TrainConfig:
 #: Fields added after models were stored, at the value that trains as before: left out of the
 #: digest there, so that those models and checkpoints still match their settings.
 _ADDED_LATER = {"backbone_lr": 1.0, "max_detections": 100, "box_head_norm": "none", "mask_convs": 0,
-                "box_width": 0, "precision": "fp32", "objects": ""}
+                "box_width": 0, "precision": "fp32", "objects": "", "aug_white_balance": 0.0}
 
 
 def _object_list(text: str) -> list[int] | None:

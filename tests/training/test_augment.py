@@ -39,7 +39,7 @@ def test_switched_off_is_the_identity():
     assert rz.edge_sigma(rng) == 0.0 and rz.occluder_count(rng) == 0
 
 
-@pytest.mark.parametrize("name", ["exposure", "hsv", "blur", "motion_blur", "noise", "jpeg"])
+@pytest.mark.parametrize("name", ["exposure", "hsv", "blur", "motion_blur", "noise", "jpeg", "white_balance"])
 def test_each_camera_effect_is_seeded_and_changes_the_image(name):
     img = _textured()
     rz = Randomiser(Randomisation(**{name: 1.0}))
@@ -49,6 +49,16 @@ def test_each_camera_effect_is_seeded_and_changes_the_image(name):
     assert a.shape == img.shape and a.dtype == np.uint8
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, img) and not np.array_equal(a, c)
+
+
+def test_white_balance_tints_gray():
+    gray = np.full((H, W, 3), 128, np.uint8)
+    tints = [Randomiser(Randomisation(white_balance=1.0)).image(gray, np.random.default_rng(s)) for s in range(6)]
+    for tinted in tints:
+        channels = tinted.reshape(-1, 3).astype(float)
+        assert channels.std(axis=0).max() < 1.0  # one colour over the whole image: the camera's cast
+        assert np.ptp(channels.mean(axis=0)) > 5  # a gray surface is no longer gray
+    assert len({tuple(t[0, 0]) for t in tints}) == len(tints)
 
 
 def test_blur_and_jpeg_do_what_they_say():
