@@ -5,12 +5,13 @@ Inputs are never modified; each function returns a new image.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from .types import CameraIntrinsics, Mesh, Pose
 
-__all__ = ["depth_colormap", "overlay_masks", "draw_pose", "tile", "palette"]
+__all__ = ["depth_colormap", "overlay_masks", "draw_pose", "draw_detections", "tile", "palette"]
 
 
 def palette(n: int) -> np.ndarray:
@@ -92,6 +93,25 @@ def draw_pose(rgb: np.ndarray, mesh: Mesh, pose: Pose, camera: CameraIntrinsics,
     silhouette = (render_depth(mesh, pose, camera, roi=roi) > 0).astype(np.uint8)
     contours, _ = cv2.findContours(silhouette, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cv2.drawContours(out, contours, -1, tuple(int(c) for c in color), int(thickness), cv2.LINE_AA)
+    return out
+
+
+def draw_detections(rgb: np.ndarray, detections: Sequence[Any], right: Sequence[bool],
+                    thickness: int = 2) -> np.ndarray:
+    """``rgb`` with each detection's mask outline and ``obj_id:score`` label, green where ``right``, red where not."""
+    import cv2
+
+    out = np.ascontiguousarray(_as_rgb(rgb)).copy()
+    kernel = np.ones((2 * thickness + 1, 2 * thickness + 1), np.uint8)
+    for det, ok in zip(detections, right):
+        col = (40, 220, 40) if ok else (235, 40, 40)
+        m = np.asarray(det.mask, bool)
+        if m.shape != out.shape[:2]:
+            raise ValueError(f"mask shape {m.shape} does not match the image {out.shape[:2]}")
+        out[m & ~(cv2.erode(m.astype(np.uint8), kernel) > 0)] = col
+        x, y = int(det.bbox_xywh[0]), int(det.bbox_xywh[1])
+        cv2.putText(out, f"{det.obj_id}:{det.score:.2f}", (x, max(y - 3, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, col, 1,
+                    cv2.LINE_AA)
     return out
 
 

@@ -130,3 +130,31 @@ def test_detect_scores_an_rgb_only_split_and_the_pose_stage_refuses_it(wheel, tm
               "--out", str(tmp_path / "r.csv")])
     assert exit_.value.code == 2 and not (tmp_path / "r.csv").exists()
     assert "000002: no depth/ folder (an RGB-only split" in capsys.readouterr().err
+
+
+def test_show_draws_right_and_wrong_detections_on_a_photograph(wheel, tmp_path, capsys):
+    from posekit.detections_io import write_detections
+    from posekit.types import Detection, bbox_from_mask
+
+    out = tmp_path / "lmo-photos"
+    build(wheel, out)
+    split = BopDataset(out).split("test")
+    big, small = split.mask(2, 3, 0), split.mask(2, 3, 1)  # cube 1 (with the small cube's hole), cube 5
+    dets = [Detection(1, 0.9, big, bbox_from_mask(big)),  # right
+            Detection(1, 0.8, small, bbox_from_mask(small)),  # the wrong object there
+            Detection(1, 0.1, big, bbox_from_mask(big))]  # under --min-score: not drawn
+    write_detections(tmp_path / "d.json", {(2, 3): dets})
+    png = tmp_path / "pic.png"
+    main(["show", "--dataset", str(out), "--image", "3", "--detections", str(tmp_path / "d.json"), "--out", str(png)])
+    pic = cv2.imread(str(png))[:, :, ::-1]
+    assert pic.shape[0] == 3 * H + 2 * 4 and pic.shape[1] == 2 * W + 4  # a fifth panel under the four
+    panel = pic[2 * (H + 4):, :W]
+    green = (panel[..., 1] > 200) & (panel[..., 0] < 80)
+    red = (panel[..., 0] > 200) & (panel[..., 1] < 80)
+    assert green.sum() > 100 and red.sum() > 50  # the big cube's outline green, the small cube's red
+    ring = slice(W // 2 - 25, W // 2 - 14)  # columns the big cube covers, the small one not
+    assert green[:, ring].any() and not red[:, ring].any()
+    from posekit.cli.show import _matches
+    gts = [(1, big), (5, small)]
+    assert _matches(dets, gts) == [True, False, False]  # the third: cube 1 already found
+    assert _matches([Detection(5, 0.5, small, bbox_from_mask(small))], gts) == [True]
