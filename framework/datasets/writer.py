@@ -13,7 +13,7 @@ from ..geometry import mesh_diameter
 from ..types import CameraIntrinsics, Mesh, Pose, bbox_from_mask
 from .bop import GEOMETRIC_SYMMETRIES_FILE, Target
 
-__all__ = ["BopWriter", "GtWrite", "dump_json"]
+__all__ = ["BopWriter", "GtWrite", "dump_json", "model_info"]
 
 
 def dump_json(path: Path, data: Any) -> None:
@@ -21,6 +21,17 @@ def dump_json(path: Path, data: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(data, indent=2, sort_keys=False)
     path.write_text(text + "\n", encoding="utf-8")
+
+
+def model_info(mesh: Mesh) -> dict[str, Any]:
+    """A models_info.json entry of a mesh: its diameter and its bounding box (min_x, size_x, ...), in its unit."""
+    v = mesh.vertices.astype(np.float64)
+    lo, hi = v.min(0), v.max(0)
+    entry: dict[str, Any] = {"diameter": round(mesh_diameter(v), 6)}
+    for axis, name in enumerate("xyz"):
+        entry[f"min_{name}"] = round(float(lo[axis]), 6)
+        entry[f"size_{name}"] = round(float(hi[axis] - lo[axis]), 6)
+    return entry
 
 
 @dataclass
@@ -65,12 +76,7 @@ class BopWriter:
         for obj_id in sorted(meshes):
             mesh = meshes[obj_id]
             write_ply(folder / f"obj_{obj_id:06d}.ply", mesh, f"obj_{obj_id:06d}.png")
-            v = mesh.vertices.astype(np.float64)
-            lo, hi = v.min(0), v.max(0)
-            entry: dict[str, Any] = {"diameter": round(mesh_diameter(v), 6)}
-            for axis, name in enumerate("xyz"):
-                entry[f"min_{name}"] = round(float(lo[axis]), 6)
-                entry[f"size_{name}"] = round(float(hi[axis] - lo[axis]), 6)
+            entry = model_info(mesh)
             entry.update((symmetries or {}).get(obj_id, {}))
             info[str(obj_id)] = entry
         dump_json(folder / "models_info.json", info)
