@@ -76,7 +76,7 @@ def command(dataset: Path, split: str, detector: str, model_dir: Path | None, tr
     plugin.setup(bop_split)
     keys = bop_split.image_keys() if all_images else bop_split.target_keys()
     keys = keys[:limit] if limit else keys
-    no_depth = sorted({sid for sid, _ in keys if not bop_split.has_depth(sid)})
+    no_depth = bop_split.scenes_without_depth(keys)
     if no_depth:
         click.echo(f"note: {plural(len(no_depth), 'scene')} of {split} {'has' if len(no_depth) == 1 else 'have'} "
                    "no depth/ folder: the detector sees the colour images, with no depth", err=True)

@@ -42,7 +42,7 @@ def command(out_dir: Path, wheel: Path | None, cache: Path | None, force: bool, 
                        err=True)
             wheel = cached_wheel(cache)
         report = build(wheel, out_dir, force=force,
-                       progress=lambda it: progress(it, quiet=quiet, desc="images", unit="img", total=200))
+                       progress=lambda it: progress(it, quiet=quiet, desc="images", unit="img"))
     click.echo(f"{out_dir}: {report.images} photographs, {report.instances} annotated instances, "
                f"{report.targets} targets (at least 10% visible) in {report.seconds:.0f} s; models/ holds the 8 meshes. "
                f"Next: posekit synth --models {out_dir} --out-dir {out_dir}")

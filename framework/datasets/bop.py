@@ -436,7 +436,7 @@ class BopSplit:
         Returns what it measured (:class:`GroundTruthCheck`), or None when nothing could be compared.
         """
         keys = list(keys) if keys is not None else self.target_keys()
-        rgb_only = sorted({sid for sid, _ in keys if not self.has_depth(sid)})
+        rgb_only = self.scenes_without_depth(keys)
         if rgb_only:  # every image would be skipped, one by one, after the models were built
             folders = ", ".join(str(self._scene(sid).path) for sid in rgb_only[:3])
             folders += " ..." if len(rgb_only) > 3 else ""
@@ -560,6 +560,10 @@ class BopSplit:
     def has_depth(self, scene_id: int) -> bool:
         """Whether the scene has a ``depth/`` folder (an RGB-only split has none)."""
         return (self._scene(scene_id).path / "depth").is_dir()
+
+    def scenes_without_depth(self, keys: Sequence[tuple[int, int]]) -> list[int]:
+        """The scenes of ``keys`` (scene_id, im_id) that have no ``depth/`` folder, sorted."""
+        return [sid for sid in sorted({sid for sid, _ in keys}) if not self.has_depth(sid)]
 
     # -- ground truth ----------------------------------------------------------
     def gt(self, scene_id: int, im_id: int) -> list[GtInstance]:

@@ -13,7 +13,7 @@ from ..geometry import mesh_diameter
 from ..types import CameraIntrinsics, Mesh, Pose, bbox_from_mask
 from .bop import GEOMETRIC_SYMMETRIES_FILE, Target
 
-__all__ = ["BopWriter", "GtWrite", "dump_json", "model_info"]
+__all__ = ["BopWriter", "GtWrite", "dump_json", "gt_info", "model_info"]
 
 
 def dump_json(path: Path, data: Any) -> None:
@@ -32,6 +32,21 @@ def model_info(mesh: Mesh) -> dict[str, Any]:
         entry[f"min_{name}"] = round(float(lo[axis]), 6)
         entry[f"size_{name}"] = round(float(hi[axis] - lo[axis]), 6)
     return entry
+
+
+def gt_info(mask: np.ndarray, mask_visib: np.ndarray, valid: np.ndarray | None = None) -> dict[str, Any]:
+    """A scene_gt_info.json entry of one instance from its (H, W) bool masks; ``valid``: pixels with depth
+    (None: all of them)."""
+    full, vis = np.asarray(mask, bool), np.asarray(mask_visib, bool)
+    n_all, n_vis = int(full.sum()), int(vis.sum())
+    return {
+        "bbox_obj": [int(v) for v in bbox_from_mask(full)] if n_all else [-1, -1, -1, -1],
+        "bbox_visib": [int(v) for v in bbox_from_mask(vis)] if n_vis else [-1, -1, -1, -1],
+        "px_count_all": n_all,
+        "px_count_valid": n_all if valid is None else int((full & valid).sum()),
+        "px_count_visib": n_vis,
+        "visib_fract": round(n_vis / n_all, 6) if n_all else 0.0,
+    }
 
 
 @dataclass
@@ -154,15 +169,7 @@ class SceneWriter:
             vis = np.asarray(inst.mask_visib, bool)
             cv2.imwrite(str(self.path / "mask" / f"{name}_{i:06d}.png"), full.astype(np.uint8) * 255)
             cv2.imwrite(str(self.path / "mask_visib" / f"{name}_{i:06d}.png"), vis.astype(np.uint8) * 255)
-            n_all, n_vis = int(full.sum()), int(vis.sum())
-            infos.append({
-                "bbox_obj": [int(v) for v in bbox_from_mask(full)] if n_all else [-1, -1, -1, -1],
-                "bbox_visib": [int(v) for v in bbox_from_mask(vis)] if n_vis else [-1, -1, -1, -1],
-                "px_count_all": n_all,
-                "px_count_valid": int((full & valid).sum()),
-                "px_count_visib": n_vis,
-                "visib_fract": round(n_vis / n_all, 6) if n_all else 0.0,
-            })
+            infos.append(gt_info(full, vis, valid))
         self.gt[str(im_id)] = gts
         self.gt_info[str(im_id)] = infos
 
