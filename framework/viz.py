@@ -11,7 +11,7 @@ import numpy as np
 
 from .types import CameraIntrinsics, Mesh, Pose
 
-__all__ = ["depth_colormap", "overlay_masks", "draw_pose", "draw_detections", "tile", "palette"]
+__all__ = ["depth_colormap", "overlay_masks", "outline_masks", "draw_pose", "draw_detections", "tile", "palette"]
 
 
 def palette(n: int) -> np.ndarray:
@@ -99,19 +99,31 @@ def draw_pose(rgb: np.ndarray, mesh: Mesh, pose: Pose, camera: CameraIntrinsics,
 def draw_detections(rgb: np.ndarray, detections: Sequence[Any], right: Sequence[bool],
                     thickness: int = 2) -> np.ndarray:
     """``rgb`` with each detection's mask outline and ``obj_id:score`` label, green where ``right``, red where not."""
+    return outline_masks(rgb, [det.mask for det in detections], [f"{d.obj_id}:{d.score:.2f}" for d in detections],
+                         [(40, 220, 40) if ok else (235, 40, 40) for ok in right], thickness, font_scale=0.4)
+
+
+def outline_masks(rgb: np.ndarray, masks: Sequence[np.ndarray], labels: Sequence[str] | None = None,
+                  colors: Sequence[Sequence[int]] | None = None, thickness: int = 1,
+                  font_scale: float = 0.35) -> np.ndarray:
+    """``rgb`` with each (H, W) bool mask's outline in its colour (:func:`palette` by default), and
+    its label, if given, at the mask's top-left corner. Empty masks are skipped."""
     import cv2
 
     out = np.ascontiguousarray(_as_rgb(rgb)).copy()
+    cols = np.asarray(colors if colors is not None else palette(len(masks)), np.uint8).reshape(-1, 3)
     kernel = np.ones((2 * thickness + 1, 2 * thickness + 1), np.uint8)
-    for det, ok in zip(detections, right):
-        col = (40, 220, 40) if ok else (235, 40, 40)
-        m = np.asarray(det.mask, bool)
+    for k, (mask, col) in enumerate(zip(masks, cols)):
+        m = np.asarray(mask, bool)
         if m.shape != out.shape[:2]:
             raise ValueError(f"mask shape {m.shape} does not match the image {out.shape[:2]}")
+        if not m.any():
+            continue
         out[m & ~(cv2.erode(m.astype(np.uint8), kernel) > 0)] = col
-        x, y = int(det.bbox_xywh[0]), int(det.bbox_xywh[1])
-        cv2.putText(out, f"{det.obj_id}:{det.score:.2f}", (x, max(y - 3, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, col, 1,
-                    cv2.LINE_AA)
+        if labels is not None:
+            ys, xs = np.nonzero(m)
+            cv2.putText(out, labels[k], (int(xs.min()), max(int(ys.min()) - 3, 10)), cv2.FONT_HERSHEY_SIMPLEX,
+                        font_scale, tuple(int(c) for c in col), 1, cv2.LINE_AA)
     return out
 
 

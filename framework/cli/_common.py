@@ -447,6 +447,29 @@ def _check_parent(path: Path, what: str) -> None:
         raise PosekitError(f"cannot write {what} {path}: {base}: {why}")
 
 
+def check_png_file(path: str | os.PathLike[str], option: str) -> Path:
+    """:func:`check_out_file` for a picture, which must also be named ``*.png``; ``option`` names it in the error."""
+    path = check_out_file(path, "picture")
+    if path.suffix.lower() != ".png":
+        raise PosekitError(f"{option} {path}: give a .png file name")
+    return path
+
+
+def write_png(path: str | os.PathLike[str], picture: Any) -> Path:
+    """Write an (H, W, 3) uint8 RGB picture to ``path`` (checked with :func:`check_out_file` first) as PNG."""
+    import cv2
+    import numpy as np
+
+    path = check_out_file(path, "picture")
+    with removing_new_dirs(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ok, data = cv2.imencode(".png", np.ascontiguousarray(picture[:, :, ::-1]))
+        if not ok:
+            raise PosekitError(f"{path}: cannot encode the picture as PNG")
+        path.write_bytes(data.tobytes())
+    return path
+
+
 @contextlib.contextmanager
 def removing_new_dirs(*paths: str | os.PathLike[str] | None) -> Iterator[None]:
     """On an error inside the block, remove the folders of ``paths`` it created that are still empty.

@@ -6,12 +6,12 @@ from pathlib import Path
 import click
 
 from ._common import (
-    check_out_file,
+    check_png_file,
     dataset_option,
     out_option,
     posekit_command,
-    removing_new_dirs,
     split_option,
+    write_png,
 )
 
 
@@ -107,22 +107,10 @@ def _matches(dets, gts) -> list[bool]:
 def command(dataset: Path, split: str, scene: int | None, image: int | None, out: Path | None,
             detections: Path | None, min_score: float) -> None:
     """Write a picture of one dataset image: RGB, depth, visible masks and GT pose outlines."""
-    import cv2
-
-    from ..errors import PosekitError
-
     if out is not None:
-        check_out_file(out, "picture")
-        if out.suffix.lower() != ".png":
-            raise PosekitError(f"--out {out}: give a .png file name")
+        check_png_file(out, "--out")
     picture, (scene, image) = render_overview(dataset, split, scene, image, detections, min_score)
     if out is None:
         out = Path(f"show_{dataset.resolve().name}_{split}_{scene:06d}_{image:06d}.png")
-        check_out_file(out, "picture")
-    with removing_new_dirs(out):
-        out.parent.mkdir(parents=True, exist_ok=True)
-        ok, data = cv2.imencode(".png", picture[:, :, ::-1])
-        if not ok:
-            raise PosekitError(f"{out}: cannot encode the picture as PNG")
-        out.write_bytes(data.tobytes())
+    write_png(out, picture)
     click.echo(str(out))

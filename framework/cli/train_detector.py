@@ -13,6 +13,7 @@ _EXAMPLES = [
     "posekit train-detector --dataset data/lmo-like --detector maskrcnn --quick",
     "posekit train-detector --dataset data/lmo-like --detector retinamask --trainset cutpaste+pbr "
     "--out-dir models/lmo-rm --param train.epochs=12",
+    "posekit train-detector --dataset data/lmo-like --detector maskrcnn --quick --preview look.png",
     "posekit plugins --kind detector   # those marked [trainable] can be trained",
 ]
 
@@ -73,12 +74,16 @@ def trainable_detector(ctx: click.Context, param: click.Parameter, value: str | 
 @seed_option(help="Seed of the images, the split and the initialisation.")
 @click.option("--threads", type=click.IntRange(min=0), default=0, help="torch CPU threads (0: torch's default).")
 @click.option("--fresh", is_flag=True, help="Ignore an existing checkpoint in the model folder.")
+@click.option("--preview", type=click.Path(dir_okay=False, path_type=Path), metavar="FILE.png",
+              help="Instead of training: write a picture of 12 training images as the network sees them "
+                   "(first epoch's randomisation, labelled instances outlined with their obj_id).")
 @quiet_option()
 def command(dataset: Path, detector: str, trainset: str, quick: bool, out_dir: Path | None, store: Path | None,
             no_store: bool, backgrounds: Path | None, weights: Path | None, backbone: str | None,
             input_size: tuple[int, int] | None, images: int | None, epochs: int | None, patience: int | None,
             lr: float | None, optimizer: str | None, batch_size: int | None, crops: str | None,
-            params: tuple[str, ...], device: str, seed: int, threads: int, fresh: bool, quiet: bool) -> None:
+            params: tuple[str, ...], device: str, seed: int, threads: int, fresh: bool, preview: Path | None,
+            quiet: bool) -> None:
     """Train a detector on cut-and-paste images of a dataset's objects and store it.
 
     Any installed trainable detector can be trained: its plugin's record names the
@@ -91,10 +96,12 @@ def command(dataset: Path, detector: str, trainset: str, quick: bool, out_dir: P
     from ..training.config import TrainConfig, parse_train_params
     from ..training.store import ModelStore
     from ..training.train import train_detector
-    from ._common import check_out_dir
+    from ._common import check_out_dir, check_png_file, write_png
 
     if out_dir is not None:
         check_out_dir(out_dir, "model folder")
+    if preview is not None:
+        check_png_file(preview, "--preview")
     data = BopDataset(dataset)
     settings = parse_train_params(parse_params(params, kinds=("train",))["train"])
     options = dict(backgrounds=str(backgrounds) if backgrounds else None, weights=str(weights) if weights else None,
@@ -103,6 +110,11 @@ def command(dataset: Path, detector: str, trainset: str, quick: bool, out_dir: P
     settings.update({k: v for k, v in options.items() if v is not None})
     config = TrainConfig.preset("quick" if quick else "full", detector, trainset, device=device, threads=threads,
                                 **settings)
+    if preview is not None:
+        from ..training.data import preview as training_preview
+
+        click.echo(str(write_png(preview, training_preview(data, config))))
+        return
     model_store = ModelStore(store)
     result = train_detector(data, config, out_dir, store=model_store, save_to_store=not no_store,
                             resume=not fresh, progress=show_progress(quiet), echo=click.echo)

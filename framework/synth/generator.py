@@ -411,11 +411,20 @@ def _load_models(models_dir: Path) -> dict[int, tuple[Mesh, float]]:
     return dict(sorted(out.items()))
 
 
-def models_profile(name: str, diameters: Sequence[float]) -> Profile:
-    """A clutter profile for arbitrary models, with camera distances scaled to their size."""
+#: (min, max) distractors per scene of ``synth --models`` unless asked otherwise.
+MODELS_DISTRACTORS = (3, 6)
+
+
+def models_profile(name: str, diameters: Sequence[float], distractors: tuple[int, int] | None = None,
+                   distance_mm: tuple[float, float] | None = None) -> Profile:
+    """A clutter profile for arbitrary models, with camera distances scaled to their size
+    (or ``distance_mm``, the (min, max) camera distance to the scene's centre) and
+    ``distractors`` (default :data:`MODELS_DISTRACTORS`)."""
     d = float(np.median(diameters))
-    return Profile(name, f"renders of the models of {name}", targets=(3, 8), distractors=(3, 6),
-                   drop_radius_mm=max(150.0, 1.3 * d), distance_mm=(max(450.0, 3.5 * d), max(800.0, 6.5 * d)))
+    distance = (max(450.0, 3.5 * d), max(800.0, 6.5 * d)) if distance_mm is None else tuple(map(float, distance_mm))
+    return Profile(name, f"renders of the models of {name}", targets=(3, 8),
+                   distractors=tuple(distractors or MODELS_DISTRACTORS),
+                   drop_radius_mm=max(150.0, 1.3 * d), distance_mm=distance)
 
 
 def generate_from_models(
@@ -430,8 +439,17 @@ def generate_from_models(
     workers: int = 1,
     relight: bool = True,
     pathtraced: PathTraceSettings | None = None,
+    distractors: tuple[int, int] | None = None,
+    distance_mm: tuple[float, float] | None = None,
 ) -> SynthReport:
     """Render ``train_pbr`` and ``val`` scenes of the models of a BOP dataset into ``out``.
+
+    ``distractors`` is the (min, max) number of non-target things (YCB scans and primitives)
+    dropped around the targets of each scene (default :data:`MODELS_DISTRACTORS`); more make
+    a cluttered desk of it.
+    ``distance_mm`` is the (min, max) camera distance to the scene's centre (default: 3.5 to
+    6.5 median model diameters, at least 450 to 800 mm); give the test images' range, so
+    that the renders see the objects at the sizes the test photographs do.
 
     ``relight`` (default) lights the objects with random coloured lights, highlights,
     shadows and ambient occlusion (:mod:`posekit.synth.lighting`); False shades them as
@@ -444,6 +462,10 @@ def generate_from_models(
     gives the image size and intrinsics when present.
     """
     start = time.perf_counter()
+    if distractors is not None and not 0 <= distractors[0] <= distractors[1]:
+        raise PosekitError(f"distractors {distractors[0]}-{distractors[1]}: give MIN-MAX with 0 <= MIN <= MAX")
+    if distance_mm is not None and not 0 < distance_mm[0] <= distance_mm[1]:
+        raise PosekitError(f"distance {distance_mm[0]}-{distance_mm[1]} mm: give MIN-MAX with 0 < MIN <= MAX")
     root, models_dir = _models_root(Path(models))
     out = Path(out)
     sizes = _resolve_sizes(quick, sizes, ["train_pbr", "val"])
@@ -462,7 +484,7 @@ def generate_from_models(
             shutil.copy2(cam, out / cam.name)
         if not cams:
             BopWriter(out).write_camera(camera, DEPTH_SCALE)
-    profile = models_profile(root.name, [d for _, d in loaded.values()])
+    profile = models_profile(root.name, [d for _, d in loaded.values()], distractors, distance_mm)
     _check_pathtrace(pathtraced, camera)
     report = SynthReport(out)
     # The offline counterpart of BOP's physically based train_pbr: several coloured lights,

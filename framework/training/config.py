@@ -21,6 +21,7 @@ BACKBONES = ("tiny", "resnet18", "resnet34", "resnet50", "efficientnet-lite0", "
 TRAINSETS = ("cutpaste", "cutpaste+pbr")
 SETTINGS = ("quick", "full")
 CROP_SOURCES = ("auto", "train_pbr", "val", "render")
+DISTRACTOR_KINDS = ("primitives", "clutter")
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
@@ -65,7 +66,15 @@ class TrainConfig:
             backgrounds) and procedural ones (the other half).
         scene_backgrounds: most train_pbr images made into backgrounds (0: procedural only).
         scene_fraction: share of backgrounds taken from those scenes (the rest procedural).
-        distractors: random primitives rendered and pasted unlabelled on the backgrounds (0: none).
+        distractors: random non-target things rendered and pasted unlabelled on the backgrounds (0: none).
+        paste_scale_min, paste_scale_max: each pasted object's size relative to its crop's own
+            (the distance it was rendered or photographed at), drawn log-uniformly between the two;
+            below 1 where the test images see the objects from further away than the renders.
+        distractors_per_image: most distractor crops pasted on one background (0 to this many, uniformly).
+        distractor_kind: what those things are: ``primitives`` (boxes, cylinders and spheres in one
+            colour, about the targets' size) or ``clutter`` (the synthetic scenes' distractors: YCB
+            scans in random two-colour patterns, textured boxes, labelled cans, balls and cones, at
+            their own sizes).
         objects: the obj_ids to train for, comma-separated ("" = every object of models_info.json):
             LM-O's models/ holds the 15 LM meshes, and its test targets 8 of them
             (``1,5,6,8,9,10,11,12``). The others' instances in train_pbr images are background.
@@ -131,6 +140,10 @@ class TrainConfig:
     backgrounds: str = ""
     scene_backgrounds: int = 200
     distractors: int = 24
+    distractor_kind: str = "primitives"
+    distractors_per_image: int = 6
+    paste_scale_min: float = 0.7
+    paste_scale_max: float = 1.4
     objects: str = ""
     weights: str = ""
     norm: str = "auto"
@@ -164,6 +177,10 @@ class TrainConfig:
         backbones = trainable.backbones or BACKBONES
         check("backbone", self.backbone in backbones, f"use one of {', '.join(backbones)}")
         check("crops", self.crops in CROP_SOURCES, f"use one of {', '.join(CROP_SOURCES)}")
+        check("distractors_per_image", self.distractors_per_image >= 0, "at least 0")
+        check("paste_scale_min", 0 < self.paste_scale_min <= self.paste_scale_max,
+              f"above 0 and at most paste_scale_max ({self.paste_scale_max})")
+        check("distractor_kind", self.distractor_kind in DISTRACTOR_KINDS, f"use one of {', '.join(DISTRACTOR_KINDS)}")
         check("optimizer", self.optimizer in ("sgd", "adamw"), "use sgd or adamw")
         check("norm", self.norm in ("auto", "gn", "bn", "frozen_bn"), "use auto, gn, bn or frozen_bn")
         check("box_head_norm", self.box_head_norm in ("auto", "layer", "none"), "use auto, layer or none")
@@ -357,7 +374,9 @@ class TrainConfig:
 #: Fields added after models were stored, at the value that trains as before: left out of the
 #: digest there, so that those models and checkpoints still match their settings.
 _ADDED_LATER = {"backbone_lr": 1.0, "max_detections": 100, "box_head_norm": "none", "mask_convs": 0,
-                "box_width": 0, "precision": "fp32", "objects": "", "aug_white_balance": 0.0}
+                "box_width": 0, "precision": "fp32", "objects": "", "aug_white_balance": 0.0,
+                "distractor_kind": "primitives", "distractors_per_image": 6,
+                "paste_scale_min": 0.7, "paste_scale_max": 1.4}
 
 
 def _object_list(text: str) -> list[int] | None:

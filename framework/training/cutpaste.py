@@ -37,6 +37,7 @@ __all__ = [
     "procedural_background",
     "inpaint_objects",
     "primitive_meshes",
+    "clutter_meshes",
     "crops_from_split",
     "render_crops",
 ]
@@ -573,5 +574,24 @@ def primitive_meshes(rng: np.random.Generator, count: int, scale_mm: float):
         shade = rng.uniform(0.75, 1.0, (len(v), 1))
         colours = np.clip(rng.uniform(20, 235, 3) * shade, 0, 255).astype(np.uint8)
         mesh = Mesh(v.astype(np.float32), f.astype(np.int32), vertex_colors=colours)
+        out[-k] = ObjectModel(-k, mesh, float(np.linalg.norm(v.max(0) - v.min(0))))
+    return out
+
+
+def clutter_meshes(rng: np.random.Generator, count: int, ycb_fraction: float = 0.6):
+    """``count`` everyday-looking non-targets: the synthetic scenes' distractors
+    (:func:`posekit.synth.scene.make_distractor`), YCB scans in random two-colour patterns and
+    textured boxes, labelled cans, balls and cones, at their own sizes (mm).
+
+    Returns:
+        {-k: ObjectModel} with negative ids, as :func:`primitive_meshes`.
+    """
+    from ..synth.scene import make_distractor
+    from ..types import ObjectModel
+
+    out = {}
+    for k in range(1, count + 1):
+        mesh = make_distractor(rng, ycb_fraction)
+        v = mesh.vertices
         out[-k] = ObjectModel(-k, mesh, float(np.linalg.norm(v.max(0) - v.min(0))))
     return out

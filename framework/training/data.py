@@ -27,13 +27,15 @@ from .cutpaste import (
     Crop,
     CutPasteGenerator,
     Sample,
+    clutter_meshes,
     crops_from_split,
     inpaint_objects,
     primitive_meshes,
     render_crops,
 )
 
-__all__ = ["TrainingData", "augment", "load_pbr_sample", "collect_crops", "make_backgrounds", "is_gray_dataset"]
+__all__ = ["TrainingData", "augment", "load_pbr_sample", "collect_crops", "make_backgrounds", "is_gray_dataset",
+           "preview"]
 
 Item = tuple[str, object]
 #: train_pbr samples are kept in memory (at the input size) up to this many bytes.
@@ -144,7 +146,7 @@ def collect_crops(dataset, obj_ids: Sequence[int], source: str, per_object: int,
 
 def make_backgrounds(dataset, config, obj_ids: Sequence[int]) -> BackgroundSource:
     """The background source of a run: a user's folder, else inpainted train_pbr scenes and
-    procedural images; with rendered primitives as distractors."""
+    procedural images; with rendered primitives (or clutter, ``distractor_kind``) as distractors."""
     scenes = []
     if not config.backgrounds and config.scene_backgrounds and dataset.has_split("train_pbr"):
         split = dataset.split("train_pbr")
@@ -159,12 +161,13 @@ def make_backgrounds(dataset, config, obj_ids: Sequence[int]) -> BackgroundSourc
         models = dataset.models()
         scale = float(np.median([models[o].diameter for o in obj_ids]))
         rng = np.random.default_rng([config.seed, 37])
-        prims = primitive_meshes(rng, config.distractors, scale)
+        prims = (clutter_meshes(rng, config.distractors) if config.distractor_kind == "clutter"
+                 else primitive_meshes(rng, config.distractors, scale))
         distractors = render_crops(prims, _camera(dataset), list(prims), 1,
                                    distance_mm=_gt_distances(dataset), seed=config.seed + 1,
                                    realistic=config.shaded_crops)
     return BackgroundSource(config.backgrounds or None, scenes=scenes, scene_fraction=config.scene_fraction,
-                            distractors=distractors)
+                            distractors=distractors, max_distractors=config.distractors_per_image)
 
 
 #: Bump when collect_crops, make_backgrounds or what they call change their output.
@@ -191,6 +194,8 @@ def cached_inputs(dataset, config, obj_ids: Sequence[int]) -> tuple[list[Crop], 
             stamp.append([str(f.relative_to(root)), st.st_size, st.st_mtime_ns])
     fields = {k: getattr(config, k) for k in ("crops", "crops_per_object", "seed", "shaded_crops", "input_size",
                                               "scene_backgrounds", "scene_fraction", "distractors", "backgrounds")}
+    if config.distractor_kind != "primitives":  # keys of runs from before the option stay as they were
+        fields["distractor_kind"] = config.distractor_kind
     key = json.dumps([str(root.resolve()), [int(o) for o in obj_ids], fields, stamp, _INPUTS_VERSION, __version__],
                      sort_keys=True, default=str)
     path = cache_root() / "training" / f"inputs-{hashlib.sha1(key.encode()).hexdigest()[:16]}.pkl"
@@ -199,7 +204,8 @@ def cached_inputs(dataset, config, obj_ids: Sequence[int]) -> tuple[list[Crop], 
             with open(path, "rb") as fh:
                 crops, scenes, distractors = pickle.load(fh)
             return crops, BackgroundSource(config.backgrounds or None, scenes=scenes,
-                                           scene_fraction=config.scene_fraction, distractors=distractors)
+                                           scene_fraction=config.scene_fraction, distractors=distractors,
+                                           max_distractors=config.distractors_per_image)
         except Exception:  # a truncated or foreign file: make it again
             path.unlink(missing_ok=True)
     crops = collect_crops(dataset, obj_ids, config.crops, config.crops_per_object, config.seed, config.shaded_crops)
@@ -260,7 +266,8 @@ class TrainingData:
         self.size = config.input_size
         crops, backgrounds = cached_inputs(dataset, config, self.obj_ids)
         self.n_crops = len(crops)
-        self.generator = CutPasteGenerator(crops, self.size, config.max_objects, config.seed, backgrounds)
+        self.generator = CutPasteGenerator(crops, self.size, config.max_objects, config.seed, backgrounds,
+                                           scale_range=(config.paste_scale_min, config.paste_scale_max))
         dr = Randomisation.from_config(config)
         self.randomiser = Randomiser(dr) if dr.per_object or dr.per_image else None
         n_val = max(1, int(round(config.images * config.val_fraction)))
@@ -312,3 +319,32 @@ class TrainingData:
             base = self.sample(item)
             sample = Sample(self.randomiser.image(base.image, rng), base.instance_map, base.obj_ids)
         return augment(sample, rng, self.config.aug_prob)
+
+
+def preview(dataset, config, count: int = 12, cols: int = 4) -> np.ndarray:
+    """A picture of ``count`` training images as the network sees them, for judging a setting's look.
+
+    The images are spread over the run's training list (cut-and-paste images, and train_pbr
+    renders with ``cutpaste+pbr``), each with its first epoch's randomisation and
+    augmentation, at the network's input size. Each labelled instance is outlined in its
+    object's colour with its obj_id; what has no outline (distractors, background) is
+    unlabelled. Each tile is captioned with its source.
+    """
+    from ..viz import outline_masks, palette, tile
+
+    if count < 1:
+        raise TrainingError(f"preview: count must be at least 1, got {count}")
+    obj_ids = config.object_ids(dataset.obj_ids)
+    data = TrainingData(dataset, config, obj_ids)
+    colours = dict(zip(obj_ids, palette(len(obj_ids))))
+    picks = np.unique(np.linspace(0, len(data.train_items) - 1, min(count, len(data.train_items))).astype(int))
+    images, captions = [], []
+    for i in picks:
+        item = data.train_items[int(i)]
+        sample = data.training_sample(item, 0)
+        ids = [int(o) for o in sample.obj_ids]
+        images.append(outline_masks(sample.image, sample.masks, [str(o) for o in ids],
+                                    [colours.get(o, (255, 255, 255)) for o in ids]))
+        kind, key = item
+        captions.append(f"cut-and-paste {key}" if kind == "cutpaste" else f"train_pbr {key[0]}/{key[1]}")
+    return tile(images, cols, captions)

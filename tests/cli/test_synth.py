@@ -36,6 +36,12 @@ def test_synth_writes_a_dataset_and_refuses_to_overwrite(tmp_path, capsys):
     (["synth", "--out-dir", "x"], "exactly one of --profile"),
     (["synth", "--profile", "tless-like", "--out-dir", "x", "--sizes", "test=abc"], "SPLIT=SCENESxIMAGES"),
     (["synth", "--profile", "tless-like", "--out-dir", "x", "--sizes", "bogus=1x1"], "unknown split 'bogus'"),
+    (["synth", "--profile", "tless-like", "--out-dir", "x", "--distractors", "3-5"],
+     "--distractors goes with --models"),
+    (["synth", "--profile", "tless-like", "--out-dir", "x", "--distance", "600-900"], "--distance goes with --models"),
+    (["synth", "--models", ".", "--out-dir", "x", "--distance", "0-900"], "the camera must be further than 0 mm"),
+    (["synth", "--models", ".", "--out-dir", "x", "--distractors", "9-3"], "'9-3': give MIN-MAX with 0 <= MIN <= MAX"),
+    (["synth", "--models", ".", "--out-dir", "x", "--distractors", "a-b"], "'a-b': give MIN-MAX"),
 ])
 def test_synth_argument_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

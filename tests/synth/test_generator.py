@@ -184,3 +184,26 @@ def test_models_mode_takes_a_tless_root_by_its_cad_models(tiny_datasets, tmp_pat
     out = tmp_path / "tless-train"
     generate_from_models(root, out, 3, sizes={"train_pbr": SplitSize(1, 1)}, progress=False)
     assert BopDataset(out).obj_ids == [1, 2] and (out / "models" / "obj_000001.ply").is_file()
+
+
+def test_models_mode_takes_the_distractors_and_the_camera_distance(tiny_datasets, tmp_path):
+    from posekit.synth.generator import models_profile
+    from posekit.synth.scene import build_scene
+
+    assert models_profile("x", [100.0]).distractors == (3, 6)  # as before the option
+    profile = models_profile("x", [100.0], (12, 14))
+    meshes = {1: BopDataset(tiny_datasets("icbin-like")).models()[1].mesh}
+    for seed in range(3):
+        scene = build_scene(profile, meshes, np.random.default_rng(seed), (64, 48))
+        kept = sum(o.key.startswith("distractor") for o in scene.objects)
+        assert 10 <= kept <= 14  # drawn from 12-14; one may roll off the table
+    assert models_profile("x", [100.0]).distance_mm == (450.0, 800.0)  # 3.5-6.5 diameters, at least 450-800
+    assert models_profile("x", [300.0]).distance_mm == (1050.0, 1950.0)
+    assert models_profile("x", [100.0], distance_mm=(660, 1280)).distance_mm == (660.0, 1280.0)
+    src = tiny_datasets("icbin-like")
+    with pytest.raises(PosekitError, match="distance 900-700 mm"):
+        generate_from_models(src / "models", tmp_path / "x", sizes={"train_pbr": SplitSize(1, 1)}, progress=False,
+                             distance_mm=(900, 700))
+    with pytest.raises(PosekitError, match="distractors 5-2"):
+        generate_from_models(src / "models", tmp_path / "x", sizes={"train_pbr": SplitSize(1, 1)}, progress=False,
+                             distractors=(5, 2))

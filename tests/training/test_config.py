@@ -82,7 +82,7 @@ def test_digest_and_round_trip():
     assert a.digest() == TrainConfig.preset("quick", "maskrcnn", threads=1).digest()
     assert a.digest() != TrainConfig.preset("quick", "maskrcnn", lr=0.03).digest()
     # A field added later is left out of the digest at its old behaviour's value, in it otherwise.
-    assert a.digest() == _digest_without(a, "backbone_lr", "objects", "aug_white_balance")
+    assert a.digest() == _digest_without(a, "backbone_lr", "objects", "aug_white_balance", *_CUTPASTE_LATER)
     assert a.digest() != TrainConfig.preset("quick", "maskrcnn", backbone_lr=0.5).digest()
     assert a.digest() != TrainConfig.preset("quick", "maskrcnn", objects="1").digest()
     assert TrainConfig.from_dict(a.to_dict()) == a
@@ -100,7 +100,7 @@ def test_settings_stored_before_a_field_existed_read_back_at_its_old_value():
     assert back.digest() != quick.digest()
     assert back.digest() == replace(quick, box_head_norm="none", max_detections=100).digest()
     assert back.digest() == _digest_without(back, "box_head_norm", "max_detections", "backbone_lr", "objects",
-                                           "aug_white_balance")
+                                           "aug_white_balance", *_CUTPASTE_LATER)
     # A model stored before the head sizes could be set keeps its digest: they were light_heads' then.
     old = {k: v for k, v in quick.to_dict().items() if k not in ("mask_convs", "box_width")}
     assert TrainConfig.from_dict(old).digest() == replace(quick, mask_convs=0, box_width=0).digest()
@@ -115,6 +115,10 @@ def test_learning_rate_schedule():
     assert lr_at(100, 100, cfg) == pytest.approx(0.001)
     # A warmup longer than a quarter of the run is shortened.
     assert lr_at(25, 100, TrainConfig("maskrcnn", lr=0.1, warmup_iters=1000)) == pytest.approx(0.1)
+
+
+#: Cut-and-paste settings added on 2026-12-25 (second session), each at the fixed behaviour of before.
+_CUTPASTE_LATER = ("distractor_kind", "distractors_per_image", "paste_scale_min", "paste_scale_max")
 
 
 def _digest_without(config, *keys):

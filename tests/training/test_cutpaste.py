@@ -13,6 +13,7 @@ from posekit.training.cutpaste import (
     CutPasteGenerator,
     Placement,
     Sample,
+    clutter_meshes,
     compose,
     crops_from_split,
     inpaint_objects,
@@ -193,6 +194,49 @@ def test_primitive_distractors_render(tiny_root):
     assert len(crops) == 3 and all(c.mask.sum() > 50 for c in crops)
 
 
+def test_clutter_distractors_are_seeded_and_sized_as_everyday_things(tiny_root):
+    ds = BopDataset(tiny_root)
+    clutter = clutter_meshes(np.random.default_rng(3), 6)
+    again = clutter_meshes(np.random.default_rng(3), 6)
+    assert sorted(clutter) == [-6, -5, -4, -3, -2, -1]
+    for k, model in clutter.items():
+        np.testing.assert_array_equal(model.mesh.vertices, again[k].mesh.vertices)
+        extent = model.mesh.vertices.max(0) - model.mesh.vertices.min(0)
+        assert model.diameter == pytest.approx(float(np.linalg.norm(extent)))
+        assert 20.0 < model.diameter < 700.0  # mm: a ball of 50 mm to a large box of 300 x 300 x 250 mm
+    # Not one-coloured primitives: textured or multi-coloured surfaces.
+    assert any(m.mesh.texture is not None or len(np.unique(m.mesh.vertex_colors, axis=0)) > 1
+               for m in clutter.values())
+    crops = render_crops(clutter, ds.default_camera, list(clutter), 1, distance_mm=(600.0, 900.0))
+    assert len(crops) == 6 and all(c.mask.sum() > 50 for c in crops)
+
+
+def test_distractor_kind_is_checked_and_keeps_old_digests():
+    from posekit.training.config import TrainConfig
+
+    base = TrainConfig.preset("quick", "maskrcnn")
+    assert base.distractor_kind == "primitives"
+    clutter = TrainConfig.preset("quick", "maskrcnn", distractor_kind="clutter")
+    assert clutter.setting == "custom" and clutter.digest() != base.digest()
+    assert base.distractors_per_image == 6
+    data = base.to_dict()
+    del data["distractor_kind"], data["distractors_per_image"]  # a config saved before the options
+    assert TrainConfig.from_dict(data).digest() == base.digest()
+    with pytest.raises(TrainingError, match="distractor_kind.*primitives, clutter"):
+        TrainConfig.preset("quick", "maskrcnn", distractor_kind="coco")
+    with pytest.raises(TrainingError, match="distractors_per_image.*at least 0"):
+        TrainConfig.preset("quick", "maskrcnn", distractors_per_image=-1)
+
+
+def test_distractors_per_image_reaches_the_backgrounds(tiny_root):
+    from posekit.training.config import TrainConfig
+    from posekit.training.data import make_backgrounds
+
+    ds = BopDataset(tiny_root)
+    config = TrainConfig.preset("quick", "maskrcnn", input_size=(96, 64), distractors=3, distractors_per_image=11)
+    assert make_backgrounds(ds, config, ds.obj_ids).max_distractors == 11
+
+
 def test_shading_casts_shadows_and_occludes_ambient_light():
     """A point 10 mm behind a blocker (lights come from the camera's side) is darker than an open one."""
     from posekit.synth.lighting import shade
@@ -235,3 +279,23 @@ def test_pbr_repeats_give_train_pbr_its_share():
     assert items[-1] == ("pbr", (1, 0, 9))
     assert len(set(items)) == 30  # each repeat is its own item (its own randomisation)
     assert _pbr_repeats([], 90, 0.5) == []
+
+
+def test_paste_scale_range_is_the_settings(tiny_root):
+    """Placements scale each crop by (canvas width / crop source width) x a factor in [min, max]."""
+    from posekit.training.config import TrainConfig
+    from posekit.training.data import TrainingData
+
+    ds = BopDataset(tiny_root)
+    config = TrainConfig.preset("quick", "maskrcnn", input_size=(96, 64), images=20, crops="train_pbr",
+                                paste_scale_min=0.4, paste_scale_max=0.6)
+    gen = TrainingData(ds, config, ds.obj_ids).generator
+    factors = np.array([p.scale * p.crop.source_width / 96 for i in range(30)
+                        for p in gen.placements(np.random.default_rng(i))])
+    assert len(factors) > 30 and factors.min() >= 0.4 - 1e-9 and factors.max() <= 0.6 + 1e-9
+    assert factors.max() - factors.min() > 0.1  # spread over the range, not one value
+    assert TrainConfig.preset("quick", "maskrcnn").digest() == TrainConfig.from_dict(
+        {k: v for k, v in TrainConfig.preset("quick", "maskrcnn").to_dict().items()
+         if not k.startswith("paste_scale")}).digest()
+    with pytest.raises(TrainingError, match="paste_scale_min.*at most paste_scale_max"):
+        TrainConfig.preset("quick", "maskrcnn", paste_scale_min=1.5, paste_scale_max=1.2)
