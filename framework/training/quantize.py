@@ -9,18 +9,29 @@ few training images (min-max calibration). The backbone stays float32: its
 depthwise convolutions lose accuracy in 8 bits (measured on lmo-like: val mask
 mAP@0.5 0.790 -> 0.756 with it quantized too) and gain no time.
 
-Measured on this project's quick detectors (1 thread, 320 x 240), fp32 -> int8
-heads: Mask R-CNN 34-41 -> 23-27 ms, RetinaMask 32-33 -> 18-21 ms, tiny 38-41 ->
+Measured on this project's quick detectors (1 thread, 320 x 240, 8-bit weights on a CPU
+with VNNI), fp32 -> int8 heads: Mask R-CNN 34-41 -> 23-27 ms, RetinaMask 32-33 -> 18-21 ms, tiny 38-41 ->
 23-25 ms, val and test mask mAP@0.5 within 0.012 of float32 on every profile
 (docs/detectors.md, "int8 heads"). The float32 model stays next to it: the torch runtime,
 CUDA and ``precision=fp32`` run that one.
+
+The weights are quantized to 7 bits (ONNX Runtime's ``reduce_range``), not 8. On an x86 CPU
+without VNNI (AVX2 or AVX-512 alone) ONNX Runtime multiplies uint8 activations by int8
+weights with ``vpmaddubsw``, whose int16 sums of two products saturate with full 8-bit
+weights. On such a CPU (AVX2 only), of float32's 20 best detections (5 on each of 4 frames)
+a one-epoch Mask R-CNN's heads matched 2-4 with 8-bit weights and 19 with 7-bit ones
+(RetinaMask: 17 and 19; tests/plugins/detectors/learned.py's test_int8_heads). Models whose heads were made with
+8-bit weights (before this, ``weight_bits`` missing from meta.json) run in float32 on such a CPU
+(:func:`saturating_cpu`), and a resumed training there makes them again in 7 bits.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import logging
 import os
+import platform
 import shutil
 import tempfile
 import time
@@ -34,12 +45,40 @@ import numpy as np
 from ..errors import PluginError
 from ..fileio import atomic_write
 
-__all__ = ["HEAD_OPS", "BODY_PREFIX", "quantize_heads", "file_digest", "int8_status", "int8_decided", "held_out_map"]
+__all__ = ["HEAD_OPS", "BODY_PREFIX", "WEIGHT_BITS", "quantize_heads", "file_digest", "int8_status", "int8_decided",
+           "held_out_map", "saturating_cpu"]
 
 #: Operators quantized (outside the backbone's body).
 HEAD_OPS = ("Conv", "Gemm")
 #: ONNX node names of the backbone's body (torchvision's ``BackboneWithFPN``), which stays float32.
 BODY_PREFIX = "/backbone/body/"
+#: Bits of the heads' quantized weights (``reduce_range``: 7, which no x86 CPU saturates on).
+WEIGHT_BITS = 7
+#: /proc/cpuinfo flags of x86 CPUs whose int8 products do not saturate (VNNI's 32-bit sums).
+_VNNI_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+@functools.cache
+def saturating_cpu() -> bool:
+    """Whether ONNX Runtime's uint8 x int8 products saturate on this CPU with 8-bit weights:
+    an x86 CPU without VNNI (flags read from /proc/cpuinfo; an x86 CPU whose flags cannot be
+    read counts as one). ARM and other CPUs do not."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            text = fh.read()
+    except OSError:
+        text = None
+    return _saturates(platform.machine(), text)
+
+
+def _saturates(machine: str, cpuinfo: str | None) -> bool:
+    """:func:`saturating_cpu` for a machine name (``platform.machine()``) and /proc/cpuinfo's text (None: unread)."""
+    if machine.lower() not in ("x86_64", "amd64", "x86", "i386", "i686"):
+        return False
+    for line in (cpuinfo or "").splitlines():
+        if line.startswith("flags"):
+            return not (_VNNI_FLAGS & set(line.split(":", 1)[-1].split()))
+    return True
 
 
 def file_digest(path: str | os.PathLike[str]) -> str:
@@ -79,8 +118,8 @@ def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], in
             (:func:`posekit.training.runtime.preprocess` of training images).
 
     Returns:
-        What meta.json records: the file's name, the float32 model's sha256, the quantized and
-        float32 node counts, the calibration images and the seconds taken.
+        What meta.json records: the file's name, the float32 model's sha256, the weights' bits, the
+        quantized and float32 node counts, the calibration images and the seconds taken.
 
     Raises:
         PluginError: no calibration input was given, the model has no backbone body (node names under
@@ -116,12 +155,12 @@ def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], in
             quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
                             op_types_to_quantize=list(HEAD_OPS), nodes_to_exclude=body,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                            calibrate_method=CalibrationMethod.MinMax)
+                            calibrate_method=CalibrationMethod.MinMax, reduce_range=True)  # WEIGHT_BITS
             with open(out, "rb") as fh:
                 atomic_write(dest, lambda dst: shutil.copyfileobj(fh, dst), binary=True)
         finally:
             logging.getLogger().setLevel(quiet)
-    return {"file": dest.name, "source_sha256": file_digest(src), "ops": list(HEAD_OPS),
+    return {"file": dest.name, "source_sha256": file_digest(src), "ops": list(HEAD_OPS), "weight_bits": WEIGHT_BITS,
             "quantized_nodes": len(ops) - len(body), "float_nodes": len(body), "calibration_images": reader.count,
             "seconds": round(time.perf_counter() - t0, 2)}
 
@@ -151,6 +190,10 @@ def _int8_record(folder: str | os.PathLike[str], meta: dict[str, Any],
         return None, "the model was exported without int8 heads", False
     def same() -> bool:  # hashes the float32 model: only where it decides
         return info.get("source_sha256") == file_digest(Path(folder) / onnx_file)
+
+    if int(info.get("weight_bits", 8)) > 7 and saturating_cpu():
+        return None, ("they were made with 8-bit weights, which saturate in ONNX Runtime on an x86 CPU without "
+                      "VNNI (this one); a resumed training makes them again in 7 bits"), False
 
     if info.get("dropped"):
         return None, f"they were dropped at export: {info['dropped']}", same()

@@ -17,18 +17,23 @@ def run(*args):
 
 @pytest.fixture(scope="module")
 def cli_model(tmp_path_factory):
-    from tests.training.fixtures import tiny_dataset
+    from tests.training.fixtures import keeping_int8, tiny_dataset
 
     root = tiny_dataset(tmp_path_factory.getbasetemp())
     work = tmp_path_factory.mktemp("cli")
-    res = run("train-detector", "--dataset", root, "--detector", "maskrcnn", "--quick", "--input-size", 128, 96,
-              "--images", 12, "--epochs", 1, "--batch-size", 4, "--threads", 1, "--crops", "train_pbr",
-              "--param", "train.score_floor=0", "--out-dir", work / "model", "--store", work / "store", "--quiet")
+    with keeping_int8():
+        res = _train(root, work)
     # score_floor 0: after three steps the quick setting's 1024-unit box MLP calls every proposal background
     # (foreground probabilities about 0.002), under the network's default floor of 0.05, and `detect
     # --score-threshold 0` below is to write every detection the network gives.
     assert res.exit_code == 0, res.output
     return root, work, res.output
+
+
+def _train(root, work):
+    return run("train-detector", "--dataset", root, "--detector", "maskrcnn", "--quick", "--input-size", 128, 96,
+               "--images", 12, "--epochs", 1, "--batch-size", 4, "--threads", 1, "--crops", "train_pbr",
+               "--param", "train.score_floor=0", "--out-dir", work / "model", "--store", work / "store", "--quiet")
 
 
 def test_train_detector_writes_folder_and_store(cli_model):
@@ -99,3 +104,53 @@ def test_param_train_sets_any_setting():
     values = parse_train_params({"input_size": "128x96", "lr": "1e-3", "light_heads": "false", "crops": "'val'"})
     assert values == {"input_size": (128, 96), "lr": 0.001, "light_heads": False, "crops": "val"}
     assert TrainConfig.preset("quick", "maskrcnn", **values).setting == "custom"
+
+
+def test_preview_draws_the_training_images_without_training(tiny_root, tmp_path):
+    import cv2
+    import numpy as np
+
+    from posekit.training.config import TrainConfig
+    from posekit.training.data import TrainingData
+    from posekit.viz import palette
+
+    args = ["--dataset", tiny_root, "--detector", "maskrcnn", "--quick", "--input-size", 128, 96, "--images", 40,
+            "--crops", "train_pbr", "--out-dir", tmp_path / "model"]
+    res = run("train-detector", *args, "--preview", tmp_path / "look.png")
+    assert res.exit_code == 0, res.output
+    assert res.output.strip() == str(tmp_path / "look.png") and not (tmp_path / "model").exists()
+    pic = cv2.imread(str(tmp_path / "look.png"))[:, :, ::-1]
+    assert pic.shape == (3 * 96 + 2 * 4, 4 * 128 + 3 * 4, 3)  # 12 tiles, 4 per row, 4-pixel gaps
+    # Tile 0 is training image 0 as epoch 0 gives it (an independent draw of the same sample): the
+    # outside of every instance is untouched, and its inner border takes its object's colour.
+    ds = BopDataset(tiny_root)
+    config = TrainConfig.preset("quick", "maskrcnn", input_size=(128, 96), images=40, crops="train_pbr")
+    data = TrainingData(ds, config, ds.obj_ids)
+    sample = data.training_sample(data.train_items[0], 0)
+    tile0 = pic[:96, :128]
+    colours = dict(zip(ds.obj_ids, palette(len(ds.obj_ids))))
+    masks = sample.masks
+    assert len(masks) and masks.any()
+    below_caption = np.zeros((96, 128), bool)
+    below_caption[24:] = True
+    outside = ~masks.any(0) & below_caption
+    for mask in masks:  # the obj_id labels, written above each mask's top-left corner
+        ys, xs = np.nonzero(mask)
+        if len(ys):
+            outside[max(ys.min() - 16, 0): ys.min() + 2, max(xs.min() - 2, 0): xs.min() + 30] = False
+    np.testing.assert_array_equal(tile0[outside], sample.image[outside])
+    checked = 0
+    for mask, obj in zip(masks, sample.obj_ids):
+        border = mask & ~cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & below_caption
+        if border.sum() > 10:
+            assert (tile0[border] == colours[int(obj)]).all(-1).mean() > 0.9
+            checked += 1
+    assert checked >= 1
+
+
+def test_preview_needs_a_png_name_before_any_work(tiny_root, tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["train-detector", "--dataset", str(tiny_root), "--detector", "maskrcnn", "--quick",
+              "--preview", str(tmp_path / "look.jpg")])
+    assert info.value.code == 2
+    assert "look.jpg: give a .png file name" in capsys.readouterr().err

@@ -50,7 +50,8 @@ def fakes(monkeypatch, tmp_path):
                             "obj_ids": dataset.obj_ids, "input_size": [320, 240], "spec": {}, "setting": config.setting,
                             "val_map50": 0.5, "complete": stop_after is None, "config": config.to_dict(),
                             "epochs_run": stop_after or config.epochs,
-                            "int8": {"file": "model.int8.onnx", "source_sha256": file_digest(folder / "model.onnx")}})
+                            "int8": {"file": "model.int8.onnx", "source_sha256": file_digest(folder / "model.onnx"),
+                                     "weight_bits": 7}})
         calls["train"].append((config.detector, config.trainset, stop_after))
 
     real_score = jobs.score_detector

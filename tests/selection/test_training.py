@@ -57,7 +57,8 @@ def test_a_complete_model_without_int8_heads_gets_them_without_training(tmp_path
     def fake_train(dataset, config, folder, **kw):
         calls.append(kw)
         meta = json.loads((folder / "meta.json").read_text())
-        meta["int8"] = {"file": "model.int8.onnx", "source_sha256": file_digest(folder / "model.onnx")}
+        meta["int8"] = {"file": "model.int8.onnx", "source_sha256": file_digest(folder / "model.onnx"),
+                        "weight_bits": 7}
         (folder / "model.int8.onnx").write_bytes(b"q")
         write_meta(folder, meta)
 

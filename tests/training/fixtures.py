@@ -1,6 +1,7 @@
 """A tiny dataset and tiny trained detectors, made once per test session (cached here)."""
 from __future__ import annotations
 
+import contextlib
 import functools
 from pathlib import Path
 
@@ -33,6 +34,24 @@ def trained_model(base: Path, detector: str) -> Path:
     from posekit.training.train import train_detector
 
     out = base / f"model-{detector}"
-    train_detector(tiny_dataset(base), tiny_config(detector), out, store=ModelStore(base / "store"),
-                   progress=False, echo=lambda *_: None)
+    with keeping_int8():
+        train_detector(tiny_dataset(base), tiny_config(detector), out, store=ModelStore(base / "store"),
+                       progress=False, echo=lambda *_: None)
     return out
+
+
+@contextlib.contextmanager
+def keeping_int8():
+    """Inside: a training keeps its int8 heads whatever their held-out mAP.
+
+    After one short epoch the held-out mask mAP@0.5 is noise (0.066 in float32 against 0.007
+    with int8 heads on one host, within 0.03 on another), so the drop check would decide by
+    chance whether the int8 path is tested at all; tests/training/test_quantize.py tests the drop.
+    """
+    import pytest
+
+    from posekit.training import train
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train, "INT8_TOLERANCE", 1.0)
+        yield

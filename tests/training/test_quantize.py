@@ -8,7 +8,7 @@ import pytest
 
 from posekit.errors import PluginError
 from posekit.training.quantize import file_digest, int8_status, quantize_heads
-from posekit.training.store import INT8_FILE, ModelStore, load_meta
+from posekit.training.store import INT8_FILE, ModelStore, load_meta, write_meta
 from tests.training.fixtures import tiny_config, tiny_dataset, trained_model
 from tests.training.test_store import fake_model
 
@@ -28,7 +28,8 @@ def test_store_carries_the_int8_heads_and_drops_stale_ones(tmp_path):
 def test_int8_status_names_what_is_wrong(tmp_path):
     folder = fake_model(tmp_path / "a")
     assert int8_status(folder, {}, "model.onnx") == (None, "the model was exported without int8 heads")
-    meta = {"int8": {"file": INT8_FILE, "source_sha256": file_digest(folder / "model.onnx")}}
+    meta = {"int8": {"file": INT8_FILE, "source_sha256": file_digest(folder / "model.onnx"),
+                     "weight_bits": 7}}
     path, why = int8_status(folder, meta, "model.onnx")
     assert path is None and why.endswith("is missing")
     (folder / INT8_FILE).write_bytes(b"q")
@@ -68,7 +69,7 @@ def test_quantize_errors(tmp_path):
     w, h = meta["input_size"]
     x = np.random.default_rng(0).random((1, 3, h, w), dtype=np.float32)
     info = quantize_heads(folder / "model.onnx", tmp_path / "q.onnx", [x, x])
-    assert info["calibration_images"] == 2 and (tmp_path / "q.onnx").is_file()
+    assert info["calibration_images"] == 2 and (tmp_path / "q.onnx").is_file() and info["weight_bits"] == 7
 
 
 def test_a_network_without_posekit_s_backbone_gets_no_int8_heads(tmp_path):
@@ -117,3 +118,37 @@ def test_int8_heads_are_checked_against_float32_and_dropped_when_worse(tmp_path,
     train.train_detector(tiny_dataset(base), tiny_config("maskrcnn"), out, save_to_store=False, progress=False,
                          echo=lines.append)
     assert not any(line.startswith("int8 heads") for line in lines)
+
+
+def test_cpus_whose_8_bit_products_saturate():
+    from posekit.training.quantize import _saturates
+
+    avx2 = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n"
+    assert _saturates("x86_64", avx2) and _saturates("AMD64", avx2.replace("avx2", "avx2 avx512f avx512bw"))
+    assert not _saturates("x86_64", avx2.replace("fma", "fma avx512_vnni"))
+    assert not _saturates("x86_64", avx2.replace("fma", "fma avx_vnni"))
+    assert _saturates("x86_64", None) and _saturates("x86_64", "processor : 0\n")  # cannot tell: the worse case
+    assert not _saturates("aarch64", None) and not _saturates("arm64", avx2)
+
+
+def test_8_bit_heads_run_in_float32_where_they_saturate(tmp_path, monkeypatch):
+    import posekit.training.quantize as quantize
+    from posekit.training.quantize import int8_decided
+    from posekit.training.runtime import DetectorRuntime
+
+    out = tmp_path / "m"
+    shutil.copytree(trained_model(tmp_path.parent, "maskrcnn"), out)
+    meta = load_meta(out)
+    assert meta["int8"]["weight_bits"] == 7
+    old = {**meta, "int8": {k: v for k, v in meta["int8"].items() if k != "weight_bits"}}  # made before 7 bits
+    write_meta(out, old)
+    monkeypatch.setattr(quantize, "saturating_cpu", lambda: True)
+    assert DetectorRuntime(out).precision == "fp32"
+    path, why = int8_status(out, old, "model.onnx")
+    assert path is None and "8-bit weights" in why and "without VNNI" in why
+    assert not int8_decided(out, old, "model.onnx")  # a resume makes them again
+    with pytest.raises(PluginError, match="8-bit weights"):
+        DetectorRuntime(out, precision="int8")
+    assert int8_decided(out, meta, "model.onnx") and int8_status(out, meta, "model.onnx")[0] == out / INT8_FILE
+    monkeypatch.setattr(quantize, "saturating_cpu", lambda: False)  # a VNNI CPU runs the 8-bit ones
+    assert DetectorRuntime(out).precision == "int8" and int8_decided(out, old, "model.onnx")
