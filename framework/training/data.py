@@ -166,6 +166,11 @@ def make_backgrounds(dataset, config, obj_ids: Sequence[int]) -> BackgroundSourc
         distractors = render_crops(prims, _camera(dataset), list(prims), 1,
                                    distance_mm=_gt_distances(dataset), seed=config.seed + 1,
                                    realistic=config.shaded_crops)
+    return _background_source(config, scenes, distractors)
+
+
+def _background_source(config, scenes, distractors) -> BackgroundSource:
+    """The run's BackgroundSource over made (or cached) scenes and distractor crops."""
     return BackgroundSource(config.backgrounds or None, scenes=scenes, scene_fraction=config.scene_fraction,
                             distractors=distractors, max_distractors=config.distractors_per_image)
 
@@ -203,9 +208,7 @@ def cached_inputs(dataset, config, obj_ids: Sequence[int]) -> tuple[list[Crop], 
         try:
             with open(path, "rb") as fh:
                 crops, scenes, distractors = pickle.load(fh)
-            return crops, BackgroundSource(config.backgrounds or None, scenes=scenes,
-                                           scene_fraction=config.scene_fraction, distractors=distractors,
-                                           max_distractors=config.distractors_per_image)
+            return crops, _background_source(config, scenes, distractors)
         except Exception:  # a truncated or foreign file: make it again
             path.unlink(missing_ok=True)
     crops = collect_crops(dataset, obj_ids, config.crops, config.crops_per_object, config.seed, config.shaded_crops)

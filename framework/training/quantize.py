@@ -155,7 +155,7 @@ def quantize_heads(src: str | os.PathLike[str], dest: str | os.PathLike[str], in
             quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, per_channel=True,
                             op_types_to_quantize=list(HEAD_OPS), nodes_to_exclude=body,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                            calibrate_method=CalibrationMethod.MinMax, reduce_range=True)  # WEIGHT_BITS
+                            calibrate_method=CalibrationMethod.MinMax, reduce_range=WEIGHT_BITS < 8)
             with open(out, "rb") as fh:
                 atomic_write(dest, lambda dst: shutil.copyfileobj(fh, dst), binary=True)
         finally:
@@ -191,7 +191,7 @@ def _int8_record(folder: str | os.PathLike[str], meta: dict[str, Any],
     def same() -> bool:  # hashes the float32 model: only where it decides
         return info.get("source_sha256") == file_digest(Path(folder) / onnx_file)
 
-    if int(info.get("weight_bits", 8)) > 7 and saturating_cpu():
+    if int(info.get("weight_bits", 8)) > WEIGHT_BITS and saturating_cpu():
         return None, ("they were made with 8-bit weights, which saturate in ONNX Runtime on an x86 CPU without "
                       "VNNI (this one); a resumed training makes them again in 7 bits"), False
 
